@@ -1,0 +1,155 @@
+"""The ``ksbcore`` command line.
+
+``ksbcore measure IMAGE CATALOGUE -o OUT``
+    Weighted moments (eq:centroid, eq:iij_def, eq:jij_def) of every catalogue
+    object on its chip; writes one row per input object, in input order.
+``ksbcore run [--data DIR] --out DIR``
+    The whole RRG chain on a data set (the shipped sample data by default).
+``ksbcore simulate [--out DIR]``
+    Regenerate the simulated WFPC2 sample data (needs the ``sim`` extra).
+
+Errors reach the user as one line on stderr and exit status 2 (1 for an
+internal error, whose traceback ``KSBCORE_DEBUG=1`` shows), never a traceback.
+"""
+
+import argparse
+import os
+import sys
+
+import numpy as np
+
+from . import __version__
+from .errors import DataError, KsbcoreError
+
+EXIT_USAGE = 2
+
+
+def _parser():
+    parser = argparse.ArgumentParser(
+        prog="ksbcore",
+        description="RRG (Rhodes, Refregier & Groth 2000) weak-lensing shape measurement for HST/WFPC2.")
+    parser.add_argument("--version", action="version", version=f"ksbcore {__version__}")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    measure = sub.add_parser("measure", help="weighted moments of catalogue objects",
+                             description="Measure centroids and Gaussian-weighted moments to 4th order "
+                                         "(eq:centroid, eq:jij_def) of every catalogue object.")
+    measure.add_argument("image", help="FITS image (one HDU per chip, or a single chip)")
+    measure.add_argument("catalogue", help="FITS or ECSV catalogue with columns x, y (0-based px) and "
+                                           "chip for multi-chip images")
+    measure.add_argument("-o", "--out", required=True, help="output table (.ecsv or .fits)")
+    measure.add_argument("--omega", type=float, default=2.0,
+                         help="weight width omega in pixels (default 2.0)")
+    measure.add_argument("--omega-from-area", action="store_true",
+                         help="use the paper's rule omega = max(OMEGA, sqrt(area/pi)) from the "
+                              "catalogue's area column")
+    measure.add_argument("--noise", type=float, default=None,
+                         help="pixel noise sigma (image units) for e1_err, e2_err")
+    measure.add_argument("--one-based", action="store_true",
+                         help="catalogue positions are 1-based (SExtractor, IRAF, FOCAS): subtract 1")
+
+    run = sub.add_parser("run", help="the whole correction chain on a data set",
+                         description="Star fields -> PSF model per chip; galaxy fields -> corrected catalogue "
+                                     "at every stage; writes stats.ecsv (tab:stats) and shear.ecsv.")
+    run.add_argument("--data", default=None, help="data set directory with dataset.toml "
+                                                  "(default: the shipped simulated sample data)")
+    run.add_argument("--out", required=True, help="output directory")
+    run.add_argument("--method", choices=("improved", "paper"), default="improved",
+                     help="4th-order and star-weight corrections (default improved)")
+    run.add_argument("--omega-star", type=float, default=2.0, help="star weight width, px (default 2.0)")
+    run.add_argument("--fit-order", type=int, default=5, help="PSF polynomial order per chip (default 5)")
+    run.add_argument("--quiet", action="store_true", help="no progress messages")
+
+    simulate = sub.add_parser("simulate", help="regenerate the simulated WFPC2 sample data",
+                              description="Simulate the WFPC2 sample data set with GalSim from published "
+                                          "instrument facts (not archival HST data).")
+    simulate.add_argument("--out", default=None, help="output directory (default: the shipped sample_data/)")
+    simulate.add_argument("--seed", type=int, default=None, help="random seed (default: the sample data's seed)")
+    simulate.add_argument("--pointings", type=int, default=None,
+                          help="number of Survey-Strip-like pointings (default: as shipped; 28 is the full strip)")
+    simulate.add_argument("--quiet", action="store_true", help="no progress bar")
+    return parser
+
+
+def _measure(args):
+    from .io import check_on_image, read_catalogue, read_chip_images, write_table
+    from .moments import measure_moments
+    from astropy.table import vstack
+
+    images = read_chip_images(args.image)
+    catalogue = read_catalogue(args.catalogue, one_based=args.one_based)
+    check_on_image(catalogue, images, args.catalogue)
+    chips = (np.asarray(catalogue["chip"]) if "chip" in catalogue.colnames
+             else np.full(len(catalogue), next(iter(images))))
+    if args.omega_from_area:
+        if "area" not in catalogue.colnames:
+            raise DataError(f"{args.catalogue}: --omega-from-area needs an area column")
+        omega = np.maximum(args.omega, np.sqrt(np.asarray(catalogue["area"], float) / np.pi))
+    else:
+        omega = np.full(len(catalogue), args.omega)
+    pieces, order = [], []
+    for number, image in images.items():
+        rows = np.flatnonzero(chips == number)
+        if rows.size == 0:
+            continue
+        variance = None if args.noise is None else args.noise ** 2
+        table = measure_moments(image.data, catalogue["x"][rows], catalogue["y"][rows], omega[rows],
+                                variance=variance)
+        table.add_column(np.full(rows.size, number), name="chip", index=0)
+        pieces.append(table)
+        order.append(rows)
+    result = vstack(pieces)
+    result = result[np.argsort(np.concatenate(order), kind="stable")]
+    write_table(result, args.out)
+    print(f"measured {len(result)} objects, {int(np.sum(result['flags'] != 0))} flagged -> {args.out}")
+
+
+def _run(args):
+    from .pipeline import Params, run_to_directory
+
+    params = Params(method=args.method, omega_star=args.omega_star, fit_order=args.fit_order)
+    progress = None if args.quiet else (lambda message: print(message, file=sys.stderr))
+    result = run_to_directory(args.data, args.out, params=params, progress=progress)
+    print(f"wrote corrected catalogue, PSF model, stats.ecsv and shear.ecsv to {args.out} "
+          f"({len(result.galaxies)} galaxies)")
+
+
+def _simulate(args):
+    try:
+        from .simulate import make_sample_data
+    except ImportError as exc:
+        raise KsbcoreError(f"ksbcore simulate needs the sim extra (pip install 'ksbcore[sim]'): {exc}") from None
+    kwargs = {key: value for key, value in (("seed", args.seed), ("n_pointings", args.pointings))
+              if value is not None}
+    out = make_sample_data(args.out, progress=not args.quiet, **kwargs)
+    print(f"wrote the simulated sample data to {out}")
+
+
+COMMANDS = {"measure": _measure, "run": _run, "simulate": _simulate}
+
+
+def main(argv=None):
+    """Entry point of the ``ksbcore`` console script; returns the exit status."""
+    args = _parser().parse_args(argv)
+    try:
+        COMMANDS[args.command](args)
+    except KsbcoreError as exc:
+        print(f"ksbcore {args.command}: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    except (OSError, MemoryError) as exc:
+        print(f"ksbcore {args.command}: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    except KeyboardInterrupt:
+        print(f"ksbcore {args.command}: interrupted", file=sys.stderr)
+        return 130
+    except Exception as exc:  # a bug: still one line for the user, the traceback on request
+        if os.environ.get("KSBCORE_DEBUG"):
+            raise
+        print(f"ksbcore {args.command}: internal error: {type(exc).__name__}: {exc} "
+              "(set KSBCORE_DEBUG=1 for the traceback, and please report it)", file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
