@@ -386,9 +386,8 @@ def linear_part(chip, solution=DEFAULT_SOLUTION, wavelength_nm=DEFAULT_WAVELENGT
     This is the frame change (scale, rotation, and the small uniform skew a
     solution carries) that :func:`corrected_position` removes.  For the
     Trauger WF solution at 800 nm it is ``[[1.00024, 2.59e-4], [2.59e-4,
-    1.00024]]``: a scale of 1.0002 and a uniform skew ``gamma2 = -2.6e-4``
-    (``e2 = -5.2e-4``) that the other solutions do not share (IDCTAB and
-    Anderson & King carry ``|gamma| < 1e-4``), see :func:`corrected_position`.
+    1.00024]]``: a scale of 1.0002 and a uniform skew, ``e2 = -5.2e-4``
+    on every WF chip, see :func:`corrected_position`.
 
     Returns
     -------
@@ -449,12 +448,15 @@ def corrected_position(chip, x_obs, y_obs, solution=DEFAULT_SOLUTION,
     frame, absorbed by the plate scale and chip orientation (the "cubic"
     solution's linear part is a 90 deg rotation and a x2.187 scale into the
     PC metachip; the Trauger one is a 1.0002 scale), and it changes no shape.
-    The solutions also carry a small uniform skew (Trauger WF
-    ``gamma2 = -2.6e-4`` at 800 nm, IDCTAB and Anderson & King below 1e-4)
-    on which they disagree: it is degenerate with each solution's own
-    choice of frame and below the paper's ``|<e>| < 0.001``; ``linear="full"``
-    removes it, ``linear="similarity"`` removes only scale and rotation and
-    keeps it.
+    The solutions also carry a small uniform skew, on which they disagree:
+    as the ellipticity it would give a round source on a WF chip, Trauger
+    ``|e| = 5.2e-4`` (the same on all three), Anderson & King and IDCTAB
+    0.8-3.3e-4 (smallest on WF3, their reference chip), the Handbook cubic
+    ~1e-3 (its metachip frame).  It follows each solution's choice of
+    frame rather than the optics, and is at or below the paper's
+    ``|<e>| < 0.001``.  (On PC1 the three solutions agree on
+    ``e2 ~ -1.3e-3 ... -1.7e-3``.)  ``linear="full"`` removes it;
+    ``linear="similarity"`` removes only scale and rotation and keeps it.
 
     Parameters
     ----------
