@@ -1,0 +1,468 @@
+"""Pure plot functions: tables in, HoloViews objects out.
+
+No state, no physics: every number plotted comes from :mod:`ksbcore` through
+:mod:`dashboard.views`; the only computation here is drawing geometry (where a
+whisker starts and ends).  Each function returns an element or an overlay with
+the same layers whatever the data, so that a ``hv.DynamicMap`` built on it
+updates its Bokeh figure in place (zoom survives a control change).
+
+Conventions are those of :mod:`ksbcore.conventions`: chip pixels are 0-based
+``(x, y)`` = (column, row); ``e1, e2`` are ellipticities (distortions), never
+shears.  Whiskers are spin-2 headless segments: position angle
+``atan2(e2, e1) / 2`` counter-clockwise from the chip's +x axis, length
+proportional to ``|e|``, drawn in the chevron frame of fig:wf_shear
+(:func:`ksbcore.wfpc2.chip_to_mosaic`).
+
+Every figure gets a Bokeh ``name`` (``plot.state.name``) so that browser tests
+and benchmarks can find its data in the Bokeh document.
+"""
+
+import numpy as np
+import holoviews as hv
+import holoviews.plotting.bokeh  # noqa: F401  (registers the Bokeh backend for .opts)
+import pandas as pd
+
+from ksbcore import wfpc2
+
+# Okabe & Ito (2008) colour-blind-safe palette.
+PALETTE = ("#0072B2", "#D55E00", "#009E73", "#CC79A7", "#E69F00", "#56B4E9", "#F0E442", "#000000")
+CHIP_SIZE = wfpc2.CHIP_SIZE  # pixels
+MOSAIC_WIDTH = 520  # screen px of a chevron plot
+PROFILE_WIDTH = 460  # screen px of a profile panel
+PROFILE_HEIGHT = 330
+
+_X = hv.Dimension("X", label="mosaic X", unit="WF px")
+_Y = hv.Dimension("Y", label="mosaic Y", unit="WF px")
+_R = hv.Dimension("r", label="radius from chip centre", unit="px")
+
+
+def named(name):
+    """A HoloViews hook that sets the Bokeh figure's ``name`` (for tests)."""
+    def hook(plot, element):
+        plot.state.name = name
+    return hook
+
+
+def _column(table, name, fill=np.nan):
+    if table is None or name not in getattr(table, "colnames", getattr(table, "columns", ())):
+        return np.full(0 if table is None else len(table), fill, dtype=float)
+    return np.asarray(table[name], dtype=float)
+
+
+# --- whiskers ----------------------------------------------------------------
+
+def whisker_segments(chip, x, y, e1, e2, scale):
+    """Start and end points of spin-2 whiskers in the chevron frame.
+
+    Parameters
+    ----------
+    chip, x, y : array_like
+        Chip numbers and 0-based chip pixels.
+    e1, e2 : array_like
+        Ellipticity in the chip frame.
+    scale : float
+        Whisker length per unit ``|e|``, WF pixels of the plot frame.
+
+    Returns
+    -------
+    dict of ndarray
+        ``X, Y`` (centre), ``X0, Y0, X1, Y1`` (ends), ``e`` (``|e|``),
+        ``angle_deg`` (position angle in the plot frame, degrees).
+        A non-finite ellipticity gives a zero-length whisker.
+    """
+    chip = np.asarray(chip, dtype=int)
+    e1, e2 = np.asarray(e1, float), np.asarray(e2, float)
+    if chip.size == 0:
+        empty = np.zeros(0)
+        return {k: empty for k in ("X", "Y", "X0", "Y0", "X1", "Y1", "e", "angle_deg")}
+    X, Y = wfpc2.chip_to_mosaic(chip, np.asarray(x, float), np.asarray(y, float))
+    turn = np.zeros(chip.shape)
+    for c in np.unique(chip):
+        turn[chip == c] = np.deg2rad(wfpc2.mosaic_angle_deg(int(c)))
+    modulus = np.hypot(e1, e2)
+    angle = 0.5 * np.arctan2(e2, e1) + turn
+    half = np.where(np.isfinite(modulus), 0.5 * scale * modulus, 0.0)
+    angle = np.where(np.isfinite(angle), angle, 0.0)
+    dx, dy = half * np.cos(angle), half * np.sin(angle)
+    return {"X": X, "Y": Y, "X0": X - dx, "Y0": Y - dy, "X1": X + dx, "Y1": Y + dy,
+            "e": modulus, "angle_deg": np.rad2deg(angle)}
+
+
+def _chip_outlines(chips):
+    corners_x = np.array([0, CHIP_SIZE, CHIP_SIZE, 0, 0], float) - 0.5
+    corners_y = np.array([0, 0, CHIP_SIZE, CHIP_SIZE, 0], float) - 0.5
+    paths, labels = [], []
+    for c in chips:
+        X, Y = wfpc2.chip_to_mosaic(np.full(5, c), corners_x, corners_y)
+        paths.append(np.column_stack([X, Y]))
+        Xc, Yc = wfpc2.chip_to_mosaic(np.array([c]), np.array([399.5]), np.array([399.5]))
+        labels.append((float(Xc[0]), float(Yc[0]), wfpc2.CHIP_NAMES.get(int(c), str(c))))
+    return paths, labels
+
+
+def whiskers(table, *, scale, key_e, title, name, e1="e1", e2="e2", color=PALETTE[0],
+             chips=wfpc2.WF_CHIPS, label="whiskers"):
+    """Whisker plot of an ellipticity field on the WF chevron (fig:wf_shear style).
+
+    Parameters
+    ----------
+    table : astropy.table.Table or None
+        Columns ``chip, x, y`` (0-based chip pixels) and the two ellipticity
+        columns named by ``e1``, ``e2``.  Rows on chips outside ``chips`` are
+        not drawn.
+    scale : float
+        Whisker length per unit ``|e|``, plot (WF) pixels.
+    key_e : float
+        Ellipticity of the scale key whisker.
+    title, name : str
+        Plot title (names the paper's figure) and Bokeh figure name.
+    color : str
+        Whisker colour.
+    chips : sequence of int
+        Chips drawn (outlines always show the three WF chips).
+
+    Returns
+    -------
+    hv.Overlay
+        Chip outlines, whiskers (``hv.Segments``, hover shows chip, x, y, e1,
+        e2, ``|e|``), the scale key and chip labels.
+    """
+    if table is None or len(table) == 0:
+        chip = x = y = a = b = np.zeros(0)
+    else:
+        keep = np.isin(np.asarray(table["chip"]), list(chips))
+        chip = np.asarray(table["chip"])[keep]
+        x, y = _column(table, "x")[keep], _column(table, "y")[keep]
+        a, b = _column(table, e1)[keep], _column(table, e2)[keep]
+    seg = whisker_segments(chip, x, y, a, b, scale)
+    frame = pd.DataFrame({"X": seg["X0"], "Y": seg["Y0"], "X1": seg["X1"], "Y1": seg["Y1"],
+                          "chip": np.asarray(chip, int), "x": x, "y": y, "e1": a, "e2": b, "e": seg["e"]})
+    segments = hv.Segments(frame, kdims=[_X, _Y, "X1", "Y1"], vdims=["chip", "x", "y", "e1", "e2", "e"],
+                           label=label).opts(color=color, line_width=1.6, tools=["hover"])
+    paths, labels = _chip_outlines(wfpc2.WF_CHIPS)
+    outline = hv.Path(paths, kdims=[_X, _Y]).opts(color="#888888", line_width=1)
+    text = hv.Labels([(X, Y, t) for X, Y, t in labels], kdims=[_X, _Y], vdims="text").opts(
+        text_color="#aaaaaa", text_font_size="16pt", text_alpha=0.6)
+    # The scale key sits where PC1 would be (upper right), which is not drawn.
+    kx, ky, length = 450.0, 420.0, key_e * scale
+    key = hv.Segments(pd.DataFrame({"X": [kx - length / 2], "Y": [ky], "X1": [kx + length / 2], "Y1": [ky]}),
+                      kdims=[_X, _Y, "X1", "Y1"]).opts(color="black", line_width=2.5)
+    key_text = hv.Labels([(kx, ky + 45.0, f"|e| = {key_e:g}")], kdims=[_X, _Y], vdims="text").opts(
+        text_font_size="11pt", text_color="black")
+    return (outline * text * segments * key * key_text).opts(
+        hv.opts.Overlay(title=title, width=MOSAIC_WIDTH, height=MOSAIC_WIDTH, data_aspect=1,
+                        xlim=(-900, 900), ylim=(-900, 900), show_legend=False, hooks=[named(name)],
+                        toolbar="right"))
+
+
+def star_points(table, chips=wfpc2.WF_CHIPS):
+    """Selectable markers at star positions (the ``row`` column indexes ``table``).
+
+    Returns
+    -------
+    hv.Points
+        In the chevron frame; tap or box-select them to inspect the stars.
+    """
+    if table is None or len(table) == 0:
+        frame = pd.DataFrame({"X": [], "Y": [], "row": [], "chip": []})
+    else:
+        rows = np.flatnonzero(np.isin(np.asarray(table["chip"]), list(chips)))
+        X, Y = wfpc2.chip_to_mosaic(np.asarray(table["chip"])[rows], _column(table, "x")[rows],
+                                    _column(table, "y")[rows])
+        frame = pd.DataFrame({"X": X, "Y": Y, "row": rows, "chip": np.asarray(table["chip"])[rows]})
+    return hv.Points(frame, kdims=[_X, _Y], vdims=["row", "chip"]).opts(
+        size=5, alpha=0.25, color="#444444", tools=["tap", "box_select"], selection_alpha=1.0,
+        selection_color="#D55E00", nonselection_alpha=0.15)
+
+
+# --- profiles ----------------------------------------------------------------
+
+def profile(curves, component, *, title, name, ylim=None):
+    """A rotated-ellipticity profile against radius from the chip centre.
+
+    Parameters
+    ----------
+    curves : sequence of dict
+        One per sample, keys ``label`` (legend), ``table`` (a
+        :func:`ksbcore.diagnostics.radial_profile` table: ``r, e1r, e2r,
+        e1r_err, e2r_err, n``, or None to draw nothing for that sample),
+        optional ``color``, ``dash`` (Bokeh line dash) and ``errors``
+        (default True).
+    component : {"e1r", "e2r"}
+        Which rotated component to plot.
+    title, name : str
+        Plot title and Bokeh figure name.
+
+    Returns
+    -------
+    hv.Overlay
+        A zero line, then ``hv.Curve`` and ``hv.ErrorBars`` per sample (1-sigma,
+        standard error of the mean in each radial bin).
+    """
+    label = {"e1r": "<e1r> (radial +, tangential -)", "e2r": "<e2r> (anti-clockwise swirl +)"}[component]
+    value = hv.Dimension(component, label=label)
+    layers = [hv.HLine(0).opts(color="#999999", line_width=1)]
+    for index, curve in enumerate(curves):
+        table = curve.get("table")
+        color = curve.get("color", PALETTE[index % len(PALETTE)])
+        if table is None or len(table) == 0:
+            r = v = err = np.zeros(0)
+        else:
+            r, v = _column(table, "r"), _column(table, component)
+            err = _column(table, component + "_err")
+        data = pd.DataFrame({"r": r, component: v, "err": err})
+        layers.append(hv.Curve(data, kdims=_R, vdims=[value, "err"], label=curve["label"]).opts(
+            color=color, line_dash=curve.get("dash", "solid"), line_width=2, tools=["hover"]))
+        if curve.get("errors", True):
+            layers.append(hv.ErrorBars(data, kdims=_R, vdims=[value, "err"]).opts(color=color, line_width=1))
+    overlay = hv.Overlay(layers)
+    return overlay.opts(hv.opts.Overlay(title=title, width=PROFILE_WIDTH, height=PROFILE_HEIGHT,
+                                        legend_position="bottom_left", hooks=[named(name)], ylim=ylim or (None, None),
+                                        xlim=(0, 580), show_grid=True))
+
+
+# --- PSF QA ------------------------------------------------------------------
+
+def residual_scatter(x, de1, de2, *, xlabel, title, name):
+    """Residual ellipticity (star - model) of each star against a quantity.
+
+    Parameters
+    ----------
+    x : array_like
+        Abscissa per star (e.g. magnitude).
+    de1, de2 : array_like
+        Residual ellipticity components.
+    xlabel : str
+        Axis label, with units.
+
+    Returns
+    -------
+    hv.Overlay
+        Two ``hv.Scatter`` (de1, de2) and a zero line.
+    """
+    x = np.asarray(x, float)
+    xdim = hv.Dimension("x", label=xlabel)
+    ydim = hv.Dimension("de", label="residual e (star - model)")
+    s1 = hv.Scatter(pd.DataFrame({"x": x, "de": np.asarray(de1, float)}), xdim, ydim, label="e1").opts(
+        color=PALETTE[0], size=4, alpha=0.6)
+    s2 = hv.Scatter(pd.DataFrame({"x": x, "de": np.asarray(de2, float)}), xdim, ydim, label="e2").opts(
+        color=PALETTE[1], size=4, alpha=0.6, marker="triangle")
+    return (hv.HLine(0).opts(color="#999999") * s1 * s2).opts(
+        hv.opts.Overlay(title=title, width=PROFILE_WIDTH, height=PROFILE_HEIGHT, legend_position="top_right",
+                        hooks=[named(name)], show_grid=True))
+
+
+def order_curve(table, *, title, name):
+    """RMS residual ellipticity against the PSF fit order (fit and held out).
+
+    Parameters
+    ----------
+    table : astropy.table.Table or DataFrame
+        Columns ``order``, ``rms_fit``, ``rms_heldout`` (and optional
+        ``rms_heldout_err``); dimensionless.
+
+    Returns
+    -------
+    hv.Overlay
+    """
+    order = _column(table, "order")
+    fit, held = _column(table, "rms_fit"), _column(table, "rms_heldout")
+    err = _column(table, "rms_heldout_err", 0.0) if len(order) else np.zeros(0)
+    odim = hv.Dimension("order", label="polynomial fit order")
+    rdim = hv.Dimension("rms", label="rms residual |e| (star - model)")
+    frame_fit = pd.DataFrame({"order": order, "rms": fit})
+    frame_held = pd.DataFrame({"order": order, "rms": held, "err": np.nan_to_num(err)})
+    return (hv.Curve(frame_fit, odim, rdim, label="fitted stars").opts(color=PALETTE[0], line_width=2)
+            * hv.Scatter(frame_fit, odim, rdim).opts(color=PALETTE[0], size=6)
+            * hv.Curve(frame_held, odim, [rdim, "err"], label="held out (cross-validated)").opts(
+                color=PALETTE[1], line_width=2, line_dash="dashed")
+            * hv.ErrorBars(frame_held, odim, [rdim, "err"]).opts(color=PALETTE[1])).opts(
+        hv.opts.Overlay(title=title, width=PROFILE_WIDTH, height=PROFILE_HEIGHT, legend_position="top_right",
+                        hooks=[named(name)], show_grid=True))
+
+
+# --- stamps of selected stars -----------------------------------------------
+
+def stamp_strip(stamps, *, title, name, size=21):
+    """Selected star stamps side by side in one image (updates in place).
+
+    Parameters
+    ----------
+    stamps : sequence of 2-D arrays
+        Cut-outs, ``data[y, x]``, each ``size x size`` pixels; at most the first
+        8 are drawn.  Each is divided by its peak.
+
+    Returns
+    -------
+    hv.Image
+        ``size`` rows by ``8 * size`` columns, stamp ``k`` at columns
+        ``k * size`` to ``(k + 1) * size``; blank where no star is selected.
+    """
+    n = 8
+    strip = np.full((size, n * size), np.nan)
+    for k, stamp in enumerate(list(stamps)[:n]):
+        stamp = np.asarray(stamp, float)
+        peak = np.nanmax(stamp) if stamp.size and np.isfinite(stamp).any() else 1.0
+        h, w = min(stamp.shape[0], size), min(stamp.shape[1], size)
+        strip[:h, k * size:k * size + w] = stamp[:h, :w] / (peak if peak > 0 else 1.0)
+    bounds = (-0.5, -0.5, n * size - 0.5, size - 0.5)
+    return hv.Image(strip[::-1], bounds=bounds, kdims=["column", "row"], vdims=hv.Dimension("f", label="flux / peak")).opts(
+        cmap="viridis", width=8 * 95, height=130, title=title, hooks=[named(name)], clim=(0, 1),
+        xaxis=None, yaxis=None, toolbar=None)
+
+
+# --- shear -------------------------------------------------------------------
+
+def shear_comparison(shear, *, title, name):
+    """Recovered shear per chip against the simulation's input shear.
+
+    Parameters
+    ----------
+    shear : astropy.table.Table
+        ``shear.ecsv`` rows: ``pointing, chip, n, G, gamma1, gamma2,
+        gamma1_err, gamma2_err`` and ``gamma1_true, gamma2_true`` (without
+        them the input axis shows 0).
+
+    Returns
+    -------
+    hv.Overlay
+        The line recovered = input, and for each component points with 1-sigma
+        error bars.
+    """
+    tdim = hv.Dimension("true", label="input shear gamma_i (simulation truth)")
+    rdim = hv.Dimension("recovered", label="recovered shear gamma_i")
+    layers = []
+    span = [0.0]
+    for index, comp in enumerate(("gamma1", "gamma2")):
+        true = _column(shear, comp + "_true", 0.0)
+        if shear is not None and comp + "_true" not in shear.colnames:
+            true = np.zeros(len(shear))
+        rec, err = _column(shear, comp), _column(shear, comp + "_err")
+        span += [np.nanmax(np.abs(true), initial=0), np.nanmax(np.abs(rec) + np.nan_to_num(err), initial=0)]
+        frame = pd.DataFrame({"true": true, "recovered": rec, "err": err,
+                              "pointing": [str(p) for p in (shear["pointing"] if shear is not None and len(shear) else [])],
+                              "chip": _column(shear, "chip")})
+        color = PALETTE[index]
+        layers.append(hv.ErrorBars(frame, tdim, [rdim, "err"]).opts(color=color, alpha=0.7))
+        layers.append(hv.Scatter(frame, tdim, [rdim, "err", "pointing", "chip"], label=comp).opts(
+            color=color, size=7, marker="circle" if index == 0 else "square", tools=["hover"]))
+    lim = 1.15 * max(span) or 0.05
+    diag = hv.Curve(([-lim, lim], [-lim, lim]), tdim, rdim, label="recovered = input").opts(
+        color="#777777", line_dash="dashed")
+    return hv.Overlay([diag, *layers]).opts(hv.opts.Overlay(
+        title=title, width=520, height=460, legend_position="top_left", hooks=[named(name)], show_grid=True,
+        xlim=(-lim, lim), ylim=(-lim, lim)))
+
+
+# --- validity error model ----------------------------------------------------
+
+def validity_panel(table, column, *, title, name, ylabel):
+    """One panel of fig:errors: a quantity against ellipticity, one curve per size.
+
+    Parameters
+    ----------
+    table : astropy.table.Table or DataFrame
+        Long form: columns ``d`` (px), ``e`` (unweighted ellipticity modulus)
+        and ``column``.
+    column : str
+        ``"de0_1"``, ``"de0_2"``, ``"f"`` or ``"h"``.
+
+    Returns
+    -------
+    hv.Overlay
+        One ``hv.Curve`` per galaxy size ``d``.
+    """
+    edim = hv.Dimension("e", label="galaxy ellipticity |e| (unweighted)")
+    vdim = hv.Dimension(column, label=ylabel)
+    layers = [hv.HLine(0).opts(color="#999999")]
+    if table is not None and len(table):
+        d = _column(table, "d")
+        for index, size in enumerate(np.unique(d)):
+            sel = d == size
+            frame = pd.DataFrame({"e": _column(table, "e")[sel], column: _column(table, column)[sel]})
+            layers.append(hv.Curve(frame, edim, vdim, label=f"d = {size:g} px").opts(
+                color=PALETTE[index % len(PALETTE)], line_width=2))
+    return hv.Overlay(layers).opts(hv.opts.Overlay(
+        title=title, width=PROFILE_WIDTH, height=PROFILE_HEIGHT, legend_position="bottom_left",
+        hooks=[named(name)], show_grid=True))
+
+
+# --- teaching ----------------------------------------------------------------
+
+def e_rotate_pattern(e1r, e2r, *, title, rotate):
+    """Ellipses around a chip centre with a given rotated ellipticity (fig:e_rotate).
+
+    Parameters
+    ----------
+    e1r, e2r : float
+        The rotated ellipticity every ellipse has.
+    rotate : callable
+        ``rotate(e1r, e2r, polar_angle) -> (e1, e2)``, the inverse of
+        :func:`ksbcore.shapes.rotate_ellipticity` (passed in so that the sign
+        convention lives in ksbcore only).
+
+    Returns
+    -------
+    hv.Overlay
+        Ellipses (``hv.Path``) on two rings and the chip outline.
+    """
+    paths = []
+    t = np.linspace(0, 2 * np.pi, 49)
+    for radius, count in ((150.0, 8), (300.0, 16)):
+        p = np.arange(count) * 2 * np.pi / count
+        e1, e2 = rotate(np.full(count, e1r), np.full(count, e2r), p)
+        for pk, a1, a2 in zip(p, e1, e2):
+            modulus = np.hypot(a1, a2)
+            # Axis ratio from |e| = (a^2 - b^2) / (a^2 + b^2); major axis at atan2(e2, e1) / 2.
+            q = np.sqrt((1 - modulus) / (1 + modulus))
+            major, minor = 30.0, 30.0 * q
+            angle = 0.5 * np.arctan2(a2, a1)
+            u, v = major * np.cos(t), minor * np.sin(t)
+            cx, cy = 399.5 + radius * np.cos(pk), 399.5 + radius * np.sin(pk)
+            paths.append(np.column_stack([cx + u * np.cos(angle) - v * np.sin(angle),
+                                          cy + u * np.sin(angle) + v * np.cos(angle)]))
+    box = hv.Bounds((-0.5, -0.5, 799.5, 799.5)).opts(color="#888888")
+    centre = hv.Points([(399.5, 399.5)]).opts(color="black", size=6, marker="x")
+    return (box * centre * hv.Path(paths, kdims=["x", "y"]).opts(color=PALETTE[0], line_width=2)).opts(
+        hv.opts.Overlay(title=title, width=260, height=260, xaxis=None, yaxis=None, toolbar=None, data_aspect=1))
+
+
+def whatif_image(image, *, title, name):
+    """The rendered what-if galaxy (``data[y, x]``), normalised to its peak."""
+    image = np.asarray(image, float)
+    peak = np.nanmax(image) if image.size else 1.0
+    ny, nx = image.shape
+    bounds = (-0.5, -0.5, nx - 0.5, ny - 0.5)
+    return hv.Image(image[::-1] / (peak or 1.0), bounds=bounds, kdims=["x", "y"],
+                    vdims=hv.Dimension("f", label="flux / peak")).opts(
+        cmap="magma", width=330, height=300, title=title, hooks=[named(name)], clim=(0, 1), colorbar=True,
+        data_aspect=1)
+
+
+def whatif_stages(table, *, title, name):
+    """Measured ellipticity at each correction stage against the prediction.
+
+    Parameters
+    ----------
+    table : DataFrame
+        Columns ``stage`` (categorical: "raw", "d", "d,a", "d,a,i"), ``e1``,
+        ``e2`` (measured), ``e1_pred``, ``e2_pred`` (the paper's prediction).
+
+    Returns
+    -------
+    hv.Overlay
+        Measured values as points, predictions as dashes, per component.
+    """
+    sdim = hv.Dimension("stage", label="correction stage")
+    edim = hv.Dimension("value", label="ellipticity component")
+    layers = []
+    for index, comp in enumerate(("e1", "e2")):
+        frame = pd.DataFrame({"stage": list(table["stage"]), "value": np.asarray(table[comp], float)})
+        pred = pd.DataFrame({"stage": list(table["stage"]), "value": np.asarray(table[comp + "_pred"], float)})
+        color = PALETTE[index]
+        layers.append(hv.Scatter(frame, sdim, edim, label=f"{comp} measured").opts(
+            color=color, size=11, marker="circle" if index == 0 else "square", tools=["hover"]))
+        layers.append(hv.Scatter(pred, sdim, edim, label=f"{comp} predicted").opts(
+            color=color, size=16, marker="dash", line_width=3))
+    return hv.Overlay(layers).opts(hv.opts.Overlay(
+        title=title, width=460, height=300, legend_position="right", hooks=[named(name)], show_grid=True))

@@ -1,0 +1,145 @@
+"""The dashboard's controls: one ``param.Parameterized`` whose parameters mirror
+:class:`ksbcore.pipeline.Params`, plus display-only settings.
+
+Every parameter has a ``label`` (the widget's name) and a ``doc`` (its
+tooltip).  :meth:`DashboardState.to_params` builds the ``Params`` the pipeline
+runs with; :data:`PIPELINE_PARAMETERS` and :data:`EXPENSIVE` say which changes
+re-run what.  :meth:`DashboardState.sync_url` keeps every parameter in the
+page's URL, so that a link reproduces the view.
+"""
+
+import param
+
+from ksbcore import wfpc2
+
+COMBINED = "combined"
+STAGES = ("raw", "d", "d,a", "d,a,i")
+VIEWS = ("distortion", "psf", "profiles", "galaxies", "corrections", "table", "validity", "shear", "teaching")
+
+#: Parameters that change the pipeline's Params (the rest only change the display).
+PIPELINE_PARAMETERS = ("star_field", "omega_star", "weight_rule", "omega_min", "omega_fixed", "fit_order",
+                       "method", "distortion", "small_range", "large_min", "e_max", "radial_bins", "chips")
+#: Pipeline parameters that re-measure or re-fit (seconds, not milliseconds):
+#: the page shows a loading indicator while they recompute.
+EXPENSIVE = ("star_field", "omega_star", "weight_rule", "omega_min", "omega_fixed", "fit_order", "method",
+             "distortion")
+
+
+class DashboardState(param.Parameterized):
+    """What the user has chosen: pipeline parameters and display settings.
+
+    Parameters mirror :class:`ksbcore.pipeline.Params` (same units: pixels);
+    ``star_field`` chooses which star fields build the PSF model.
+    """
+
+    # --- PSF from stars -------------------------------------------------------
+    star_field = param.Selector(default=COMBINED, objects=[COMBINED, "M4", "NGC6572"], label="Star field",
+                                doc="Star field(s) whose stars build the PSF model; 'combined' uses every "
+                                    "star field, as the paper combines M4 and NGC 6572.")
+    omega_star = param.Number(default=2.0, bounds=(1.0, 4.0), step=0.25, label="ω* star weight width (px)",
+                              doc="Width of the Gaussian weight for star moments, pixels (paper: 2).")
+    fit_order = param.Integer(default=5, bounds=(0, 7), label="PSF fit order",
+                              doc="Order of the polynomial in chip position fitted to each PSF moment, per "
+                                  "chip (paper: 5).")
+    method = param.Selector(default="improved", objects=["improved", "paper"], label="Method",
+                            doc="'paper': the paper's series for the weight and isotropic corrections; "
+                                "'improved': exact Gaussian inversions (see ksbcore.psf, ksbcore.correct).")
+    distortion = param.Selector(default=wfpc2.DEFAULT_SOLUTION, objects=[*wfpc2.SOLUTIONS, "none"],
+                                label="Camera distortion solution",
+                                doc="Published WFPC2 distortion polynomial used for the d correction "
+                                    "('none' for data without camera distortion).")
+    # --- galaxies -------------------------------------------------------------
+    weight_rule = param.Selector(default="rrg", objects=["rrg", "fixed"], label="Galaxy weight rule",
+                                 doc="'rrg': omega = max(omega_min, sqrt(A / pi)) from the detection area A "
+                                     "(the paper's rule); 'fixed': omega = omega_fixed for every galaxy.")
+    omega_min = param.Number(default=2.0, bounds=(1.0, 4.0), step=0.25, label="ω min (px)",
+                             doc="Lower bound of the 'rrg' galaxy weight width, pixels (paper: 2, as ω*).")
+    omega_fixed = param.Number(default=2.0, bounds=(1.0, 6.0), step=0.25, label="ω fixed (px)",
+                               doc="Galaxy weight width of the 'fixed' rule, pixels.")
+    small_range = param.Range(default=(1.0, 1.5), bounds=(0.5, 4.0), label="Small galaxies d' (px)",
+                              doc="Observed radius d' bounds of the small-galaxy subsample, pixels "
+                                  "(paper: 1.0 < d' < 1.5).")
+    large_min = param.Number(default=1.5, bounds=(0.5, 4.0), step=0.05, label="Large galaxies d' > (px), table",
+                             doc="Lower d' bound of the large galaxies in tab:stats, pixels (paper: 1.5).")
+    large_min_figures = param.Number(default=1.2, bounds=(0.5, 4.0), step=0.05,
+                                     label="Large galaxies d' > (px), figures",
+                                     doc="Lower d' bound of the large galaxies in fig:er_large and "
+                                         "fig:correction_large, pixels (paper: 1.2).")
+    e_max = param.Number(default=1.0, bounds=(0.1, 2.0), step=0.05, label="e < cut",
+                         doc="Keep galaxies with |e| below this at the stage plotted (paper: 1).")
+    # --- display ----------------------------------------------------------------
+    stages = param.ListSelector(default=list(STAGES), objects=list(STAGES), label="Correction stages shown",
+                                doc="Stages drawn in the before/after views: raw, d (camera distortion), "
+                                    "d,a (+ PSF anisotropy), d,a,i (+ isotropic PSF).")
+    chips = param.ListSelector(default=list(wfpc2.WF_CHIPS), objects=list(wfpc2.WF_CHIPS), label="Chips",
+                               doc="WF chips included in the profiles, statistics and whiskers.")
+    radial_bins = param.Integer(default=8, bounds=(2, 20), label="Radial bins",
+                                doc="Number of equal bins in radius from the chip centre (0 to the corner, "
+                                    "566 px) for the rotated-ellipticity profiles.")
+    whisker_scale = param.Number(default=60.0, bounds=(10.0, 200.0), step=5.0, label="Whisker scale (px)",
+                                 doc="Length on the plot, WF pixels, of the scale-key whisker (|e| = 0.1 "
+                                     "for PSFs, 0.01 for the camera distortion and residuals).")
+    focus = param.Selector(default=None, objects=[], allow_None=True, label="Model PSF focus",
+                           doc="Which model-PSF field (focus) the fig:tt whisker view shows.")
+    view = param.Selector(default=VIEWS[0], objects=list(VIEWS), label="View",
+                          doc="The tab on show (kept in the URL).")
+    # --- teaching: what-if ----------------------------------------------------------
+    wi_d = param.Number(default=1.5, bounds=(0.3, 5.0), step=0.1, label="Galaxy size d (px)",
+                        doc="Intrinsic unweighted radius d of the what-if galaxy (eq:d_def), pixels.")
+    wi_e1 = param.Number(default=0.0, bounds=(-0.8, 0.8), step=0.05, label="Galaxy e1",
+                         doc="Intrinsic ellipticity e1 of the what-if galaxy.")
+    wi_e2 = param.Number(default=0.0, bounds=(-0.8, 0.8), step=0.05, label="Galaxy e2",
+                         doc="Intrinsic ellipticity e2 of the what-if galaxy.")
+    wi_g = param.Number(default=0.9, bounds=(0.3, 3.0), step=0.05, label="PSF size g (px)",
+                        doc="Radius g of the what-if Gaussian PSF (eq:pij_decomp), pixels (WFPC2: ~0.89).")
+    wi_pe1 = param.Number(default=0.05, bounds=(-0.3, 0.3), step=0.01, label="PSF e1",
+                          doc="Ellipticity e1 of the what-if PSF.")
+    wi_pe2 = param.Number(default=0.0, bounds=(-0.3, 0.3), step=0.01, label="PSF e2",
+                          doc="Ellipticity e2 of the what-if PSF.")
+    wi_gamma1 = param.Number(default=0.05, bounds=(-0.2, 0.2), step=0.01, label="Shear γ1",
+                             doc="Lensing shear gamma1 applied to the what-if galaxy before the PSF.")
+    wi_gamma2 = param.Number(default=0.0, bounds=(-0.2, 0.2), step=0.01, label="Shear γ2",
+                             doc="Lensing shear gamma2 applied to the what-if galaxy before the PSF.")
+    wi_camera = param.Boolean(default=True, label="Camera distortion (WF2 corner)",
+                              doc="Apply the WFPC2 camera distortion of chip 2 near pixel (100, 100) "
+                                  "after the PSF, as the validity simulation's PSF position.")
+
+    @classmethod
+    def for_dataset(cls, dataset, **values):
+        """A state whose choices fit a data set's star and model-PSF fields."""
+        state = cls(**values)
+        stars = [f.name for f in dataset.of_kind("stars")]
+        fields = [COMBINED, *stars] if len(stars) > 1 else stars
+        state.param.star_field.objects = fields or [COMBINED]
+        if state.star_field not in state.param.star_field.objects:
+            state.star_field = state.param.star_field.objects[0]
+        models = [f.name for f in dataset.of_kind("model_psf")]
+        state.param.focus.objects = models
+        if state.focus not in models:
+            state.focus = models[0] if models else None
+        return state
+
+    def star_fields(self):
+        """The star field names the PSF model is built from."""
+        if self.star_field == COMBINED:
+            return tuple(f for f in self.param.star_field.objects if f != COMBINED)
+        return (self.star_field,)
+
+    def to_params(self):
+        """The :class:`ksbcore.pipeline.Params` of the current choices."""
+        from ksbcore.pipeline import Params
+
+        return Params(star_fields=self.star_fields(), omega_star=float(self.omega_star),
+                      weight_rule=self.weight_rule, omega_min=float(self.omega_min),
+                      omega_fixed=float(self.omega_fixed), fit_order=int(self.fit_order), method=self.method,
+                      distortion=self.distortion, small_range=tuple(float(v) for v in self.small_range),
+                      large_min=float(self.large_min), e_max=float(self.e_max),
+                      radial_bins=int(self.radial_bins), chips=tuple(sorted(int(c) for c in self.chips)))
+
+    def url_parameters(self):
+        """Parameter name -> URL query key for every synced parameter."""
+        return {name: name for name in self.param if name != "name"}
+
+    def sync_url(self, location):
+        """Keep every parameter in ``location``'s query string (``pn.state.location``)."""
+        location.sync(self, self.url_parameters())
