@@ -86,7 +86,7 @@ def _star_field(rng, path, n_side, extras=True, amplitude=PSF_E_EDGE, noise=NOIS
         images[chip] = image + rng.normal(0, noise, image.shape) if noise else image
         for k in range(x.size):
             rows.append((x[k], y[k], chip, -2.5 * np.log10(flux[k]) + 25, kind[k]))
-    write_chip_images(path / "image.fits", images, header={"SIMULATED": True})
+    write_chip_images(path / "image.fits", images, header={"ORIGIN": "ksbcore tests"})
     cat = Table(rows=rows, names=("x", "y", "chip", "mag", "kind"))
     write_table(cat, path / "catalogue.ecsv")
 
@@ -123,7 +123,7 @@ def _galaxy_field(rng, path):
         for k in range(n):
             rows.append((x[k], y[k], chip, area[k], 23.0, k))
         truth.append(("01", chip, g1, g2))
-    write_chip_images(path / "image.fits", images, header={"SIMULATED": True})
+    write_chip_images(path / "image.fits", images, header={"ORIGIN": "ksbcore tests"})
     write_table(Table(rows=rows, names=("x", "y", "chip", "area", "mag", "id")), path / "catalogue.ecsv")
     return Table(rows=truth, names=("pointing", "chip", "gamma1_true", "gamma2_true"))
 

@@ -1,0 +1,201 @@
+"""Tests of ksbcore.pipeline on the tiny analytic data set of conftest.py.
+
+The data set has Gaussian stars with a known PSF covariance ``P(x, y)`` and
+ring-symmetric Gaussian galaxies with a known shear per chip, and no camera
+distortion (hence ``distortion="none"``).
+"""
+
+import dataclasses
+import time
+
+import numpy as np
+import pytest
+from astropy.table import Table
+from numpy.testing import assert_allclose
+
+import closed_forms as cf
+import conftest
+from ksbcore import flags as F
+from ksbcore import pipeline as pl
+from ksbcore.diagnostics import STATS_COLUMNS
+from ksbcore.errors import DataError
+
+PARAMS = pl.Params(distortion="none", fit_order=3)
+
+
+@pytest.fixture(scope="module")
+def pipe(tiny_dataset):
+    return pl.Pipeline(tiny_dataset)
+
+
+@pytest.fixture(scope="module")
+def result(pipe):
+    return pipe.run(PARAMS)
+
+
+def test_params_validation_and_hashing():
+    p = pl.Params(star_fields=["M4"], chips=[4, 2], small_range=[1.0, 1.4])
+    assert p.star_fields == ("M4",) and p.chips == (4, 2) and hash(p) == hash(dataclasses.replace(p))
+    with pytest.raises(DataError, match="weight_rule"):
+        pl.Params(weight_rule="area")
+    with pytest.raises(DataError, match="omega_star"):
+        pl.Params(omega_star=0.0)
+    with pytest.raises(DataError, match="small_range"):
+        pl.Params(small_range=(1.5, 1.0))
+
+
+def test_missing_sample_data_is_a_clear_error(monkeypatch, tmp_path):
+    monkeypatch.setattr(pl, "sample_data_path", lambda: tmp_path / "sample_data")
+    with pytest.raises(DataError, match="sample data"):
+        pl.Pipeline()
+
+
+def test_unknown_star_field(pipe):
+    with pytest.raises(DataError, match="Omega Cen"):
+        pipe.star_fields(pl.Params(star_fields=("Omega Cen",)))
+
+
+def test_star_selection_flags_without_dropping(pipe):
+    """The fixture's close pairs (3.2 px apart) and faint stars (S/N ~ 6) are
+    rejected with STAR_REJECTED; every other star is selected; no row dropped."""
+    stars = pipe.psf_stars(PARAMS)
+    n_cat = sum(len(pipe.dataset.field(f).read_catalogue()) for f in ("M4", "NGC6572"))
+    assert len(stars) == n_cat
+    kinds = np.concatenate([np.asarray(pipe.dataset.field(f).read_catalogue()["kind"]) for f in ("M4", "NGC6572")])
+    rejected = (np.asarray(stars["flags"]) & F.STAR_REJECTED) != 0
+    assert rejected[kinds != "star"].all(), f"kept: {kinds[~rejected]}"
+    assert not rejected[kinds == "star"].any(), f"rejected good stars: {np.flatnonzero(rejected & (kinds == 'star'))}"
+    assert np.array_equal(np.asarray(stars["selected"]), ~rejected)
+
+
+def test_psf_model_recovers_the_input_psf(result):
+    """Gaussian stars measured at omega* = 2 and inverted exactly ("improved")
+    give the fixture's unweighted P(x, y): ellipticity to < 2e-3, g to < 0.5%."""
+    grid = result.psf_grid
+    P = conftest.psf_covariance(grid["x"], grid["y"])
+    e1 = (P[:, 0, 0] - P[:, 1, 1]) / (P[:, 0, 0] + P[:, 1, 1])
+    e2 = 2 * P[:, 0, 1] / (P[:, 0, 0] + P[:, 1, 1])
+    inner = np.hypot(grid["x"] - 399.5, grid["y"] - 399.5) < 400  # inside the stars' hull
+    assert_allclose(grid["e1"][inner], e1[inner], atol=2e-3, rtol=0)
+    assert_allclose(grid["e2"][inner], e2[inner], atol=2e-3, rtol=0)
+    assert_allclose(grid["g"][inner], conftest.PSF_G, rtol=5e-3)
+
+
+def test_raw_star_statistics_match_the_weighted_closed_form(result, pipe):
+    """The raw "stars M4" row is the mean weighted ellipticity of Gaussian stars:
+    J* = (P^-1 + omega*^-2 I)^-1 at each selected star (closed_forms.weighted)."""
+    stars = result.stars["M4"]
+    sel = np.asarray(stars["selected"], bool)
+    cat = pipe.dataset.field("M4").read_catalogue()
+    S = cf.weighted(conftest.psf_covariance(cat["x"], cat["y"]), PARAMS.omega_star)[sel]
+    e1 = (S[:, 0, 0] - S[:, 1, 1]) / (S[:, 0, 0] + S[:, 1, 1])
+    e2 = 2 * S[:, 0, 1] / (S[:, 0, 0] + S[:, 1, 1])
+    row = [r for r in result.stats if r["sample"] == "stars M4" and r["corrections"] == ""][0]
+    assert row["n"] == sel.sum()
+    assert_allclose([row["e1"], row["e2"]], [e1.mean(), e2.mean()], atol=5e-4)
+    assert row["e1r"] < -0.01, f"tangential PSF expected, <e1r> = {row['e1r']:.4f}"
+    # corrected with the model, the stars are round (self-correction, section budget)
+    row = [r for r in result.stats if r["sample"] == "stars M4" and r["corrections"] == "d,a"][0]
+    assert abs(row["e1r"]) < 2e-3 and abs(row["e1"]) < 2e-3 and abs(row["e2"]) < 2e-3, dict(row)
+
+
+def test_stats_table_has_the_design_rows(result):
+    stats = result.stats
+    assert tuple(stats.colnames) == STATS_COLUMNS
+    pairs = {(r["sample"], r["corrections"]) for r in stats}
+    for expected in [("camera distortion", ""), ("stars M4+NGC6572", ""), ("stars M4+NGC6572", "d,a"),
+                     ("stars NGC6572", "d,a"), ("model PSF -1.5um", ""), ("model PSF +2.0um", ""),
+                     ("model PSF -5.0um", ""), ("small galaxies", "d,a"), ("large galaxies", "d,a,i")]:
+        assert expected in pairs, f"{expected} not in {sorted(pairs)}"
+    by = {(r["sample"], r["corrections"]): r for r in stats}
+    # no camera distortion in this data set
+    assert by[("camera distortion", "")]["e1r"] == 0.0
+    # a larger focus factor makes a more tangential model PSF (conftest.MODEL_FOCUS)
+    assert by[("model PSF -5.0um", "")]["e1r"] < by[("model PSF -1.5um", "")]["e1r"] < by[("model PSF +2.0um", "")]["e1r"] < 0
+
+
+def test_galaxy_columns_and_subsamples(result):
+    g = result.galaxies
+    for col in ("pointing", "chip", "x", "y", "e1", "e2", "e1_d", "e2_d", "e1_da", "e2_da", "e1_dai", "e2_dai",
+                "e1r", "e2r", "e1r_dai", "e2r_dai", "d2", "dprime", "omega", "omega_g", "small", "large", "flags"):
+        assert col in g.colnames, col
+    assert_allclose(g["dprime"], np.sqrt(g["d2"]))
+    # the paper's weight rule on the fixture's areas, A = pi (1.5 d'_true)^2
+    assert_allclose(g["omega"], np.maximum(2.0, np.sqrt(g["area"] / np.pi)))
+    d = np.asarray(g["dprime"])
+    assert np.array_equal(g["large"], d > 1.5) and np.array_equal(g["small"], (d > 1.0) & (d < 1.5))
+
+
+def test_profiles_cover_every_stats_row(result):
+    for r in result.stats:
+        prof = result.profiles[(r["sample"], r["corrections"])]
+        assert len(prof) == PARAMS.radial_bins
+        assert prof["n"].sum() == r["n"], (r["sample"], r["corrections"])
+    assert ("large galaxies", "model") in result.profiles
+
+
+def test_shear_recovers_the_input(result):
+    """Rings of 8 position angles cancel the intrinsic ellipticities, so the
+    recovered shear per chip is the input one up to the method's response error
+    (a few % of gamma) and the pixel noise (~1e-4)."""
+    pytest.importorskip("ksbcore.shear")
+    shear = result.shear
+    assert set(shear.colnames) >= {"pointing", "chip", "n", "G", "gamma1", "gamma2", "gamma1_err", "gamma2_err",
+                                   "gamma1_true", "gamma2_true"}
+    for row in shear:
+        for k in (1, 2):
+            got, true = row[f"gamma{k}"], row[f"gamma{k}_true"]
+            assert abs(got - true) < 0.05 * abs(true) + 1e-3, f"chip {row['chip']} gamma{k}: {got:.5f} vs {true:.5f}"
+
+
+def test_cheap_parameter_changes_do_not_remeasure(tiny_dataset):
+    pipe = pl.Pipeline(tiny_dataset)
+    base = pipe.run(PARAMS)
+    calls = dict(pipe.calls)
+    cheap = dataclasses.replace(PARAMS, e_max=0.7, small_range=(1.1, 1.6), large_min=2.0, radial_bins=4)
+    start = time.perf_counter()
+    res = pipe.run(cheap)
+    elapsed = time.perf_counter() - start
+    assert pipe.calls == calls, f"{calls} -> {pipe.calls}"
+    assert elapsed < 0.3, f"cheap re-run took {elapsed:.3f} s"
+    assert len(res.profiles[("camera distortion", "")]) == 4
+    assert res.galaxies["large"].sum() < base.galaxies["large"].sum()
+    # a new fit order refits and re-corrects, but measures nothing
+    pipe.run(dataclasses.replace(PARAMS, fit_order=2))
+    assert pipe.calls["fit_psf"] == calls["fit_psf"] + 1 and pipe.calls["correct"] == calls["correct"] + 1
+    assert pipe.calls["measure_stars"] == calls["measure_stars"]
+    assert pipe.calls["measure_galaxies"] == calls["measure_galaxies"]
+    # a new galaxy weight re-measures the galaxies only
+    pipe.run(dataclasses.replace(PARAMS, weight_rule="fixed", omega_fixed=2.5))
+    assert pipe.calls["measure_galaxies"] == calls["measure_galaxies"] + 1
+    assert pipe.calls["measure_stars"] == calls["measure_stars"]
+
+
+def test_process_pointing_is_pure_and_matches_the_pipeline(pipe, result):
+    spec = pipe.dataset.field("p01")
+    images, catalogue = spec.read_images(), spec.read_catalogue()
+    model = pipe.psf_model(PARAMS)
+    a = pl.process_pointing(images, catalogue, model, PARAMS)
+    b = pl.process_pointing(images, catalogue, model, PARAMS)
+    for col in ("e1_dai", "e2_dai", "x", "y"):
+        assert np.array_equal(np.asarray(a[col]), np.asarray(b[col]), equal_nan=True)
+        assert np.array_equal(np.asarray(a[col]), np.asarray(result.galaxies[col]), equal_nan=True)
+
+
+def test_run_to_directory_and_cli(tiny_dataset, tmp_path):
+    pytest.importorskip("ksbcore.shear")
+    out = tmp_path / "out"
+    res = pl.run_to_directory(tiny_dataset, out, PARAMS)
+    for name in ("galaxies.fits", "stars.fits", "psf_model.ecsv", "stats.ecsv", "shear.ecsv"):
+        assert (out / name).is_file(), name
+    stats = Table.read(out / "stats.ecsv")
+    assert tuple(stats.colnames) == STATS_COLUMNS and len(stats) == len(res.stats)
+    galaxies = Table.read(out / "galaxies.fits")
+    assert len(galaxies) == len(res.galaxies) and "e1_dai" in galaxies.colnames
+    from ksbcore import cli
+
+    out2 = tmp_path / "cli"
+    assert cli.main(["run", "--data", str(tiny_dataset), "--out", str(out2), "--fit-order", "3", "--quiet"]) == 0
+    shear = Table.read(out2 / "shear.ecsv")
+    assert {"pointing", "chip", "n", "G", "gamma1", "gamma2", "gamma1_true"} <= set(shear.colnames)
+    assert len(shear) == 3
