@@ -45,6 +45,9 @@ def polynomial_terms(order):
     """Degrees ``(p, q)`` of the basis terms ``L_p(u) L_q(v)``, ``p + q <= order``.
 
     ``(order + 1)(order + 2)/2`` terms: 21 for the paper's order 5.
+
+    >>> polynomial_terms(2)
+    [(0, 0), (1, 0), (0, 1), (2, 0), (1, 1), (0, 2)]
     """
     if int(order) != order or order < 0:
         msg = f"order={order!r}: polynomial order must be a non-negative integer"

@@ -61,7 +61,7 @@ __all__ = [
     "VIGNETTED_EDGE_PX", "OFFTAB", "ANDERSON_KING_GLOBAL", "SOLUTIONS",
     "DEFAULT_SOLUTION", "DEFAULT_WAVELENGTH_NM",
     "mgf2_index", "distortion_polynomial", "linear_part",
-    "corrected_position", "observed_position", "distortion_matrix",
+    "corrected_position", "observed_position", "position_jacobian", "distortion_matrix",
     "distortion_ellipticity", "radial_test", "chip_grid", "vignetted",
     "chip_reference", "mosaic_offset", "mosaic_angle_deg", "chip_to_mosaic", "chip_to_wf3_frame",
 ]
@@ -278,31 +278,43 @@ class _Polynomial:
         self.scale = float(scale)
         self.identity = identity
 
-    def _monomials(self, x, y):
+    def _powers(self, x, y):
+        """Lists ``[u^0, u^1, ...]`` and ``[v^0, ...]`` up to the top degree."""
         u = (x - self.origin[0]) / self.scale
         v = (y - self.origin[1]) / self.scale
-        p, q = self.exponents[:, 0], self.exponents[:, 1]
-        up = u[..., None] ** p
-        vq = v[..., None] ** q
-        # d(u^p)/du = p u^(p-1); written with p-1 clipped so 0^-1 never occurs
-        dup = p * u[..., None] ** np.maximum(p - 1, 0)
-        dvq = q * v[..., None] ** np.maximum(q - 1, 0)
-        return up * vq, dup * vq / self.scale, up * dvq / self.scale
+        upow, vpow = [np.ones_like(u)], [np.ones_like(v)]
+        for _ in range(int(self.exponents.max())):
+            upow.append(upow[-1] * u)
+            vpow.append(vpow[-1] * v)
+        return upow, vpow
 
     def value(self, x, y):
-        m, _, _ = self._monomials(x, y)
-        px, py = m @ self.cx, m @ self.cy
-        if self.identity:
-            px, py = px + x, py + y
+        upow, vpow = self._powers(x, y)
+        px = x.copy() if self.identity else np.zeros_like(x)
+        py = y.copy() if self.identity else np.zeros_like(y)
+        # one pass per term (10 at most), each over all positions
+        for (p, q), ax, ay in zip(self.exponents, self.cx, self.cy):
+            m = upow[p] * vpow[q]
+            px += ax * m
+            py += ay * m
         return np.stack([px, py], -1)
 
     def jacobian(self, x, y):
-        """``J[..., i, j] = dP_i / dx'_j`` from the analytic derivatives."""
-        _, mu, mv = self._monomials(x, y)
-        jac = np.stack([np.stack([mu @ self.cx, mv @ self.cx], -1),
-                        np.stack([mu @ self.cy, mv @ self.cy], -1)], -2)
+        """``J[..., i, j] = dP_i / dx'_j`` from the analytic derivatives
+        ``d(u^p v^q)/dx' = p u^(p-1) v^q / s`` and ``d/dy' = q u^p v^(q-1) / s``."""
+        upow, vpow = self._powers(x, y)
+        jac = np.zeros(x.shape + (2, 2))
         if self.identity:
-            jac = jac + np.eye(2)
+            jac[..., 0, 0] = jac[..., 1, 1] = 1.0
+        for (p, q), ax, ay in zip(self.exponents, self.cx, self.cy):
+            if p > 0:
+                du = p * upow[p - 1] * vpow[q] / self.scale
+                jac[..., 0, 0] += ax * du
+                jac[..., 1, 0] += ay * du
+            if q > 0:
+                dv = q * upow[p] * vpow[q - 1] / self.scale
+                jac[..., 0, 1] += ax * dv
+                jac[..., 1, 1] += ay * dv
         return jac
 
 
@@ -428,7 +440,31 @@ def _corrected(chip, x, y, solution, wavelength_nm, linear):
 def _normalised_jacobian(chip, x, y, solution, wavelength_nm, linear):
     """``M = dx/dx' = L^-1 J(x')``, the Jacobian of :func:`corrected_position`."""
     poly, _, Linv = _frame(chip, solution, float(wavelength_nm), linear)
-    return np.einsum("ij,...jk->...ik", Linv, poly.jacobian(x, y))
+    return np.matmul(Linv, poly.jacobian(x, y))
+
+
+def position_jacobian(chip, x_obs, y_obs, solution=DEFAULT_SOLUTION,
+                      wavelength_nm=DEFAULT_WAVELENGTH_NM, linear="full"):
+    """Jacobian ``M = dx/dx'`` of :func:`corrected_position` (analytic).
+
+    ``M = L^{-1} J(x')``, identity at the chip centre.  A simulator that
+    renders a true-frame image onto raw pixels can use ``M^{-1}`` as the local
+    linear map true -> observed (``x' - x'_0 = M^{-1} (x - x_0)``).
+
+    Parameters
+    ----------
+    chip, x_obs, y_obs, solution, wavelength_nm, linear
+        As :func:`corrected_position`.
+
+    Returns
+    -------
+    ndarray, shape ``x.shape + (2, 2)``
+        ``M[..., i, j] = dx_i / dx'_j``, dimensionless.
+    """
+    _check_solution(solution)
+    x, y = _as_xy(x_obs, y_obs)
+    return _per_chip(chip, x, y, lambda c, xx, yy: _normalised_jacobian(
+        c, xx, yy, solution, wavelength_nm, linear), (2, 2))
 
 
 def corrected_position(chip, x_obs, y_obs, solution=DEFAULT_SOLUTION,

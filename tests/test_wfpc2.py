@@ -277,3 +277,12 @@ def test_plate_scales():
     # A&K PC/WF3 scale ratio is the IDCTAB one to 0.5 %
     ratio = wfpc2.PLATE_SCALE_ARCSEC[1] / wfpc2.PLATE_SCALE_ARCSEC[3]
     assert abs(ratio / wfpc2.ANDERSON_KING_GLOBAL["alphak"][1] - 1) < 5e-3
+
+
+def test_position_jacobian_is_identity_minus_phi(rng):
+    x, y = rng.uniform(0, 799, (2, 50))
+    M = wfpc2.position_jacobian(4, x, y, solution="anderson_king")
+    phi = wfpc2.distortion_matrix(4, x, y, solution="anderson_king")
+    assert_allclose(M, np.eye(2) - phi, rtol=0, atol=1e-15)
+    exact = wfpc2.distortion_matrix(4, x, y, solution="anderson_king", exact=True)
+    assert_allclose(np.linalg.inv(M), np.eye(2) + exact, rtol=0, atol=1e-12)
