@@ -41,7 +41,7 @@ def covariance(sigma, e=0.0, angle=0.0):
     """Covariance of size ``sigma`` (``det^(1/4)``, pixels), axis ratio from
     ``|e| = (a^2 - b^2)/(a^2 + b^2)``, major axis at ``angle`` (radians)."""
     sigma, e, angle = np.broadcast_arrays(*(np.asarray(v, dtype=float) for v in (sigma, e, angle)))
-    ratio2 = np.sqrt((1 - e) / (1 + e))  # b^2 / a^2
+    ratio2 = (1 - e) / (1 + e)  # b^2 / a^2
     a2 = sigma**2 / np.sqrt(ratio2)
     b2 = sigma**2 * np.sqrt(ratio2)
     c, s = np.cos(angle), np.sin(angle)

@@ -1,0 +1,397 @@
+"""Galaxy moments corrected for camera distortion and PSF, every stage kept.
+
+The chain (paper section "Overview of the Method") undoes, in reverse order,
+what happened to the image: intrinsic -> lensing -> PSF -> camera -> observed.
+
+``d`` -- camera distortion
+    eq:jij_dcorrection with ``D(J')`` of eq:d_tensor at the galaxy's weight
+    ``omega``; fourth order by eq:jijkl_dcorrection (``method="paper"``) or
+    its weighted first-order form (``"improved"``, see
+    :mod:`ksbcore.distortion`).
+``a`` -- PSF anisotropy
+    eq:jij_acorrection, ``J = J' - C(J') P^a`` with ``C`` of eq:c_tensor and
+    ``P^a = P - g^2 I`` (eq:pij_decomp).  The residual is second order in
+    ``P^a``: for Gaussian galaxies of size 1-3 px in a Gaussian PSF of
+    ``g = 0.89`` px at ``omega = 2`` px, for galaxies of ``e = 0.3`` at
+    ``|e^p| = 0.1`` it is at most 6e-4 px^2 on ``J`` and 1.1e-4 on ``e``
+    (2.3e-3 px^2 and 4.8e-4 at ``|e^p| = 0.2``); the ``i`` stage amplifies
+    it to 8e-4 px^2 and 3.4e-4 (3.3e-3 px^2 and 1.5e-3).  In a ring of
+    orientations it is mostly radial and averages to a multiplicative bias of
+    ~5e-4 at ``|e^p| = 0.1``
+    (``tests/test_correct.py``).  ``"improved"`` also removes ``P^a`` from the
+    fourth-order moments, to first order (below).
+``i`` -- isotropic PSF
+    eq:jij_icorrection, exact for the Gaussian ``p^i`` of eq:pi_Gaussian:
+    ``J^{omega_g} = (g/g_omega)^4 (J' - g_omega^2 I)`` with ``omega_g`` and
+    ``g_omega`` of eq:omega_g.  The moments are then weighted with
+    ``omega_g``, and so are their spinors.
+
+Fourth-order moments
+    ``method="paper"``: eq:jijkl_correction (unweighted approximation) at the
+    ``i`` stage, ``J_ijkl = J'_ijkl - P_ijkl - 6 P_[ij J'_kl] + 6 P_[ij P_kl]``
+    with the moments ``J'`` entering the PSF correction, spinors normalised
+    with ``omega_g``.  At WFPC2 sampling this biases ``lambda`` and so ``G``:
+    a Gaussian galaxy of sigma 2.56 px in a round Gaussian PSF of g = 0.89 px
+    at omega = 2 px recovers a shear of 0.0168 for an input 0.0300 (0.0171
+    if the spinors are normalised with the observed ``d'^2`` rather than the
+    corrected ``d^2``; here ``d^2`` is always that of the stage's own moments).
+
+    ``method="improved"`` (default): the isotropic part removed exactly, as
+    eq:jij_icorrection is derived.  The product of the weight and the
+    convolution kernel is, completing the square,
+    ``w_omega(theta) p^i(theta - theta') = N(theta; s theta', g_omega^2 I)
+    w_{omega_g}(theta')`` with ``s = (g_omega/g)^2``, so the weighted moments of
+    the convolved image are the moments of ``s theta' + z`` (``z`` Gaussian of
+    variance ``g_omega^2``) averaged with the weight ``omega_g``:
+
+    .. math::
+        J'_{ijkl} = s^4 J_{ijkl} + 6 s^2 g_\\omega^2 \\delta_{[ij} J_{kl]}
+                    + 3 g_\\omega^4 \\delta_{[ij} \\delta_{kl]},
+
+    with unprimed moments weighted at ``omega_g``; with
+    ``s^2 J_kl = J'_kl - g_omega^2 delta_kl`` it inverts to
+    ``J_ijkl = s^-4 [J'_ijkl - 6 g_omega^2 delta_[ij J'_kl] + 3 g_omega^4 delta_[ij delta_kl]]``.
+    The same case recovers 0.02999.  The anisotropic part enters the
+    fourth-order moments too: a compact kernel of moments ``P^a`` changes the
+    image by ``(1/2) P^a_mn d_m d_n i``; integrating by parts against
+    ``theta^4 w`` gives, to first order,
+
+    .. math::
+        \\Delta J_{ijkl} = 6 P^a_{[ij} J_{kl]} - \\frac{4}{\\omega^2} P^a_{m[i} J_{jkl]m}
+          + \\frac{1}{2\\omega^4} (P^a_{mn} J_{mnijkl} - J_{ijkl} P^a_{mn} J_{mn}),
+
+    (``P^a`` is traceless), with the sixth moments closed by
+    :func:`ksbcore.distortion.sixth_moment_contraction`; the ``a`` stage
+    subtracts it.  This is exact to first order for a Gaussian galaxy.
+
+Conventions: :mod:`ksbcore.conventions`; tensors: :mod:`ksbcore.tensors`.
+"""
+
+import sys
+import types
+
+import numpy as np
+from astropy.table import Table
+
+from . import flags as fl
+from .distortion import _inv_omega2, sixth_moment_contraction, undistort_moments
+from .errors import DataError
+from .shapes import is_positive_definite, shape_columns
+from .tensors import QUAD_SUFFIXES, QUARTIC_SUFFIXES, quad_columns, quad_tensor, quartic_columns, quartic_tensor
+from .tensors import sym_outer, symmetrize
+
+__all__ = [
+    "correct",
+    "correct_stages",
+    "merge_stages",
+    "c_tensor",
+    "anisotropic_correction",
+    "isotropic_correction",
+    "STAGE_COLUMNS",
+]
+
+_METHODS = ("improved", "paper")
+_MOMENT_COLUMNS = tuple("j" + s for s in QUAD_SUFFIXES + QUARTIC_SUFFIXES)
+#: Columns each stage table recomputes (the rest is copied from the input).
+STAGE_COLUMNS = (*_MOMENT_COLUMNS, "omega_g", "d2", "e1", "e2", "lam", "mu1", "mu2", "nu1", "nu2",
+                 "psf_g", "psf_e1", "psf_e2", "flags")
+
+
+def c_tensor(J, J4, omega):
+    """Convolution susceptibility tensor ``C_ijkl`` (eq:c_tensor).
+
+    .. math::
+        C_{ijkl} = \\delta_{ik}\\delta_{jl} - \\frac{2}{\\omega^2} J_{k[i}\\delta_{j]l}
+                 + \\frac{1}{2\\omega^4} (J_{ijkl} - J_{ij} J_{kl})
+
+    so that ``J'_ij = J_ij + C_ijkl P_kl`` (eq:jij_convolved).
+
+    Parameters
+    ----------
+    J, J4 : arrays ``(N, 2, 2)``, ``(N, 2, 2, 2, 2)``
+        Weighted moments, pixels^2 and pixels^4.
+    omega : float or (N,) array
+        Weight width, pixels.
+
+    Returns
+    -------
+    (N, 2, 2, 2, 2) array (dimensionless).
+    """
+    J = np.asarray(J, dtype=float)
+    eye = np.eye(2)
+    inv2 = _inv_omega2(omega, 4)
+    delta = np.einsum("ik,jl->ijkl", eye, eye)
+    J_sym = 0.5 * (np.einsum("...ki,jl->...ijkl", J, eye) + np.einsum("...kj,il->...ijkl", J, eye))
+    JJ = np.einsum("...ij,...kl->...ijkl", J, J)
+    return delta - 2 * inv2 * J_sym + 0.5 * inv2**2 * (np.asarray(J4, dtype=float) - JJ)
+
+
+def anisotropic_correction(J, J4, Pa, omega, *, method="improved"):
+    """Correct weighted moments for the anisotropic PSF part (stage ``a``).
+
+    ``J_ij = J'_ij - C'_ijkl P^a_kl`` (eq:jij_acorrection, ``C' = C(J')``).
+    Fourth order: unchanged for ``method="paper"`` (its PSF correction of
+    ``J_ijkl`` is eq:jijkl_correction at the ``i`` stage); for
+    ``"improved"`` the first-order response given in the module docstring is
+    subtracted.
+
+    Parameters
+    ----------
+    J, J4 : arrays
+        Observed (distortion-corrected) moments at weight ``omega``.
+    Pa : (N, 2, 2) array
+        ``P^a = P - g^2 I`` (eq:pij_decomp), pixels^2.
+    omega : float or (N,) array
+        Weight width, pixels.
+
+    Returns
+    -------
+    J, J4 : arrays, still weighted at ``omega``.
+    """
+    J = np.asarray(J, dtype=float)
+    J4 = np.asarray(J4, dtype=float)
+    Pa = np.asarray(Pa, dtype=float)
+    J_out = J - np.einsum("...ijkl,...kl->...ij", c_tensor(J, J4, omega), Pa)
+    if method == "paper":
+        return J_out, J4.copy()
+    inv2 = _inv_omega2(omega, 4)
+    Pa_J = np.einsum("...mn,...mn->...", Pa, J)[..., None, None, None, None]
+    dJ4 = (6 * sym_outer(Pa, J)
+           - 4 * inv2 * symmetrize(np.einsum("...im,...mjkl->...ijkl", Pa, J4), 4)
+           + 0.5 * inv2**2 * (sixth_moment_contraction(Pa, J, J4) - J4 * Pa_J))
+    return J_out, J4 - dJ4
+
+
+def isotropic_correction(J, J4, g, omega, *, method="improved", P=None, P4=None, J_conv=None, J4_conv=None):
+    """Correct weighted moments for the isotropic Gaussian PSF part (stage ``i``).
+
+    ``J^{omega_g} = (g/g_omega)^4 (J' - g_omega^2 I)`` (eq:jij_icorrection),
+    ``omega_g^2 = omega^2 + g^2``, ``g_omega^-2 = g^-2 + omega^-2``
+    (eq:omega_g).  Fourth order: see the module docstring (``"improved"``:
+    exact inversion; ``"paper"``: eq:jijkl_correction, which needs the full
+    PSF moments ``P``, ``P4`` and the convolved moments ``J_conv``,
+    ``J4_conv`` that entered the PSF correction).
+
+    Parameters
+    ----------
+    J, J4 : arrays
+        Moments at weight ``omega`` after the anisotropic correction.
+    g : float or (N,) array
+        PSF radius of eq:pij_decomp, pixels.
+    omega : float or (N,) array
+        Weight width of ``J``, pixels.
+
+    Returns
+    -------
+    J, J4 : arrays, weighted at ``omega_g``.
+    omega_g : ndarray, pixels.
+    """
+    J = np.asarray(J, dtype=float)
+    J4 = np.asarray(J4, dtype=float)
+    g2 = np.asarray(g, dtype=float) ** 2
+    omega2 = np.asarray(omega, dtype=float) ** 2
+    omega_g = np.sqrt(omega2 + g2)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        g_w2 = np.where(g2 > 0, 1.0 / (1.0 / np.where(g2 > 0, g2, 1.0) + 1.0 / omega2), 0.0)
+        s = np.where(g2 > 0, g_w2 / np.where(g2 > 0, g2, 1.0), 1.0)  # (g_omega / g)^2
+    s_, gw2_ = s.reshape(s.shape + (1, 1)), g_w2.reshape(g_w2.shape + (1, 1))
+    eye = np.eye(2)
+    J_out = (J - gw2_ * eye) / s_**2
+    if method == "improved":
+        s4, gw4 = s_[..., None, None], gw2_[..., None, None]
+        delta = np.broadcast_to(eye, J.shape)
+        J4_out = (J4 - 6 * gw4 * sym_outer(delta, J) + 3 * gw4**2 * sym_outer(delta, delta)) / s4**4
+    elif method == "paper":
+        P = np.asarray(P, dtype=float)
+        J4_out = np.asarray(J4_conv, float) - np.asarray(P4, float) - 6 * sym_outer(P, J_conv) + 6 * sym_outer(P, P)
+    else:
+        msg = f"method must be one of {_METHODS}, got {method!r}"
+        raise DataError(msg)
+    return J_out, J4_out, omega_g
+
+
+def _parse_stages(stages):
+    stages = "" if stages is None else str(stages)
+    if any(c not in "dai" for c in stages) or list(stages) != sorted(set(stages), key="dai".index):
+        msg = f"stages must be an ordered subset of 'dai' (e.g. 'dai', 'da', 'ai'), got {stages!r}"
+        raise DataError(msg)
+    return stages
+
+
+def _validate(galaxies, psf, phi, stages, method):
+    if method not in _METHODS:
+        msg = f"method must be one of {_METHODS}, got {method!r}"
+        raise DataError(msg)
+    missing = [c for c in (*_MOMENT_COLUMNS, "omega", "flags") if c not in galaxies.colnames]
+    if missing:
+        msg = f"galaxy table lacks column(s) {', '.join(missing)}"
+        raise DataError(msg)
+    n = len(galaxies)
+    if ("a" in stages or "i" in stages):
+        if psf is None:
+            msg = f"stages {stages!r} need a psf table (one row per galaxy)"
+            raise DataError(msg)
+        need = ["p11", "p12", "p22", "flags"] + (["p" + s for s in QUARTIC_SUFFIXES] if method == "paper" else [])
+        missing = [c for c in need if c not in psf.colnames]
+        if missing:
+            msg = f"psf table lacks column(s) {', '.join(missing)}"
+            raise DataError(msg)
+        if len(psf) != n:
+            msg = f"psf table has {len(psf)} rows for {n} galaxies (one PSF row per galaxy is needed)"
+            raise DataError(msg)
+    if phi is not None:
+        phi = np.asarray(phi, dtype=float)
+        if phi.shape not in ((2, 2), (n, 2, 2)):
+            msg = f"phi must have shape (2, 2) or ({n}, 2, 2), got {phi.shape}"
+            raise DataError(msg)
+    return phi
+
+
+def correct_stages(galaxies, psf=None, *, phi=None, stages="dai", method="improved"):
+    """Every correction stage of the galaxy moments, each as a table.
+
+    Parameters
+    ----------
+    galaxies : astropy.table.Table
+        A ``measure_moments`` table: ``j11 ... j2222`` (pixels^2, pixels^4),
+        ``omega`` (pixels), ``flags``; other columns are copied.
+    psf : astropy.table.Table, optional
+        A :func:`ksbcore.psf.psf_moments` table (camera-corrected), one row
+        per galaxy: the PSF at that galaxy.  ``p11, p12, p22, flags``
+        (and ``p1111 ... p2222`` for ``method="paper"``).  Needed by the
+        ``a`` and ``i`` stages.
+    phi : (N, 2, 2) or (2, 2) array, optional
+        Camera distortion matrix (eq:phi_def) at each galaxy; ``None`` means no
+        distortion (the ``d`` stage is then the identity).
+    stages : str
+        Ordered subset of ``"dai"``: which corrections to apply.
+    method : {"improved", "paper"}
+        Fourth-order treatment (module docstring).
+
+    Returns
+    -------
+    dict
+        Stage name -> Table, in order: ``"raw"`` then the cumulative stages
+        (``"d"``, ``"da"``, ``"dai"`` for the default).  Each table has the
+        input columns with ``j11 ... j2222``, ``d2, e1, e2, lam, mu1, mu2,
+        nu1, nu2`` recomputed for that stage, ``omega_g`` (the weight width of
+        the stage's moments: ``omega`` before ``i``, ``omega_g`` of
+        eq:omega_g after; spinors are normalised with it), ``psf_g, psf_e1,
+        psf_e2`` (the PSF used; NaN before ``a``/``i``), ``e1_err, e2_err``
+        scaled by the ``i`` stage when present, and ``flags``: the input
+        flags, ``PSF_INVALID`` from the first PSF stage where the PSF row is
+        flagged or not finite, ``CORRECTION_FAILED`` where a stage gives a
+        non-positive-definite quadrupole or a non-finite value.  Rows that
+        fail hold NaN from that stage on.  Input order is kept.
+    """
+    stages = _parse_stages(stages)
+    phi = _validate(galaxies, psf, phi, stages, method)
+    n = len(galaxies)
+    J = quad_tensor(galaxies)
+    J4 = quartic_tensor(galaxies)
+    omega = np.asarray(galaxies["omega"], dtype=float)
+    flags = np.asarray(galaxies["flags"], dtype=np.int64).copy()
+    nan = np.full(n, np.nan)
+    psf_info = (nan, nan, nan)
+    if psf is not None and ("a" in stages or "i" in stages):
+        P = quad_tensor(psf, "p")
+        g2 = 0.5 * (P[:, 0, 0] + P[:, 1, 1])
+        psf_ok = ((np.asarray(psf["flags"], dtype=np.int64) == 0) & is_positive_definite(P))
+        P4 = quartic_tensor(psf, "p") if method == "paper" else None
+        if P4 is not None:
+            psf_ok &= np.all(np.isfinite(P4), axis=(1, 2, 3, 4))
+        with np.errstate(invalid="ignore"):
+            g = np.sqrt(np.where(psf_ok, g2, np.nan))
+        Pa = P - g2[:, None, None] * np.eye(2)
+        psf_info = (g, (P[:, 0, 0] - P[:, 1, 1]) / (2 * g2), P[:, 0, 1] / g2)
+    e_err = None
+    if "e1_err" in galaxies.colnames and "e2_err" in galaxies.colnames:
+        e_err = (np.asarray(galaxies["e1_err"], float), np.asarray(galaxies["e2_err"], float))
+
+    def table(J, J4, w, flags, info, e_err):
+        out = galaxies.copy(copy_data=True)
+        cols = {**quad_columns(J, "j"), **quartic_columns(J4, "j"), "omega_g": w,
+                **shape_columns(J, J4, w), "psf_g": info[0], "psf_e1": info[1], "psf_e2": info[2]}
+        for col, values in cols.items():
+            out[col] = np.asarray(values, dtype=float)
+        if e_err is not None:
+            out["e1_err"], out["e2_err"] = e_err
+        out["flags"] = flags.copy()
+        return out
+
+    def usable(J, J4):
+        return is_positive_definite(J) & np.all(np.isfinite(J4), axis=(1, 2, 3, 4))
+
+    result = {"raw": table(J, J4, omega, flags, (nan, nan, nan), e_err)}
+    # Rows still carried through the chain; a row that a stage breaks gets
+    # CORRECTION_FAILED once, and NaN from there on.
+    alive = usable(J, J4) & ((flags & fl.BAD_MOMENTS) == 0)
+    name = ""
+    w = omega
+    info = (nan, nan, nan)
+    psf_used = False
+    J_conv, J4_conv = J, J4
+    for stage in stages:
+        name += stage
+        if stage == "d":
+            if phi is not None:
+                J, J4 = undistort_moments(J, J4, phi, omega, method=method)
+            J_conv, J4_conv = J, J4
+        else:
+            if not psf_used:
+                flags = flags | np.where(psf_ok, 0, fl.PSF_INVALID)
+                alive &= psf_ok
+                info = psf_info
+                psf_used = True
+            if stage == "a":
+                J, J4 = anisotropic_correction(J, J4, Pa, omega, method=method)
+            else:
+                trace_in = J[:, 0, 0] + J[:, 1, 1]
+                J, J4, w = isotropic_correction(J, J4, g, omega, method=method, P=P, P4=P4,
+                                                J_conv=J_conv, J4_conv=J4_conv)
+                if e_err is not None:
+                    # e = (J11 - J22, 2 J12) / trace, and the i stage lowers the trace by 2 g_omega^2
+                    with np.errstate(invalid="ignore", divide="ignore"):
+                        factor = np.abs(trace_in / (trace_in - 2 * g**2 * omega**2 / (g**2 + omega**2)))
+                    e_err = (e_err[0] * factor, e_err[1] * factor)
+        ok = usable(J, J4) & np.isfinite(w)
+        flags = flags | np.where(alive & ~ok, fl.CORRECTION_FAILED, 0)
+        alive &= ok
+        J = np.where(alive[:, None, None], J, np.nan)
+        J4 = np.where(alive[:, None, None, None, None], J4, np.nan)
+        result[name] = table(J, J4, w, flags, info, e_err)
+    return result
+
+
+def correct(galaxies, psf=None, *, phi=None, stages="dai", method="improved"):
+    """Galaxy moments corrected for camera distortion and PSF (the last stage).
+
+    A thin wrapper of :func:`correct_stages` returning only the last stage;
+    see there for the parameters and columns (at least ``j11 ... j2222,
+    omega_g, d2, e1, e2, lam, mu1, mu2, nu1, nu2, flags``).
+    """
+    return list(correct_stages(galaxies, psf, phi=phi, stages=stages, method=method).values())[-1]
+
+
+def merge_stages(stage_tables, columns=("e1", "e2", "d2", "lam", "mu1", "mu2", "omega_g", "flags")):
+    """One table with every stage: the last stage's columns plus
+    ``{column}_{stage}`` for each stage and each of ``columns``
+    (e.g. ``e1_raw, e1_d, e1_da, e1_dai``)."""
+    tables = list(stage_tables.items())
+    out = tables[-1][1].copy()
+    for stage, tab in tables:
+        for col in columns:
+            out[f"{col}_{stage}"] = tab[col]
+    return out
+
+
+class _CallableModule(types.ModuleType):
+    """The public contract calls ``ksbcore.correct(...)``, but importing the
+    submodule ``ksbcore.correct`` binds the *module* to that package attribute;
+    making the module callable keeps both spellings working."""
+
+    def __call__(self, *args, **kwargs):
+        return correct(*args, **kwargs)
+
+
+sys.modules[__name__].__class__ = _CallableModule
