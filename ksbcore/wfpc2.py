@@ -722,17 +722,17 @@ def vignetted(x, y, edge=VIGNETTED_EDGE_PX):
     return (x < edge - 0.5) | (y < edge - 0.5)
 
 
-def chip_reference(chip, date="1994-06-16"):
+def chip_reference(chip, date=None):
     """OFFTAB orientation and V2/V3 position of a chip at an epoch.
 
     Parameters
     ----------
     chip : int
         1 to 4.
-    date : str
+    date : str or None
         ISO date; the latest OFFTAB epoch on or before it is used (the first
-        epoch for earlier dates).  The default is the first epoch after the
-        Groth Survey Strip observations (1994).
+        epoch for earlier dates).  Default: the first epoch, 1994-01-25.
+        Only V2REF/V3REF change between epochs (by < 0.1 arcsec).
 
     Returns
     -------
@@ -740,7 +740,7 @@ def chip_reference(chip, date="1994-06-16"):
     """
     _check_chip(chip)
     rows = [r for r in OFFTAB if r[1] == int(chip)]
-    before = [r for r in rows if r[0] <= str(date)]
+    before = [r for r in rows if date is not None and r[0] <= str(date)]
     row = before[-1] if before else rows[0]
     return row[2], row[3], row[4]
 
