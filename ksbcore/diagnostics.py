@@ -403,6 +403,10 @@ def subsample_masks(dprime, e, small_range=SMALL_RANGE, large_min=LARGE_MIN, e_m
 
 # --- validity error model (section "validity") ----------------------------
 
+#: Pixels rendered per FFT batch in :func:`validity_errors` (bounds the memory).
+_RENDER_BATCH_PIXELS = 4_000_000
+
+
 def _gaussian_ft(kx, ky, cov, x0, y0):
     """FT of a unit-flux Gaussian of covariance ``cov`` (pixels^2) centred at
     (x0, y0), on angular frequencies ``kx, ky`` (radians per pixel)."""
@@ -547,15 +551,18 @@ def validity_errors(psf, sizes=(1.0, 1.5, 2.0, 3.0, 4.0), ellipticities=np.linsp
         e1, e2 = ee * np.cos(2 * aa), ee * np.sin(2 * aa)
         # J = d^2 [[1 + e1, e2], [e2, 1 - e1]] (eq:d_def, eq:epsilon_def), in fine pixels
         cov = (d * q) ** 2 * np.stack([np.stack([1 + e1, e2], -1), np.stack([e2, 1 - e1], -1)], -2)
-        images = np.fft.irfft2(_gaussian_ft(kx, ky, cov, 0.0, 0.0) * tile_psf, s=(size, size))
-        images = np.fft.fftshift(images, axes=(-2, -1))
-        # lay the tiles side by side in one image so one measure_moments call measures all
+        # lay the tiles side by side in one image so that one measure_moments
+        # call measures them all; render them in batches to bound the memory
         ncol = int(np.ceil(np.sqrt(len(ee))))
         nrow = int(np.ceil(len(ee) / ncol))
-        tiles = np.zeros((nrow * ncol, size, size))
-        tiles[:len(ee)] = images
-        mosaic = tiles.reshape(nrow, ncol, size, size).transpose(0, 2, 1, 3).reshape(nrow * size, ncol * size)
+        mosaic = np.zeros((nrow * size, ncol * size))
+        tiles = mosaic.reshape(nrow, size, ncol, size).transpose(0, 2, 1, 3)  # a view
         row, col = np.divmod(np.arange(len(ee)), ncol)
+        batch = max(1, int(_RENDER_BATCH_PIXELS // size**2))
+        for start in range(0, len(ee), batch):
+            part = slice(start, start + batch)
+            images = np.fft.irfft2(_gaussian_ft(kx, ky, cov[part], 0.0, 0.0) * tile_psf, s=(size, size))
+            tiles[row[part], col[part]] = np.fft.fftshift(images, axes=(-2, -1))
         xc, yc = col * size + half, row * size + half
         measured = _scale_moments(measure_moments(mosaic, xc, yc, omega * q), q)
         psf_rows = pmom[np.zeros(len(ee), int)]
