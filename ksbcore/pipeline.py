@@ -239,12 +239,26 @@ def _image_arrays(images):
     return {int(c): np.asarray(getattr(im, "data", im), dtype=float) for c, im in images.items()}
 
 
-def _noise_sigma(image):
-    """Robust pixel-noise rms of a sparse image (1.4826 MAD about the median)."""
+def sky_and_noise(image):
+    """Sky level and pixel-noise rms of a sparse image, image units.
+
+    The median and 1.4826 x the median absolute deviation of every other
+    pixel, recomputed twice without the pixels more than 3 sigma above the
+    sky (the objects).  For a sky-subtracted or noiseless image the sky is ~0
+    and subtracting it changes nothing.
+    """
     sample = image[::2, ::2].ravel()
     sample = sample[np.isfinite(sample)]
-    median = np.median(sample)
-    return float(1.4826 * np.median(np.abs(sample - median)))
+    if sample.size == 0:
+        return 0.0, 0.0
+    sky, sigma = np.median(sample), 1.4826 * np.median(np.abs(sample - np.median(sample)))
+    for _ in range(2):
+        kept = sample[sample < sky + 3 * sigma] if sigma > 0 else sample
+        if kept.size == 0:
+            break
+        sky = np.median(kept)
+        sigma = 1.4826 * np.median(np.abs(kept - sky))
+    return float(sky), float(sigma)
 
 
 def _chip_rows(catalogue, images, name):
@@ -256,19 +270,21 @@ def _chip_rows(catalogue, images, name):
 
 
 def _measure_field(images, catalogue, omega, name="catalogue"):
-    """Moments of every catalogue object on its chip, in catalogue order, with
-    pixel-noise errors from each chip's robust noise estimate."""
+    """Moments of every catalogue object on its chip, in catalogue order, after
+    subtracting each chip's sky, with pixel-noise errors from its robust noise
+    estimate (:func:`sky_and_noise`; columns ``sky``, ``noise``)."""
     from .moments import measure_moments
 
     arrays = _image_arrays(images)
     omega = np.broadcast_to(np.asarray(omega, float), (len(catalogue),))
     pieces, order = [], []
     for chip, rows in _chip_rows(catalogue, arrays, name).items():
-        image = arrays[chip]
-        sigma = _noise_sigma(image)
+        sky, sigma = sky_and_noise(arrays[chip])
+        image = arrays[chip] - sky
         table = measure_moments(image, np.asarray(catalogue["x"], float)[rows],
                                 np.asarray(catalogue["y"], float)[rows], omega[rows], variance=sigma**2)
         table["chip"] = np.full(rows.size, chip)
+        table["sky"] = np.full(rows.size, sky)
         table["noise"] = np.full(rows.size, sigma)
         pieces.append(table)
         order.append(rows)
@@ -475,7 +491,7 @@ def correct_pointing(moments, psf_model, params, stages="dai"):
         phi = np.zeros((len(x), 2, 2))
     out = Table()
     for col in ("id", "chip", "x", "y", "x_input", "y_input", "omega", "flux", "flux_err", "mag", "area",
-                "d2", "dprime", "noise", "e1", "e2", "e1_err", "e2_err"):
+                "d2", "dprime", "sky", "noise", "e1", "e2", "e1_err", "e2_err"):
         if col in moments.colnames:
             out[col] = moments[col]
     if "dprime" not in out.colnames:

@@ -180,6 +180,11 @@ def test_process_pointing_is_pure_and_matches_the_pipeline(pipe, result):
     for col in ("e1_dai", "e2_dai", "x", "y"):
         assert np.array_equal(np.asarray(a[col]), np.asarray(b[col]), equal_nan=True)
         assert np.array_equal(np.asarray(a[col]), np.asarray(result.galaxies[col]), equal_nan=True)
+    # a constant sky is estimated and subtracted: the shapes do not change beyond noise
+    sky = {c: im.data + 250.0 for c, im in images.items()}
+    c = pl.process_pointing(sky, catalogue, model, PARAMS)
+    assert_allclose(c["sky"], 250.0, atol=0.05)
+    assert_allclose(c["e1_dai"], a["e1_dai"], atol=2e-3)
 
 
 def test_run_to_directory_and_cli(tiny_dataset, tmp_path):
