@@ -27,6 +27,7 @@ Pure per-pointing work
 Conventions (pixels, e, gamma, rotated e) are in :mod:`ksbcore.conventions`.
 """
 
+import collections
 import dataclasses
 import json
 import threading
@@ -51,6 +52,8 @@ DISTORTION_NONE = "none"
 SATURATION_KEYWORDS = ("SATURATE", "SATLEVEL", "ATODSAT")
 #: Spacing of the grids of the camera-distortion and PSF-model tables, pixels.
 GRID_STEP = 50
+#: Entries kept per kind of cached intermediate (least recently used dropped).
+CACHE_PER_KIND = 16
 _WEIGHT_RULES = ("rrg", "fixed")
 _METHODS = ("improved", "paper")
 
@@ -476,11 +479,13 @@ def correct_pointing(moments, psf_model, params, stages="dai"):
     Table
         One row per object, in order: ``chip, x, y, omega, flux, d2, dprime``,
         raw ``e1, e2``; per stage ``e1_d, e2_d``, ``e1_da, e2_da``,
-        ``e1_dai, e2_dai``; ``omega_g`` and the final stage's ``lam, mu1, mu2,
-        nu1, nu2`` (for the shear susceptibility, eq:epsilon_gamma); the PSF
-        at the object ``psf_g, psf_e1, psf_e2``; camera ``ephi1, ephi2``
-        (eq:epsilon_phi); the eq:comb prediction ``e1_comb, e2_comb``;
-        ``flags`` (measurement | PSF | last-stage correction bits).
+        ``e1_dai, e2_dai``, each with ``e1r*, e2r*``; ``omega_g`` and the
+        final stage's ``d2_final, lam_final, mu1_final, mu2_final, nu1_final,
+        nu2_final`` (for the shear susceptibility, eq:epsilon_gamma); the PSF
+        model at the object ``psf_g, psf_e1, psf_e2`` (unweighted,
+        eq:pij_decomp); camera ``ephi1, ephi2`` (eq:epsilon_phi); the eq:comb
+        prediction ``e1_comb, e2_comb`` for the object's d' with ``e* = e^p +
+        e^phi``; ``flags`` (measurement | PSF | correction bits).
     """
     x, y = _positions(moments)
     chip = np.asarray(moments["chip"], int)
@@ -556,7 +561,7 @@ class Pipeline:
                                 "`ksbcore simulate`, or give a data directory)")
             data = path
         self.dataset = data if isinstance(data, Dataset) else load_dataset(data)
-        self._cache = {}
+        self._cache = collections.OrderedDict()
         self._lock = threading.RLock()
         #: how many times each expensive step ran (for tests and profiling)
         self.calls = {"measure_stars": 0, "measure_galaxies": 0, "fit_psf": 0, "correct": 0}
@@ -565,9 +570,15 @@ class Pipeline:
     def _cached(self, kind, key, make):
         full = (kind, key)
         with self._lock:  # one computation per key, even with several dashboard sessions
-            if full not in self._cache:
-                self._cache[full] = make()
-            return self._cache[full]
+            if full in self._cache:
+                self._cache.move_to_end(full)
+                return self._cache[full]
+            value = self._cache[full] = make()
+            # least recently used entries of this kind go first (bounded memory)
+            same = [k for k in self._cache if k[0] == kind]
+            for old in same[:max(0, len(same) - CACHE_PER_KIND)]:
+                del self._cache[old]
+            return value
 
     def _field_inputs(self, name):
         def read():
