@@ -350,22 +350,29 @@ def _peak(image, x, y, half=2):
     return np.nanmax(image[iy, ix].reshape(len(x), -1), axis=1)
 
 
-def _saturation_level(header):
+def _saturation_level(header, meta=None):
+    """Saturation level in the image's units: a header keyword
+    (:data:`SATURATION_KEYWORDS`), else the field's manifest metadata
+    ``saturation_dn`` (as the simulator writes it), else none (inf)."""
     for key in SATURATION_KEYWORDS:
         if header is not None and key in header:
             try:
                 return float(header[key])
             except (TypeError, ValueError):
                 continue
-    return np.inf
+    try:
+        return float((meta or {}).get("saturation_dn", np.inf))
+    except (TypeError, ValueError):
+        return np.inf
 
 
-def select_stars(stars, catalogue, images, params):
+def select_stars(stars, catalogue, images, params, meta=None):
     """Star selection for the PSF model (section "Globular Clusters").
 
     Rejects (sets ``STAR_REJECTED``, never drops) stars that are saturated
     (catalogue ``saturated`` column, a non-zero catalogue ``flags`` column, or
-    a peak above ``saturation_fraction`` of the header saturation level),
+    a peak above ``saturation_fraction`` of the saturation level of the
+    header or of the field's ``meta["saturation_dn"]``),
     faint (weighted-flux S/N below ``star_snr_min``), confused (a catalogue
     neighbour within ``star_min_separation`` pixels) or badly measured (any
     other flag bit).
@@ -385,7 +392,7 @@ def select_stars(stars, catalogue, images, params):
     chip = np.asarray(catalogue["chip"], int)
     for c, im in images.items():
         rows = np.flatnonzero(chip == c)
-        level = _saturation_level(getattr(im, "header", None))
+        level = _saturation_level(getattr(im, "header", None), meta)
         if rows.size and np.isfinite(level):
             reject[rows] |= _peak(np.asarray(getattr(im, "data", im), float), x_in[rows], y_in[rows]) \
                 >= params.saturation_fraction * level
@@ -623,7 +630,7 @@ class Pipeline:
             phi = _phi(stars["chip"], x, y, params.distortion)
             if phi is not None:
                 psf = correct_psf_distortion(psf, phi)
-            flags, snr = select_stars(stars, catalogue, images, params)
+            flags, snr = select_stars(stars, catalogue, images, params, self.dataset.field(field).meta)
             psf["flags"] = np.asarray(psf["flags"], np.int64) | flags
             psf["snr"] = snr
             psf["field"] = np.full(len(psf), field)

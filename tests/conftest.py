@@ -21,6 +21,7 @@ STAR_FLUX = 2.0e4  # counts
 GALAXY_FLUX = 1.5e4  # counts
 PSF_G = 1.2  # px, PSF radius (P = g^2 [[1 + e1, e2], [e2, 1 - e1]])
 PSF_E_EDGE = 0.06  # tangential PSF ellipticity at r = 400 px
+SATURATION = 8000.0  # counts; a star of STAR_FLUX peaks at ~2200
 #: Input shear per chip (gamma1, gamma2) of the fixture's one pointing.
 SHEAR = {2: (0.04, 0.0), 3: (0.0, -0.03), 4: (0.025, 0.02)}
 #: Focus label -> multiplier of the PSF ellipticity, for the model_psf fields.
@@ -76,14 +77,15 @@ def _star_field(rng, path, n_side, extras=True, amplitude=PSF_E_EDGE, noise=NOIS
         x, y = _star_positions(rng, n_side, 20.0)
         flux = np.full(x.size, STAR_FLUX)
         kind = ["star"] * x.size
-        if extras:  # a close pair and a faint star, which the selection must reject
-            x = np.append(x, [400.0, 403.0, 250.0])
-            y = np.append(y, [560.0, 561.0, 250.0])
-            flux = np.append(flux, [STAR_FLUX, STAR_FLUX, 30.0])
-            kind += ["pair", "pair", "faint"]
+        if extras:  # a close pair, a faint and a saturated star, which the selection must reject
+            x = np.append(x, [400.0, 403.0, 250.0, 600.0])
+            y = np.append(y, [560.0, 561.0, 250.0, 180.0])
+            flux = np.append(flux, [STAR_FLUX, STAR_FLUX, 30.0, 10 * STAR_FLUX])
+            kind += ["pair", "pair", "faint", "saturated"]
         P = psf_covariance(x, y, amplitude)
         image = render((CHIP_SIZE, CHIP_SIZE), x, y, P, flux)
-        images[chip] = image + rng.normal(0, noise, image.shape) if noise else image
+        image = image + rng.normal(0, noise, image.shape) if noise else image
+        images[chip] = np.minimum(image, SATURATION)
         for k in range(x.size):
             rows.append((x[k], y[k], chip, -2.5 * np.log10(flux[k]) + 25, kind[k]))
     write_chip_images(path / "image.fits", images, header={"ORIGIN": "ksbcore tests"})
@@ -145,7 +147,8 @@ def tiny_dataset(tmp_path_factory):
         sub = root / name.lower()
         _star_field(rng, sub, n_side)
         fields.append({"name": name, "kind": "stars", "image": f"{sub.name}/image.fits",
-                       "catalogue": f"{sub.name}/catalogue.ecsv", "focus_um": -1.5})
+                       "catalogue": f"{sub.name}/catalogue.ecsv", "focus_um": -1.5,
+                       "saturation_dn": SATURATION})
     for focus, factor in MODEL_FOCUS.items():
         sub = root / f"model_{focus:+.1f}"
         _star_field(rng, sub, 5, extras=False, amplitude=PSF_E_EDGE * factor, noise=0.0)

@@ -56,7 +56,7 @@ def test_unknown_star_field(pipe):
 
 
 def test_star_selection_flags_without_dropping(pipe):
-    """The fixture's close pairs (3.2 px apart) and faint stars (S/N ~ 6) are
+    """The fixture's close pairs (3.2 px apart), faint (S/N ~ 6) and saturated stars are
     rejected with STAR_REJECTED; every other star is selected; no row dropped."""
     stars = pipe.psf_stars(PARAMS)
     n_cat = sum(len(pipe.dataset.field(f).read_catalogue()) for f in ("M4", "NGC6572"))
@@ -64,6 +64,10 @@ def test_star_selection_flags_without_dropping(pipe):
     kinds = np.concatenate([np.asarray(pipe.dataset.field(f).read_catalogue()["kind"]) for f in ("M4", "NGC6572")])
     rejected = (np.asarray(stars["flags"]) & F.STAR_REJECTED) != 0
     assert rejected[kinds != "star"].all(), f"kept: {kinds[~rejected]}"
+    # the saturated stars are rejected by the saturation test (the manifest's
+    # saturation_dn), not by anything else
+    lax = pipe.psf_stars(dataclasses.replace(PARAMS, saturation_fraction=2.0))
+    assert not ((np.asarray(lax["flags"]) & F.STAR_REJECTED) != 0)[kinds == "saturated"].any()
     assert not rejected[kinds == "star"].any(), f"rejected good stars: {np.flatnonzero(rejected & (kinds == 'star'))}"
     assert np.array_equal(np.asarray(stars["selected"]), ~rejected)
 
