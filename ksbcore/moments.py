@@ -16,8 +16,9 @@ arrays).  The Gaussian weight is separable, ``w(x, y) = w_x(x) w_y(y)``, so
 all 25 sums ``sum_xy dx^p dy^q w I`` (``p, q <= 4``) of a stamp are two small
 matrix products, ``W_y^T S W_x`` with ``W_x[:, p] = w_x dx^p``: batched
 ``matmul`` over ``(N, ny, nx)`` stamps.  Objects are processed in chunks of
-:data:`CHUNK` so that a chunk's stamps stay in cache across the centroid
-iterations, and the peak memory is a few chunks, not the whole stamp array.
+:data:`CHUNK_PIXELS` stamp pixels, so that a chunk's stamps stay in cache
+across the centroid iterations and the peak memory is about one chunk, not
+the whole stamp array.
 The centroid is found by Newton's method on eq:centroid (one step is exact for
 a Gaussian), so two or three passes over the stamps suffice.
 
@@ -44,7 +45,7 @@ from .errors import DataError
 from .shapes import is_positive_definite, shape_columns
 from .tensors import QUAD_SUFFIXES, QUARTIC_SUFFIXES, quartic_tensor
 
-__all__ = ["measure_moments", "TRUNCATION_K", "DEFAULT_MAX_ITER", "DEFAULT_CENTROID_TOL", "CHUNK"]
+__all__ = ["measure_moments", "TRUNCATION_K", "DEFAULT_MAX_ITER", "DEFAULT_CENTROID_TOL", "CHUNK_PIXELS"]
 
 #: Stamp half-width in units of omega: ``h = ceil(TRUNCATION_K * omega)`` pixels.
 #: The measured truncation bias on e at this value is given in
@@ -54,8 +55,10 @@ TRUNCATION_K = 5.0
 DEFAULT_MAX_ITER = 20
 #: Convergence: the last centroid step is shorter than this, pixels.
 DEFAULT_CENTROID_TOL = 1e-3  # pixels
-#: Objects per chunk; a chunk's stamps should fit in the CPU cache.
-CHUNK = 256
+#: Stamp pixels per chunk (4 MiB of float64): objects are measured in chunks
+#: of ``CHUNK_PIXELS // (2h + 1)^2`` (at least 16), which bounds the memory
+#: and keeps a chunk's stamps in cache across the centroid iterations.
+CHUNK_PIXELS = 1 << 19
 #: The Newton Jacobian ``1 - C / omega^2`` is damped (a multiple of the unit
 #: matrix added) so that its smallest eigenvalue is at least this, which bounds
 #: how much noise in the weighted mean offset a step can amplify (x 50).
@@ -193,13 +196,15 @@ class _Stamps:
         m, h = self.m, self.h
         rows, cols = arr.shape
         x0, y0 = cx - h, cy - h
-        inside = (x0 >= 0) & (y0 >= 0) & (x0 + m <= cols) & (y0 + m <= rows)
-        if win is not None and inside.all():
-            return win[y0, x0], inside
-        out = np.empty((cx.size, m, m), dtype=arr.dtype)
-        i = np.flatnonzero(inside)
-        if i.size:
-            out[i] = win[y0[i], x0[i]]
+        inside = (x0 >= 0) & (y0 >= 0) & (x0 <= cols - m) & (y0 <= rows - m)
+        if win is not None:
+            # One strided gather for all (edge stamps clipped onto the image),
+            # then the few edge stamps redone.
+            out = win[np.clip(y0, 0, rows - m), np.clip(x0, 0, cols - m)]
+            if inside.all():
+                return out, inside
+        else:
+            out = np.empty((cx.size, m, m), dtype=arr.dtype)
         e = np.flatnonzero(~inside)
         r = y0[e, None] + np.arange(m)
         c = x0[e, None] + np.arange(m)
@@ -245,41 +250,50 @@ class _Stamps:
 # Kernels (no checks: arrays are valid and consistent)
 # --------------------------------------------------------------------------
 
-def _weight_powers(ox, oy, omega, h, order, square=False):
+def _profile(omega, h, square=False):
+    """``(c, G)``: ``c = -1/(2 omega^2)`` (doubled for ``w^2``) and the
+    object-independent factor ``G_j = exp(c j^2)``, ``j = -h..h``, of the
+    weights, computed once per chunk."""
+    c = (-1.0 if square else -0.5) / omega**2
+    j = np.arange(-h, h + 1, dtype=np.float64)
+    return c, np.exp(c[:, None] * (j * j))
+
+
+def _weight_powers(ox, oy, c, G, h, order):
     """Weights times powers of the offset from the centroid, along x and y.
 
     ``ox, oy`` are (stamp centre - centroid) per object, ``|o| <= 1/2``, so
-    the pixel at stamp index ``j`` sits at ``d = o + j - h`` from the
-    centroid.  Returns ``wx, wy`` of shape ``(n, m, order+1)``, ``w(d) d^p``
-    (or ``w(d)^2 d^p``), with the unnormalised ``w(d) = exp(-d^2 / 2
-    omega^2)``; eq:w_Gaussian's ``1 / (2 pi omega^2)`` is applied to the flux
-    only (it cancels in J).
+    the pixel at stamp index ``j`` sits at ``d = o + j`` (``j = -h..h``) from
+    the centroid.  Returns ``wx, wy`` of shape ``(n, m, order+1)``, ``w(d)
+    d^p``, with the unnormalised ``w(d) = exp(c d^2)`` and ``c, G`` from
+    :func:`_profile` (``w^2`` when they were made with ``square=True``);
+    eq:w_Gaussian's ``1 / (2 pi omega^2)`` is applied to the flux only (it
+    cancels in J).
 
     ``np.exp`` costs ~10 ns a value on CPUs without AVX-512, so the weights
-    are built outward from the stamp centre by their exact ratios,
-    ``w(o + j + 1) / w(o + j) = F S^j`` and ``w(o - j - 1) / w(o - j) = G S^j``
-    with ``F = exp(c (2o + 1))``, ``G = exp(c (1 - 2o))``, ``S = exp(2c)``,
-    ``c = -1 / 2 omega^2``: seven exponentials per object instead of
-    ``2 (2h + 1)``, and a relative error of a few ``h`` ulp.
+    use ``exp(c (o + j)^2) = exp(c o^2) E^j G_j`` with ``E = exp(2 c o)``: two
+    exponentials per object and axis, the powers ``E^(j+h)`` by repeated
+    doubling (relative error ~ log2(2h) ulp).
     """
     m = 2 * h + 1
-    n = ox.size
     o = np.stack([ox, oy])
-    c = (-1.0 if square else -0.5) / omega**2
-    e = np.exp(np.concatenate([c * o * o, c * (2 * o + 1), c * (1 - 2 * o)]))
-    step = np.exp(2 * c)
-    w = np.empty((m, 2, n))
-    w[h] = e[:2]
-    run = np.concatenate([e[:2], e[:2]])  # weights going up (x, y) and down (x, y)
-    ratio = e[2:]
-    for j in range(h):
-        run *= ratio
-        w[h + 1 + j] = run[:2]
-        w[h - 1 - j] = run[2:]
-        ratio *= step
+    t = 2 * c * o
     d = o[:, :, None] + np.arange(-h, h + 1, dtype=np.float64)
-    out = np.empty((order + 1, 2, n, m))
-    out[0] = w.transpose(1, 2, 0)
+    out = np.empty((order + 1,) + d.shape)
+    if np.max(np.abs(t)) * m > 300:  # E^(2h) could overflow: direct
+        np.exp(c[:, None] * (d * d), out=out[0])
+    else:
+        power = np.empty((m,) + o.shape)  # E^k, k = 0..2h, built in contiguous blocks
+        power[0] = 1.0
+        E = np.exp(t)
+        k = 1
+        while k < m:
+            span = min(k, m - k)
+            np.multiply(power[:span], E, out=power[k:k + span])
+            E = E * E
+            k += span
+        # exp(c o^2) E^-h, in one exponential
+        np.multiply(power.transpose(1, 2, 0), np.exp(c * o * (o - 2 * h))[..., None] * G, out=out[0])
     for p in range(1, order + 1):
         np.multiply(out[p - 1], d, out=out[p])
     out = np.moveaxis(out, 0, -1)  # (2, n, m, P) view, m contiguous: BLAS takes it
@@ -289,7 +303,8 @@ def _weight_powers(ox, oy, omega, h, order, square=False):
 def _sums(stamps, wx, wy):
     """``M[n, q, p] = sum_xy dy^q dx^p w I`` (eq:iij_def, unnormalised weight)
     as two batched matrix products over the separable weight."""
-    return np.matmul(np.swapaxes(wy, 1, 2), np.matmul(stamps, wx))
+    # (W_y^T S) W_x: ~15 % faster than W_y^T (S W_x) with OpenBLAS here.
+    return np.matmul(np.matmul(np.swapaxes(wy, 1, 2), stamps), wx)
 
 
 def _newton_step(M, omega):
@@ -346,18 +361,16 @@ def _measure_chunk(cutter, variance, x, y, omega, max_iter, tol, recenter):
     cx, cy = _round(x0), _round(y0)
     stamps, flags = cutter.cut(cx, cy)
     M = np.full((n, _ORDER + 1, _ORDER + 1), np.nan)
-    # Weights w d^p of each object's last 4th-order evaluation, for the errors.
-    last = {"wx": np.full((n, m, _ORDER + 1), np.nan), "wy": np.full((n, m, _ORDER + 1), np.nan)}
     n_iter = np.zeros(n, dtype=np.int64)
+    c, G = _profile(omega, h)
 
     def evaluate(idx, order):
         """Sums up to ``order`` about the current centres of objects ``idx``."""
-        full = idx.size == n
         # Most objects still active: summing every stamp is cheaper than
         # copying most of them out.
-        every = full or idx.size > 0.6 * n
+        every = idx.size > 0.6 * n
         rows = slice(None) if every else idx
-        wx, wy = _weight_powers(cx[rows] - x0[rows], cy[rows] - y0[rows], omega[rows], h, order)
+        wx, wy = _weight_powers(cx[rows] - x0[rows], cy[rows] - y0[rows], c[rows], G[rows], h, order)
         out = _sums(stamps[rows], wx, wy)
         bad = np.flatnonzero(~np.isfinite(out[:, 0, 0]))
         if bad.size:  # non-finite pixels: leave them out and flag
@@ -365,14 +378,9 @@ def _measure_chunk(cutter, variance, x, y, omega, max_iter, tol, recenter):
             stamps[k], fl = cutter.repair(stamps[k])
             flags[k] |= fl
             out[bad] = _sums(stamps[k], wx[bad], wy[bad])
-        if every and not full:
-            out, wx, wy = out[idx], wx[idx], wy[idx]
+        if every and idx.size < n:
+            out = out[idx]
         M[idx, : order + 1, : order + 1] = out
-        if order == _ORDER:
-            if full:
-                last["wx"], last["wy"] = wx, wy
-            else:
-                last["wx"][idx], last["wy"][idx] = wx, wy
         return out
 
     active = np.arange(n)
@@ -416,8 +424,8 @@ def _measure_chunk(cutter, variance, x, y, omega, max_iter, tol, recenter):
 
     V = None
     if variance is not None:
-        wx, wy = last["wx"], last["wy"]
-        V = _variance_sums(cutter, variance, cx, cy, wx * wx[:, :, :1], wy * wy[:, :, :1], flags)
+        wx, wy = _weight_powers(cx - x0, cy - y0, *_profile(omega, h, square=True), h, _ORDER)
+        V = _variance_sums(cutter, variance, cx, cy, wx, wy, flags)
     return x0, y0, M, V, flags, n_iter
 
 
@@ -550,10 +558,22 @@ def measure_moments(image, x, y, omega, *, variance=None, mask=None, stamp_radiu
     as they are.
 
     Truncation: the stamp holds every pixel within ``h = ceil(5 omega)`` of
-    the pixel nearest the centroid along x and y.  The bias this puts on e is
-    below 1e-4 by design; measured on elliptical Gaussians (sigma 0.5-20 px,
-    |e| up to 0.8, omega 1.5-4 px, random sub-pixel centres) it is at most
-    (see ``benchmarks/moments.py``, which prints it) XXX.
+    the pixel nearest the centroid along x and y, i.e. everything within
+    ``5 omega`` of the centroid.  Measured against a ``12 omega`` stamp on
+    elliptical Gaussians (sigma 0.5-20 px, |e| <= 0.8, omega 1.5-4 px,
+    random sub-pixel centres; ``python benchmarks/moments.py`` prints it),
+    the bias it puts on e is at most 1.2e-6 (on ``J_11`` 5e-6 relative, on
+    ``J_1111`` 5e-5 relative, on lambda 1.3e-4); at ``4 omega`` it would be
+    9e-5 on e, at ``4.5 omega`` 1.2e-5.  The largest biases are for sources
+    much larger than omega.
+
+    Centroid: Newton steps (:func:`_newton_step`) until a step is shorter
+    than ``centroid_tol``; the moments are those about the last centre, so
+    the centroid is good to about ``centroid_tol``.  The default 1e-3 px is
+    far below the noise of any measured centroid (0.003 px for a star at
+    S/N 1000) and changes e by < 1e-5 (the quadrupole depends on the centre
+    only at second order); Gaussian sources converge to 1e-9 px regardless,
+    since one Newton step is exact for them.
 
     Errors (centroid fixed): with ``T = I_11 + I_22``,
 
@@ -606,8 +626,9 @@ def measure_moments(image, x, y, omega, *, variance=None, mask=None, stamp_radiu
     for h in np.unique(h_all[good]):
         group = good[h_all[good] == h]
         cutter = _Stamps(image, mask, variance, int(h))
-        for start in range(0, group.size, CHUNK):
-            idx = group[start:start + CHUNK]
+        step = max(16, CHUNK_PIXELS // (2 * int(h) + 1) ** 2)
+        for start in range(0, group.size, step):
+            idx = group[start:start + step]
             cx0, cy0, cM, cV, cflags, cn = _measure_chunk(
                 cutter, variance, x[idx], y[idx], omega[idx], max_iter, centroid_tol, recenter)
             x0[idx], y0[idx], M[idx], flags[idx], n_iter[idx] = cx0, cy0, cM, cflags, cn

@@ -1,0 +1,228 @@
+"""Speed, memory and truncation bias of ksbcore.measure_moments.
+
+Run standalone: ``python benchmarks/moments.py [--n 4096] [--quick]``.
+
+1. A mosaic of N GalSim galaxies (exponential discs, half-light radius
+   0.8-2.5 px, |e| <= 0.4, convolved with a Gaussian PSF of FWHM 1.6 px,
+   S/N 15-100, unit Gaussian noise), one per 32 x 32 cell, measured at input
+   positions scattered by 0.3 px, omega = max(2, 1.5 sigma_obs) per object.
+   Prints microseconds per object for ``measure_moments`` and, on 32 x 32
+   stamps of the same objects, for ``galsim.hsm.FindAdaptiveMom`` and
+   ``galsim.hsm.EstimateShear(gal, psf, shear_est="KSB")``, the ratios, the
+   time spent in each part of ``measure_moments`` and its peak memory
+   (tracemalloc) relative to the size of all the stamps.
+2. The bias on e of the stamp truncation at the default ``h = ceil(5 omega)``:
+   analytic elliptical Gaussians (sigma 0.5-20 px, |e| <= 0.8, omega 1.5-4
+   px, random sub-pixel centres) measured with the default stamp and with a
+   stamp 12 omega wide, which is exact to 1e-15.
+"""
+
+import argparse
+import collections
+import time
+import tracemalloc
+
+import numpy as np
+
+import ksbcore.moments as km
+from ksbcore import measure_moments
+
+PSF_FWHM = 1.6  # pixels
+CELL = 32  # pixels
+NOISE = 1.0  # counts rms per pixel
+
+
+def galaxy_mosaic(n, rng):
+    import galsim
+
+    side = int(np.ceil(np.sqrt(n)))
+    image = galsim.ImageD(side * CELL, side * CELL, scale=1.0)
+    psf = galsim.Gaussian(fwhm=PSF_FWHM)
+    hlr = rng.uniform(0.8, 2.5, n)
+    e = rng.uniform(0, 0.4, n)
+    angle = rng.uniform(0, np.pi, n)
+    snr = rng.uniform(15, 100, n)
+    offset = rng.uniform(-0.5, 0.5, (n, 2))
+    truth = np.empty((n, 2))
+    for k in range(n):
+        gal = galsim.Exponential(half_light_radius=hlr[k]).shear(
+            e1=e[k] * np.cos(2 * angle[k]), e2=e[k] * np.sin(2 * angle[k]))
+        obj = galsim.Convolve(gal, psf)
+        i, j = k % side, k // side
+        bounds = galsim.BoundsI(i * CELL + 1, (i + 1) * CELL, j * CELL + 1, (j + 1) * CELL)
+        sub = image[bounds]
+        obj.withFlux(1.0).drawImage(image=sub, offset=offset[k], add_to_image=True)
+        # flux for the wanted S/N of an optimally weighted aperture
+        s = sub.array
+        sub *= snr[k] * NOISE / np.sqrt(np.sum(s**2))
+        # 0-based pixel (x, y) of the object centre: the cell's true centre
+        # (GalSim's 1-based centre at (16.5 + 0.5) ... ) plus the offset
+        truth[k] = (i * CELL + CELL / 2 - 0.5 + offset[k, 0], j * CELL + CELL / 2 - 0.5 + offset[k, 1])
+    image.addNoise(galsim.GaussianNoise(sigma=NOISE, rng=galsim.BaseDeviate(int(rng.integers(1 << 30)))))
+    sigma_obs = np.sqrt((hlr / 1.678) ** 2 * 2 + (PSF_FWHM / 2.3548) ** 2)  # rough, for omega only
+    omega = np.maximum(2.0, 1.5 * sigma_obs)
+    psf_image = psf.drawImage(nx=CELL, ny=CELL, scale=1.0)
+    return image, psf_image, truth, omega
+
+
+def best_time(func, repeat):
+    best = np.inf
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        result = func()
+        best = min(best, time.perf_counter() - t0)
+    return best, result
+
+
+def profile_parts(image, x, y, omega, repeat=3):
+    """Seconds spent in each kernel of measure_moments (wall clock)."""
+    spent = collections.defaultdict(float)
+    saved = {}
+
+    def wrap(owner, name, label):
+        func = getattr(owner, name)
+        saved[(owner, name)] = func
+
+        def timed(*args, **kwargs):
+            t0 = time.perf_counter()
+            out = func(*args, **kwargs)
+            spent[label] += time.perf_counter() - t0
+            return out
+        setattr(owner, name, timed)
+
+    wrap(km._Stamps, "cut", "cut stamps (gather)")
+    wrap(km, "_weight_powers", "weights w d^p")
+    wrap(km, "_sums", "sums (batched matmul)")
+    wrap(km, "_newton_step", "Newton steps")
+    wrap(km, "_variance_sums", "error sums")
+    wrap(km, "_table", "output table")
+    t0 = time.perf_counter()
+    for _ in range(repeat):
+        measure_moments(image, x, y, omega, variance=NOISE**2)
+    total = (time.perf_counter() - t0) / repeat
+    for (owner, name), func in saved.items():
+        setattr(owner, name, func)
+    parts = {k: v / repeat for k, v in spent.items()}
+    parts["other (bookkeeping)"] = total - sum(parts.values())
+    return total, parts
+
+
+def truncation_bias(rng, n=400):
+    """Max |e(default stamp) - e(12 omega stamp)| over analytic Gaussians."""
+    sig = np.exp(rng.uniform(np.log(0.5), np.log(20), n))
+    e = rng.uniform(0, 0.8, n)
+    ang = rng.uniform(0, np.pi, n)
+    om = rng.uniform(1.5, 4, n)
+    q = np.sqrt((1 - e) / (1 + e))
+    a2, b2 = sig**2 / np.sqrt(q), sig**2 * np.sqrt(q)
+    c, s = np.cos(ang), np.sin(ang)
+    Sigma = np.empty((n, 2, 2))
+    Sigma[:, 0, 0] = a2 * c * c + b2 * s * s
+    Sigma[:, 1, 1] = a2 * s * s + b2 * c * c
+    Sigma[:, 0, 1] = Sigma[:, 1, 0] = (a2 - b2) * c * s
+    cell = 2 * int(np.ceil(12 * om.max())) + 4
+    side = int(np.ceil(np.sqrt(n)))
+    image = np.zeros((side * cell, side * cell))
+    k = np.arange(n)
+    mx = (k % side) * cell + cell // 2 + rng.uniform(-0.5, 0.5, n)
+    my = (k // side) * cell + cell // 2 + rng.uniform(-0.5, 0.5, n)
+    inv = np.linalg.inv(Sigma)
+    yy, xx = np.mgrid[:cell, :cell]
+    for i in range(n):
+        ox, oy = (i % side) * cell, (i // side) * cell
+        dx, dy = xx + ox - mx[i], yy + oy - my[i]
+        image[oy:oy + cell, ox:ox + cell] = np.exp(
+            -0.5 * (inv[i, 0, 0] * dx * dx + 2 * inv[i, 0, 1] * dx * dy + inv[i, 1, 1] * dy * dy))
+    ref = measure_moments(image, mx, my, om, stamp_radius=int(np.ceil(12 * om.max())), centroid_tol=1e-7)
+    out = {}
+    for radius_k in (4.0, 4.5, km.TRUNCATION_K):
+        saved, km.TRUNCATION_K = km.TRUNCATION_K, radius_k
+        try:
+            t = measure_moments(image, mx + rng.uniform(-0.5, 0.5, n), my + rng.uniform(-0.5, 0.5, n), om,
+                                centroid_tol=1e-7)
+        finally:
+            km.TRUNCATION_K = saved
+        good = (t["flags"] == 0) & (ref["flags"] == 0)
+        out[radius_k] = {
+            "e": np.max(np.hypot(t["e1"] - ref["e1"], t["e2"] - ref["e2"])[good]),
+            "j11": np.max(np.abs(t["j11"] / ref["j11"] - 1)[good]),
+            "j1111": np.max(np.abs(t["j1111"] / ref["j1111"] - 1)[good]),
+            "lam": np.max(np.abs(t["lam"] - ref["lam"])[good]),
+            "n": int(good.sum()),
+        }
+    return out
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--n", type=int, default=4096, help="number of galaxies (default 4096)")
+    parser.add_argument("--galsim-n", type=int, default=None,
+                        help="how many of them GalSim measures (default all)")
+    parser.add_argument("--quick", action="store_true", help="fewer repeats")
+    args = parser.parse_args(argv)
+    import galsim
+
+    rng = np.random.default_rng(2000)
+    t0 = time.perf_counter()
+    gimage, psf_image, truth, omega = galaxy_mosaic(args.n, rng)
+    image = gimage.array
+    x = truth[:, 0] + rng.normal(0, 0.3, args.n)
+    y = truth[:, 1] + rng.normal(0, 0.3, args.n)
+    print(f"mosaic of {args.n} GalSim galaxies, {image.shape[1]} x {image.shape[0]} px, "
+          f"built in {time.perf_counter() - t0:.1f} s; omega {omega.min():.2f}-{omega.max():.2f} px")
+
+    repeat = 3 if args.quick else 7
+    measure_moments(image, x, y, omega, variance=NOISE**2)  # warm up
+    seconds, table = best_time(lambda: measure_moments(image, x, y, omega, variance=NOISE**2), repeat)
+    us_ksb = seconds / args.n * 1e6
+    cpu0 = time.process_time()
+    measure_moments(image, x, y, omega, variance=NOISE**2)
+    cpu = (time.process_time() - cpu0) / args.n * 1e6
+    good = table["flags"] == 0
+    err = np.hypot(table["x"] - truth[:, 0], table["y"] - truth[:, 1])[good]
+    print(f"\nksbcore.measure_moments: {us_ksb:.2f} us/object (best of {repeat}; CPU {cpu:.2f} us/object), "
+          f"{good.sum()} of {args.n} unflagged, Newton steps {np.bincount(table['n_iter']).tolist()}, "
+          f"median |centroid - truth| {np.median(err):.3f} px")
+    total, parts = profile_parts(image, x, y, omega, repeat=max(1, repeat // 2))
+    for name, value in sorted(parts.items(), key=lambda kv: -kv[1]):
+        print(f"    {name:24s} {value / args.n * 1e6:6.2f} us/object ({100 * value / total:4.1f} %)")
+
+    h = np.ceil(km.TRUNCATION_K * omega).astype(int)
+    stamp_bytes = int(np.sum((2 * h + 1) ** 2) * 8)
+    tracemalloc.start()
+    tracemalloc.reset_peak()
+    measure_moments(image, x, y, omega, variance=NOISE**2)
+    _, peak = tracemalloc.get_traced_memory()
+    tracemalloc.stop()
+    print(f"    peak memory (tracemalloc) {peak / 2**20:.1f} MiB = {peak / stamp_bytes:.2f} x the "
+          f"{stamp_bytes / 2**20:.1f} MiB of all stamps (chunks of {km.CHUNK_PIXELS} stamp pixels)")
+
+    n_gs = args.n if args.galsim_n is None else min(args.galsim_n, args.n)
+    side = int(np.ceil(np.sqrt(args.n)))
+    stamps = []
+    for k in range(n_gs):
+        i, j = k % side, k // side
+        stamps.append(gimage[galsim.BoundsI(i * CELL + 1, (i + 1) * CELL, j * CELL + 1, (j + 1) * CELL)])
+    t0 = time.perf_counter()
+    fam = [galsim.hsm.FindAdaptiveMom(s, strict=False) for s in stamps]
+    us_fam = (time.perf_counter() - t0) / n_gs * 1e6
+    t0 = time.perf_counter()
+    ksb = [galsim.hsm.EstimateShear(s, psf_image, shear_est="KSB", strict=False) for s in stamps]
+    us_gksb = (time.perf_counter() - t0) / n_gs * 1e6
+    fam_fail = sum(bool(r.error_message) for r in fam)
+    ksb_fail = sum(bool(r.error_message) for r in ksb)
+    print(f"\ngalsim.hsm.FindAdaptiveMom (32x32 stamps): {us_fam:8.1f} us/object ({fam_fail} failures of {n_gs})"
+          f"   -> ksbcore is {us_fam / us_ksb:5.1f} x faster")
+    print(f"galsim.hsm.EstimateShear KSB (32x32):      {us_gksb:8.1f} us/object ({ksb_fail} failures of {n_gs})"
+          f"   -> ksbcore is {us_gksb / us_ksb:5.1f} x faster (goal >= 30 x)")
+
+    print(f"\ntruncation bias of the stamp, h = ceil(k omega), against a 12 omega stamp "
+          f"(analytic Gaussians sigma 0.5-20 px, |e| <= 0.8, omega 1.5-4 px):")
+    for radius_k, row in truncation_bias(np.random.default_rng(4), n=200 if args.quick else 400).items():
+        mark = " (default)" if radius_k == km.TRUNCATION_K else ""
+        print(f"    k = {radius_k:3.1f}{mark:10s} max |de| = {row['e']:.2e}, max |dJ11/J11| = {row['j11']:.2e}, "
+              f"max |dJ1111/J1111| = {row['j1111']:.2e}, max |d lambda| = {row['lam']:.2e} ({row['n']} objects)")
+
+
+if __name__ == "__main__":
+    main()
