@@ -89,15 +89,20 @@ def whisker_segments(chip, x, y, e1, e2, scale):
 
 
 def _chip_outlines(chips):
+    """Chip edges as segments and chip names at the centres, plot frame."""
     corners_x = np.array([0, CHIP_SIZE, CHIP_SIZE, 0, 0], float) - 0.5
     corners_y = np.array([0, 0, CHIP_SIZE, CHIP_SIZE, 0], float) - 0.5
-    paths, labels = [], []
+    edges, labels = [], []
     for c in chips:
         X, Y = wfpc2.chip_to_mosaic(np.full(5, c), corners_x, corners_y)
-        paths.append(np.column_stack([X, Y]))
+        edges += [(X[k], Y[k], X[k + 1], Y[k + 1]) for k in range(4)]
         Xc, Yc = wfpc2.chip_to_mosaic(np.array([c]), np.array([399.5]), np.array([399.5]))
         labels.append((float(Xc[0]), float(Yc[0]), wfpc2.CHIP_NAMES.get(int(c), str(c))))
-    return paths, labels
+    return np.array(edges), labels
+
+
+_OUTLINE_COLOR, _OUTLINE_WIDTH = "#999999", 1.0
+_KEY_X, _KEY_Y = 450.0, 420.0  # the scale key sits where PC1 would be (upper right), which is not drawn
 
 
 def whiskers(table, *, scale, key_e, title, name, e1="e1", e2="e2", color=PALETTE[0],
@@ -124,8 +129,11 @@ def whiskers(table, *, scale, key_e, title, name, e1="e1", e2="e2", color=PALETT
     Returns
     -------
     hv.Overlay
-        Chip outlines, whiskers (``hv.Segments``, hover shows chip, x, y, e1,
-        e2, ``|e|``), the scale key and chip labels.
+        One ``hv.Segments`` (the whiskers, then the chip edges and the scale
+        key, told apart by the ``kind`` column: "whisker", "edge", "key";
+        hover shows chip, x, y, e1, e2, ``|e|``) and one ``hv.Labels`` (chip
+        names and the key's value).  Two layers only, so that an update is
+        cheap.
     """
     if table is None or len(table) == 0:
         chip = x = y = a = b = np.zeros(0)
@@ -135,21 +143,31 @@ def whiskers(table, *, scale, key_e, title, name, e1="e1", e2="e2", color=PALETT
         x, y = _column(table, "x")[keep], _column(table, "y")[keep]
         a, b = _column(table, e1)[keep], _column(table, e2)[keep]
     seg = whisker_segments(chip, x, y, a, b, scale)
-    frame = pd.DataFrame({"X": seg["X0"], "Y": seg["Y0"], "X1": seg["X1"], "Y1": seg["Y1"],
-                          "chip": np.asarray(chip, int), "x": x, "y": y, "e1": a, "e2": b, "e": seg["e"]})
-    segments = hv.Segments(frame, kdims=[_X, _Y, "X1", "Y1"], vdims=["chip", "x", "y", "e1", "e2", "e"],
-                           label=label).opts(color=color, line_width=1.6, tools=["hover"])
-    paths, labels = _chip_outlines(wfpc2.WF_CHIPS)
-    outline = hv.Path(paths, kdims=[_X, _Y]).opts(color="#888888", line_width=1)
-    text = hv.Labels([(X, Y, t) for X, Y, t in labels], kdims=[_X, _Y], vdims="text").opts(
-        text_color="#aaaaaa", text_font_size="16pt", text_alpha=0.6)
-    # The scale key sits where PC1 would be (upper right), which is not drawn.
-    kx, ky, length = 450.0, 420.0, key_e * scale
-    key = hv.Segments(pd.DataFrame({"X": [kx - length / 2], "Y": [ky], "X1": [kx + length / 2], "Y1": [ky]}),
-                      kdims=[_X, _Y, "X1", "Y1"]).opts(color="black", line_width=2.5)
-    key_text = hv.Labels([(kx, ky + 45.0, f"|e| = {key_e:g}")], kdims=[_X, _Y], vdims="text").opts(
-        text_font_size="11pt", text_color="black")
-    return (outline * text * segments * key * key_text).opts(
+    edges, names = _chip_outlines(wfpc2.WF_CHIPS)
+    length = key_e * scale
+    n, m = len(seg["X0"]), len(edges)
+    nan = np.full(m + 1, np.nan)
+    frame = pd.DataFrame({
+        "X": np.concatenate([seg["X0"], edges[:, 0], [_KEY_X - length / 2]]),
+        "Y": np.concatenate([seg["Y0"], edges[:, 1], [_KEY_Y]]),
+        "X1": np.concatenate([seg["X1"], edges[:, 2], [_KEY_X + length / 2]]),
+        "Y1": np.concatenate([seg["Y1"], edges[:, 3], [_KEY_Y]]),
+        "chip": np.concatenate([np.asarray(chip, float), nan]), "x": np.concatenate([x, nan]),
+        "y": np.concatenate([y, nan]), "e1": np.concatenate([a, nan]), "e2": np.concatenate([b, nan]),
+        "e": np.concatenate([seg["e"], nan]),
+        "kind": ["whisker"] * n + ["edge"] * m + ["key"],
+        "color": [color] * n + [_OUTLINE_COLOR] * m + ["#000000"],
+        "width": np.concatenate([np.full(n, 1.6), np.full(m, _OUTLINE_WIDTH), [2.5]]),
+    })
+    segments = hv.Segments(frame, kdims=[_X, _Y, "X1", "Y1"],
+                           vdims=["chip", "x", "y", "e1", "e2", "e", "kind", "color", "width"], label=label).opts(
+        color="color", line_width="width", tools=["hover"])
+    text = pd.DataFrame({"X": [v[0] for v in names] + [_KEY_X], "Y": [v[1] for v in names] + [_KEY_Y + 45.0],
+                         "text": [v[2] for v in names] + [f"|e| = {key_e:g}"],
+                         "tcolor": ["#bbbbbb"] * len(names) + ["#000000"]})
+    labels = hv.Labels(text, kdims=[_X, _Y], vdims=["text", "tcolor"]).opts(
+        text_color="tcolor", text_font_size="13pt")
+    return (segments * labels).opts(
         hv.opts.Overlay(title=title, width=MOSAIC_WIDTH, height=MOSAIC_WIDTH, data_aspect=1,
                         xlim=(-900, 900), ylim=(-900, 900), show_legend=False, hooks=[named(name)],
                         toolbar="right"))
@@ -186,8 +204,8 @@ def profile(curves, component, *, title, name, ylim=None):
         One per sample, keys ``label`` (legend), ``table`` (a
         :func:`ksbcore.diagnostics.radial_profile` table: ``r, e1r, e2r,
         e1r_err, e2r_err, n``, or None to draw nothing for that sample),
-        optional ``color``, ``dash`` (Bokeh line dash) and ``errors``
-        (default True).
+        optional ``color``, ``dash`` ("solid" or anything else for dashed:
+        models and limits) and ``errors`` (default True).
     component : {"e1r", "e2r"}
         Which rotated component to plot.
     title, name : str
@@ -196,29 +214,50 @@ def profile(curves, component, *, title, name, ylim=None):
     Returns
     -------
     hv.Overlay
-        A zero line, then ``hv.Curve`` and ``hv.ErrorBars`` per sample (1-sigma,
-        standard error of the mean in each radial bin).
+        Five layers whatever the number of samples (so an update is cheap and
+        in place): a zero line, solid and dashed line segments, markers (the
+        legend, one entry per sample) and 1-sigma error bars (standard error
+        of the mean in each radial bin).
     """
     label = {"e1r": "<e1r> (radial +, tangential -)", "e2r": "<e2r> (anti-clockwise swirl +)"}[component]
-    value = hv.Dimension(component, label=label)
-    layers = [hv.HLine(0).opts(color="#999999", line_width=1)]
+    value = hv.Dimension("v", label=label)
+    points, solid, dashed, bars = [], [], [], []
+    colors = {}
     for index, curve in enumerate(curves):
         table = curve.get("table")
         color = curve.get("color", PALETTE[index % len(PALETTE)])
+        colors[curve["label"]] = color
         if table is None or len(table) == 0:
-            r = v = err = np.zeros(0)
-        else:
-            r, v = _column(table, "r"), _column(table, component)
-            err = _column(table, component + "_err")
-        data = pd.DataFrame({"r": r, component: v, "err": err})
-        layers.append(hv.Curve(data, kdims=_R, vdims=[value, "err"], label=curve["label"]).opts(
-            color=color, line_dash=curve.get("dash", "solid"), line_width=2, tools=["hover"]))
+            continue
+        r, v = _column(table, "r"), _column(table, component)
+        err = _column(table, component + "_err")
+        ok = np.isfinite(v)
+        r, v, err = r[ok], v[ok], err[ok]
+        frame = pd.DataFrame({"r": r, "v": v, "err": err, "sample": curve["label"], "color": color})
+        points.append(frame)
+        lines = pd.DataFrame({"r": r[:-1], "v": v[:-1], "r1": r[1:], "v1": v[1:], "color": color})
+        (solid if curve.get("dash", "solid") == "solid" else dashed).append(lines)
         if curve.get("errors", True):
-            layers.append(hv.ErrorBars(data, kdims=_R, vdims=[value, "err"]).opts(color=color, line_width=1))
-    overlay = hv.Overlay(layers)
-    return overlay.opts(hv.opts.Overlay(title=title, width=PROFILE_WIDTH, height=PROFILE_HEIGHT,
-                                        legend_position="bottom_left", hooks=[named(name)], ylim=ylim or (None, None),
-                                        xlim=(0, 580), show_grid=True))
+            bars.append(frame)
+    text = pd.Series([], dtype=object)  # empty columns of strings must not look numeric to the colour mapping
+    empty_points = pd.DataFrame({"r": [], "v": [], "err": [], "sample": text, "color": text})
+    empty_lines = pd.DataFrame({"r": [], "v": [], "r1": [], "v1": [], "color": text})
+    points = pd.concat(points, ignore_index=True) if points else empty_points
+    bars = pd.concat(bars, ignore_index=True) if bars else empty_points
+    line_opts = dict(color="color", line_width=2)
+    layers = [
+        hv.HLine(0).opts(color="#999999", line_width=1),
+        hv.Segments(pd.concat(solid, ignore_index=True) if solid else empty_lines, kdims=[_R, value, "r1", "v1"],
+                    vdims=["color"]).opts(**line_opts),
+        hv.Segments(pd.concat(dashed, ignore_index=True) if dashed else empty_lines, kdims=[_R, value, "r1", "v1"],
+                    vdims=["color"]).opts(line_dash="dashed", **line_opts),
+        hv.ErrorBars(bars, kdims=_R, vdims=[value, "err"]).opts(color="#555555", line_width=1, alpha=0.8),
+        hv.Scatter(points, kdims=_R, vdims=[value, "err", "sample"]).opts(
+            color="sample", cmap=colors, size=6, tools=["hover"], show_legend=True),
+    ]
+    return hv.Overlay(layers).opts(hv.opts.Overlay(
+        title=title, width=PROFILE_WIDTH, height=PROFILE_HEIGHT, legend_position="bottom_left",
+        hooks=[named(name)], ylim=ylim or (None, None), xlim=(0, 580), show_grid=True))
 
 
 # --- PSF QA ------------------------------------------------------------------
@@ -440,29 +479,57 @@ def whatif_image(image, *, title, name):
 
 
 def whatif_stages(table, *, title, name):
-    """Measured ellipticity at each correction stage against the prediction.
+    """Measured ellipticity at each correction stage against the predictions.
 
     Parameters
     ----------
-    table : DataFrame
-        Columns ``stage`` (categorical: "raw", "d", "d,a", "d,a,i"), ``e1``,
-        ``e2`` (measured), ``e1_pred``, ``e2_pred`` (the paper's prediction).
+    table : Table or DataFrame
+        :func:`ksbcore.whatif.what_if` stages: ``stage`` ("raw", "d", "d,a",
+        "d,a,i"), measured ``e1, e2``, the exact weighted Gaussian
+        ``e1_ideal, e2_ideal`` and the paper's eq:comb ``e1_comb, e2_comb``.
 
     Returns
     -------
     hv.Overlay
-        Measured values as points, predictions as dashes, per component.
+        Measured values as markers, the exact values as dashes, eq:comb as
+        crosses, per component.
     """
     sdim = hv.Dimension("stage", label="correction stage")
     edim = hv.Dimension("value", label="ellipticity component")
+    stages = [str(s) for s in table["stage"]]
     layers = []
     for index, comp in enumerate(("e1", "e2")):
-        frame = pd.DataFrame({"stage": list(table["stage"]), "value": np.asarray(table[comp], float)})
-        pred = pd.DataFrame({"stage": list(table["stage"]), "value": np.asarray(table[comp + "_pred"], float)})
         color = PALETTE[index]
-        layers.append(hv.Scatter(frame, sdim, edim, label=f"{comp} measured").opts(
-            color=color, size=11, marker="circle" if index == 0 else "square", tools=["hover"]))
-        layers.append(hv.Scatter(pred, sdim, edim, label=f"{comp} predicted").opts(
-            color=color, size=16, marker="dash", line_width=3))
+        for suffix, label, style in (("", "measured", dict(size=11, marker="circle" if index == 0 else "square")),
+                                     ("_ideal", "exact (weighted Gaussian)", dict(size=22, marker="dash",
+                                                                                  line_width=3)),
+                                     ("_comb", "eq:comb (unweighted, first order)", dict(size=12, marker="x",
+                                                                                         line_width=2))):
+            frame = pd.DataFrame({"stage": stages, "value": np.asarray(table[comp + suffix], float)})
+            layers.append(hv.Scatter(frame, sdim, edim, label=f"{comp} {label}").opts(
+                color=color, tools=["hover"], **style))
     return hv.Overlay(layers).opts(hv.opts.Overlay(
-        title=title, width=460, height=300, legend_position="right", hooks=[named(name)], show_grid=True))
+        title=title, width=620, height=340, legend_position="right", hooks=[named(name)], show_grid=True))
+
+
+def validity_constant(table, *, title, name):
+    """fig:errors (a): the constant term Delta e_i(0) against galaxy size d.
+
+    Parameters
+    ----------
+    table : Table
+        :func:`ksbcore.diagnostics.validity_errors` output (``d, de0_1, de0_2``).
+    """
+    ddim = hv.Dimension("d", label="galaxy size d", unit="px")
+    vdim = hv.Dimension("de0", label="Delta e_i(0)")
+    d = _column(table, "d")
+    sizes, first = np.unique(d, return_index=True) if d.size else (np.zeros(0), np.zeros(0, int))
+    layers = [hv.HLine(0).opts(color="#999999")]
+    for index, comp in enumerate(("de0_1", "de0_2")):
+        frame = pd.DataFrame({"d": sizes, "de0": _column(table, comp)[first] if d.size else np.zeros(0)})
+        layers.append(hv.Curve(frame, ddim, vdim, label=f"Delta e{index + 1}(0)").opts(
+            color=PALETTE[index], line_width=2))
+        layers.append(hv.Scatter(frame, ddim, vdim).opts(color=PALETTE[index], size=6))
+    return hv.Overlay(layers).opts(hv.opts.Overlay(
+        title=title, width=PROFILE_WIDTH, height=PROFILE_HEIGHT, legend_position="top_right",
+        hooks=[named(name)], show_grid=True))

@@ -14,7 +14,8 @@ from ksbcore import wfpc2
 
 COMBINED = "combined"
 STAGES = ("raw", "d", "d,a", "d,a,i")
-VIEWS = ("distortion", "psf", "profiles", "galaxies", "corrections", "table", "validity", "shear", "teaching")
+VIEWS = ("distortion", "psf", "psf_qa", "profiles", "galaxies", "corrections", "table", "validity", "shear",
+         "teaching")
 
 #: Parameters that change the pipeline's Params (the rest only change the display).
 PIPELINE_PARAMETERS = ("star_field", "omega_star", "weight_rule", "omega_min", "omega_fixed", "fit_order",
@@ -22,7 +23,7 @@ PIPELINE_PARAMETERS = ("star_field", "omega_star", "weight_rule", "omega_min", "
 #: Pipeline parameters that re-measure or re-fit (seconds, not milliseconds):
 #: the page shows a loading indicator while they recompute.
 EXPENSIVE = ("star_field", "omega_star", "weight_rule", "omega_min", "omega_fixed", "fit_order", "method",
-             "distortion")
+             "distortion", "chips")
 
 
 class DashboardState(param.Parameterized):
@@ -81,6 +82,10 @@ class DashboardState(param.Parameterized):
                                      "for PSFs, 0.01 for the camera distortion and residuals).")
     focus = param.Selector(default=None, objects=[], allow_None=True, label="Model PSF focus",
                            doc="Which model-PSF field (focus) the fig:tt whisker view shows.")
+    validity_psf = param.Selector(default="optics", objects=["optics", "gaussian"], label="PSF of the simulation",
+                                  doc="fig:errors: 'optics' is the WFPC2 optical PSF at chip 2, pixel (100, 100), "
+                                      "as the paper's Tiny Tim PSF (needs GalSim); 'gaussian' a Gaussian with the "
+                                      "fitted PSF moments there (the method is exact for it).")
     view = param.Selector(default=VIEWS[0], objects=list(VIEWS), label="View",
                           doc="The tab on show (kept in the URL).")
     # --- teaching: what-if ----------------------------------------------------------
@@ -113,11 +118,14 @@ class DashboardState(param.Parameterized):
         state.param.star_field.objects = fields or [COMBINED]
         if state.star_field not in state.param.star_field.objects:
             state.star_field = state.param.star_field.objects[0]
-        models = [f.name for f in dataset.of_kind("model_psf")]
-        state.param.focus.objects = models
-        if state.focus not in models:
-            state.focus = models[0] if models else None
         return state
+
+    def set_focus_labels(self, labels):
+        """The model-PSF labels the data have (e.g. "-1.5um"), once known."""
+        labels = list(labels)
+        self.param.focus.objects = labels
+        if self.focus not in labels:
+            self.focus = labels[0] if labels else None
 
     def star_fields(self):
         """The star field names the PSF model is built from."""
@@ -129,12 +137,13 @@ class DashboardState(param.Parameterized):
         """The :class:`ksbcore.pipeline.Params` of the current choices."""
         from ksbcore.pipeline import Params
 
+        chips = self.chips or list(wfpc2.WF_CHIPS)  # no chip ticked: all of them, not an empty table
         return Params(star_fields=self.star_fields(), omega_star=float(self.omega_star),
                       weight_rule=self.weight_rule, omega_min=float(self.omega_min),
                       omega_fixed=float(self.omega_fixed), fit_order=int(self.fit_order), method=self.method,
                       distortion=self.distortion, small_range=tuple(float(v) for v in self.small_range),
                       large_min=float(self.large_min), e_max=float(self.e_max),
-                      radial_bins=int(self.radial_bins), chips=tuple(sorted(int(c) for c in self.chips)))
+                      radial_bins=int(self.radial_bins), chips=tuple(sorted(int(c) for c in chips)))
 
     def url_parameters(self):
         """Parameter name -> URL query key for every synced parameter."""

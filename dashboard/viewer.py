@@ -1,0 +1,549 @@
+"""The dashboard Viewer: controls -> cached pipeline -> views, updated in place.
+
+:class:`Dashboard` owns one :class:`~dashboard.state.DashboardState` (the
+controls) and the current :class:`ksbcore.pipeline.Result` (a parameter, so
+every plot that depends on it updates when it changes).  Plots are
+``hv.DynamicMap`` objects bound to ``result`` and to display settings: a
+change replaces the data of the existing Bokeh figures (zoom survives), and
+only the plots of the visible tab are computed (``pn.Tabs(dynamic=True)``).
+
+A change of an expensive control (one that re-measures or re-fits:
+:data:`dashboard.state.EXPENSIVE`) first shows the loading indicator, then
+recomputes on the next tick of the server's event loop; cheap ones recompute
+at once.  Problems (a fit that cannot be made, bad data) are shown in the page
+as an alert; the previous result stays on show.
+"""
+
+import dataclasses
+import logging
+import time
+
+import holoviews as hv
+import numpy as np
+import panel as pn
+import param
+
+from ksbcore.errors import KsbcoreError
+from ksbcore.shapes import rotate_spinor
+
+from . import plots, views
+from .state import EXPENSIVE, PIPELINE_PARAMETERS, VIEWS, DashboardState
+
+log = logging.getLogger(__name__)
+
+VIEW_TITLES = {
+    "distortion": "Camera distortion", "psf": "PSF", "psf_qa": "PSF fit QA", "profiles": "Profiles (fig:inst)",
+    "galaxies": "Galaxies vs model", "corrections": "Corrections", "table": "Table (tab:stats)",
+    "validity": "Validity (fig:errors)", "shear": "Recovered shear", "teaching": "Teaching",
+}
+ORDER_SCAN = range(0, 8)  # PSF fit orders of the residual-vs-order view
+KEY_PSF, KEY_SMALL = 0.1, 0.01  # |e| of the scale key: PSF whiskers, distortion and residual whiskers
+
+
+def _dmap(function, **references):
+    """A DynamicMap of ``function`` bound to parameters (updates in place)."""
+    return hv.DynamicMap(pn.bind(function, **references))
+
+
+def _markdown(text, **kwargs):
+    return pn.pane.Markdown(text, sizing_mode="stretch_width", **kwargs)
+
+
+def _same(a, b):
+    if a is b:
+        return True
+    if isinstance(a, (str, int, float, bool, tuple, list, type(None))) and type(a) is type(b):
+        return a == b
+    return False
+
+
+class Feed(param.Parameterized):
+    """What one tab's plots see: a copy of the dashboard's result and controls,
+    updated only while the tab is on show, so hidden tabs cost nothing."""
+
+    result = param.Parameter(default=None)
+    inspect = param.Parameter(default=None)
+
+
+#: Result pieces a plot may depend on; the pipeline caches each on the
+#: parameters it needs, so e.g. a new e_max leaves ``stars`` the same object
+#: and the star plots are not redrawn.
+PIECES = {"distortion_grid": "distortion", "stars": "stars", "psf_grid": "psf_grid", "model_psf": "model_psf",
+          "galaxies": "galaxies", "psf_model": "psf_model", "stats": "stats", "shear": "shear"}  # feed: Result
+for _name in PIECES:
+    Feed.param.add_parameter(_name, param.Parameter(default=None))
+
+
+for _name, _parameter in DashboardState.param.objects("existing").items():
+    if _name != "name":
+        Feed.param.add_parameter(_name, param.Parameter(default=_parameter.default))
+
+
+class Dashboard(pn.viewable.Viewer):
+    """Every figure and the table of RRG (2000), live, on one data set.
+
+    Parameters
+    ----------
+    pipeline : ksbcore.pipeline.Pipeline
+        Shared by every session of the process (:func:`dashboard.data.get_pipeline`).
+    location : panel.io.location.Location, optional
+        ``pn.state.location``: the controls are kept in its query string.
+
+    Raises
+    ------
+    ksbcore.errors.KsbcoreError
+        The first run fails (bad data): there is nothing to show.
+    """
+
+    result = param.Parameter(default=None, doc="The ksbcore.pipeline.Result of the current controls.")
+    message = param.String(default="", doc="The last problem, shown as an alert ('' for none).")
+    inspect = param.Parameter(default=None, doc="(star field, selected rows) from a star whisker plot.")
+    busy = param.Boolean(default=False, doc="True while an expensive change recomputes.")
+
+    def __init__(self, pipeline, *, location=None, **params):
+        super().__init__(**params)
+        self.pipeline = pipeline
+        self.dataset = pipeline.dataset
+        self.state = DashboardState.for_dataset(self.dataset)
+        if location is not None:
+            self.state.sync_url(location)
+        self._memo = {}
+        self._whatif = {}
+        #: (changed parameter names, seconds) of each recomputation, newest last
+        self.timings = []
+        self.result = self.pipeline.run(self.state.to_params())  # raises on bad data: nothing to show
+        self.state.set_focus_labels(self.result.model_psf)
+        self.feeds = {view: Feed() for view in VIEWS}
+        for view in VIEWS:  # every tab starts complete; afterwards only the one on show follows
+            self._sync_feed(view)
+        self.state.param.watch(self._on_pipeline_change, list(PIPELINE_PARAMETERS))
+        display = [n for n in self.state.param if n not in PIPELINE_PARAMETERS and n != "name"]
+        self.state.param.watch(lambda *events: self._sync_feed(), display)
+        self.param.watch(lambda event: self._memo.clear(), "result")
+        self.param.watch(lambda event: self._sync_feed(), "inspect")
+        self._layout = None
+
+    def _sync_feed(self, view=None):
+        """Copy the result and controls to the tab on show (changed values only)."""
+        feed = self.feeds[view or self.state.view]
+        values = {"result": self.result, "inspect": self.inspect,
+                  **{n: getattr(self.result, attr) for n, attr in PIECES.items()},
+                  **{n: getattr(self.state, n) for n in self.state.param if n != "name"}}
+        changed = {k: v for k, v in values.items() if not _same(getattr(feed, k), v)}
+        if changed:
+            feed.param.update(**changed)
+
+    # -- recomputation ----------------------------------------------------------
+
+    def _recompute(self, names=()):
+        start = time.perf_counter()
+        try:
+            result = self.pipeline.run(self.state.to_params())
+        except KsbcoreError as exc:
+            self.message = str(exc)
+        except Exception as exc:  # a bug must not blank the page: say it, log it
+            log.exception("recomputation failed")
+            self.message = f"unexpected error ({type(exc).__name__}): {exc}"
+        else:
+            self.message = ""
+            self.result = result
+        self._sync_feed()
+        self.timings.append((tuple(names), time.perf_counter() - start))
+
+    def _on_pipeline_change(self, *events):
+        names = tuple(e.name for e in events)
+        doc = pn.state.curdoc
+        if not any(n in EXPENSIVE for n in names) or doc is None or doc.session_context is None:
+            self._recompute(names)
+            return
+        # Show the indicator first: the change is sent when this callback returns,
+        # and the work runs on the next tick of the event loop.
+        self.busy = True
+        if self._layout is not None:
+            self._layout.loading = True
+
+        def finish():
+            try:
+                self._recompute(names)
+            finally:
+                self.busy = False
+                if self._layout is not None:
+                    self._layout.loading = False
+        pn.state.execute(finish, schedule=True)
+
+    def _cached(self, key, make):
+        """Per-result memo (cleared when the result changes)."""
+        if key not in self._memo:
+            self._memo[key] = make()
+        return self._memo[key]
+
+    # -- data for views (pure functions of the result and settings, see dashboard.views) --
+
+    def _cached(self, key, make):
+        """Per-result memo (cleared when the result changes)."""
+        if key not in self._memo:
+            self._memo[key] = make()
+        return self._memo[key]
+
+    def inst_curves(self, bins, chips):
+        return self._cached(("inst", bins, tuple(chips)),
+                            lambda: views.inst_curves(self.result, bins=bins, chips=chips))
+
+    def galaxy_curves(self, sample, bins, chips, small_range, large_min_figures, e_max):
+        key = ("galaxies", sample, bins, tuple(chips), tuple(small_range), large_min_figures, e_max)
+        return self._cached(key, lambda: views.galaxy_curves(
+            self.result, sample, bins=bins, chips=chips, small_range=tuple(small_range),
+            large_min=large_min_figures, e_max=e_max))
+
+    def correction_curves(self, sample, bins, chips, small_range, large_min_figures, e_max, stages):
+        key = ("corrections", sample, bins, tuple(chips), tuple(small_range), large_min_figures, e_max,
+               tuple(stages))
+        return self._cached(key, lambda: views.correction_curves(
+            self.result, sample, bins=bins, chips=chips, small_range=tuple(small_range),
+            large_min=large_min_figures, e_max=e_max, stages=[s for s in views.STAGE_SUFFIX if s in stages]))
+
+    def residuals(self, psf_model):
+        return views.cached_residuals(psf_model)
+
+    def order_scan(self):
+        params = self.result.params
+
+        def fit(order):
+            return self.pipeline.psf_model(dataclasses.replace(params, fit_order=int(order)))
+        # kept across results: it depends on the PSF parameters only, not on the fit order
+        return views.cached_order_scan(dataclasses.replace(params, fit_order=0, e_max=1.0, radial_bins=1,
+                                                           small_range=(0.0, 1.0), large_min=0.0), fit, ORDER_SCAN)
+
+    def validity(self, psf_model, kind, omega_star, method):
+        if kind == "optics" and not views.optics_available():
+            kind = "gaussian"
+        return views.validity_table(kind, omega_star=omega_star, omega_min=self.state.omega_min, method=method,
+                                    psf_model=psf_model)
+
+    def what_if(self, d, e1, e2, g, pe1, pe2, gamma1, gamma2, camera, omega_star, method):
+        from ksbcore import wfpc2
+        from ksbcore.whatif import what_if
+
+        key = ("whatif", d, e1, e2, g, pe1, pe2, gamma1, gamma2, camera, omega_star, method)
+        if key not in self._whatif:
+            phi = wfpc2.distortion_matrix(2, [100.0], [100.0])[0] if camera else None
+            self._whatif.clear()  # one entry: the image and the stage table share it
+            self._whatif[key] = what_if(d, (e1, e2), g, (pe1, pe2), (gamma1, gamma2), phi=phi,
+                                        omega_star=omega_star, method=method)
+        return self._whatif[key]
+
+    # -- plots ----------------------------------------------------------------------
+
+    def _profile_pair(self, curves_of, title, name, **refs):
+        """Two DynamicMaps (<e1r>, <e2r>) of the same curves, side by side."""
+        def panel(component):
+            def draw(**values):
+                return plots.profile(curves_of(**values), component, title=f"{title}: <{component}>",
+                                     name=f"{name}_{component}")
+            return _dmap(draw, **refs)
+        return pn.Row(panel("e1r"), panel("e2r"))
+
+    @staticmethod
+    def _refs(feed, *names):
+        return {n: feed.param[n] for n in names}
+
+    def _star_whiskers(self, feed, field, index):
+        figure = {0: "fig:m4ellipt", 1: "fig:ngc6572"}.get(index, "stars")
+
+        def draw(stars, whisker_scale, chips, omega_star):
+            return plots.whiskers(stars.get(field), scale=whisker_scale / KEY_PSF, key_e=KEY_PSF, chips=chips,
+                                  title=f"{figure}: stars {field} (raw, ω* = {omega_star:g} px)",
+                                  name=f"stars_{index}", color=plots.PALETTE[index % 2])
+
+        def points(stars, chips):
+            return plots.star_points(stars.get(field), chips)
+        whiskers = _dmap(draw, **self._refs(feed, "stars", "whisker_scale", "chips", "omega_star"))
+        markers = _dmap(points, **self._refs(feed, "stars", "chips"))
+        selection = hv.streams.Selection1D(source=markers)
+        selection.param.watch(lambda event: self._on_select(field, event.new), "index")
+        return whiskers * markers
+
+    def _on_select(self, field, index):
+        table = self.result.stars.get(field)
+        if table is None:
+            return
+        on_chips = np.flatnonzero(np.isin(np.asarray(table["chip"]), list(self.state.chips)))
+        rows = [int(on_chips[i]) for i in index if 0 <= i < on_chips.size]
+        self.inspect = (field, rows)
+
+    def _stamps(self, inspect):
+        if not inspect or not inspect[1]:
+            return plots.stamp_strip([], title="Select stars (tap or box select) on a star whisker plot",
+                                     name="stamps")
+        field, rows = inspect
+        images = self._field_images(field)
+        return plots.stamp_strip(views.stamps(images, self.result.stars[field], rows[:8]),
+                                 title=f"{field}: {len(rows)} star(s) selected (first 8 shown)", name="stamps")
+
+    def _field_images(self, field):
+        inputs = getattr(self.pipeline, "_field_inputs", None)  # the pipeline's cached images, not a copy
+        if inputs is not None:
+            return inputs(field)[0]
+        return self.dataset.field(field).read_images()
+
+    def _selection_frame(self, inspect, stars, psf_model):
+        import pandas as pd
+
+        if not inspect or not inspect[1] or inspect[0] not in stars:
+            return pd.DataFrame({"row": []})
+        field, rows = inspect
+        table = stars[field]
+        there = psf_model.evaluate(np.asarray(table["chip"])[rows], np.asarray(table["x"])[rows],
+                                   np.asarray(table["y"])[rows])
+        return views.selection_table(table, rows, there)
+
+    # -- tabs -----------------------------------------------------------------------
+
+    def _tab_distortion(self):
+        f = self.feeds["distortion"]
+
+        def draw(distortion_grid, whisker_scale, chips, distortion_solution):
+            return plots.whiskers(distortion_grid, scale=whisker_scale / KEY_SMALL, key_e=KEY_SMALL, chips=chips,
+                                  title=f"fig:wf_shear: camera distortion e^φ = 2γ ({distortion_solution})",
+                                  name="wf_shear", color="#000000")
+        text = ("The ellipticity the WFPC2 camera distortion gives an intrinsically round source "
+                "(eq:epsilon_phi). Chips WF2, WF3, WF4 are upper left, lower left and lower right (PC1, not "
+                "shown, would be upper right). Whiskers are spin 2: angle atan2(e2, e1)/2, length ∝ |e|.")
+        return pn.Column(_markdown(text), _dmap(draw, **self._refs(f, "distortion_grid", "whisker_scale", "chips"),
+                                                distortion_solution=f.param.distortion))
+
+    def _tab_psf(self):
+        f = self.feeds["psf"]
+        fields = [spec.name for spec in self.dataset.of_kind("stars")]
+        stars = [self._star_whiskers(f, field, i) for i, field in enumerate(fields)]
+
+        def fitted(psf_grid, whisker_scale, chips, fit_order):
+            return plots.whiskers(psf_grid, scale=whisker_scale / KEY_PSF, key_e=KEY_PSF, chips=chips,
+                                  title=f"fig:m4sm: fitted PSF ({'+'.join(self.result.params.star_fields)}, "
+                                        f"order {fit_order}; weight- and camera-corrected)",
+                                  name="psf_fit", color=plots.PALETTE[2])
+
+        def model(model_psf, focus, whisker_scale, chips):
+            return plots.whiskers(model_psf.get(focus), scale=whisker_scale / KEY_PSF, key_e=KEY_PSF, chips=chips,
+                                  title=f"fig:tt: model PSF at focus {focus} (with camera distortion)",
+                                  name="model_psf", color=plots.PALETTE[3])
+        stamps = _dmap(self._stamps, inspect=f.param.inspect)
+        table = pn.widgets.Tabulator(pn.bind(self._selection_frame, f.param.inspect, f.param.stars,
+                                             f.param.psf_model),
+                                     disabled=True, show_index=False, height=200, sizing_mode="stretch_width")
+        return pn.Column(
+            _markdown("Star ellipticities (raw, weighted with ω*), the PSF model fitted to the selected stars "
+                      "and the model PSF per focus. **Tap or box-select stars** on a star plot to see their "
+                      "stamps, moments and the fitted PSF there."),
+            pn.FlexBox(*stars, _dmap(fitted, **self._refs(f, "psf_grid", "whisker_scale", "chips", "fit_order")),
+                       pn.Column(pn.widgets.Select.from_param(self.state.param.focus, width=200),
+                                 _dmap(model, **self._refs(f, "model_psf", "focus", "whisker_scale", "chips")))),
+            stamps, table)
+
+    def _tab_psf_qa(self):
+        f = self.feeds["psf_qa"]
+
+        def residual_whiskers(which, name, title, color):
+            def draw(psf_model, whisker_scale, chips):
+                return plots.whiskers(self.residuals(psf_model)[which], e1="de1", e2="de2", chips=chips,
+                                      scale=whisker_scale / KEY_SMALL, key_e=KEY_SMALL, name=name, color=color,
+                                      title=title)
+            return _dmap(draw, **self._refs(f, "psf_model", "whisker_scale", "chips"))
+
+        def against_mag(psf_model):
+            held = self.residuals(psf_model)[1]
+            mag = held["mag"] if "mag" in held.colnames else np.full(len(held), np.nan)
+            return plots.residual_scatter(mag, held["de1"], held["de2"], xlabel="magnitude (catalogue mag)",
+                                          title="Held-out residuals against magnitude", name="residual_mag")
+
+        def against_order(psf_model):
+            return plots.order_curve(self.order_scan(), title="Residuals against PSF fit order",
+                                     name="residual_order")
+        return pn.Column(
+            _markdown("Quality of the PSF fit: star minus model ellipticity for the stars in the fit and for "
+                      "stars held out of it (5-fold cross-validation), against magnitude and fit order."),
+            pn.FlexBox(residual_whiskers(0, "residual_fit", "Residuals star - model, fitted stars", plots.PALETTE[1]),
+                       residual_whiskers(1, "residual_heldout", "Residuals star - model, held out (5-fold)",
+                                         plots.PALETTE[4]),
+                       _dmap(against_mag, psf_model=f.param.psf_model),
+                       _dmap(against_order, psf_model=f.param.psf_model)))
+
+    def _tab_profiles(self):
+        f = self.feeds["profiles"]
+
+        def curves(stars, model_psf, distortion_grid, radial_bins, chips):
+            return self.inst_curves(radial_bins, chips)
+        return pn.Column(
+            _markdown("Rotated ellipticity about each chip centre (e1r > 0 radial, < 0 tangential; e2r > 0 "
+                      "anti-clockwise swirl), averaged over the chips: star fields (solid), model PSF per focus "
+                      "(dashed), camera distortion (dot-dash). Error bars: standard error of the mean per bin."),
+            self._profile_pair(curves, "fig:inst", "inst",
+                               **self._refs(f, "stars", "model_psf", "distortion_grid", "radial_bins", "chips")))
+
+    _SUBSAMPLE = ("galaxies", "radial_bins", "chips", "small_range", "large_min_figures", "e_max")
+
+    def _tab_galaxies(self):
+        f = self.feeds["galaxies"]
+        rows = []
+        for sample, figure in (("small", "fig:er_small"), ("large", "fig:er_large")):
+            def curves(galaxies, radial_bins, chips, small_range, large_min_figures, e_max, sample=sample):
+                return self.galaxy_curves(sample, radial_bins, chips, small_range, large_min_figures, e_max)
+            rows.append(self._profile_pair(curves, f"{figure}: {sample} galaxies", f"er_{sample}",
+                                           **self._refs(f, *self._SUBSAMPLE)))
+        return pn.Column(_markdown(
+            "Raw galaxy profiles per size subsample (small: d' in the small range; large: d' above the figures' "
+            "bound), with the combined stars (the d → 0 limit), the camera distortion (d → ∞) and the "
+            "simplified model eq:comb for the same galaxies."), *rows)
+
+    def _tab_corrections(self):
+        f = self.feeds["corrections"]
+        rows = []
+        for sample, figure in (("small", "fig:correction_small"), ("large", "fig:correction_large")):
+            def curves(galaxies, radial_bins, chips, small_range, large_min_figures, e_max, stages, sample=sample):
+                return self.correction_curves(sample, radial_bins, chips, small_range, large_min_figures, e_max,
+                                              stages)
+            rows.append(self._profile_pair(curves, f"{figure}: {sample} galaxies", f"corr_{sample}",
+                                           **self._refs(f, *self._SUBSAMPLE, "stages")))
+        return pn.Column(_markdown(
+            "Galaxy profiles at each correction stage (d: camera distortion, a: PSF anisotropy, i: isotropic "
+            "PSF). Error bars on the last stage shown; the others are similar."), *rows)
+
+    def _tab_table(self):
+        f = self.feeds["table"]
+        table = pn.widgets.Tabulator(pn.bind(views.stats_frame, f.param.stats), disabled=True, show_index=False,
+                                     sizing_mode="stretch_width", name="stats_table")
+        ecsv = pn.widgets.FileDownload(callback=lambda: _text_io(views.stats_ecsv(self.result.stats)),
+                                       filename="stats.ecsv", label="Download ECSV", button_type="primary")
+        latex = pn.widgets.FileDownload(callback=lambda: _text_io(views.stats_latex(self.result.stats)),
+                                        filename="stats.tex", label="Download LaTeX", button_type="primary")
+        return pn.Column(_markdown(
+            "tab:stats: chip-averaged ellipticities per sample and correction stage (d: camera distortion, a: "
+            "PSF anisotropy, i: isotropic PSF), over the chips chosen; errors are standard errors of the mean "
+            "over objects; σ_e² = ⟨e²⟩/2. Large galaxies here use the table's d' bound."),
+            pn.Row(ecsv, latex), table)
+
+    def _tab_validity(self):
+        f = self.feeds["validity"]
+        refs = self._refs(f, "psf_model", "validity_psf", "omega_star", "method")
+
+        def panel(draw):
+            return _dmap(lambda psf_model, validity_psf, omega_star, method: draw(
+                self.validity(psf_model, validity_psf, omega_star, method)), **refs)
+        note = ("" if views.optics_available() else
+                " GalSim is not installed, so the Gaussian PSF is used instead of the optics model.")
+        return pn.Column(
+            _markdown("The validity simulation (section \"validity\"): noiseless elliptical Gaussian galaxies "
+                      "convolved with the PSF at chip 2, pixel (100, 100), 10x oversampled, measured with "
+                      "ω = max(ω_min, d), corrected, and compared with the true weighted ellipticity; "
+                      "Δe = Δe(0) + f(e) ê (eq:error_model), h = [f' + f/e]/2 (eq:delta_delta_e). "
+                      "The first view of a new setting takes a few seconds." + note),
+            pn.widgets.RadioButtonGroup.from_param(self.state.param.validity_psf),
+            pn.FlexBox(
+                panel(lambda t: plots.validity_constant(t, title="fig:errors (a): constant term Δe(0)",
+                                                        name="errors_a")),
+                panel(lambda t: plots.validity_panel(t, "f", title="fig:errors (b): radial term f(e)",
+                                                     name="errors_b", ylabel="f(e)")),
+                panel(lambda t: plots.validity_panel(t, "h_delta", title="fig:errors (c): h(e) δe, δe = 0.05",
+                                                     name="errors_c", ylabel="h(e) δe"))))
+
+    def _tab_shear(self):
+        f = self.feeds["shear"]
+
+        def draw(shear):
+            return plots.shear_comparison(shear, title="Recovered shear per chip against the input shear",
+                                          name="shear")
+
+        def caption(shear):
+            truth = ("Input shear from the simulation's truth table." if "gamma1_true" in shear.colnames
+                     else "This data set has no truth table: the input axis shows 0.")
+            return _markdown(f"Shear from {shear.meta.get('sample', 'the galaxies')}; 1σ errors. {truth}")
+        table = pn.widgets.Tabulator(pn.bind(lambda shear: shear.to_pandas(), f.param.shear), disabled=True,
+                                     show_index=False, sizing_mode="stretch_width", height=300)
+        return pn.Column(pn.bind(caption, f.param.shear), _dmap(draw, shear=f.param.shear), table)
+
+    def _tab_teaching(self):
+        f = self.feeds["teaching"]
+
+        def rotate(e1r, e2r, angle):  # chip-frame e from rotated e: e = R(2 phi) e^r
+            return rotate_spinor(e1r, e2r, 2, -np.asarray(angle))
+        patterns = pn.Row(*[pn.pane.HoloViews(plots.e_rotate_pattern(a, b, title=t, rotate=rotate))
+                            for a, b, t in ((0.4, 0, "e1r > 0: radial"), (-0.4, 0, "e1r < 0: tangential"),
+                                            (0, 0.4, "e2r > 0: anti-clockwise"), (0, -0.4, "e2r < 0: clockwise"))])
+        names = ["wi_d", "wi_e1", "wi_e2", "wi_g", "wi_pe1", "wi_pe2", "wi_gamma1", "wi_gamma2", "wi_camera"]
+        controls = pn.Param(self.state, parameters=names, show_name=False, width=300,
+                            widgets={n: pn.widgets.EditableFloatSlider for n in names if n != "wi_camera"})
+        refs = dict(d=f.param.wi_d, e1=f.param.wi_e1, e2=f.param.wi_e2, g=f.param.wi_g, pe1=f.param.wi_pe1,
+                    pe2=f.param.wi_pe2, gamma1=f.param.wi_gamma1, gamma2=f.param.wi_gamma2,
+                    camera=f.param.wi_camera, omega_star=f.param.omega_star, method=f.param.method)
+
+        def image(**values):
+            out = self.what_if(**values)
+            return plots.whatif_image(out["image"], name="whatif_image",
+                                      title=f"Rendered galaxy: d' = {out['dprime']:.2f} px, ω = {out['omega']:.2f} px")
+
+        def stages(**values):
+            return plots.whatif_stages(self.what_if(**values)["stages"], name="whatif_stages",
+                                       title="Measured e at each stage against the predictions")
+        numbers = pn.widgets.Tabulator(pn.bind(lambda **v: self.what_if(**v)["stages"].to_pandas().round(5), **refs),
+                                       disabled=True, show_index=False, sizing_mode="stretch_width")
+        return pn.Column(
+            _markdown("### What e1r and e2r mean (fig:e_rotate)\nThe rotated ellipticity is the ellipticity in "
+                      "axes turned to point away from the chip centre."), patterns,
+            _markdown("### What if?\nA Gaussian galaxy, lensed by the shear, convolved with a Gaussian PSF, "
+                      "distorted by the camera (optional), then measured and corrected by ksbcore at each stage. "
+                      "*Exact*: the weighted ellipticity the stage should leave (closed form for Gaussians); "
+                      "*eq:comb*: the paper's simplified unweighted model."),
+            pn.Row(controls, pn.Column(_dmap(image, **refs), _dmap(stages, **refs))), numbers)
+
+    # -- layout -----------------------------------------------------------------------
+
+    def controls(self):
+        """The sidebar: the pipeline and display controls, grouped."""
+        s = self.state
+        slider = pn.widgets.EditableFloatSlider
+        widgets = {"star_field": pn.widgets.Select, "omega_star": slider, "fit_order": pn.widgets.EditableIntSlider,
+                   "method": pn.widgets.RadioButtonGroup, "distortion": pn.widgets.Select,
+                   "weight_rule": pn.widgets.RadioButtonGroup, "omega_min": slider, "omega_fixed": slider,
+                   "small_range": pn.widgets.EditableRangeSlider, "large_min": slider, "large_min_figures": slider,
+                   "e_max": slider, "stages": pn.widgets.CheckButtonGroup, "chips": pn.widgets.CheckButtonGroup,
+                   "radial_bins": pn.widgets.EditableIntSlider, "whisker_scale": slider}
+        groups = (("PSF from stars", ["star_field", "omega_star", "fit_order", "method", "distortion"]),
+                  ("Galaxies", ["weight_rule", "omega_min", "omega_fixed", "small_range", "large_min",
+                                "large_min_figures", "e_max"]),
+                  ("Display", ["stages", "chips", "radial_bins", "whisker_scale"]))
+        cards = [pn.Card(pn.Param(s, parameters=names, widgets={n: widgets[n] for n in names}, show_name=False,
+                                  sizing_mode="stretch_width"),
+                         title=title, sizing_mode="stretch_width", collapsible=True)
+                 for title, names in groups]
+        return pn.Column(*cards, sizing_mode="stretch_width")
+
+    def _header(self):
+        items = []
+        if self.dataset.simulated:
+            items.append(pn.pane.Alert(
+                f"**Simulated data.** *{self.dataset.name}* was made by ksbcore's own simulator from published "
+                "WFPC2 facts; it is not archival HST data. Its input shear is known, so the results can be "
+                "checked against it.", alert_type="warning", sizing_mode="stretch_width", name="simulated_note"))
+        items.append(pn.pane.Alert(self.param.message, alert_type="danger", sizing_mode="stretch_width",
+                                   visible=self.param.message.rx.bool(), name="error_alert"))
+        return items
+
+    def _build(self):
+        tabs = pn.Tabs(*[(VIEW_TITLES[v], getattr(self, f"_tab_{v}")()) for v in VIEWS], dynamic=True,
+                       sizing_mode="stretch_width", name="views")
+        tabs.active = VIEWS.index(self.state.view)
+        tabs.param.watch(lambda event: setattr(self.state, "view", VIEWS[event.new]), "active")
+        self.state.param.watch(lambda event: setattr(tabs, "active", VIEWS.index(event.new)), "view")
+        self.tabs = tabs
+        return pn.Column(*self._header(), tabs, sizing_mode="stretch_width")
+
+    def __panel__(self):
+        if self._layout is None:
+            self._layout = self._build()
+        return self._layout
+
+
+def _text_io(text):
+    import io
+
+    return io.BytesIO(text.encode())
