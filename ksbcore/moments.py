@@ -321,7 +321,9 @@ def _newton_step(M, omega):
     linear, still much faster than the plain fixed-point step ``m``).  Steps
     are at most ``omega`` long.
 
-    Returns ``(sx, sy, ok)`` with ``ok`` False where ``I <= 0`` or not finite.
+    Returns ``(sx, sy, length, ok)``: the step (pixels), the length of the
+    undamped-by-clipping step, and ``ok`` False where ``I <= 0`` or the step
+    is not finite.
     """
     flux = M[:, 0, 0]
     with np.errstate(invalid="ignore", divide="ignore"):
@@ -341,8 +343,9 @@ def _newton_step(M, omega):
         sy = (a * my - b * mx) / det
         length = np.hypot(sx, sy)
         shrink = np.minimum(1.0, omega / length)
-        ok &= np.isfinite(shrink)
-    return sx * shrink, sy * shrink, length, ok
+        sx, sy = sx * shrink, sy * shrink
+        ok &= np.isfinite(sx) & np.isfinite(sy)
+    return sx, sy, length, ok
 
 
 def _round(v):
@@ -625,6 +628,9 @@ def measure_moments(image, x, y, omega, *, variance=None, mask=None, stamp_radiu
     good = np.flatnonzero(~off)
     for h in np.unique(h_all[good]):
         group = good[h_all[good] == h]
+        # Bands of rows, then columns: a chunk's gathers stay close together
+        # in memory whatever the catalogue order.
+        group = group[np.lexsort((x[group], np.floor(y[group] / (2 * h + 1))))]
         cutter = _Stamps(image, mask, variance, int(h))
         step = max(16, CHUNK_PIXELS // (2 * int(h) + 1) ** 2)
         for start in range(0, group.size, step):

@@ -455,3 +455,14 @@ def test_bad_arguments_raise_data_error(kwargs, match):
     image, x, y, omega = args.pop("image"), args.pop("x"), args.pop("y"), args.pop("omega")
     with pytest.raises(DataError, match=match):
         measure_moments(image, x, y, omega, **args)
+
+
+def test_input_order_does_not_matter(gaussians):
+    # objects are processed grouped by stamp size and sorted by position;
+    # the output follows the input order whatever it is
+    g = gaussians
+    perm = np.random.default_rng(2).permutation(len(g["omega"]))
+    a = measure_moments(g["image"], g["start"][:, 0], g["start"][:, 1], g["omega"], variance=1.0)
+    b = measure_moments(g["image"], g["start"][perm, 0], g["start"][perm, 1], g["omega"][perm], variance=1.0)
+    for name in a.colnames:
+        np.testing.assert_allclose(b[name], a[name][perm], rtol=1e-13, atol=0, err_msg=name)
