@@ -178,11 +178,12 @@ def _as_mask(mask, shape):
 # --------------------------------------------------------------------------
 
 class _Stamps:
-    """Cuts ``(2h+1)^2`` stamps of one image (and its mask) about integer
-    centres; the strided window views are built once per half-width."""
+    """Cuts ``(2h+1)^2`` stamps of one image (and its mask and variance map)
+    about integer centres; the strided window views are built once per
+    half-width."""
 
     def __init__(self, image, mask, variance, h):
-        self.image, self.mask, self.variance, self.h, self.m = image, mask, variance, h, 2 * h + 1
+        self.image, self.mask, self.h, self.m = image, mask, h, 2 * h + 1
         fits = image.shape[0] >= self.m and image.shape[1] >= self.m
 
         def window(arr):
@@ -358,7 +359,7 @@ def _measure_chunk(cutter, variance, x, y, omega, max_iter, tol, recenter):
     Returns centroid ``x0, y0``, the sums ``M`` (n, 5, 5) about it (unnormalised
     weight), the variance sums ``V`` (n, 5, 5) or None, flags and ``n_iter``.
     """
-    h, m = cutter.h, cutter.m
+    h = cutter.h
     n = x.size
     x0, y0 = x.copy(), y.copy()
     cx, cy = _round(x0), _round(y0)
@@ -573,10 +574,11 @@ def measure_moments(image, x, y, omega, *, variance=None, mask=None, stamp_radiu
     Centroid: Newton steps (:func:`_newton_step`) until a step is shorter
     than ``centroid_tol``; the moments are those about the last centre, so
     the centroid is good to about ``centroid_tol``.  The default 1e-3 px is
-    far below the noise of any measured centroid (0.003 px for a star at
-    S/N 1000) and changes e by < 1e-5 (the quadrupole depends on the centre
-    only at second order); Gaussian sources converge to 1e-9 px regardless,
-    since one Newton step is exact for them.
+    below the noise of any measured centroid (~0.002 px for a star at S/N
+    1000, 0.06 px for the S/N 15-100 galaxies of ``benchmarks/moments.py``)
+    and there changes e by at most 1.6e-4, 1/200 of its noise (1.3e-5 at
+    1e-4 px, for ~15 % more time).  Gaussian sources converge to 1e-9 px
+    regardless, since one Newton step is exact for them.
 
     Errors (centroid fixed): with ``T = I_11 + I_22``,
 
