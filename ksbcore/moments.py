@@ -10,9 +10,10 @@ weight of width ``omega`` (eq:w_Gaussian).  Conventions (pixel order
 How it is fast
 --------------
 Every object gets a square stamp of ``(2 h + 1)^2`` pixels, ``h = ceil(k
-omega)`` with ``k =`` :data:`TRUNCATION_K`, cut around the pixel nearest its
-centroid by one vectorised gather (a strided window view indexed by integer
-arrays).  The Gaussian weight is separable, ``w(x, y) = w_x(x) w_y(y)``, so
+omega)`` with ``k =`` :data:`TRUNCATION_K`, about the pixel nearest its
+centroid (plus a margin of :data:`STAMP_MARGIN` pixel, so that the centroid
+iterations seldom need a new cut), cut for all objects by one vectorised
+gather (a strided window view indexed by integer arrays).  The Gaussian weight is separable, ``w(x, y) = w_x(x) w_y(y)``, so
 all 25 sums ``sum_xy dx^p dy^q w I`` (``p, q <= 4``) of a stamp are two small
 matrix products, ``W_y^T S W_x`` with ``W_x[:, p] = w_x dx^p``: batched
 ``matmul`` over ``(N, ny, nx)`` stamps.  Objects are processed in chunks of
@@ -30,7 +31,8 @@ remain, and flagged ``EDGE``, ``MASKED`` or ``NONFINITE``
 (:mod:`ksbcore.flags`); all three are in ``BAD_MOMENTS``, so such an object
 never passes a ``flags == 0`` or ``flags & BAD_MOMENTS == 0`` selection, yet a
 user can still look at its numbers.  An object is flagged ``EDGE`` as soon as
-its stamp crosses the image edge, even where the weight there is negligible.
+the pixels within ``h`` of the pixel nearest its centroid cross the image
+edge, even where the weight there is negligible.
 """
 
 import math
@@ -55,6 +57,9 @@ TRUNCATION_K = 5.0
 DEFAULT_MAX_ITER = 20
 #: Convergence: the last centroid step is shorter than this, pixels.
 DEFAULT_CENTROID_TOL = 1e-3  # pixels
+#: Extra stamp half-width, pixels, when recentering: a centroid may move this
+#: far from the stamp's centre pixel before its stamp is cut again.
+STAMP_MARGIN = 1
 #: Stamp pixels per chunk (4 MiB of float64): objects are measured in chunks
 #: of ``CHUNK_PIXELS // (2h + 1)^2`` (at least 16), which bounds the memory
 #: and keeps a chunk's stamps in cache across the centroid iterations.
@@ -260,12 +265,12 @@ def _profile(omega, h, square=False):
     return c, np.exp(c[:, None] * (j * j))
 
 
-def _weight_powers(ox, oy, c, G, h, order):
+def _weight_powers(o, c, G, h, order):
     """Weights times powers of the offset from the centroid, along x and y.
 
-    ``ox, oy`` are (stamp centre - centroid) per object, ``|o| <= 1/2``, so
-    the pixel at stamp index ``j`` sits at ``d = o + j`` (``j = -h..h``) from
-    the centroid.  Returns ``wx, wy`` of shape ``(n, m, order+1)``, ``w(d)
+    ``o`` (2, n) is (stamp centre - centroid) in x and y per object,
+    ``|o| <= STAMP_MARGIN + 1/2``, so the pixel at stamp index ``j`` sits at
+    ``d = o + j`` (``j = -h..h``) from the centroid.  Returns ``wx, wy`` of shape ``(n, m, order+1)``, ``w(d)
     d^p``, with the unnormalised ``w(d) = exp(c d^2)`` and ``c, G`` from
     :func:`_profile` (``w^2`` when they were made with ``square=True``);
     eq:w_Gaussian's ``1 / (2 pi omega^2)`` is applied to the flux only (it
@@ -277,7 +282,6 @@ def _weight_powers(ox, oy, c, G, h, order):
     doubling (relative error ~ log2(2h) ulp).
     """
     m = 2 * h + 1
-    o = np.stack([ox, oy])
     t = 2 * c * o
     d = o[:, :, None] + np.arange(-h, h + 1, dtype=np.float64)
     out = np.empty((order + 1,) + d.shape)
@@ -297,7 +301,7 @@ def _weight_powers(ox, oy, c, G, h, order):
         np.multiply(power.transpose(1, 2, 0), np.exp(c * o * (o - 2 * h))[..., None] * G, out=out[0])
     for p in range(1, order + 1):
         np.multiply(out[p - 1], d, out=out[p])
-    out = np.moveaxis(out, 0, -1)  # (2, n, m, P) view, m contiguous: BLAS takes it
+    out = out.transpose(1, 2, 3, 0)  # (2, n, m, P) view, m contiguous: BLAS takes it
     return out[0], out[1]
 
 
@@ -353,7 +357,7 @@ def _round(v):
     return np.floor(v + 0.5).astype(np.intp)
 
 
-def _measure_chunk(cutter, variance, x, y, omega, max_iter, tol, recenter):
+def _measure_chunk(cutter, variance, x, y, omega, max_iter, tol, recenter, margin):
     """Centroid and moments of one chunk of objects sharing the half-width h.
 
     Returns centroid ``x0, y0``, the sums ``M`` (n, 5, 5) about it (unnormalised
@@ -374,7 +378,8 @@ def _measure_chunk(cutter, variance, x, y, omega, max_iter, tol, recenter):
         # copying most of them out.
         every = idx.size > 0.6 * n
         rows = slice(None) if every else idx
-        wx, wy = _weight_powers(cx[rows] - x0[rows], cy[rows] - y0[rows], c[rows], G[rows], h, order)
+        o = np.stack([cx[rows] - x0[rows], cy[rows] - y0[rows]])
+        wx, wy = _weight_powers(o, c[rows], G[rows], h, order)
         out = _sums(stamps[rows], wx, wy)
         bad = np.flatnonzero(~np.isfinite(out[:, 0, 0]))
         if bad.size:  # non-finite pixels: leave them out and flag
@@ -416,19 +421,30 @@ def _measure_chunk(cutter, variance, x, y, omega, max_iter, tol, recenter):
                 evaluate(redo, _ORDER)
         x0[a], y0[a] = nx, ny
         n_iter[a] += 1
-        ncx, ncy = _round(nx), _round(ny)
-        recut = a[(ncx != cx[a]) | (ncy != cy[a])]
+        # The stamps have a margin: recut only centroids that left it.
+        out_ = (np.abs(nx - cx[a]) > margin + 0.5) | (np.abs(ny - cy[a]) > margin + 0.5)
+        recut = a[out_]
         if recut.size:
-            cx[a], cy[a] = ncx, ncy
+            cx[recut], cy[recut] = _round(x0[recut]), _round(y0[recut])
             stamps[recut], fl = cutter.cut(cx[recut], cy[recut])
             flags[recut] = (flags[recut] & ~_PIXEL_FLAGS) | fl
         active = a
         order = _ORDER
         iteration += 1
 
+    if margin:
+        # EDGE means the stamp proper (half-width h - margin about the pixel
+        # nearest the centroid) crosses the edge; the margin may, its
+        # off-image pixels holding zero, beyond the truncation radius anyway.
+        inner = h - margin
+        rows, cols = cutter.image.shape
+        fx, fy = _round(x0), _round(y0)
+        edge = (fx < inner) | (fy < inner) | (fx >= cols - inner) | (fy >= rows - inner)
+        flags = np.where(edge, flags | F.EDGE, flags & ~F.EDGE)
+
     V = None
     if variance is not None:
-        wx, wy = _weight_powers(cx - x0, cy - y0, *_profile(omega, h, square=True), h, _ORDER)
+        wx, wy = _weight_powers(np.stack([cx - x0, cy - y0]), *_profile(omega, h, square=True), h, _ORDER)
         V = _variance_sums(cutter, variance, cx, cy, wx, wy, flags)
     return x0, y0, M, V, flags, n_iter
 
@@ -633,12 +649,13 @@ def measure_moments(image, x, y, omega, *, variance=None, mask=None, stamp_radiu
         # Bands of rows, then columns: a chunk's gathers stay close together
         # in memory whatever the catalogue order.
         group = group[np.lexsort((x[group], np.floor(y[group] / (2 * h + 1))))]
-        cutter = _Stamps(image, mask, variance, int(h))
-        step = max(16, CHUNK_PIXELS // (2 * int(h) + 1) ** 2)
+        margin = STAMP_MARGIN if recenter else 0
+        cutter = _Stamps(image, mask, variance, int(h) + margin)
+        step = max(16, CHUNK_PIXELS // cutter.m**2)
         for start in range(0, group.size, step):
             idx = group[start:start + step]
             cx0, cy0, cM, cV, cflags, cn = _measure_chunk(
-                cutter, variance, x[idx], y[idx], omega[idx], max_iter, centroid_tol, recenter)
+                cutter, variance, x[idx], y[idx], omega[idx], max_iter, centroid_tol, recenter, margin)
             x0[idx], y0[idx], M[idx], flags[idx], n_iter[idx] = cx0, cy0, cM, cflags, cn
             if V is not None:
                 V[idx] = cV
