@@ -32,6 +32,12 @@ TITLE = "ksbcore: RRG weak-lensing diagnostics"
 pn.extension("tabulator", sizing_mode="fixed", notifications=False)
 
 
+# Panel's Fast design links a Google Fonts stylesheet: offline (a cluster node, CI) that is a
+# failed request and a console error.  Drop the link; the font falls back to sans-serif.
+# (A subclass would not do: Panel resolves the design's files by its class name.)
+pn.theme.fast.Fast._resources = {**pn.theme.fast.Fast._resources, "font": {}}
+
+
 def error_page(message, template):
     """Put a clear message where the dashboard would be."""
     template.main.append(pn.pane.Alert(
@@ -55,7 +61,8 @@ def build_page(argv=None, location=None):
     """
     argv = sys.argv if argv is None else argv
     template = pn.template.FastListTemplate(title=TITLE, sidebar_width=330, main_max_width="1500px",
-                                            accent_base_color="#0072B2", header_background="#0072B2")
+                                            accent_base_color="#0072B2", header_background="#0072B2",
+                                            font="sans-serif")
     try:
         pipeline = data.get_pipeline(data.data_argument(argv))
         dashboard = Dashboard(pipeline, location=location)

@@ -471,7 +471,7 @@ class Dashboard(pn.viewable.Viewer):
                                             (0, 0.4, "e2r > 0: anti-clockwise"), (0, -0.4, "e2r < 0: clockwise"))])
         names = ["wi_d", "wi_e1", "wi_e2", "wi_g", "wi_pe1", "wi_pe2", "wi_gamma1", "wi_gamma2", "wi_camera"]
         controls = pn.Param(self.state, parameters=names, show_name=False, width=300,
-                            widgets={n: pn.widgets.EditableFloatSlider for n in names if n != "wi_camera"})
+                            widgets={n: pn.widgets.FloatSlider for n in names if n != "wi_camera"})
         refs = dict(d=f.param.wi_d, e1=f.param.wi_e1, e2=f.param.wi_e2, g=f.param.wi_g, pe1=f.param.wi_pe1,
                     pe2=f.param.wi_pe2, gamma1=f.param.wi_gamma1, gamma2=f.param.wi_gamma2,
                     camera=f.param.wi_camera, omega_star=f.param.omega_star, method=f.param.method)
@@ -500,13 +500,14 @@ class Dashboard(pn.viewable.Viewer):
     def controls(self):
         """The sidebar: the pipeline and display controls, grouped."""
         s = self.state
-        slider = pn.widgets.EditableFloatSlider
-        widgets = {"star_field": pn.widgets.Select, "omega_star": slider, "fit_order": pn.widgets.EditableIntSlider,
+        # Plain sliders: one Bokeh model each (the "editable" ones are five), so a session is cheaper.
+        slider = pn.widgets.FloatSlider
+        widgets = {"star_field": pn.widgets.Select, "omega_star": slider, "fit_order": pn.widgets.IntSlider,
                    "method": pn.widgets.RadioButtonGroup, "distortion": pn.widgets.Select,
                    "weight_rule": pn.widgets.RadioButtonGroup, "omega_min": slider, "omega_fixed": slider,
-                   "small_range": pn.widgets.EditableRangeSlider, "large_min": slider, "large_min_figures": slider,
+                   "small_range": pn.widgets.RangeSlider, "large_min": slider, "large_min_figures": slider,
                    "e_max": slider, "stages": pn.widgets.CheckButtonGroup, "chips": pn.widgets.CheckButtonGroup,
-                   "radial_bins": pn.widgets.EditableIntSlider, "whisker_scale": slider}
+                   "radial_bins": pn.widgets.IntSlider, "whisker_scale": slider}
         groups = (("PSF from stars", ["star_field", "omega_star", "fit_order", "method", "distortion"]),
                   ("Galaxies", ["weight_rule", "omega_min", "omega_fixed", "small_range", "large_min",
                                 "large_min_figures", "e_max"]),
@@ -528,11 +529,19 @@ class Dashboard(pn.viewable.Viewer):
                                    visible=self.param.message.rx.bool(), name="error_alert"))
         return items
 
+    def _ensure_built(self, view):
+        """Build a tab's content the first time it is shown (a session pays only for what it opens)."""
+        holder = self._holders[view]
+        if not holder.objects:
+            holder.objects = [getattr(self, f"_tab_{view}")()]
+
     def _build(self):
-        tabs = pn.Tabs(*[(VIEW_TITLES[v], getattr(self, f"_tab_{v}")()) for v in VIEWS], dynamic=True,
-                       sizing_mode="stretch_width", name="views")
-        tabs.active = VIEWS.index(self.state.view)
+        self._holders = {v: pn.Column(sizing_mode="stretch_width", name=f"tab_{v}") for v in VIEWS}
+        self._ensure_built(self.state.view)
+        tabs = pn.Tabs(*[(VIEW_TITLES[v], self._holders[v]) for v in VIEWS], dynamic=True,
+                       sizing_mode="stretch_width", name="views", active=VIEWS.index(self.state.view))
         tabs.param.watch(lambda event: setattr(self.state, "view", VIEWS[event.new]), "active")
+        self.state.param.watch(lambda event: self._ensure_built(event.new), "view")
         self.state.param.watch(lambda event: setattr(tabs, "active", VIEWS.index(event.new)), "view")
         self.tabs = tabs
         return pn.Column(*self._header(), tabs, sizing_mode="stretch_width")
