@@ -72,6 +72,10 @@ _NEWTON_MIN_EIGEN = 0.02
 #: stopped (and flagged CENTROID_SHIFT and CENTROID_NOT_CONVERGED).
 _RUNAWAY = 2.0
 
+#: Above this omega (pixels) the pixel sums of w^2 d^p for a uniform variance
+#: are taken as integrals (aliasing < 5e-10 relative).
+_ALIAS_FREE_OMEGA = 1.5
+
 _PIX = u.pix
 _PIXEL_FLAGS = F.EDGE | F.MASKED | F.NONFINITE
 _ORDER = 4  # moments up to 4th order: p, q = 0..4
@@ -444,29 +448,39 @@ def _measure_chunk(cutter, variance, x, y, omega, max_iter, tol, recenter, margi
 
     V = None
     if variance is not None:
-        wx, wy = _weight_powers(np.stack([cx - x0, cy - y0]), *_profile(omega, h, square=True), h, _ORDER)
-        V = _variance_sums(cutter, variance, cx, cy, wx, wy, flags)
+        V = _variance_sums(cutter, variance, x0, y0, cx, cy, omega, flags)
     return x0, y0, M, V, flags, n_iter
 
 
-def _variance_sums(cutter, variance, cx, cy, wx, wy, flags):
+def _variance_sums(cutter, variance, x0, y0, cx, cy, omega, flags):
     """``V[n, q, p] = sum_xy dy^q dx^p w^2 var`` over the usable pixels, for
-    linear error propagation (centroid held fixed); ``wx, wy`` hold
-    ``w^2 d^p``."""
-    partial = np.flatnonzero(flags & _PIXEL_FLAGS)
+    linear error propagation (centroid held fixed), unnormalised weight."""
+    h = cutter.h
+    V = np.empty((x0.size, _ORDER + 1, _ORDER + 1))
     if np.ndim(variance) == 0:
-        # Uniform noise: the sum factorises, no stamps needed.
-        V = variance * (np.einsum("nmq->nq", wy)[:, :, None] * np.einsum("nmp->np", wx)[:, None, :])
-        if partial.size:
-            good = cutter.usable(cx[partial], cy[partial])
-            V[partial] = _sums(variance * good.astype(np.float64), wx[partial], wy[partial])
+        # Uniform noise over a full stamp: the sums factorise into 1-D sums of
+        # w^2 d^p = exp(-d^2 / omega^2) d^p, which by Poisson summation equal
+        # the integrals sqrt(pi) omega (1, 0, omega^2/2, 0, 3 omega^4/4) to a
+        # relative 2 exp(-pi^2 omega^2) (5e-10 at omega = 1.5).
+        exact = np.flatnonzero((flags & _PIXEL_FLAGS) | (omega < _ALIAS_FREE_OMEGA))
+        w2 = omega**2
+        a = np.sqrt(np.pi) * omega[:, None] * np.stack(
+            [np.ones_like(w2), np.zeros_like(w2), w2 / 2, np.zeros_like(w2), 0.75 * w2**2], -1)
+        V[:] = variance * (a[:, :, None] * a[:, None, :])
+        if exact.size:
+            o = np.stack([cx[exact] - x0[exact], cy[exact] - y0[exact]])
+            wx, wy = _weight_powers(o, *_profile(omega[exact], h, square=True), h, _ORDER)
+            good = cutter.usable(cx[exact], cy[exact])
+            V[exact] = _sums(variance * good.astype(np.float64), wx, wy)
         return V
+    wx, wy = _weight_powers(np.stack([cx - x0, cy - y0]), *_profile(omega, h, square=True), h, _ORDER)
     vs, _ = cutter.gather(variance, cutter._vwin, cx, cy, 0.0)
     vs = vs.astype(np.float64, copy=False)
+    partial = np.flatnonzero(flags & _PIXEL_FLAGS)
     if partial.size:
         good = cutter.usable(cx[partial], cy[partial])
         vs[partial] = np.where(good, vs[partial], 0.0)
-    V = _sums(vs, wx, wy)
+    V[:] = _sums(vs, wx, wy)
     # A non-finite variance at a usable pixel: the error cannot be computed.
     flags[~np.isfinite(V[:, 0, 0])] |= F.NONFINITE
     return V

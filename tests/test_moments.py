@@ -279,15 +279,18 @@ def test_noise_pulls_of_e(noisy, as_map):
         assert abs(d.mean()) < 5 * d.std() / np.sqrt(n), f"{name} bias {d.mean():.4f} +- {d.std() / np.sqrt(n):.4f}"
 
 
-def test_scalar_and_map_variance_agree(noisy):
+@pytest.mark.parametrize("omega", [2.5, 1.2])
+def test_scalar_and_map_variance_agree(noisy, omega):
+    # a uniform variance uses the continuum sums above omega = 1.5 px, pixel
+    # sums below; a map always pixel sums
     g = noisy
     sub = slice(0, 50)
     x, y = g["mu"][sub, 0], g["mu"][sub, 1]
-    a = measure_moments(g["image"], x, y, g["omega"], variance=2.0)
-    b = measure_moments(g["image"], x, y, g["omega"], variance=np.full(g["image"].shape, 2.0))
+    a = measure_moments(g["image"], x, y, omega, variance=2.0)
+    b = measure_moments(g["image"], x, y, omega, variance=np.full(g["image"].shape, 2.0))
     for name in ("flux_err", "e1_err", "e2_err"):
-        np.testing.assert_allclose(a[name], b[name], rtol=1e-12, err_msg=name)
-    assert "e1_err" not in measure_moments(g["image"], x, y, g["omega"]).colnames
+        np.testing.assert_allclose(a[name], b[name], rtol=1e-10, err_msg=name)
+    assert "e1_err" not in measure_moments(g["image"], x, y, omega).colnames
 
 
 # --------------------------------------------------------------------------
