@@ -41,6 +41,7 @@ Data sets
 import dataclasses
 import os
 import tomllib
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -289,7 +290,10 @@ def write_table(table, path):
     path = os.fspath(path)
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     fmt = "ascii.ecsv" if path.lower().endswith(".ecsv") else "fits"
-    table.write(path, format=fmt, overwrite=True)
+    with warnings.catch_warnings():
+        # Long meta keys become HIERARCH cards in FITS, which is what we want.
+        warnings.filterwarnings("ignore", message=".*HIERARCH card will be created", category=fits.verify.VerifyWarning)
+        table.write(path, format=fmt, overwrite=True)
 
 
 # --- data sets ---------------------------------------------------------------
