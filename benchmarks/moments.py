@@ -136,12 +136,14 @@ def truncation_bias(rng, n=400):
     ref = measure_moments(image, mx, my, om, stamp_radius=int(np.ceil(12 * om.max())), centroid_tol=1e-7)
     out = {}
     for radius_k in (4.0, 4.5, km.TRUNCATION_K):
-        saved, km.TRUNCATION_K = km.TRUNCATION_K, radius_k
+        # no stamp margin: the stamp proper, the least an object ever gets
+        saved = km.TRUNCATION_K, km.STAMP_MARGIN
+        km.TRUNCATION_K, km.STAMP_MARGIN = radius_k, 0
         try:
             t = measure_moments(image, mx + rng.uniform(-0.5, 0.5, n), my + rng.uniform(-0.5, 0.5, n), om,
                                 centroid_tol=1e-7)
         finally:
-            km.TRUNCATION_K = saved
+            km.TRUNCATION_K, km.STAMP_MARGIN = saved
         good = (t["flags"] == 0) & (ref["flags"] == 0)
         out[radius_k] = {
             "e": np.max(np.hypot(t["e1"] - ref["e1"], t["e2"] - ref["e2"])[good]),
@@ -173,19 +175,43 @@ def main(argv=None):
 
     repeat = 3 if args.quick else 7
     measure_moments(image, x, y, omega, variance=NOISE**2)  # warm up
-    seconds, table = best_time(lambda: measure_moments(image, x, y, omega, variance=NOISE**2), repeat)
-    us_ksb = seconds / args.n * 1e6
-    cpu0 = time.process_time()
-    measure_moments(image, x, y, omega, variance=NOISE**2)
-    cpu = (time.process_time() - cpu0) / args.n * 1e6
+    table = measure_moments(image, x, y, omega, variance=NOISE**2)
     good = table["flags"] == 0
     err = np.hypot(table["x"] - truth[:, 0], table["y"] - truth[:, 1])[good]
-    print(f"\nksbcore.measure_moments: {us_ksb:.2f} us/object (best of {repeat}; CPU {cpu:.2f} us/object), "
-          f"{good.sum()} of {args.n} unflagged, Newton steps {np.bincount(table['n_iter']).tolist()}, "
+    print(f"{good.sum()} of {args.n} unflagged, Newton steps {np.bincount(table['n_iter']).tolist()}, "
           f"median |centroid - truth| {np.median(err):.3f} px")
+
+    # The machine may be shared: interleave the three methods in rounds and
+    # keep each one's best round, in CPU time (wall clock in brackets).
+    n_gs = args.n if args.galsim_n is None else min(args.galsim_n, args.n)
+    side = int(np.ceil(np.sqrt(args.n)))
+    stamps = [gimage[galsim.BoundsI(i * CELL + 1, (i + 1) * CELL, j * CELL + 1, (j + 1) * CELL)]
+              for i, j in (divmod(k, side)[::-1] for k in range(n_gs))]
+    block = min(n_gs, 512)
+    timings = collections.defaultdict(list)
+
+    def timed(label, func, count):
+        c0, w0 = time.process_time(), time.perf_counter()
+        out = func()
+        timings[label].append(((time.process_time() - c0) / count * 1e6, (time.perf_counter() - w0) / count * 1e6))
+        return out
+
+    fails = collections.Counter()
+    for r in range(repeat):
+        timed("ksbcore", lambda: measure_moments(image, x, y, omega, variance=NOISE**2), args.n)
+        part = stamps[(r * block) % n_gs:][:block]
+        res = timed("fam", lambda: [galsim.hsm.FindAdaptiveMom(s, strict=False) for s in part], len(part))
+        fails["fam"] += sum(bool(v.error_message) for v in res)
+        res = timed("gksb", lambda: [galsim.hsm.EstimateShear(s, psf_image, shear_est="KSB", strict=False)
+                                     for s in part], len(part))
+        fails["gksb"] += sum(bool(v.error_message) for v in res)
+    best = {k: min(v) for k, v in timings.items()}
+    us_ksb = best["ksbcore"][0]
+    print(f"\nksbcore.measure_moments:                  {us_ksb:8.2f} us/object CPU "
+          f"({best['ksbcore'][1]:.2f} wall), best of {repeat} runs over all {args.n}")
     total, parts = profile_parts(image, x, y, omega, repeat=max(1, repeat // 2))
     for name, value in sorted(parts.items(), key=lambda kv: -kv[1]):
-        print(f"    {name:24s} {value / args.n * 1e6:6.2f} us/object ({100 * value / total:4.1f} %)")
+        print(f"    {name:24s} {value / args.n * 1e6:6.2f} us/object ({100 * value / total:4.1f} %, wall)")
 
     h = np.ceil(km.TRUNCATION_K * omega).astype(int)
     stamp_bytes = int(np.sum((2 * h + 1) ** 2) * 8)
@@ -197,26 +223,13 @@ def main(argv=None):
     print(f"    peak memory (tracemalloc) {peak / 2**20:.1f} MiB = {peak / stamp_bytes:.2f} x the "
           f"{stamp_bytes / 2**20:.1f} MiB of all stamps (chunks of {km.CHUNK_PIXELS} stamp pixels)")
 
-    n_gs = args.n if args.galsim_n is None else min(args.galsim_n, args.n)
-    side = int(np.ceil(np.sqrt(args.n)))
-    stamps = []
-    for k in range(n_gs):
-        i, j = k % side, k // side
-        stamps.append(gimage[galsim.BoundsI(i * CELL + 1, (i + 1) * CELL, j * CELL + 1, (j + 1) * CELL)])
-    t0 = time.perf_counter()
-    fam = [galsim.hsm.FindAdaptiveMom(s, strict=False) for s in stamps]
-    us_fam = (time.perf_counter() - t0) / n_gs * 1e6
-    t0 = time.perf_counter()
-    ksb = [galsim.hsm.EstimateShear(s, psf_image, shear_est="KSB", strict=False) for s in stamps]
-    us_gksb = (time.perf_counter() - t0) / n_gs * 1e6
-    fam_fail = sum(bool(r.error_message) for r in fam)
-    ksb_fail = sum(bool(r.error_message) for r in ksb)
-    print(f"\ngalsim.hsm.FindAdaptiveMom (32x32 stamps): {us_fam:8.1f} us/object ({fam_fail} failures of {n_gs})"
-          f"   -> ksbcore is {us_fam / us_ksb:5.1f} x faster")
-    print(f"galsim.hsm.EstimateShear KSB (32x32):      {us_gksb:8.1f} us/object ({ksb_fail} failures of {n_gs})"
-          f"   -> ksbcore is {us_gksb / us_ksb:5.1f} x faster (goal >= 30 x)")
+    for label, name in (("fam", "galsim.hsm.FindAdaptiveMom"), ("gksb", "galsim.hsm.EstimateShear KSB")):
+        cpu, wall = best[label]
+        goal = " (goal >= 30 x)" if label == "gksb" else ""
+        print(f"{name + ' (32x32)':41s} {cpu:8.1f} us/object CPU ({wall:.1f} wall), best of {repeat} blocks "
+              f"of {block}, {fails[label]} failures -> ksbcore is {cpu / us_ksb:5.1f} x faster{goal}")
 
-    print(f"\ntruncation bias of the stamp, h = ceil(k omega), against a 12 omega stamp "
+    print(f"\ntruncation bias of the stamp proper (no margin), h = ceil(k omega), against a 12 omega stamp "
           f"(analytic Gaussians sigma 0.5-20 px, |e| <= 0.8, omega 1.5-4 px):")
     for radius_k, row in truncation_bias(np.random.default_rng(4), n=200 if args.quick else 400).items():
         mark = " (default)" if radius_k == km.TRUNCATION_K else ""

@@ -593,13 +593,14 @@ def measure_moments(image, x, y, omega, *, variance=None, mask=None, stamp_radiu
 
     Truncation: the stamp holds every pixel within ``h = ceil(5 omega)`` of
     the pixel nearest the centroid along x and y, i.e. everything within
-    ``5 omega`` of the centroid.  Measured against a ``12 omega`` stamp on
-    elliptical Gaussians (sigma 0.5-20 px, |e| <= 0.8, omega 1.5-4 px,
-    random sub-pixel centres; ``python benchmarks/moments.py`` prints it),
-    the bias it puts on e is at most 1.2e-6 (on ``J_11`` 5e-6 relative, on
-    ``J_1111`` 5e-5 relative, on lambda 1.3e-4); at ``4 omega`` it would be
-    9e-5 on e, at ``4.5 omega`` 1.2e-5.  The largest biases are for sources
-    much larger than omega.
+    ``5 omega`` of the centroid (the margin of :data:`STAMP_MARGIN` only
+    adds pixels).  Measured with the stamp proper against a ``12 omega``
+    stamp on 400 elliptical Gaussians (sigma 0.5-20 px, |e| <= 0.8, omega
+    1.5-4 px, random sub-pixel centres; ``python benchmarks/moments.py``
+    prints it), the bias it puts on e is at most 8e-7 (on ``J_11`` 5e-6
+    relative, on ``J_1111`` 5e-5 relative, on lambda 1.2e-4); at ``4 omega``
+    it would be 9e-5 on e, at ``4.5 omega`` 9e-6.  The largest biases are for
+    sources much larger than omega.
 
     Centroid: Newton steps (:func:`_newton_step`) until a step is shorter
     than ``centroid_tol``; the moments are those about the last centre, so

@@ -123,14 +123,16 @@ def test_truncation_bias_on_e_below_1e4():
     omega = rng.uniform(1.5, 3.5, n)
     mu, shape = grid_centres(n, 140, rng)
     image = render(shape, mu, Sigma, np.full(n, 100.0), half=68)
-    t = measure_moments(image, mu[:, 0], mu[:, 1], omega, centroid_tol=1e-8)
+    # recenter=False: about the true centres, with the stamp proper and no
+    # margin, the smallest stamp an object ever gets
+    t = measure_moments(image, mu[:, 0], mu[:, 1], omega, recenter=False)
     assert np.all(t["flags"] == 0)
     e1, e2 = ellipticity(weighted(Sigma, omega))
     de = np.hypot(t["e1"] - e1, t["e2"] - e2)
     assert de.max() < 1e-4, f"truncation at {TRUNCATION_K} omega biases e by up to {de.max():.3g}"
     # and it is a real effect: a stamp of 3 omega is visibly biased
     small = measure_moments(image, mu[:, 0], mu[:, 1], omega, stamp_radius=int(np.ceil(3 * omega.min())),
-                            centroid_tol=1e-8)
+                            recenter=False)
     assert np.hypot(small["e1"] - e1, small["e2"] - e2).max() > 1e-3
 
 
