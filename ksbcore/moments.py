@@ -68,6 +68,8 @@ CHUNK_PIXELS = 1 << 19
 #: matrix added) so that its smallest eigenvalue is at least this, which bounds
 #: how much noise in the weighted mean offset a step can amplify (x 50).
 _NEWTON_MIN_EIGEN = 0.02
+#: Order of the sums of the first centroid pass (3: second-order steps).
+FIRST_ORDER = 3
 #: A centroid that wanders further than this many omega from its input is
 #: stopped (and flagged CENTROID_SHIFT and CENTROID_NOT_CONVERGED).
 _RUNAWAY = 2.0
@@ -317,32 +319,37 @@ def _sums(stamps, wx, wy):
 
 
 def _newton_step(M, omega):
-    """Centroid update solving eq:centroid by Newton's method.
+    """Centroid update solving eq:centroid, to second order in the step.
 
-    With ``m = sum d w I / sum w I`` (the weighted mean offset, zero at the
-    solution) and ``C`` the weighted covariance about the current centre, the
-    derivative of eq:centroid's left-hand side with respect to the centre is
-    ``-I (1 - C / omega^2)`` up to terms in ``m m^T``, so the step is
-    ``(1 - C / omega^2)^-1 m``.  For a Gaussian source this is exact in one
-    step; for others convergence is quadratic.  Where the Jacobian is close to
-    singular (a source much larger than omega, or noise) it is damped to a
-    smallest eigenvalue of :data:`_NEWTON_MIN_EIGEN` (convergence is then
-    linear, still much faster than the plain fixed-point step ``m``).  Steps
-    are at most ``omega`` long.
+    Moving the weight's centre by ``delta`` multiplies the weighted profile
+    ``w I`` by ``exp(u . delta / omega^2)`` (``u`` the offset from the
+    current centre), so its mean offset becomes, through the cumulants
+    ``m, C, K`` (mean, covariance, third cumulant) of ``w I`` about the
+    current centre, ``m + C t + K[t, t] / 2 + ... - delta`` with ``t = delta
+    / omega^2``.  Setting it to zero: ``(1 - C / omega^2) delta = m + K[t,
+    t] / 2 + O(delta^3)``, solved with ``t`` from the first-order step
+    ``(1 - C / omega^2)^-1 m``.  A Gaussian source has ``K = 0``: one step is
+    exact.  Other sources converge cubically.  Where the Jacobian ``1 - C /
+    omega^2`` is close to singular (a source much larger than omega, or
+    noise) it is damped to a smallest eigenvalue of
+    :data:`_NEWTON_MIN_EIGEN`; the second-order term is dropped where it is
+    not small against the first; steps are at most ``omega`` long.
 
-    Returns ``(sx, sy, length, ok)``: the step (pixels), the length of the
-    undamped-by-clipping step, and ``ok`` False where ``I <= 0`` or the step
-    is not finite.
+    ``M`` holds the sums up to 2nd order at least (then the step is first
+    order), 3rd order for the second-order step.  Returns ``(sx, sy,
+    length, ok)``: the step (pixels), its length before clipping, and ``ok``
+    False where ``I <= 0`` or the step is not finite.
     """
     flux = M[:, 0, 0]
     with np.errstate(invalid="ignore", divide="ignore"):
         ok = flux > 0
         inv = 1.0 / flux
         mx, my = M[:, 0, 1] * inv, M[:, 1, 0] * inv
+        exx, exy, eyy = M[:, 0, 2] * inv, M[:, 1, 1] * inv, M[:, 2, 0] * inv
         w2 = omega**-2
-        a = 1.0 - (M[:, 0, 2] * inv - mx * mx) * w2
-        b = -(M[:, 1, 1] * inv - mx * my) * w2
-        d = 1.0 - (M[:, 2, 0] * inv - my * my) * w2
+        a = 1.0 - (exx - mx * mx) * w2
+        b = -(exy - mx * my) * w2
+        d = 1.0 - (eyy - my * my) * w2
         min_eigen = 0.5 * (a + d) - np.sqrt(0.25 * (a - d) ** 2 + b * b)
         damp = np.maximum(_NEWTON_MIN_EIGEN - min_eigen, 0.0)
         a += damp
@@ -350,6 +357,20 @@ def _newton_step(M, omega):
         det = a * d - b * b
         sx = (d * mx - b * my) / det
         sy = (a * my - b * mx) / det
+        if M.shape[1] > 3:
+            # third cumulants of w I about the current centre
+            kxxx = M[:, 0, 3] * inv - 3 * exx * mx + 2 * mx**3
+            kxxy = M[:, 1, 2] * inv - exx * my - 2 * exy * mx + 2 * mx * mx * my
+            kxyy = M[:, 2, 1] * inv - eyy * mx - 2 * exy * my + 2 * mx * my * my
+            kyyy = M[:, 3, 0] * inv - 3 * eyy * my + 2 * my**3
+            tx, ty = sx * w2, sy * w2
+            cx = 0.5 * (kxxx * tx * tx + 2 * kxxy * tx * ty + kxyy * ty * ty)
+            cy = 0.5 * (kxxy * tx * tx + 2 * kxyy * tx * ty + kyyy * ty * ty)
+            qx = (d * cx - b * cy) / det
+            qy = (a * cy - b * cx) / det
+            small = np.hypot(qx, qy) < 0.5 * np.hypot(sx, sy)
+            sx = np.where(small, sx + qx, sx)
+            sy = np.where(small, sy + qy, sy)
         length = np.hypot(sx, sy)
         shrink = np.minimum(1.0, omega / length)
         sx, sy = sx * shrink, sy * shrink
@@ -398,8 +419,8 @@ def _measure_chunk(cutter, variance, x, y, omega, max_iter, tol, recenter, margi
 
     active = np.arange(n)
     # Input positions are rarely at the centroid: the first pass needs only
-    # the 2nd-order sums of the Newton step.
-    order = 2 if recenter else _ORDER
+    # the 3rd-order sums of the Newton step.
+    order = FIRST_ORDER if recenter else _ORDER
     iteration = 0
     while active.size:
         Ma = evaluate(active, order)
