@@ -368,9 +368,9 @@ def _newton_step(M, omega):
             cy = 0.5 * (kxxy * tx * tx + 2 * kxyy * tx * ty + kyyy * ty * ty)
             qx = (d * cx - b * cy) / det
             qy = (a * cy - b * cx) / det
-            small = np.hypot(qx, qy) < 0.5 * np.hypot(sx, sy)
-            sx = np.where(small, sx + qx, sx)
-            sy = np.where(small, sy + qy, sy)
+            use = qx * qx + qy * qy < 0.25 * (sx * sx + sy * sy)
+            sx = np.where(use, sx + qx, sx)
+            sy = np.where(use, sy + qy, sy)
         length = np.hypot(sx, sy)
         shrink = np.minimum(1.0, omega / length)
         sx, sy = sx * shrink, sy * shrink
