@@ -261,7 +261,8 @@ class Dashboard(pn.viewable.Viewer):
         markers = _dmap(points, **self._refs(feed, "stars", "chips"))
         selection = hv.streams.Selection1D(source=markers)
         selection.param.watch(lambda event: self._on_select(field, event.new), "index")
-        return whiskers * markers
+        # the overlay of the two DynamicMaps needs the figure name again (its own plot options win)
+        return (whiskers * markers).opts(hv.opts.Overlay(hooks=[plots.named(f"stars_{index}")]))
 
     def _on_select(self, field, index):
         table = self.result.stars.get(field)
@@ -512,8 +513,9 @@ class Dashboard(pn.viewable.Viewer):
                   ("Galaxies", ["weight_rule", "omega_min", "omega_fixed", "small_range", "large_min",
                                 "large_min_figures", "e_max"]),
                   ("Display", ["stages", "chips", "radial_bins", "whisker_scale"]))
-        cards = [pn.Card(pn.Param(s, parameters=names, widgets={n: widgets[n] for n in names}, show_name=False,
-                                  sizing_mode="stretch_width"),
+        # css class ctl-<parameter> on each widget: browser tests and benchmarks find controls by it
+        cards = [pn.Card(pn.Param(s, parameters=names, show_name=False, sizing_mode="stretch_width",
+                                  widgets={n: {"type": widgets[n], "css_classes": [f"ctl-{n}"]} for n in names}),
                          title=title, sizing_mode="stretch_width", collapsible=True)
                  for title, names in groups]
         return pn.Column(*cards, sizing_mode="stretch_width")

@@ -1,0 +1,263 @@
+"""The dashboard without a browser: plot geometry, state, and the Bokeh data
+the app puts on the page as controls change (Panel's doc/how_to/test/pytest.md:
+drive the parameters, assert on the state and the plotted data)."""
+
+
+import holoviews as hv
+import numpy as np
+import pytest
+from astropy.table import Table
+from bokeh.document import Document
+from bokeh.models import ColumnDataSource, Plot
+from numpy.testing import assert_allclose
+from panel.io.location import Location
+
+from dashboard import data, plots, views
+from dashboard.app import build_page
+from dashboard.state import DashboardState
+from dashboard.viewer import Dashboard
+from ksbcore import wfpc2
+from ksbcore.pipeline import Params, Pipeline
+
+hv.extension("bokeh")
+
+
+# --- plots: closed-form geometry ----------------------------------------------------
+
+@pytest.mark.parametrize("chip", [2, 3, 4])
+def test_whisker_is_a_headless_spin2_segment(chip):
+    # |e| = 0.1 along the chip's x axis (e2 = 0): a segment of length scale * 0.1,
+    # centred on the object, along the chip's x axis turned by the chip's mosaic angle.
+    scale, e = 500.0, 0.1
+    seg = plots.whisker_segments([chip], [400.0], [300.0], [e], [0.0], scale)
+    length = np.hypot(seg["X1"] - seg["X0"], seg["Y1"] - seg["Y0"])[0]
+    assert abs(length - scale * e) < 1e-9, f"length {length}, expected {scale * e}"
+    X, Y = wfpc2.chip_to_mosaic(np.array([chip]), np.array([400.0]), np.array([300.0]))
+    assert_allclose([(seg["X0"][0] + seg["X1"][0]) / 2, (seg["Y0"][0] + seg["Y1"][0]) / 2], [X[0], Y[0]], atol=1e-9)
+    turn = np.deg2rad(wfpc2.mosaic_angle_deg(chip))
+    direction = np.array([seg["X1"][0] - seg["X0"][0], seg["Y1"][0] - seg["Y0"][0]]) / length
+    # spin 2: the segment has no head, so +-direction are the same whisker
+    assert abs(abs(direction @ [np.cos(turn), np.sin(turn)]) - 1) < 1e-9, f"direction {direction}, chip angle {turn}"
+    # e2 > 0 alone turns the whisker by +45 deg (atan2(e2, e1) / 2)
+    seg2 = plots.whisker_segments([chip], [400.0], [300.0], [0.0], [e], scale)
+    angle = np.arctan2(seg2["Y1"][0] - seg2["Y0"][0], seg2["X1"][0] - seg2["X0"][0])
+    assert abs(np.sin(2 * (angle - turn - np.pi / 4))) < 1e-9, f"angle {np.rad2deg(angle)} deg"
+
+
+def test_nonfinite_ellipticity_is_a_zero_length_whisker():
+    seg = plots.whisker_segments([3], [10.0], [20.0], [np.nan], [0.1], 100.0)
+    assert seg["X0"][0] == seg["X1"][0] and seg["Y0"][0] == seg["Y1"][0]
+
+
+def test_profile_keeps_its_layers_whatever_the_samples():
+    table = Table({"r": [50.0, 150.0, 250.0], "e1r": [0.01, 0.02, np.nan], "e2r": [0.0, 0.0, 0.0],
+                   "e1r_err": [0.001] * 3, "e2r_err": [0.001] * 3, "n": [3, 3, 0]})
+    full = plots.profile([{"label": "a", "table": table}, {"label": "b", "table": table, "dash": "dashed"}], "e1r",
+                         title="t", name="p")
+    empty = plots.profile([{"label": "a", "table": None}], "e1r", title="t", name="p")
+    assert [type(e).__name__ for e in full] == [type(e).__name__ for e in empty]
+    scatter = full.get(4)
+    assert list(scatter.data["v"]) == [0.01, 0.02, 0.01, 0.02], "the NaN (empty) bin is not drawn"
+
+
+# --- state, URL, arguments -------------------------------------------------------------
+
+def test_state_builds_pipeline_params():
+    state = DashboardState()
+    assert state.to_params() == Params(), "the defaults are the pipeline's"
+    state.param.update(star_field="M4", small_range=(1.1, 1.6), chips=[4, 2], fit_order=3)
+    params = state.to_params()
+    assert params.star_fields == ("M4",) and params.small_range == (1.1, 1.6) and params.chips == (2, 4)
+    state.chips = []
+    assert state.to_params().chips == (2, 3, 4), "no chip ticked means every WF chip, not an empty table"
+
+
+def test_url_round_trip():
+    location = Location(search="?radial_bins=5&chips=%5B2%2C+4%5D&small_range=%5B1.1%2C+1.4%5D&view=profiles")
+    state = DashboardState()
+    state.sync_url(location)
+    assert (state.radial_bins, state.chips, state.small_range, state.view) == (5, [2, 4], (1.1, 1.4), "profiles")
+    state.e_max = 0.7
+    again = DashboardState()
+    again.sync_url(Location(search=location.search))
+    assert again.e_max == 0.7 and again.radial_bins == 5, location.search
+
+
+def test_data_argument():
+    assert data.data_argument(["app.py"]) is None
+    assert data.data_argument(["app.py", "--data", "/some/where"]) == "/some/where"
+    with pytest.raises(ValueError, match="unrecognised --bogus"):
+        data.data_argument(["app.py", "--bogus"])
+
+
+def _alert_texts(template):
+    return [str(obj.object) for obj in template.main if hasattr(obj, "alert_type")]
+
+
+def test_bad_path_gives_a_message_in_the_page(tmp_path):
+    texts = _alert_texts(build_page(["app.py", "--data", str(tmp_path / "nowhere")]))
+    assert texts and "data directory not found" in texts[0], texts
+
+
+def test_bad_manifest_gives_a_message_in_the_page(tmp_path):
+    (tmp_path / "dataset.toml").write_text("name = [unclosed\n")
+    texts = _alert_texts(build_page(["app.py", "--data", str(tmp_path)]))
+    assert texts and "invalid TOML" in texts[0], texts
+
+
+# --- the app on the tiny analytic data set ------------------------------------------------
+
+@pytest.fixture(scope="module")
+def dash(tiny_dataset):
+    # The tiny data set has no camera distortion; the URL is how a link would say so.
+    dash = Dashboard(Pipeline(tiny_dataset), location=Location(search="?distortion=none"))
+    doc = Document()
+    dash.root = dash.__panel__().get_root(doc)
+    return dash
+
+
+def figure(dash, name):
+    found = [m for m in dash.root.references() if isinstance(m, Plot) and m.name == name]
+    assert len(found) == 1, f"{len(found)} figures named {name!r}"
+    return found[0]
+
+
+def sources(fig):
+    return [r.data_source for r in fig.renderers if isinstance(getattr(r, "data_source", None), ColumnDataSource)]
+
+
+def whisker_data(fig):
+    data = next(s.data for s in sources(fig) if "kind" in s.data)
+    whisker = np.asarray(data["kind"]) == "whisker"
+    return {k: np.asarray(v)[whisker] for k, v in data.items()}
+
+
+def test_whiskers_update_in_place(dash):
+    dash.state.view = "psf"
+    fig = figure(dash, "stars_0")
+    before = whisker_data(fig)
+    length = np.hypot(before["X1"] - before["X"], before["Y1"] - before["Y"])
+    # whisker length = whisker_scale / 0.1 * |e| (the key whisker is |e| = 0.1)
+    assert_allclose(length, dash.state.whisker_scale / 0.1 * before["e"], rtol=1e-9)
+    dash.state.whisker_scale = 2 * dash.state.whisker_scale
+    assert figure(dash, "stars_0") is fig, "the same Bokeh figure (zoom survives)"
+    after = whisker_data(fig)
+    assert_allclose(np.hypot(after["X1"] - after["X"], after["Y1"] - after["Y"]), 2 * length, rtol=1e-9)
+
+
+def test_cheap_change_updates_profiles_without_remeasuring(dash):
+    dash.state.view = "profiles"
+    fig = figure(dash, "inst_e1r")
+    calls = dict(dash.pipeline.calls)
+
+    def radii():
+        data = next(s.data for s in sources(fig) if "v" in s.data and "err" in s.data)
+        return np.unique(np.asarray(data["r"]))
+
+    def centres(bins):  # equal bins out to the chip corner (565.7 px); empty outer bins are not drawn
+        return (np.arange(bins) + 0.5) * np.hypot(400, 400) / bins
+    assert dash.state.radial_bins == 8
+    assert_allclose(radii(), centres(8)[:len(radii())], rtol=1e-6)
+    dash.state.radial_bins = 5
+    assert len(radii()) >= 3
+    assert_allclose(radii(), centres(5)[:len(radii())], rtol=1e-6)
+    assert figure(dash, "inst_e1r") is fig
+    measured = {k: v for k, v in dash.pipeline.calls.items() if k.startswith("measure")}
+    assert measured == {k: v for k, v in calls.items() if k.startswith("measure")}, "a bin change re-measures nothing"
+    dash.state.radial_bins = 8
+
+
+def test_hidden_tabs_do_not_follow(dash):
+    dash.state.view = "distortion"
+    dash.state.radial_bins = 6
+    assert dash.feeds["distortion"].radial_bins == 6
+    assert dash.feeds["profiles"].radial_bins == 8, "a hidden tab is not updated"
+    dash.state.view = "profiles"
+    assert dash.feeds["profiles"].radial_bins == 6, "it catches up when shown"
+    dash.state.radial_bins = 8
+
+
+def test_stages_and_e_cut(dash):
+    dash.state.view = "corrections"
+    fig = figure(dash, "corr_large_e1r")
+
+    def samples():
+        data = next(s.data for s in sources(fig) if "v" in s.data and "err" in s.data)
+        return set(np.asarray(data.get("sample", [])))
+    assert len(samples()) == 4, samples()
+    dash.state.stages = ["d,a", "d,a,i"]
+    assert samples() == {views.STAGE_LABELS["d,a"], views.STAGE_LABELS["d,a,i"]}
+    dash.state.stages = list(views.STAGE_SUFFIX)
+    n_before = int(dash.result.stats["n"][list(dash.result.stats["sample"]).index("large galaxies")])
+    dash.state.e_max = 0.3
+    n_after = int(dash.result.stats["n"][list(dash.result.stats["sample"]).index("large galaxies")])
+    assert n_after < n_before, (n_before, n_after)
+    dash.state.e_max = 1.0
+
+
+def test_expensive_change_recomputes(dash):
+    before = dash.pipeline.calls["measure_stars"]
+    dash.state.omega_star = 2.5
+    assert dash.result.params.omega_star == 2.5 and not dash.busy and dash.message == ""
+    assert dash.pipeline.calls["measure_stars"] > before, "a new omega* re-measures the stars"
+    dash.state.omega_star = 2.0
+
+
+def test_a_bad_setting_is_a_message_and_the_result_stays(dash):
+    result = dash.result
+    dash.state.small_range = (1.4, 1.4)
+    assert "small_range" in dash.message and dash.result is result
+    dash.state.small_range = (1.0, 1.5)
+    assert dash.message == ""
+
+
+def test_table_downloads(dash):
+    stats = dash.result.stats
+    back = Table.read(views.stats_ecsv(stats), format="ascii.ecsv")
+    assert list(back["sample"]) == list(stats["sample"]) and list(back["n"]) == list(stats["n"])
+    latex = views.stats_latex(stats)
+    assert latex.startswith(r"\begin{deluxetable}") and latex.count(r"\\") == len(stats)
+    frame = views.stats_frame(stats)
+    assert list(frame["sample"]) == list(stats["sample"])
+
+
+def test_selecting_stars_shows_stamps_and_the_model(dash):
+    dash.state.view = "psf"
+    dash._on_select("M4", [0, 1])
+    field, rows = dash.inspect
+    assert field == "M4" and rows == [0, 1]
+    image = next(s.data for s in sources(figure(dash, "stamps")) if "image" in s.data)["image"][0]
+    image = np.asarray(image)
+    # stamps are 21 px wide, normalised to their peak: the first two are stars, the rest blank
+    assert np.nanmax(image[:, :21]) == pytest.approx(1.0) and np.nanmax(image[:, 21:42]) == pytest.approx(1.0)
+    assert np.all(np.isnan(image[:, 42:]))
+    frame = dash._selection_frame(dash.inspect, dash.result.stars, dash.result.psf_model)
+    assert len(frame) == 2 and np.all(np.isfinite(frame["model g"])), frame
+
+
+def test_what_if_matches_the_exact_gaussian(dash):
+    dash.state.view = "teaching"
+    dash.state.param.update(wi_d=2.0, wi_gamma1=0.04, wi_camera=False)
+    out = dash.what_if(2.0, 0.0, 0.0, dash.state.wi_g, dash.state.wi_pe1, dash.state.wi_pe2, 0.04, 0.0, False,
+                       dash.state.omega_star, dash.state.method)
+    t = out["stages"]
+    assert_allclose(t["e1"], t["e1_ideal"], rtol=0, atol=3e-4, err_msg=str(t))
+    plotted = [s.data for s in sources(figure(dash, "whatif_stages"))]
+    measured = plotted[0]
+    assert_allclose(measured["value"], t["e1"], rtol=1e-12)
+
+
+def test_shear_view_against_the_truth(dash):
+    dash.state.view = "shear"
+    fig = figure(dash, "shear")
+    points = [s.data for s in sources(fig) if "pointing" in s.data]
+    assert len(points) == 2 and all(len(p["true"]) == 3 for p in points)
+    from conftest import SHEAR
+    assert sorted(points[0]["true"]) == sorted(g[0] for g in SHEAR.values())
+
+
+def test_validity_is_exact_for_a_gaussian_psf(dash):
+    # The method corrects a Gaussian PSF exactly: Delta e(0) and f(e) vanish but for numerics.
+    table = views.validity_table("gaussian", omega_star=2.0, omega_min=2.0, method="improved",
+                                 psf_model=dash.result.psf_model)
+    assert np.nanmax(np.abs(table["de0_1"])) < 2e-3 and np.nanmax(np.abs(table["f"])) < 5e-3, table
