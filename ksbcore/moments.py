@@ -539,12 +539,14 @@ def measure_moments(image, x, y, omega, *, variance=None, mask=None, stamp_radiu
         True where a pixel is bad; such pixels are left out (flag ``MASKED``).
     stamp_radius : int, optional
         Stamp half-width ``h``, pixels, for every object (stamps are
-        ``(2h+1)^2``).  Default ``ceil(TRUNCATION_K * omega)`` per object.
+        ``(2h+1)^2``, plus a margin of :data:`STAMP_MARGIN` pixel on each
+        side when recentering).  Default ``ceil(TRUNCATION_K * omega)`` per
+        object.
     max_iter : int, optional
         Maximum number of centroid updates (default 20).
     centroid_tol : float, optional
         The centroid has converged when the next step would be shorter than
-        this, pixels (default 1e-4).
+        this, pixels (default 1e-3).
     recenter : bool, optional
         If False, measure about the input positions (no iteration, no centroid
         flags).
@@ -623,14 +625,14 @@ def measure_moments(image, x, y, omega, *, variance=None, mask=None, stamp_radiu
     it would be 9e-5 on e, at ``4.5 omega`` 9e-6.  The largest biases are for
     sources much larger than omega.
 
-    Centroid: Newton steps (:func:`_newton_step`) until a step is shorter
-    than ``centroid_tol``; the moments are those about the last centre, so
-    the centroid is good to about ``centroid_tol``.  The default 1e-3 px is
-    below the noise of any measured centroid (~0.002 px for a star at S/N
-    1000, 0.06 px for the S/N 15-100 galaxies of ``benchmarks/moments.py``)
-    and there changes e by at most 1.6e-4, 1/200 of its noise (1.3e-5 at
-    1e-4 px, for ~15 % more time).  Gaussian sources converge to 1e-9 px
-    regardless, since one Newton step is exact for them.
+    Centroid: second-order Newton steps (:func:`_newton_step`) until a step
+    is shorter than ``centroid_tol``; the moments are those about the last
+    centre, so the centroid is good to about ``centroid_tol``.  The default
+    1e-3 px is below the noise of any measured centroid (~0.002 px for a
+    star at S/N 1000, 0.06 px for the S/N 15-100 galaxies of
+    ``benchmarks/moments.py``), and there changes e by at most 1.3e-4, 1/250
+    of its noise (1.5e-5 at 1e-4 px, for ~10 % more time).  Gaussian sources
+    converge to 1e-9 px regardless, since one step is exact for them.
 
     Errors (centroid fixed): with ``T = I_11 + I_22``,
 
@@ -640,7 +642,9 @@ def measure_moments(image, x, y, omega, *, variance=None, mask=None, stamp_radiu
         \sigma^2_{e} = \sum_p \left(\frac{\partial e}{\partial I_p}\right)^2 \mathrm{var}_p
 
     which need only the sums ``sum w^2 var dx^p dy^q``; for a scalar
-    variance these factorise and no stamps are read.
+    variance these factorise into 1-D sums, which for ``omega >= 1.5`` px are
+    the continuum integrals (Poisson summation, relative error < 5e-10), and
+    no stamps are read.
 
     Examples
     --------
