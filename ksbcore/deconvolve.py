@@ -74,6 +74,9 @@ _CENTROID = ((0, 0), (1, 0), (0, 1), (2, 0), (1, 1), (0, 2))
 _QUARTIC = ((4, 0), (3, 1), (2, 2), (1, 3), (0, 4))
 #: Relative threshold below which the PSF's transfer function is treated as zero.
 OTF_FLOOR = 1e-8
+#: Largest fraction of a kernel's spectrum beyond 1/2 cycle/px for which the
+#: aliases are neglected (kernel values exact to that level, and ~10x faster).
+ALIAS_TOLERANCE = 1e-6
 
 
 def interlace_stars(stamps, phases, oversampling):
@@ -132,6 +135,10 @@ class DeconvolvedWeight:
         stamps measured are ``S = M/N`` pixels wide.
     omega_t : float
         Target Gaussian weight width of the intrinsic moments, pixels.
+    size : int, optional
+        Stamp side, pixels, if larger than ``M/N`` (the PSF is zero-padded).
+        The fourth-order kernels need ``size >~ 12 omega_t``: they reach
+        ``r ~ 5 omega_t`` and are periodic over the stamp.
 
     Notes
     -----
@@ -140,13 +147,21 @@ class DeconvolvedWeight:
     exactly (Fourier shift) and samples them at the pixels.
     """
 
-    def __init__(self, psf, oversampling, omega_t):
+    def __init__(self, psf, oversampling, omega_t, size=None):
         psf = np.asarray(psf, dtype=float)
         N = int(oversampling)
         M = psf.shape[0]
         if psf.ndim != 2 or psf.shape != (M, M) or M % N or M % 2:
             msg = f"psf must be a square array with an even side divisible by oversampling={N}, got {psf.shape}"
             raise DataError(msg)
+        if size is not None and int(size) * N > M:
+            # Zero-pad the PSF about its centre: larger stamps for wide weights.
+            pad = int(size) * N - M
+            if pad % 2:
+                msg = f"size must keep the padding even: {size} px with psf side {M} / {N}"
+                raise DataError(msg)
+            psf = np.pad(psf, pad // 2)
+            M = psf.shape[0]
         if not (np.isfinite(omega_t) and omega_t > 0):
             msg = f"omega_t must be positive and finite (pixels), got {omega_t!r}"
             raise DataError(msg)
@@ -163,6 +178,17 @@ class DeconvolvedWeight:
         for a, b in _CENTROID + _QUARTIC:
             target = np.fft.fft2(X**a * Y**b * W)
             self._khat[a, b] = np.where(good, target / denom, 0.0)
+        # Sampled at the pixels, a kernel only needs its spectrum folded over
+        # the aliases |nu| >= 1/2 cycle/px; for omega_t >~ 2 px they carry
+        # nothing (exp(-2 pi^2 omega_t^2 / 4) < 1e-8) and the central block
+        # alone is exact; otherwise every alias is kept (slower).
+        centre = np.r_[0:self.S // 2, M - self.S // 2:M]
+        band = np.zeros((M, M), dtype=bool)
+        band[np.ix_(centre, centre)] = True
+        self.out_of_band = max(float(np.abs(k[~band]).sum() / np.abs(k).sum()) for k in self._khat.values())
+        self._central = {pw: k[np.ix_(centre, centre)] for pw, k in self._khat.items()}
+        self._kfold = {pw: k.reshape(N, self.S, N, self.S).transpose(2, 0, 1, 3).reshape(N, -1)
+                       for pw, k in self._khat.items()}
         self.freq = np.fft.fftfreq(M, d=h)  # cycles per pixel
 
     def at_pixels(self, powers, delta):
@@ -182,15 +208,30 @@ class DeconvolvedWeight:
             ``j`` is offset ``j`` for ``j < S/2`` and ``j - S`` above).
         """
         delta = np.atleast_2d(np.asarray(delta, dtype=float))
-        px = np.exp(-2j * np.pi * self.freq[None, :] * delta[:, :1])  # (G, M)
-        py = np.exp(-2j * np.pi * self.freq[None, :] * delta[:, 1:])
         N, S = self.N, self.S
         out = np.empty((len(delta), len(powers), S, S))
+        if self.out_of_band < ALIAS_TOLERANCE:
+            nu = np.fft.fftfreq(S)  # cycles/px of the coarse spectrum
+            bx = np.exp(-2j * np.pi * nu[None, :] * delta[:, :1])
+            by = np.exp(-2j * np.pi * nu[None, :] * delta[:, 1:])
+            shift = by[:, :, None] * bx[:, None, :]
+            for p, pw in enumerate(powers):
+                out[:, p] = np.fft.ifft2(self._central[pw][None] * shift).real / N**2
+            return out
+        # Fine frequency index k = a S + j is nu = a' + j/S cycles/px (a' = a,
+        # or a - N in the upper half): the shift phase exp(-2 pi i nu delta)
+        # factors into an alias part and a coarse part; fold over the aliases.
+        alias = np.where(np.arange(N) < N // 2, np.arange(N), np.arange(N) - N)
+        ax = np.exp(-2j * np.pi * alias[None, :] * delta[:, :1])  # (G, N)
+        ay = np.exp(-2j * np.pi * alias[None, :] * delta[:, 1:])
+        coarse = np.arange(S) / S
+        bx = np.exp(-2j * np.pi * coarse[None, :] * delta[:, :1])  # (G, S)
+        by = np.exp(-2j * np.pi * coarse[None, :] * delta[:, 1:])
         for p, pw in enumerate(powers):
-            A = self._khat[pw][None] * py[:, :, None] * px[:, None, :]
-            # Samples at integer positions only: fold the spectrum's aliases.
-            A = A.reshape(len(delta), N, S, N, S).sum(axis=(1, 3))
-            out[:, p] = np.fft.ifft2(A).real / N**2
+            folded = (ax @ self._kfold[pw]).reshape(len(delta), N, S * S)
+            folded = np.einsum("ga,gax->gx", ay, folded).reshape(len(delta), S, S)
+            folded *= by[:, :, None] * bx[:, None, :]
+            out[:, p] = np.fft.ifft2(folded).real / N**2
         return out
 
 

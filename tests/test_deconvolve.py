@@ -92,18 +92,24 @@ def test_interlaced_stars_are_the_fine_psf():
         interlace_stars(stamps, phases[:-1] + [(0.1, 0.0)], N)
 
 
-def test_gaussian_psf_kernel_is_the_rrg_weight():
+@pytest.mark.parametrize("omega_t, size, folded", [(2.5, None, False), (1.3, None, True), (2.5, 64, False)])
+def test_gaussian_psf_kernel_is_the_rrg_weight(omega_t, size, folded):
     """For a Gaussian PSF P, K_1 * p = w_{omega_t} makes K_1 a Gaussian of
-    covariance omega_t^2 I - P (normalised): RRG's weight when P is round."""
+    covariance omega_t^2 I - P (normalised): RRG's weight when P is round.
+    Checked on both paths (central band only, and folded aliases for a
+    narrow weight) and with a zero-padded PSF."""
     P = np.eye(2) * 0.8**2
     u = (np.arange(N * S) - N * S // 2) / N
     X, Y = np.meshgrid(u, u)
-    kernel = DeconvolvedWeight(_gauss(P, X, Y), N, 2.5)
-    K = kernel.at_pixels([(0, 0)], np.array([[0.3, -0.2]]))[0, 0]
+    kernel = DeconvolvedWeight(_gauss(P, X, Y), N, omega_t, size=size)
+    assert (kernel.out_of_band >= 1e-6) == folded, kernel.out_of_band
+    assert kernel.S == (size or S)
+    K = kernel.at_pixels([(0, 0), (2, 0)], np.array([[0.3, -0.2]]))[0]
     offs = np.fft.fftfreq(kernel.S, d=1.0 / kernel.S)
     mx, my = np.meshgrid(offs, offs)
-    expected = _gauss(np.eye(2) * 2.5**2 - P, mx - 0.3, my + 0.2)
-    assert_allclose(K, expected, rtol=0, atol=1e-10)
+    expected = _gauss(np.eye(2) * omega_t**2 - P, mx - 0.3, my + 0.2)
+    assert_allclose(K[0], expected, rtol=0, atol=1e-9 * expected.max())
+    assert np.all(np.isfinite(K[1]))
 
 
 def test_flags():

@@ -1,0 +1,405 @@
+"""Shear recovery of the RRG chain on GalSim galaxies in the WFPC2 optical PSF.
+
+    python benchmarks/shear_recovery.py [--camera] [--quick] [--psfs A,B,C,D]
+
+What it does
+    Exponential and de Vaucouleurs galaxies (intrinsic distortion |e| = 0.3, rings
+    of 8 orientations, each at a random sub-pixel offset plus the four
+    half-pixel phases (which cancel the aliasing of pixel sums), the same for
+    every shear) are sheared by four shears (+-0.02..+-0.05 on both components),
+    convolved with the WFPC2 optical PSF of :mod:`ksbcore.simulate.optics`
+    (GalSim ``OpticalPSF`` from Tiny Tim's Zernikes, obscuration 0.33, 4 struts,
+    F814W at 800 nm), drawn with the WF pixel and convolved with the 3x3
+    charge-diffusion kernel, without noise.  With ``--camera`` the camera
+    distortion of ``ksbcore.wfpc2`` at the PSF's chip position is applied to the
+    galaxies and the stars and corrected (stage d).  Star stamps of the same PSF
+    (on a 4 x 4 grid of sub-pixel phases) are measured with ``measure_moments`` at omega* = 2 px;
+    their mean moments, inverted with ``psf_moments`` (and camera-corrected), are
+    the PSF of every galaxy.  Each galaxy is measured at
+    ``omega = max(2, r_half')`` with ``r_half'`` the half-light radius of the same
+    galaxy, round and unsheared, after the PSF (a shear-independent size, standing
+    in for the paper's sqrt(A/pi)).
+
+    Every PSF is run twice, as is and rotated by 90 degrees (``e^p -> -e^p``), so
+    that the additive bias splits into a PSF leakage and the rest:
+    ``gamma_hat = (1 + m) gamma + c`` fitted per component over the four shears
+    and both orientations (m, c), and ``alpha = (c(+) - c(-)) . e^p / (2 |e^p|^2)``.
+    ``gamma_hat = <e>/G`` over the galaxies of a size bin (G of eq:epsilon_gamma
+    from the same galaxies); GalSim's KSB: the mean of its per-galaxy shear
+    estimates on identical stamps (with the star stamp as PSF image; it has no
+    camera correction, so with ``--camera`` its c includes the camera shear).
+
+Methods
+    ``paper``     -- psf_moments(method="paper") (eq:pij_correction series) and
+                     correct(method="paper") (eq:jijkl_correction).
+    ``improved``  -- exact Gaussian inversion of the star moments at omega* and
+                     the exact isotropic fourth-order correction (the defaults).
+    ``impr@w``    -- as improved, with the star moments measured at each
+                     galaxy's own omega (psf_moments at omega* = omega): the
+                     weighted PSF moments of the HST PSF depend on the weight.
+    ``exact``     -- ksbcore.deconvolve: the intrinsic moments at omega_t =
+                     omega_g measured through kernels K with K * p = f w_{omega_t}
+                     for the actual PSF p (interlaced from the 4 x 4 star phases),
+                     replacing stages a and i; then stage d and shear.
+    ``KSB``       -- galsim.hsm.EstimateShear(shear_est="KSB"), the star stamp
+                     centred on a pixel corner as PSF image (hsm's adaptive
+                     moments collapse on a WF star centred on a pixel).
+
+Size bins use d' = sqrt(d2) of the raw weighted moments (the paper's binning):
+small 1.0 < d' < 1.5 px, large d' > 1.5 px.  The default run takes a few
+minutes on one core; ``--quick`` uses two PSFs and fewer sizes; ``--control``
+replaces the optical PSFs by elliptical Gaussians (the chain's own accuracy).
+"""
+
+import argparse
+import time
+
+import numpy as np
+
+STAMP = 96  # px, stamp side: the exact method's fourth-order kernels need ~12 omega_t
+OMEGA_STAR = 2.0  # px, the paper's stellar weight width (section "Tiny Tim")
+E_INTRINSIC = 0.3  # distortion |e| = (a^2 - b^2)/(a^2 + b^2) of every galaxy
+N_ORIENT = 8
+N_PHASE = 4  # stars on an N_PHASE x N_PHASE grid of sub-pixel phases (also the oversampling)
+PAD = 8  # px of empty border around the mosaic of stamps
+#: Every galaxy is drawn at 4 sub-pixel phases u + {0, 1/2}^2.  The image is
+#: band-limited by the optics (cut-off 1.4 cycles/px at 800 nm), so the
+#: aliasing of a pixel sum only has frequencies n in {-1, 0, 1}^2 \ 0 in the
+#: phase; the half-pixel set cancels them all: the mean of the 4 sums is the
+#: integral.
+HALF_PIXEL_PHASES = np.array([(0.0, 0.0), (0.5, 0.0), (0.0, 0.5), (0.5, 0.5)]) - 0.25
+SHEARS = np.array([(0.02, 0.05), (-0.02, -0.05), (0.05, -0.02), (-0.05, 0.02)])
+#: Half-light radii, px, per profile: spanning the small and large bins.
+SIZES = {"exp": (0.7, 1.0, 1.4, 2.0, 3.0), "deV": (0.9, 1.4, 2.0, 3.0, 4.5)}
+#: PSFs: label -> (chip, x, y, focus_um).  |e^p| at omega* = 2 (no camera):
+#: A 0.10 (chip centre), B 0.14 (chip edge), C 0.02, D 0.22 (corner, extreme focus).
+PSFS = {
+    "A": ("WF3 (400,400) -1.5um", 3, 400.0, 400.0, -1.5),
+    "B": ("WF3 (100,700) -1.5um", 3, 100.0, 700.0, -1.5),
+    "C": ("WF2 (700,100) +2.0um", 2, 700.0, 100.0, 2.0),
+    "D": ("WF4 (100,100) -5.0um", 4, 100.0, 100.0, -5.0),
+}
+METHODS = ("paper", "improved", "impr@w", "exact", "KSB")
+
+
+def _draw(profile, offset):
+    import galsim
+
+    from ksbcore.simulate.optics import charge_diffusion
+
+    image = galsim.ImageD(STAMP, STAMP, scale=1.0)
+    image.setOrigin(0, 0)
+    centre = galsim.PositionD(STAMP // 2 + offset[0], STAMP // 2 + offset[1])
+    profile.drawImage(image=image, method="auto", center=centre)
+    return charge_diffusion(image.array)
+
+
+def _mosaic(stamps):
+    """Tile stamps in one image; returns it and the stamp origins (x0, y0)."""
+    n = len(stamps)
+    cols = int(np.ceil(np.sqrt(n)))
+    rows = int(np.ceil(n / cols))
+    image = np.zeros((rows * STAMP + 2 * PAD, cols * STAMP + 2 * PAD))
+    x0 = (np.arange(n) % cols) * STAMP + PAD
+    y0 = (np.arange(n) // cols) * STAMP + PAD
+    for k, s in enumerate(stamps):
+        image[y0[k]:y0[k] + STAMP, x0[k]:x0[k] + STAMP] = s
+    return image, x0, y0
+
+
+def _measure(stamps, offsets, omega):
+    from ksbcore.moments import measure_moments
+
+    image, x0, y0 = _mosaic(stamps)
+    x = x0 + STAMP // 2 + offsets[:, 0]
+    y = y0 + STAMP // 2 + offsets[:, 1]
+    return measure_moments(image, x, y, omega), image
+
+
+class Setup:
+    """One PSF orientation: the optical PSF, the camera, the star moments."""
+
+    def __init__(self, chip, x, y, focus, rotate, camera, rng, control=False):
+        import galsim
+
+        from ksbcore.simulate.optics import apply_jacobian, wfpc2_psf
+
+        psf = wfpc2_psf(chip, x, y, focus_um=focus)
+        if control:
+            # Control: an elliptical Gaussian of about the same size and e as this PSF
+            core = galsim.hsm.FindAdaptiveMom(psf.drawImage(nx=64, ny=64, scale=0.1, method="no_pixel"))
+            psf = galsim.Gaussian(sigma=core.moments_sigma * 0.1).shear(core.observed_shape)
+        if rotate:
+            psf = psf.rotate(90 * galsim.degrees)
+        self.phi = np.zeros((2, 2))
+        if camera:
+            from ksbcore.wfpc2 import distortion_matrix
+
+            self.phi = distortion_matrix(chip, [x], [y])[0]
+        self.jac = np.eye(2) + self.phi
+        self.optics = psf
+        self.apply_jacobian = apply_jacobian
+        # Stars on a regular grid of sub-pixel phases: at WF sampling the weighted
+        # moments of one star depend on its phase by ~10%; their mean over phases
+        # is the moment of the pixel-convolved PSF, and interlaced they sample
+        # the effective PSF at 1/N_PHASE px (for the "exact" method).
+        phases = np.arange(N_PHASE) / N_PHASE
+        self.star_offsets = np.array([(a, b) for b in phases for a in phases])
+        self.star_stamps = [_draw(apply_jacobian(psf, self.jac), o) for o in self.star_offsets]
+        # GalSim's adaptive moments collapse on a WF star centred on a pixel;
+        # one centred on a pixel corner converges.
+        self.psf_image = galsim.ImageD(_draw(apply_jacobian(psf, self.jac), (0.5, 0.5)), scale=1.0)
+        self._kernels = {}
+        self._psf_cache = {}
+
+    def psf_at(self, omega_star, method):
+        """Mean camera-corrected PSF moments of the stars measured at omega_star."""
+        from astropy.table import Table
+
+        from ksbcore.psf import PSF_COLUMNS, correct_psf_distortion, psf_moments
+
+        key = (round(float(omega_star), 6), method)
+        if key not in self._psf_cache:
+            stars, _ = _measure(self.star_stamps, self.star_offsets, omega_star)
+            p = correct_psf_distortion(psf_moments(stars, method=method), self.phi)
+            row = {c: [float(np.mean(p[c]))] for c in PSF_COLUMNS}
+            row["flags"] = [int(np.bitwise_or.reduce(np.asarray(p["flags"])))]
+            self._psf_cache[key] = Table(row)
+        return self._psf_cache[key]
+
+    def kernel(self, omega_t):
+        """Deconvolved-weight kernels from the interlaced star stamps (cached)."""
+        from ksbcore.deconvolve import DeconvolvedWeight, interlace_stars
+
+        key = round(float(omega_t), 6)
+        if key not in self._kernels:
+            if not hasattr(self, "psf_fine"):
+                self.psf_fine = interlace_stars(self.star_stamps, self.star_offsets, N_PHASE)
+            self._kernels[key] = DeconvolvedWeight(self.psf_fine, N_PHASE, omega_t, size=STAMP)
+        return self._kernels[key]
+
+    def observe(self, galaxy):
+        import galsim
+
+        return self.apply_jacobian(galsim.Convolve(galaxy, self.optics), self.jac)
+
+
+def _profile(kind, hlr):
+    import galsim
+
+    return galsim.Exponential(half_light_radius=hlr) if kind == "exp" else galsim.DeVaucouleurs(
+        half_light_radius=hlr)
+
+
+def _omega_rule(setup, kind, hlr):
+    """omega = max(2, r_half') of the round unsheared galaxy after the PSF."""
+    import galsim
+
+    image = galsim.ImageD(_draw(setup.observe(_profile(kind, hlr)), (0.0, 0.0)), scale=1.0)
+    image.setOrigin(0, 0)
+    r_half = galsim.hsm.FindAdaptiveMom(image, strict=False)  # centre estimate only
+    centre = r_half.moments_centroid if r_half.moments_status == 0 else galsim.PositionD(STAMP // 2, STAMP // 2)
+    yy, xx = np.indices(image.array.shape)
+    r = np.hypot(xx - centre.x, yy - centre.y).ravel()
+    order = np.argsort(r)
+    cum = np.cumsum(image.array.ravel()[order])
+    return max(OMEGA_STAR, float(r[order][np.searchsorted(cum, 0.5 * cum[-1])]))
+
+
+def run_setup(setup, sizes, rng_offsets, methods):
+    """Render and measure every galaxy of one PSF orientation; returns per-galaxy arrays."""
+    import galsim
+
+    from ksbcore.correct import correct
+
+    rows = []
+    stamps, offsets, omegas = [], [], []
+    for kind, hlrs in sizes.items():
+        for hlr in hlrs:
+            omega = _omega_rule(setup, kind, hlr)
+            for k in range(N_ORIENT):
+                base = _profile(kind, hlr).shear(e=E_INTRINSIC, beta=(np.pi * k / N_ORIENT) * galsim.radians)
+                for phase in HALF_PIXEL_PHASES:
+                    offset = rng_offsets[(kind, hlr, k)] + phase
+                    for s, (g1, g2) in enumerate(SHEARS):
+                        stamps.append(_draw(setup.observe(base.shear(g1=g1, g2=g2)), offset))
+                        offsets.append(offset)
+                        omegas.append(omega)
+                        rows.append((kind, hlr, k, s))
+    offsets = np.array(offsets)
+    omegas = np.array(omegas)
+    raw, image = _measure(stamps, offsets, omegas)
+    n = len(raw)
+    phi = np.broadcast_to(setup.phi, (n, 2, 2))
+    out = {"kind": np.array([r[0] for r in rows]), "hlr": np.array([r[1] for r in rows]),
+           "shear": np.array([r[3] for r in rows]), "dprime": np.sqrt(np.asarray(raw["d2"]))}
+    for method in methods:
+        if method == "KSB":
+            continue
+        if method == "exact":
+            corr = correct(_deconvolved(setup, image, raw, omegas), phi=phi, stages="d")
+        elif method == "impr@w":
+            psf = _stack([setup.psf_at(w, "improved") for w in omegas])
+            corr = correct(raw, psf, phi=phi, method="improved")
+        else:
+            psf = _stack([setup.psf_at(OMEGA_STAR, method)] * n)
+            corr = correct(raw, psf, phi=phi, method=method)
+        out[method] = corr
+    if "KSB" in methods:
+        g = np.full((n, 2), np.nan)
+        for i, stamp in enumerate(stamps):
+            img = galsim.ImageD(stamp, scale=1.0)
+            res = galsim.hsm.EstimateShear(img, setup.psf_image, shear_est="KSB", strict=False)
+            if res.error_message == "" and np.hypot(res.corrected_g1, res.corrected_g2) < 1:
+                g[i] = res.corrected_g1, res.corrected_g2
+        out["KSB"] = g
+    p = setup.psf_at(OMEGA_STAR, "improved")
+    out["psf"] = (float(p["p11"][0]), float(p["p12"][0]), float(p["p22"][0]))
+    return out
+
+
+def _deconvolved(setup, image, raw, omegas):
+    """Intrinsic moments at omega_t = sqrt(omega^2 + g^2) (the chain's omega_g)."""
+    from ksbcore.deconvolve import deconvolved_moments
+
+    g2 = 0.5 * (float(setup.psf_at(OMEGA_STAR, "improved")["p11"][0])
+                + float(setup.psf_at(OMEGA_STAR, "improved")["p22"][0]))
+    parts, order = [], []
+    for w in np.unique(omegas):
+        idx = np.flatnonzero(omegas == w)
+        parts.append(deconvolved_moments(image, np.asarray(raw["x"])[idx], np.asarray(raw["y"])[idx],
+                                         setup.kernel(np.sqrt(w**2 + g2))))
+        order.append(idx)
+    table = _stack(parts)
+    return table[np.argsort(np.concatenate(order))]
+
+
+def _stack(tables):
+    from astropy.table import vstack
+
+    return vstack(tables, metadata_conflicts="silent")
+
+
+def _estimate(data, method, select):
+    """gamma_hat per shear (4, 2) for the selected galaxies, and the rejected count."""
+    from ksbcore.shear import shear
+
+    est = np.full((len(SHEARS), 2), np.nan)
+    rejected = 0
+    for s in range(len(SHEARS)):
+        sel = select & (data["shear"] == s)
+        if method == "KSB":
+            g = data["KSB"][sel]
+            good = np.all(np.isfinite(g), axis=1)
+            est[s] = g[good].mean(axis=0) if good.any() else np.nan
+            rejected += int((~good).sum())
+        else:
+            r = shear(data[method][sel])
+            est[s] = r["gamma1"], r["gamma2"]
+            rejected += r["n_rejected"]
+    return est, rejected
+
+
+def _fit(est_plus, est_minus, e_psf):
+    """m, c (per component) from both orientations, and alpha along e^p."""
+    m, c = np.zeros(2), np.zeros((2, 2))
+    for k in range(2):
+        for o, est in enumerate((est_plus, est_minus)):
+            slope, icpt = np.polyfit(SHEARS[:, k], est[:, k], 1)
+            m[k] += (slope - 1) / 2
+            c[o, k] = icpt
+    alpha = float(np.dot(c[0] - c[1], e_psf) / (2 * np.dot(e_psf, e_psf)))
+    return m, c.mean(axis=0), alpha
+
+
+def _worker(task):
+    """One PSF orientation, run in a worker process (GalSim objects built there)."""
+    label, rotate, sizes, offsets, methods, camera, control, seed = task
+    _, chip, x, y, focus = PSFS[label]
+    setup = Setup(chip, x, y, focus, rotate, camera, np.random.default_rng(seed + 1), control=control)
+    t0 = time.time()
+    data = run_setup(setup, sizes, offsets, methods)
+    data["seconds"] = time.time() - t0
+    return data
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--camera", action="store_true", help="apply and correct the WFPC2 camera distortion")
+    ap.add_argument("--quick", action="store_true", help="PSFs A and B, three sizes per profile")
+    ap.add_argument("--psfs", default=None, help="comma-separated PSF labels (default all: A,B,C,D)")
+    ap.add_argument("--methods", default=",".join(METHODS), help=f"comma-separated, from {METHODS}")
+    ap.add_argument("--seed", type=int, default=2000)
+    ap.add_argument("--jobs", type=int, default=2, help="worker processes (default 2)")
+    ap.add_argument("--control", action="store_true",
+                    help="replace each optical PSF by an elliptical Gaussian of its size and shape (pixel and "
+                         "charge diffusion kept): the chain's own accuracy")
+    args = ap.parse_args()
+    t_start = time.time()
+    rng = np.random.default_rng(args.seed)
+    labels = args.psfs.split(",") if args.psfs else (["A", "B"] if args.quick else list(PSFS))
+    sizes = {k: v[1::2] for k, v in SIZES.items()} if args.quick else SIZES
+    methods = [m for m in args.methods.split(",") if m]
+    offsets = {(kind, hlr, k): rng.uniform(-0.25, 0.25, 2)
+               for kind, hlrs in sizes.items() for hlr in hlrs for k in range(N_ORIENT)}
+
+    print(__doc__.split("\n")[0])
+    if args.control:
+        print("CONTROL RUN: Gaussian PSFs (same size and e as the optical PSFs), pixel and charge diffusion")
+    print(f"camera distortion: {'applied and corrected' if args.camera else 'off'}; omega* = {OMEGA_STAR} px; "
+          f"|e_int| = {E_INTRINSIC}; {N_ORIENT} orientations; shears {SHEARS.tolist()}")
+    header = (f"{'PSF':<3} {'|e_p|':>5} {'g':>5} {'prof':<4} {'bin':<5} {'n':>4} {'<d`>':>5} {'method':<8} "
+              f"{'m1':>8} {'m2':>8} {'c1':>9} {'c2':>9} {'alpha':>8} {'rej':>5}")
+    summary = {}
+    tasks = [(label, rotate, sizes, offsets, methods, args.camera, args.control, args.seed)
+             for label in labels for rotate in (False, True)]
+    if args.jobs > 1:
+        from concurrent.futures import ProcessPoolExecutor
+
+        with ProcessPoolExecutor(max_workers=args.jobs) as pool:
+            results = list(pool.map(_worker, tasks))
+    else:
+        results = [_worker(t) for t in tasks]
+    for k, label in enumerate(labels):
+        name = PSFS[label][0]
+        data = results[2 * k:2 * k + 2]
+        seconds = sum(d["seconds"] for d in data)
+        from ksbcore.psf import psf_size_ellipticity
+
+        g, e1p, e2p = psf_size_ellipticity(*data[0]["psf"])
+        e_psf = np.array([float(e1p), float(e2p)])
+        print(f"\nPSF {label}: {name}: g = {float(g):.3f} px, e^p = ({e_psf[0]:+.3f}, {e_psf[1]:+.3f}) at omega* = 2 "
+              f"[{seconds:.0f} s of work]")
+        print(header)
+        for kind in sizes:
+            for bin_name, lo, hi in (("small", 1.0, 1.5), ("large", 1.5, np.inf)):
+                # Bin whole rings (same galaxies in both orientations) on their mean d'.
+                d0 = data[0]
+                ring_d = {h: d0["dprime"][(d0["kind"] == kind) & (d0["hlr"] == h)].mean() for h in sizes[kind]}
+                in_bin = [h for h, dp in ring_d.items() if lo < dp <= hi]
+                sel0 = (d0["kind"] == kind) & np.isin(d0["hlr"], in_bin)
+                sel = [sel0, sel0]
+                n = int(sel0.sum())
+                if n == 0:
+                    continue
+                dmean = float(np.mean(data[0]["dprime"][sel[0]]))
+                for method in methods:
+                    est = [_estimate(d, method, s) for d, s in zip(data, sel)]
+                    n_rej = est[0][1] + est[1][1]
+                    m, c, alpha = _fit(est[0][0], est[1][0], e_psf)
+                    summary.setdefault((method, bin_name), []).append((m, c, alpha))
+                    print(f"{label:<3} {np.hypot(*e_psf):5.3f} {float(g):5.3f} {kind:<4} {bin_name:<5} {n:4d} "
+                          f"{dmean:5.2f} {method:<8} {m[0]:+8.4f} {m[1]:+8.4f} {c[0]:+9.5f} {c[1]:+9.5f} "
+                          f"{alpha:+8.4f} {n_rej:5d}")
+    print("\nSummary over PSFs and profiles: worst |m|, |c|, |alpha| per method and size bin")
+    for (method, bin_name), vals in sorted(summary.items()):
+        m = max(np.abs(v[0]).max() for v in vals)
+        c = max(np.abs(v[1]).max() for v in vals)
+        a = max(abs(v[2]) for v in vals)
+        mean_m = np.mean([v[0].mean() for v in vals])
+        print(f"  {method:<8} {bin_name:<5}  mean m {mean_m:+.4f}  max|m| {m:.4f}  max|c| {c:.5f}  max|alpha| {a:.4f}")
+    print(f"\ntotal time {time.time() - t_start:.0f} s")
+
+
+if __name__ == "__main__":
+    main()
