@@ -181,6 +181,8 @@ class Result:
     Attributes
     ----------
     params : Params
+        The parameters used, with ``star_fields`` resolved to the fields
+        actually combined (see :attr:`Params.star_fields`).
     distortion : Table
         Camera distortion ellipticity ``e^phi = 2 gamma`` (eq:epsilon_phi) on a
         grid: ``chip, x, y, e1, e2, e1r, e2r``.
@@ -881,7 +883,10 @@ class Pipeline:
             profiles = self.profiles((distortion, stars, model_psf, galaxies, fields), params)
             meta = {"dataset": self.dataset.name, "simulated": self.dataset.simulated,
                     "description": self.dataset.description, "star_fields": fields}
-            return Result(params=params, distortion=distortion, stars=stars, psf_grid=self.psf_grid(params),
+            # the Result says which star fields were used (the default names
+            # fall back to the data set's own star fields)
+            used = dataclasses.replace(params, star_fields=fields)
+            return Result(params=used, distortion=distortion, stars=stars, psf_grid=self.psf_grid(params),
                           model_psf=model_psf, galaxies=galaxies, stats=stats,
                           shear=self.shear_table(galaxies, params), profiles=profiles, meta=meta,
                           psf_model=self.psf_model(params))
