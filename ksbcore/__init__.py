@@ -13,25 +13,16 @@ Conventions (pixels, e, gamma, rotations) are stated once in
 :mod:`ksbcore.conventions`.
 """
 
-import importlib
+# The submodules ``correct`` and ``shear`` share their names with the
+# functions they define; importing the functions here, after the submodules,
+# makes ``ksbcore.correct`` and ``ksbcore.shear`` the functions of the public
+# contract (the modules stay importable as ``ksbcore.correct`` in sys.modules).
+from .moments import measure_moments
+from .psf import psf_moments
+from .correct import correct
+from .shear import shear
+from .shapes import rotate_ellipticity
 
 __version__ = "0.1.0"
 
-# Public name -> module that defines it; imported on first use so that
-# ``import ksbcore`` stays cheap for the CLI and the dashboard.
-_EXPORTS = {
-    "measure_moments": "moments",
-    "psf_moments": "psf",
-    "correct": "correct",
-    "shear": "shear",
-    "rotate_ellipticity": "shapes",
-}
-
-__all__ = [*_EXPORTS, "__version__"]
-
-
-def __getattr__(name):
-    if name in _EXPORTS:
-        module = importlib.import_module(f".{_EXPORTS[name]}", __name__)
-        return getattr(module, name)
-    raise AttributeError(f"module 'ksbcore' has no attribute {name!r}")
+__all__ = ["measure_moments", "psf_moments", "correct", "shear", "rotate_ellipticity", "__version__"]
