@@ -66,12 +66,13 @@ def build_page(argv=None, location=None):
     try:
         pipeline = data.get_pipeline(data.data_argument(argv))
         dashboard = Dashboard(pipeline, location=location)
+        controls = dashboard.controls()
     except (KsbcoreError, ValueError, OSError) as exc:
         return error_page(f"**{exc}**", template)
     except Exception as exc:  # a bug: still a message in the page, and the traceback in the server log
         log.exception("dashboard start-up failed")
         return error_page(f"**Unexpected error ({type(exc).__name__}):** {exc}", template)
-    template.sidebar.append(dashboard.controls())
+    template.sidebar.append(controls)
     template.main.append(dashboard)
     template.dashboard = dashboard  # for tests and benchmarks
     return template

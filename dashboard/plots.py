@@ -27,9 +27,10 @@ from ksbcore import wfpc2
 # Okabe & Ito (2008) colour-blind-safe palette.
 PALETTE = ("#0072B2", "#D55E00", "#009E73", "#CC79A7", "#E69F00", "#56B4E9", "#F0E442", "#000000")
 CHIP_SIZE = wfpc2.CHIP_SIZE  # pixels
-MOSAIC_WIDTH = 520  # screen px of a chevron plot
+MOSAIC_FRAME = 430  # screen px of a chevron plot's (square) frame
 PROFILE_WIDTH = 460  # screen px of a profile panel
 PROFILE_HEIGHT = 330
+PROFILE_FRAME = (260, 220)  # screen px of a profile's frame (the legend sits outside, on the right)
 
 _X = hv.Dimension("X", label="mosaic X", unit="WF px")
 _Y = hv.Dimension("Y", label="mosaic Y", unit="WF px")
@@ -37,9 +38,13 @@ _R = hv.Dimension("r", label="radius from chip centre", unit="px")
 
 
 def named(name):
-    """A HoloViews hook that sets the Bokeh figure's ``name`` (for tests)."""
+    """A HoloViews hook that names the Bokeh figure (for tests) and draws it on
+    a 2-D canvas: HoloViews' default WebGL backend leaves whole tabs unpainted
+    in browsers without a GPU (headless Chromium) once an image shares the
+    page, and these plots are small enough for the canvas."""
     def hook(plot, element):
         plot.state.name = name
+        plot.state.output_backend = "canvas"
     return hook
 
 
@@ -162,15 +167,15 @@ def whiskers(table, *, scale, key_e, title, name, e1="e1", e2="e2", color=PALETT
     segments = hv.Segments(frame, kdims=[_X, _Y, "X1", "Y1"],
                            vdims=["chip", "x", "y", "e1", "e2", "e", "kind", "color", "width"], label=label).opts(
         color="color", line_width="width", tools=["hover"])
-    text = pd.DataFrame({"X": [v[0] for v in names] + [_KEY_X], "Y": [v[1] for v in names] + [_KEY_Y + 45.0],
+    text = pd.DataFrame({"X": [v[0] for v in names] + [_KEY_X], "Y": [v[1] for v in names] + [_KEY_Y + 90.0],
                          "text": [v[2] for v in names] + [f"|e| = {key_e:g}"],
                          "tcolor": ["#bbbbbb"] * len(names) + ["#000000"]})
     labels = hv.Labels(text, kdims=[_X, _Y], vdims=["text", "tcolor"]).opts(
         text_color="tcolor", text_font_size="13pt")
     return (segments * labels).opts(
-        hv.opts.Overlay(title=title, width=MOSAIC_WIDTH, height=MOSAIC_WIDTH, data_aspect=1,
+        hv.opts.Overlay(title=title, frame_width=MOSAIC_FRAME, frame_height=MOSAIC_FRAME,
                         xlim=(-900, 900), ylim=(-900, 900), show_legend=False, hooks=[named(name)],
-                        toolbar="right"))
+                        toolbar="right", xlabel="mosaic X (WF px)", ylabel="mosaic Y (WF px)"))
 
 
 def star_points(table, chips=wfpc2.WF_CHIPS):
@@ -256,8 +261,10 @@ def profile(curves, component, *, title, name, ylim=None):
             color="sample", cmap=colors, size=6, tools=["hover"], show_legend=True),
     ]
     return hv.Overlay(layers).opts(hv.opts.Overlay(
-        title=title, width=PROFILE_WIDTH, height=PROFILE_HEIGHT, legend_position="bottom_left",
-        hooks=[named(name)], ylim=ylim or (None, None), xlim=(0, 580), show_grid=True))
+        title=title, frame_width=PROFILE_FRAME[0], frame_height=PROFILE_FRAME[1], legend_position="right",
+        legend_opts={"label_text_font_size": "8pt", "spacing": 0, "padding": 4},
+        hooks=[named(name)], ylim=ylim or (None, None), xlim=(0, 580), show_grid=True,
+        xlabel="radius from chip centre (px)", ylabel=label))
 
 
 # --- PSF QA ------------------------------------------------------------------
@@ -288,7 +295,7 @@ def residual_scatter(x, de1, de2, *, xlabel, title, name):
         color=PALETTE[1], size=4, alpha=0.6, marker="triangle")
     return (hv.HLine(0).opts(color="#999999") * s1 * s2).opts(
         hv.opts.Overlay(title=title, width=PROFILE_WIDTH, height=PROFILE_HEIGHT, legend_position="top_right",
-                        hooks=[named(name)], show_grid=True))
+                        hooks=[named(name)], show_grid=True, xlabel=xlabel, ylabel="residual e (star - model)"))
 
 
 def order_curve(table, *, title, name):
@@ -335,10 +342,11 @@ def stamp_strip(stamps, *, title, name, size=21):
     -------
     hv.Image
         ``size`` rows by ``8 * size`` columns, stamp ``k`` at columns
-        ``k * size`` to ``(k + 1) * size``; blank where no star is selected.
+        ``k * size`` to ``(k + 1) * size``; 0 where no star is selected (an
+        all-NaN image stops BokehJS painting the page).
     """
     n = 8
-    strip = np.full((size, n * size), np.nan)
+    strip = np.zeros((size, n * size))
     for k, stamp in enumerate(list(stamps)[:n]):
         stamp = np.asarray(stamp, float)
         peak = np.nanmax(stamp) if stamp.size and np.isfinite(stamp).any() else 1.0
@@ -346,8 +354,8 @@ def stamp_strip(stamps, *, title, name, size=21):
         strip[:h, k * size:k * size + w] = stamp[:h, :w] / (peak if peak > 0 else 1.0)
     bounds = (-0.5, -0.5, n * size - 0.5, size - 0.5)
     return hv.Image(strip[::-1], bounds=bounds, kdims=["column", "row"], vdims=hv.Dimension("f", label="flux / peak")).opts(
-        cmap="viridis", width=8 * 95, height=130, title=title, hooks=[named(name)], clim=(0, 1),
-        xaxis=None, yaxis=None, toolbar=None)
+        cmap="viridis", frame_width=8 * 90, frame_height=90, title=title, hooks=[named(name)], clim=(0, 1),
+        yaxis=None)
 
 
 # --- shear -------------------------------------------------------------------
@@ -423,12 +431,12 @@ def validity_panel(table, column, *, title, name, ylabel):
                 color=PALETTE[index % len(PALETTE)], line_width=2))
     return hv.Overlay(layers).opts(hv.opts.Overlay(
         title=title, width=PROFILE_WIDTH, height=PROFILE_HEIGHT, legend_position="bottom_left",
-        hooks=[named(name)], show_grid=True))
+        hooks=[named(name)], show_grid=True, xlabel="galaxy ellipticity |e| (unweighted)", ylabel=ylabel))
 
 
 # --- teaching ----------------------------------------------------------------
 
-def e_rotate_pattern(e1r, e2r, *, title, rotate):
+def e_rotate_pattern(e1r, e2r, *, title, rotate, name="e_rotate"):
     """Ellipses around a chip centre with a given rotated ellipticity (fig:e_rotate).
 
     Parameters
@@ -460,10 +468,11 @@ def e_rotate_pattern(e1r, e2r, *, title, rotate):
             cx, cy = 399.5 + radius * np.cos(pk), 399.5 + radius * np.sin(pk)
             paths.append(np.column_stack([cx + u * np.cos(angle) - v * np.sin(angle),
                                           cy + u * np.sin(angle) + v * np.cos(angle)]))
-    box = hv.Bounds((-0.5, -0.5, 799.5, 799.5)).opts(color="#888888")
+    box = hv.Bounds((-0.5, -0.5, 799.5, 799.5)).opts(color="#888888", line_dash="dotted")
     centre = hv.Points([(399.5, 399.5)]).opts(color="black", size=6, marker="x")
     return (box * centre * hv.Path(paths, kdims=["x", "y"]).opts(color=PALETTE[0], line_width=2)).opts(
-        hv.opts.Overlay(title=title, width=260, height=260, xaxis=None, yaxis=None, toolbar=None, data_aspect=1))
+        hv.opts.Overlay(title=title, frame_width=220, frame_height=220, xaxis=None, yaxis=None, toolbar=None,
+                        xlim=(-60, 860), ylim=(-60, 860), hooks=[named(name)]))
 
 
 def whatif_image(image, *, title, name):
@@ -472,10 +481,10 @@ def whatif_image(image, *, title, name):
     peak = np.nanmax(image) if image.size else 1.0
     ny, nx = image.shape
     bounds = (-0.5, -0.5, nx - 0.5, ny - 0.5)
-    return hv.Image(image[::-1] / (peak or 1.0), bounds=bounds, kdims=["x", "y"],
+    return hv.Image(image[::-1] / (peak or 1.0), bounds=bounds, kdims=["x_px", "y_px"],
                     vdims=hv.Dimension("f", label="flux / peak")).opts(
-        cmap="magma", width=330, height=300, title=title, hooks=[named(name)], clim=(0, 1), colorbar=True,
-        data_aspect=1)
+        cmap="magma", frame_width=260, frame_height=260, title=title, hooks=[named(name)], clim=(0, 1),
+        colorbar=True, framewise=True, xlabel="x (px)", ylabel="y (px)")
 
 
 def whatif_stages(table, *, title, name):
@@ -532,4 +541,4 @@ def validity_constant(table, *, title, name):
         layers.append(hv.Scatter(frame, ddim, vdim).opts(color=PALETTE[index], size=6))
     return hv.Overlay(layers).opts(hv.opts.Overlay(
         title=title, width=PROFILE_WIDTH, height=PROFILE_HEIGHT, legend_position="top_right",
-        hooks=[named(name)], show_grid=True))
+        hooks=[named(name)], show_grid=True, xlabel="galaxy size d (px)", ylabel="Delta e_i(0)"))

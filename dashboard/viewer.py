@@ -241,7 +241,7 @@ class Dashboard(pn.viewable.Viewer):
                 return plots.profile(curves_of(**values), component, title=f"{title}: <{component}>",
                                      name=f"{name}_{component}")
             return _dmap(draw, **refs)
-        return pn.Row(panel("e1r"), panel("e2r"))
+        return [panel("e1r"), panel("e2r")]
 
     @staticmethod
     def _refs(feed, *names):
@@ -250,19 +250,24 @@ class Dashboard(pn.viewable.Viewer):
     def _star_whiskers(self, feed, field, index):
         figure = {0: "fig:m4ellipt", 1: "fig:ngc6572"}.get(index, "stars")
 
-        def draw(stars, whisker_scale, chips, omega_star):
-            return plots.whiskers(stars.get(field), scale=whisker_scale / KEY_PSF, key_e=KEY_PSF, chips=chips,
-                                  title=f"{figure}: stars {field} (raw, ω* = {omega_star:g} px)",
-                                  name=f"stars_{index}", color=plots.PALETTE[index % 2])
+        def draw(stars, whisker_scale, chips):
+            table = stars.get(field)
+            if table is not None:  # whiskers of the stars the PSF model uses, as the paper's figures
+                table = table[views.good_stars(table)]
+            return plots.whiskers(table, scale=whisker_scale / KEY_PSF, key_e=KEY_PSF, chips=chips,
+                                  title="", name=f"stars_{index}", color=plots.PALETTE[index % 2])
 
-        def points(stars, chips):
+        def points(stars, chips):  # every star, rejected ones too, can be selected
             return plots.star_points(stars.get(field), chips)
-        whiskers = _dmap(draw, **self._refs(feed, "stars", "whisker_scale", "chips", "omega_star"))
+        whiskers = _dmap(draw, **self._refs(feed, "stars", "whisker_scale", "chips"))
         markers = _dmap(points, **self._refs(feed, "stars", "chips"))
         selection = hv.streams.Selection1D(source=markers)
         selection.param.watch(lambda event: self._on_select(field, event.new), "index")
-        # the overlay of the two DynamicMaps needs the figure name again (its own plot options win)
-        return (whiskers * markers).opts(hv.opts.Overlay(hooks=[plots.named(f"stars_{index}")]))
+        # the overlay of the two DynamicMaps takes its plot options here (its own win over the layers')
+        return (whiskers * markers).opts(hv.opts.Overlay(
+            hooks=[plots.named(f"stars_{index}")], frame_width=plots.MOSAIC_FRAME, frame_height=plots.MOSAIC_FRAME,
+            show_legend=False, xlim=(-900, 900), ylim=(-900, 900), xlabel="mosaic X (WF px)",
+            ylabel="mosaic Y (WF px)", title=f"{figure}: stars {field} (raw, weighted with ω*; grey: all stars)"))
 
     def _on_select(self, field, index):
         table = self.result.stars.get(field)
@@ -336,10 +341,13 @@ class Dashboard(pn.viewable.Viewer):
             _markdown("Star ellipticities (raw, weighted with ω*), the PSF model fitted to the selected stars "
                       "and the model PSF per focus. **Tap or box-select stars** on a star plot to see their "
                       "stamps, moments and the fitted PSF there."),
+            # the stamps sit inside the FlexBox: a figure after a FlexBox leaves the FlexBox's
+            # figures unpainted (Panel 1.9 / Bokeh 3.9)
             pn.FlexBox(*stars, _dmap(fitted, **self._refs(f, "psf_grid", "whisker_scale", "chips", "fit_order")),
                        pn.Column(pn.widgets.Select.from_param(self.state.param.focus, width=200),
-                                 _dmap(model, **self._refs(f, "model_psf", "focus", "whisker_scale", "chips")))),
-            stamps, table)
+                                 _dmap(model, **self._refs(f, "model_psf", "focus", "whisker_scale", "chips"))),
+                       stamps, sizing_mode="stretch_width"),
+            table)
 
     def _tab_psf_qa(self):
         f = self.feeds["psf_qa"]
@@ -367,7 +375,7 @@ class Dashboard(pn.viewable.Viewer):
                        residual_whiskers(1, "residual_heldout", "Residuals star - model, held out (5-fold)",
                                          plots.PALETTE[4]),
                        _dmap(against_mag, psf_model=f.param.psf_model),
-                       _dmap(against_order, psf_model=f.param.psf_model)))
+                       _dmap(against_order, psf_model=f.param.psf_model), sizing_mode="stretch_width"))
 
     def _tab_profiles(self):
         f = self.feeds["profiles"]
@@ -378,8 +386,9 @@ class Dashboard(pn.viewable.Viewer):
             _markdown("Rotated ellipticity about each chip centre (e1r > 0 radial, < 0 tangential; e2r > 0 "
                       "anti-clockwise swirl), averaged over the chips: star fields (solid), model PSF per focus "
                       "(dashed), camera distortion (dot-dash). Error bars: standard error of the mean per bin."),
-            self._profile_pair(curves, "fig:inst", "inst",
-                               **self._refs(f, "stars", "model_psf", "distortion_grid", "radial_bins", "chips")))
+            pn.FlexBox(*self._profile_pair(curves, "fig:inst", "inst",
+                                           **self._refs(f, "stars", "model_psf", "distortion_grid", "radial_bins",
+                                                        "chips")), sizing_mode="stretch_width"))
 
     _SUBSAMPLE = ("galaxies", "radial_bins", "chips", "small_range", "large_min_figures", "e_max")
 
@@ -389,12 +398,12 @@ class Dashboard(pn.viewable.Viewer):
         for sample, figure in (("small", "fig:er_small"), ("large", "fig:er_large")):
             def curves(galaxies, radial_bins, chips, small_range, large_min_figures, e_max, sample=sample):
                 return self.galaxy_curves(sample, radial_bins, chips, small_range, large_min_figures, e_max)
-            rows.append(self._profile_pair(curves, f"{figure}: {sample} galaxies", f"er_{sample}",
-                                           **self._refs(f, *self._SUBSAMPLE)))
+            rows += self._profile_pair(curves, f"{figure}: {sample} galaxies", f"er_{sample}",
+                                       **self._refs(f, *self._SUBSAMPLE))
         return pn.Column(_markdown(
             "Raw galaxy profiles per size subsample (small: d' in the small range; large: d' above the figures' "
             "bound), with the combined stars (the d → 0 limit), the camera distortion (d → ∞) and the "
-            "simplified model eq:comb for the same galaxies."), *rows)
+            "simplified model eq:comb for the same galaxies."), pn.FlexBox(*rows, sizing_mode="stretch_width"))
 
     def _tab_corrections(self):
         f = self.feeds["corrections"]
@@ -403,11 +412,12 @@ class Dashboard(pn.viewable.Viewer):
             def curves(galaxies, radial_bins, chips, small_range, large_min_figures, e_max, stages, sample=sample):
                 return self.correction_curves(sample, radial_bins, chips, small_range, large_min_figures, e_max,
                                               stages)
-            rows.append(self._profile_pair(curves, f"{figure}: {sample} galaxies", f"corr_{sample}",
-                                           **self._refs(f, *self._SUBSAMPLE, "stages")))
+            rows += self._profile_pair(curves, f"{figure}: {sample} galaxies", f"corr_{sample}",
+                                       **self._refs(f, *self._SUBSAMPLE, "stages"))
         return pn.Column(_markdown(
             "Galaxy profiles at each correction stage (d: camera distortion, a: PSF anisotropy, i: isotropic "
-            "PSF). Error bars on the last stage shown; the others are similar."), *rows)
+            "PSF). Error bars on the last stage shown; the others are similar."),
+            pn.FlexBox(*rows, sizing_mode="stretch_width"))
 
     def _tab_table(self):
         f = self.feeds["table"]
@@ -445,7 +455,7 @@ class Dashboard(pn.viewable.Viewer):
                 panel(lambda t: plots.validity_panel(t, "f", title="fig:errors (b): radial term f(e)",
                                                      name="errors_b", ylabel="f(e)")),
                 panel(lambda t: plots.validity_panel(t, "h_delta", title="fig:errors (c): h(e) δe, δe = 0.05",
-                                                     name="errors_c", ylabel="h(e) δe"))))
+                                                     name="errors_c", ylabel="h(e) δe")), sizing_mode="stretch_width"))
 
     def _tab_shear(self):
         f = self.feeds["shear"]
@@ -467,9 +477,9 @@ class Dashboard(pn.viewable.Viewer):
 
         def rotate(e1r, e2r, angle):  # chip-frame e from rotated e: e = R(2 phi) e^r
             return rotate_spinor(e1r, e2r, 2, -np.asarray(angle))
-        patterns = pn.Row(*[pn.pane.HoloViews(plots.e_rotate_pattern(a, b, title=t, rotate=rotate))
-                            for a, b, t in ((0.4, 0, "e1r > 0: radial"), (-0.4, 0, "e1r < 0: tangential"),
-                                            (0, 0.4, "e2r > 0: anti-clockwise"), (0, -0.4, "e2r < 0: clockwise"))])
+        patterns = pn.Row(*[pn.pane.HoloViews(plots.e_rotate_pattern(a, b, title=t, rotate=rotate, name=f"e_rotate_{i}"))
+                            for i, (a, b, t) in enumerate( ((0.4, 0, "e1r > 0: radial"), (-0.4, 0, "e1r < 0: tangential"),
+                                            (0, 0.4, "e2r > 0: anti-clockwise"), (0, -0.4, "e2r < 0: clockwise")))])
         names = ["wi_d", "wi_e1", "wi_e2", "wi_g", "wi_pe1", "wi_pe2", "wi_gamma1", "wi_gamma2", "wi_camera"]
         controls = pn.Param(self.state, parameters=names, show_name=False, width=300,
                             widgets={n: pn.widgets.FloatSlider for n in names if n != "wi_camera"})
@@ -498,26 +508,35 @@ class Dashboard(pn.viewable.Viewer):
 
     # -- layout -----------------------------------------------------------------------
 
+    def _control(self, name, kind):
+        """A widget for one state parameter (css class ``ctl-<name>`` for tests),
+        labelled even when Panel's widget has no title (button groups)."""
+        p = self.state.param[name]
+        kwargs = dict(css_classes=[f"ctl-{name}"], sizing_mode="stretch_width")
+        if "description" in kind.param:  # a tooltip where the widget has one (sliders do not)
+            kwargs["description"] = p.doc
+        if kind in (pn.widgets.RadioButtonGroup, pn.widgets.CheckButtonGroup):
+            widget = kind.from_param(p, button_type="primary", button_style="outline", **kwargs)
+            return pn.Column(pn.pane.HTML(f"<span style='font-size: 0.9em'>{p.label}</span>",
+                                          margin=(5, 10, -8, 10)), widget, sizing_mode="stretch_width")
+        return kind.from_param(p, **kwargs)
+
     def controls(self):
         """The sidebar: the pipeline and display controls, grouped."""
-        s = self.state
         # Plain sliders: one Bokeh model each (the "editable" ones are five), so a session is cheaper.
-        slider = pn.widgets.FloatSlider
+        slider, buttons = pn.widgets.FloatSlider, pn.widgets.RadioButtonGroup
         widgets = {"star_field": pn.widgets.Select, "omega_star": slider, "fit_order": pn.widgets.IntSlider,
-                   "method": pn.widgets.RadioButtonGroup, "distortion": pn.widgets.Select,
-                   "weight_rule": pn.widgets.RadioButtonGroup, "omega_min": slider, "omega_fixed": slider,
-                   "small_range": pn.widgets.RangeSlider, "large_min": slider, "large_min_figures": slider,
-                   "e_max": slider, "stages": pn.widgets.CheckButtonGroup, "chips": pn.widgets.CheckButtonGroup,
+                   "method": buttons, "distortion": pn.widgets.Select, "weight_rule": buttons,
+                   "omega_min": slider, "omega_fixed": slider, "small_range": pn.widgets.RangeSlider,
+                   "large_min": slider, "large_min_figures": slider, "e_max": slider,
+                   "stages": pn.widgets.CheckButtonGroup, "chips": pn.widgets.CheckButtonGroup,
                    "radial_bins": pn.widgets.IntSlider, "whisker_scale": slider}
         groups = (("PSF from stars", ["star_field", "omega_star", "fit_order", "method", "distortion"]),
                   ("Galaxies", ["weight_rule", "omega_min", "omega_fixed", "small_range", "large_min",
                                 "large_min_figures", "e_max"]),
                   ("Display", ["stages", "chips", "radial_bins", "whisker_scale"]))
-        # css class ctl-<parameter> on each widget: browser tests and benchmarks find controls by it
-        cards = [pn.Card(pn.Param(s, parameters=names, show_name=False, sizing_mode="stretch_width",
-                                  widgets={n: {"type": widgets[n], "css_classes": [f"ctl-{n}"]} for n in names}),
-                         title=title, sizing_mode="stretch_width", collapsible=True)
-                 for title, names in groups]
+        cards = [pn.Card(*[self._control(n, widgets[n]) for n in names], title=title,
+                         sizing_mode="stretch_width", collapsible=True) for title, names in groups]
         return pn.Column(*cards, sizing_mode="stretch_width")
 
     def _header(self):
@@ -531,15 +550,29 @@ class Dashboard(pn.viewable.Viewer):
                                    visible=self.param.message.rx.bool(), name="error_alert"))
         return items
 
-    def _ensure_built(self, view):
-        """Build a tab's content the first time it is shown (a session pays only for what it opens)."""
+    def _ensure_built(self, view, defer=True):
+        """Build a tab's content the first time it is shown (a session pays only
+        for what it opens).  On a server the tab first shows the loading
+        indicator and builds on the next tick (first plots take a second or more)."""
         holder = self._holders[view]
-        if not holder.objects:
-            holder.objects = [getattr(self, f"_tab_{view}")()]
+        if holder.objects:
+            return
+
+        def build():
+            try:
+                holder.objects = [getattr(self, f"_tab_{view}")()]
+            finally:
+                holder.loading = False
+        doc = pn.state.curdoc
+        if defer and doc is not None and doc.session_context is not None:
+            holder.loading = True
+            pn.state.execute(build, schedule=True)
+        else:
+            build()
 
     def _build(self):
-        self._holders = {v: pn.Column(sizing_mode="stretch_width", name=f"tab_{v}") for v in VIEWS}
-        self._ensure_built(self.state.view)
+        self._holders = {v: pn.Column(sizing_mode="stretch_width", min_height=400, name=f"tab_{v}") for v in VIEWS}
+        self._ensure_built(self.state.view, defer=False)
         tabs = pn.Tabs(*[(VIEW_TITLES[v], self._holders[v]) for v in VIEWS], dynamic=True,
                        sizing_mode="stretch_width", name="views", active=VIEWS.index(self.state.view))
         tabs.param.watch(lambda event: setattr(self.state, "view", VIEWS[event.new]), "active")

@@ -228,9 +228,9 @@ def test_selecting_stars_shows_stamps_and_the_model(dash):
     assert field == "M4" and rows == [0, 1]
     image = next(s.data for s in sources(figure(dash, "stamps")) if "image" in s.data)["image"][0]
     image = np.asarray(image)
-    # stamps are 21 px wide, normalised to their peak: the first two are stars, the rest blank
+    # stamps are 21 px wide, normalised to their peak: the first two are stars, the rest blank (0)
     assert np.nanmax(image[:, :21]) == pytest.approx(1.0) and np.nanmax(image[:, 21:42]) == pytest.approx(1.0)
-    assert np.all(np.isnan(image[:, 42:]))
+    assert np.all(image[:, 42:] == 0)
     frame = dash._selection_frame(dash.inspect, dash.result.stars, dash.result.psf_model)
     assert len(frame) == 2 and np.all(np.isfinite(frame["model g"])), frame
 
