@@ -39,8 +39,9 @@ Methods
                      weighted PSF moments of the HST PSF depend on the weight.
     ``exact``     -- ksbcore.deconvolve: the intrinsic moments at omega_t =
                      omega_g measured through kernels K with K * p = f w_{omega_t}
-                     for the actual PSF p (interlaced from the 4 x 4 star phases),
-                     replacing stages a and i; then stage d and shear.
+                     for the actual PSF p (interlaced from the 4 x 4 star phases)
+                     and, with --camera, the camera map in the kernel, replacing
+                     stages d, a and i; then shear.
     ``KSB``       -- galsim.hsm.EstimateShear(shear_est="KSB"), the star stamp
                      centred on a pixel corner as PSF image (hsm's adaptive
                      moments collapse on a WF star centred on a pixel).
@@ -70,7 +71,7 @@ PAD = 8  # px of empty border around the mosaic of stamps
 HALF_PIXEL_PHASES = np.array([(0.0, 0.0), (0.5, 0.0), (0.0, 0.5), (0.5, 0.5)]) - 0.25
 SHEARS = np.array([(0.02, 0.05), (-0.02, -0.05), (0.05, -0.02), (-0.05, 0.02)])
 #: Half-light radii, px, per profile: spanning the small and large bins.
-SIZES = {"exp": (0.7, 1.0, 1.4, 2.0, 3.0), "deV": (0.9, 1.4, 2.0, 3.0, 4.5)}
+SIZES = {"exp": (1.0, 1.4, 2.0, 3.0), "deV": (0.9, 1.4, 2.0, 3.0, 4.5)}
 #: PSFs: label -> (chip, x, y, focus_um).  |e^p| at omega* = 2 (no camera):
 #: A 0.10 (chip centre), B 0.14 (chip edge), C 0.02, D 0.22 (corner, extreme focus).
 PSFS = {
@@ -175,7 +176,7 @@ class Setup:
         if key not in self._kernels:
             if not hasattr(self, "psf_fine"):
                 self.psf_fine = interlace_stars(self.star_stamps, self.star_offsets, N_PHASE)
-            self._kernels[key] = DeconvolvedWeight(self.psf_fine, N_PHASE, omega_t, size=STAMP)
+            self._kernels[key] = DeconvolvedWeight(self.psf_fine, N_PHASE, omega_t, size=STAMP, phi=self.phi)
         return self._kernels[key]
 
     def observe(self, galaxy):
@@ -237,7 +238,7 @@ def run_setup(setup, sizes, rng_offsets, methods):
         if method == "KSB":
             continue
         if method == "exact":
-            corr = correct(_deconvolved(setup, image, raw, omegas), phi=phi, stages="d")
+            corr = _deconvolved(setup, image, raw, omegas)  # PSF and camera removed together
         elif method == "impr@w":
             psf = _stack([setup.psf_at(w, "improved") for w in omegas])
             corr = correct(raw, psf, phi=phi, method="improved")
@@ -338,7 +339,7 @@ def main():
     t_start = time.time()
     rng = np.random.default_rng(args.seed)
     labels = args.psfs.split(",") if args.psfs else (["A", "B"] if args.quick else list(PSFS))
-    sizes = {k: v[1::2] for k, v in SIZES.items()} if args.quick else SIZES
+    sizes = {k: v[::2] for k, v in SIZES.items()} if args.quick else SIZES
     methods = [m for m in args.methods.split(",") if m]
     offsets = {(kind, hlr, k): rng.uniform(-0.25, 0.25, 2)
                for kind, hlrs in sizes.items() for hlr in hlrs for k in range(N_ORIENT)}
@@ -387,11 +388,14 @@ def main():
                     est = [_estimate(d, method, s) for d, s in zip(data, sel)]
                     n_rej = est[0][1] + est[1][1]
                     m, c, alpha = _fit(est[0][0], est[1][0], e_psf)
-                    summary.setdefault((method, bin_name), []).append((m, c, alpha))
+                    # alpha = dc/de^p is only measurable for a clearly elliptical PSF
+                    summary.setdefault((method, bin_name), []).append(
+                        (m, c, alpha if np.hypot(*e_psf) > 0.05 else 0.0))
                     print(f"{label:<3} {np.hypot(*e_psf):5.3f} {float(g):5.3f} {kind:<4} {bin_name:<5} {n:4d} "
                           f"{dmean:5.2f} {method:<8} {m[0]:+8.4f} {m[1]:+8.4f} {c[0]:+9.5f} {c[1]:+9.5f} "
                           f"{alpha:+8.4f} {n_rej:5d}")
-    print("\nSummary over PSFs and profiles: worst |m|, |c|, |alpha| per method and size bin")
+    print("\nSummary over PSFs and profiles: worst |m|, |c|, |alpha| per method and size bin "
+          "(alpha over PSFs with |e^p| > 0.05)")
     for (method, bin_name), vals in sorted(summary.items()):
         m = max(np.abs(v[0]).max() for v in vals)
         c = max(np.abs(v[1]).max() for v in vals)

@@ -64,6 +64,17 @@ Fourth-order moments
     :func:`ksbcore.distortion.sixth_moment_contraction`; the ``a`` stage
     subtracts it.  This is exact to first order for a Gaussian galaxy.
 
+Limits
+    Both stages a and i take the PSF to be a Gaussian (``p = p^i * p^a``,
+    eq:pi_Gaussian).  On Gaussian PSFs the improved chain is unbiased (tests
+    here; ``benchmarks/shear_recovery.py --control``).  On the WFPC2 optical
+    PSF, whose weighted moments depend on the weight, it is not: the
+    multiplicative shear bias is about +9% to +18% for small (1 < d' < 1.5 px)
+    and -2% to -7% for large galaxies (``benchmarks/shear_recovery.py``).
+    :mod:`ksbcore.deconvolve` measures the intrinsic ``omega_g``-weighted
+    moments exactly for any PSF from an oversampled star image and replaces
+    stages a and i (then ``stages="d"`` here).
+
 Conventions: :mod:`ksbcore.conventions`; tensors: :mod:`ksbcore.tensors`.
 """
 

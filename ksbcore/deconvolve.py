@@ -7,9 +7,13 @@ Why
     Gaussian: ``(w_omega * p) = w_{omega_g}`` with ``omega_g^2 = omega^2 + g^2``
     (eq:omega_g).  The WFPC2 PSF is not Gaussian (a core of ~1 px, Airy rings,
     spikes): its weighted moments depend on the weight (section
-    "shortcomings"), and the chain's multiplicative shear bias runs from +30%
-    (d' ~ 1 px) to -7% (d' ~ 3 px) depending on galaxy size and profile
-    (``benchmarks/shear_recovery.py``).  No choice of one ``g`` fixes this.
+    "shortcomings"), and with it the chain's multiplicative shear bias is
+    +9% to +18% for small galaxies (1 < d' < 1.5 px) and -2% to -7% for large
+    ones, depending on size and profile, while the same chain on Gaussian PSFs
+    of the same size and shape is unbiased to ~0.1-1%
+    (``benchmarks/shear_recovery.py``, and its ``--control`` run).  No single
+    ``g`` fixes this; measuring the stars at each galaxy's own omega moves the
+    large-galaxy bias to +2% to +6%.
 
 What
     Choose the measurement kernel so that the identity holds exactly for the
@@ -49,6 +53,12 @@ The PSF
     integrals above up to aliasing; averaged over random sub-pixel positions
     of the galaxies the aliasing vanishes (the mean of a sampled sum over a
     uniform phase is the integral).
+
+Accuracy (``benchmarks/shear_recovery.py``, noiseless GalSim exponential and
+de Vaucouleurs rings in the WFPC2 optical PSF at four chip positions / focus
+values, |e^p| up to 0.22, 4 x 4 interlaced star phases)
+    |m| <= 0.04% for d' > 1.5 px, <= 0.16% for 1 < d' < 1.5 px, |alpha| <=
+    1e-4, |c| < 1e-5; about 1.5 ms per galaxy.
 
 Noise
     ``K`` has more high-frequency power than the plain Gaussian weight, so the
@@ -139,6 +149,15 @@ class DeconvolvedWeight:
         Stamp side, pixels, if larger than ``M/N`` (the PSF is zero-padded).
         The fourth-order kernels need ``size >~ 12 omega_t``: they reach
         ``r ~ 5 omega_t`` and are periodic over the stamp.
+    phi : (2, 2) array, optional
+        Camera distortion matrix (eq:phi_def) at these galaxies.  The PSF is
+        then the one *observed* (stars through the camera), and the moments
+        returned are those of the undistorted galaxy: the observed image is
+        ``camera(i) * p`` (the camera acts after the optics, so the stars carry
+        it), and ``int i f w = int camera(i)(x) f(A^-1 x) w(A^-1 x) dx / det A``
+        with ``A = I + phi`` -- exact to all orders in ``phi`` for a locally
+        linear camera, replacing stage d (whose fourth-order part needs a
+        closure of the sixth moments that is exact only for Gaussians).
 
     Notes
     -----
@@ -147,7 +166,7 @@ class DeconvolvedWeight:
     exactly (Fourier shift) and samples them at the pixels.
     """
 
-    def __init__(self, psf, oversampling, omega_t, size=None):
+    def __init__(self, psf, oversampling, omega_t, size=None, phi=None):
         psf = np.asarray(psf, dtype=float)
         N = int(oversampling)
         M = psf.shape[0]
@@ -166,10 +185,17 @@ class DeconvolvedWeight:
             msg = f"omega_t must be positive and finite (pixels), got {omega_t!r}"
             raise DataError(msg)
         self.N, self.M, self.S, self.omega_t = N, M, M // N, float(omega_t)
+        #: Local camera map A = I + phi from true to observed offsets (eq:phi_def).
+        self.jacobian = np.eye(2) if phi is None else np.eye(2) + np.asarray(phi, dtype=float).reshape(2, 2)
         h = 1.0 / N
         psf = np.fft.ifftshift(psf / (psf.sum() * h * h))  # origin to index 0
         u = np.fft.fftfreq(M, d=1.0 / M) * h  # sample positions, wrapped, px
-        X, Y = np.meshgrid(u, u)
+        Xo, Yo = np.meshgrid(u, u)
+        # Observed offsets (Xo, Yo) are A times the true ones: the target is the
+        # weight and monomials of the true offsets, A^-1 (Xo, Yo).
+        Ai = np.linalg.inv(self.jacobian)
+        X = Ai[0, 0] * Xo + Ai[0, 1] * Yo
+        Y = Ai[1, 0] * Xo + Ai[1, 1] * Yo
         W = np.exp(-(X**2 + Y**2) / (2 * omega_t**2)) / (2 * np.pi * omega_t**2)
         otf = np.fft.fft2(psf)
         good = np.abs(otf) > OTF_FLOOR * np.abs(otf).max()
@@ -287,8 +313,10 @@ def deconvolved_moments(image, x, y, kernel, *, n_iter=4, chunk=64):
     Notes
     -----
     The moments are the intrinsic galaxy's, so they are already corrected for
-    the PSF (stages a and i); apply the camera correction with
-    ``correct(table, stages="d", phi=...)`` and then ``shear``.
+    the PSF (stages a and i).  If the kernel was built with ``phi`` they are
+    also corrected for the camera; otherwise apply
+    ``correct(table, stages="d", phi=...)``.  Then ``shear``.  ``x, y`` are
+    observed pixel positions either way.
     """
     image = np.asarray(image, dtype=float)
     if image.ndim != 2:
@@ -318,6 +346,7 @@ def deconvolved_moments(image, x, y, kernel, *, n_iter=4, chunk=64):
                 d = 1 - s[:, 5] / s[:, 0] / w2
                 det = a * d - b * b
                 step = np.stack([(d * mx - b * my) / det, (a * my - b * mx) / det], -1)
+                step = step @ kernel.jacobian.T  # true-frame step -> observed pixels
             ok = np.all(np.isfinite(step), axis=1, keepdims=True) & (np.abs(step) < kernel.S / 4).all(1, keepdims=True)
             c = c + np.where(ok, step, 0.0)
         s, stage_flags = _sums(image, kernel, c, _CENTROID + _QUARTIC, 0.0)

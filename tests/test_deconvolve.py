@@ -74,6 +74,26 @@ def test_intrinsic_moments_are_recovered(kind):
         results.append(out)
 
 
+def test_camera_distortion_is_removed_exactly():
+    """A galaxy seen through a camera map A = I + phi (|phi| ~ 0.05, far beyond
+    first order) in the observed PSF: with ``phi`` the kernels return the
+    undistorted galaxy's moments exactly."""
+    from ksbcore.distortion import phi_matrix
+
+    phi = phi_matrix(0.03, 0.04, -0.02, 0.01)
+    A = np.eye(2) + phi
+    Sigma = covariance(2.0, 0.35, 0.9)
+    image = _observed("wings", A @ Sigma @ A.T, [(60.2, 59.7)], (120, 120))
+    omega_t = 2.5
+    out = deconvolved_moments(image, [60.0], [60.0], DeconvolvedWeight(_psf_fine("wings"), N, omega_t, phi=phi))
+    J, J4 = moments(Sigma[None], omega_t)
+    assert_allclose(quad_tensor(out), J, rtol=1e-6, atol=1e-8)
+    assert_allclose(quartic_tensor(out), J4, rtol=1e-5, atol=1e-7)
+    assert_allclose([out["x"][0], out["y"][0]], [60.2, 59.7], rtol=0, atol=1e-6)
+    plain = deconvolved_moments(image, [60.0], [60.0], DeconvolvedWeight(_psf_fine("wings"), N, omega_t))
+    assert np.abs(quad_tensor(plain) - J).max() > 0.05  # the camera's effect is there without phi
+
+
 def test_interlaced_stars_are_the_fine_psf():
     """Stars at the N x N grid of phases interlace into the fine samples."""
     parts = _psf_parts("wings")
