@@ -27,6 +27,7 @@ from ksbcore import wfpc2
 # Okabe & Ito (2008) colour-blind-safe palette.
 PALETTE = ("#0072B2", "#D55E00", "#009E73", "#CC79A7", "#E69F00", "#56B4E9", "#F0E442", "#000000")
 CHIP_SIZE = wfpc2.CHIP_SIZE  # pixels
+CHIP_CORNER = float(np.hypot(CHIP_SIZE / 2, CHIP_SIZE / 2))  # px, radius of a chip corner from its centre
 MOSAIC_FRAME = 430  # screen px of a chevron plot's (square) frame
 PROFILE_WIDTH = 460  # screen px of a profile panel
 PROFILE_HEIGHT = 330
@@ -219,14 +220,18 @@ def profile(curves, component, *, title, name, ylim=None):
     Returns
     -------
     hv.Overlay
-        Five layers whatever the number of samples (so an update is cheap and
-        in place): a zero line, solid and dashed line segments, markers (the
-        legend, one entry per sample) and 1-sigma error bars (standard error
-        of the mean in each radial bin).
+        Three layers whatever the number of samples (each layer costs an
+        update, so few keep a control change quick and in place): solid
+        segments (the solid curves, the 1-sigma error bars -- standard error
+        of the mean in each radial bin -- and the zero line), dashed segments
+        (models and limits), and markers carrying the legend (one entry per
+        sample).
     """
     label = {"e1r": "<e1r> (radial +, tangential -)", "e2r": "<e2r> (anti-clockwise swirl +)"}[component]
     value = hv.Dimension("v", label=label)
-    points, solid, dashed, bars = [], [], [], []
+    zero = {"r": [0.0], "v": [0.0], "r1": [CHIP_CORNER], "v1": [0.0], "color": ["#999999"]}
+    solid, dashed = [zero], []
+    points = {"r": [], "v": [], "err": [], "sample": []}
     colors = {}
     for index, curve in enumerate(curves):
         table = curve.get("table")
@@ -235,28 +240,29 @@ def profile(curves, component, *, title, name, ylim=None):
         if table is None or len(table) == 0:
             continue
         r, v = _column(table, "r"), _column(table, component)
-        err = _column(table, component + "_err")
+        err = np.nan_to_num(_column(table, component + "_err"))
         ok = np.isfinite(v)
         r, v, err = r[ok], v[ok], err[ok]
-        frame = pd.DataFrame({"r": r, "v": v, "err": err, "sample": curve["label"], "color": color})
-        points.append(frame)
-        lines = pd.DataFrame({"r": r[:-1], "v": v[:-1], "r1": r[1:], "v1": v[1:], "color": color})
-        (solid if curve.get("dash", "solid") == "solid" else dashed).append(lines)
+        (solid if curve.get("dash", "solid") == "solid" else dashed).append(
+            {"r": r[:-1], "v": v[:-1], "r1": r[1:], "v1": v[1:], "color": [color] * max(len(r) - 1, 0)})
         if curve.get("errors", True):
-            bars.append(frame)
-    text = pd.Series([], dtype=object)  # empty columns of strings must not look numeric to the colour mapping
-    empty_points = pd.DataFrame({"r": [], "v": [], "err": [], "sample": text, "color": text})
-    empty_lines = pd.DataFrame({"r": [], "v": [], "r1": [], "v1": [], "color": text})
-    points = pd.concat(points, ignore_index=True) if points else empty_points
-    bars = pd.concat(bars, ignore_index=True) if bars else empty_points
-    line_opts = dict(color="color", line_width=2)
+            solid.append({"r": r, "v": v - err, "r1": r, "v1": v + err, "color": ["#555555"] * len(r)})
+        for key, values in (("r", r), ("v", v), ("err", err), ("sample", [curve["label"]] * len(r))):
+            points[key].extend(values)
+
+    def stack(parts):
+        if not parts:
+            return {"r": np.zeros(0), "v": np.zeros(0), "r1": np.zeros(0), "v1": np.zeros(0),
+                    "color": np.array([], dtype=object)}
+        out = {k: np.concatenate([np.asarray(p[k], float) for p in parts]) for k in ("r", "v", "r1", "v1")}
+        out["color"] = np.array([c for p in parts for c in p["color"]], dtype=object)
+        return out
+    points = {k: np.array(v, dtype=object if k == "sample" else float) for k, v in points.items()}
+    kdims = [_R, value, "r1", "v1"]
     layers = [
-        hv.HLine(0).opts(color="#999999", line_width=1),
-        hv.Segments(pd.concat(solid, ignore_index=True) if solid else empty_lines, kdims=[_R, value, "r1", "v1"],
-                    vdims=["color"]).opts(**line_opts),
-        hv.Segments(pd.concat(dashed, ignore_index=True) if dashed else empty_lines, kdims=[_R, value, "r1", "v1"],
-                    vdims=["color"]).opts(line_dash="dashed", **line_opts),
-        hv.ErrorBars(bars, kdims=_R, vdims=[value, "err"]).opts(color="#555555", line_width=1, alpha=0.8),
+        hv.Segments(stack(solid), kdims=kdims, vdims=["color"]).opts(color="color", line_width=2),
+        hv.Segments(stack(dashed), kdims=kdims, vdims=["color"]).opts(color="color", line_width=2,
+                                                                       line_dash="dashed"),
         hv.Scatter(points, kdims=_R, vdims=[value, "err", "sample"]).opts(
             color="sample", cmap=colors, size=6, tools=["hover"], show_legend=True),
     ]

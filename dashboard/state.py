@@ -72,6 +72,9 @@ class DashboardState(param.Parameterized):
     stages = param.ListSelector(default=list(STAGES), objects=list(STAGES), label="Correction stages shown",
                                 doc="Stages drawn in the before/after views: raw, d (camera distortion), "
                                     "d,a (+ PSF anisotropy), d,a,i (+ isotropic PSF).")
+    subsample = param.Selector(default="small", objects=["small", "large"], label="Galaxy subsample shown",
+                               doc="Which size subsample the galaxy and correction profiles show "
+                                   "(fig:er_small / fig:er_large, fig:correction_small / _large).")
     chips = param.ListSelector(default=list(wfpc2.WF_CHIPS), objects=list(wfpc2.WF_CHIPS), label="Chips",
                                doc="WF chips included in the profiles, statistics and whiskers.")
     radial_bins = param.Integer(default=8, bounds=(2, 20), label="Radial bins",

@@ -1,5 +1,5 @@
 """Serve the dashboard in a subprocess and read its Bokeh document from a page
-(shared by the browser tests and benchmarks/dashboard_latency.py).
+(used by tests/test_dashboard_browser.py and benchmarks/dashboard_latency.py).
 
 The server is ``panel serve dashboard/app.py`` exactly as the README says, on
 127.0.0.1 and a free port; it is always terminated (its whole process group).

@@ -196,11 +196,15 @@ class Dashboard(pn.viewable.Viewer):
             large_min=large_min_figures, e_max=e_max))
 
     def correction_curves(self, sample, bins, chips, small_range, large_min_figures, e_max, stages):
-        key = ("corrections", sample, bins, tuple(chips), tuple(small_range), large_min_figures, e_max,
-               tuple(stages))
-        return self._cached(key, lambda: views.correction_curves(
+        # every stage is computed once per setting; showing or hiding stages only picks among them
+        key = ("corrections", sample, bins, tuple(chips), tuple(small_range), large_min_figures, e_max)
+        every = self._cached(key, lambda: views.correction_curves(
             self.result, sample, bins=bins, chips=chips, small_range=tuple(small_range),
-            large_min=large_min_figures, e_max=e_max, stages=[s for s in views.STAGE_SUFFIX if s in stages]))
+            large_min=large_min_figures, e_max=e_max, stages=list(views.STAGE_SUFFIX)))
+        shown = [s for s in views.STAGE_SUFFIX if s in stages]
+        return [{**curve, "table": curve["table"] if stage in shown else None,
+                 "errors": stage == "d,a,i" or (bool(shown) and stage == shown[-1])}
+                for stage, curve in zip(views.STAGE_SUFFIX, every)]
 
     def residuals(self, psf_model):
         return views.cached_residuals(psf_model)
@@ -235,10 +239,12 @@ class Dashboard(pn.viewable.Viewer):
     # -- plots ----------------------------------------------------------------------
 
     def _profile_pair(self, curves_of, title, name, **refs):
-        """Two DynamicMaps (<e1r>, <e2r>) of the same curves, side by side."""
+        """Two DynamicMaps (<e1r>, <e2r>) of the same curves, side by side.
+        ``title`` is a string or a callable of the bound values."""
         def panel(component):
             def draw(**values):
-                return plots.profile(curves_of(**values), component, title=f"{title}: <{component}>",
+                heading = title(**values) if callable(title) else title
+                return plots.profile(curves_of(**values), component, title=f"{heading}: <{component}>",
                                      name=f"{name}_{component}")
             return _dmap(draw, **refs)
         return [panel("e1r"), panel("e2r")]
@@ -392,32 +398,40 @@ class Dashboard(pn.viewable.Viewer):
 
     _SUBSAMPLE = ("galaxies", "radial_bins", "chips", "small_range", "large_min_figures", "e_max")
 
+    def _subsample_selector(self):
+        return pn.widgets.RadioButtonGroup.from_param(self.state.param.subsample, button_type="primary",
+                                                      button_style="outline", css_classes=["ctl-subsample"])
+
     def _tab_galaxies(self):
         f = self.feeds["galaxies"]
-        rows = []
-        for sample, figure in (("small", "fig:er_small"), ("large", "fig:er_large")):
-            def curves(galaxies, radial_bins, chips, small_range, large_min_figures, e_max, sample=sample):
-                return self.galaxy_curves(sample, radial_bins, chips, small_range, large_min_figures, e_max)
-            rows += self._profile_pair(curves, f"{figure}: {sample} galaxies", f"er_{sample}",
-                                       **self._refs(f, *self._SUBSAMPLE))
+
+        def curves(galaxies, radial_bins, chips, small_range, large_min_figures, e_max, subsample):
+            return self.galaxy_curves(subsample, radial_bins, chips, small_range, large_min_figures, e_max)
+
+        def title(subsample, **values):
+            return f"fig:er_{subsample}: {subsample} galaxies (raw)"
         return pn.Column(_markdown(
             "Raw galaxy profiles per size subsample (small: d' in the small range; large: d' above the figures' "
             "bound), with the combined stars (the d → 0 limit), the camera distortion (d → ∞) and the "
-            "simplified model eq:comb for the same galaxies."), pn.FlexBox(*rows, sizing_mode="stretch_width"))
+            "simplified model eq:comb for the same galaxies."), self._subsample_selector(),
+            pn.FlexBox(*self._profile_pair(curves, title, "er", **self._refs(f, *self._SUBSAMPLE, "subsample")),
+                       sizing_mode="stretch_width"))
 
     def _tab_corrections(self):
         f = self.feeds["corrections"]
-        rows = []
-        for sample, figure in (("small", "fig:correction_small"), ("large", "fig:correction_large")):
-            def curves(galaxies, radial_bins, chips, small_range, large_min_figures, e_max, stages, sample=sample):
-                return self.correction_curves(sample, radial_bins, chips, small_range, large_min_figures, e_max,
-                                              stages)
-            rows += self._profile_pair(curves, f"{figure}: {sample} galaxies", f"corr_{sample}",
-                                       **self._refs(f, *self._SUBSAMPLE, "stages"))
+
+        def curves(galaxies, radial_bins, chips, small_range, large_min_figures, e_max, stages, subsample):
+            return self.correction_curves(subsample, radial_bins, chips, small_range, large_min_figures, e_max,
+                                          stages)
+
+        def title(subsample, **values):
+            return f"fig:correction_{subsample}: {subsample} galaxies"
         return pn.Column(_markdown(
             "Galaxy profiles at each correction stage (d: camera distortion, a: PSF anisotropy, i: isotropic "
-            "PSF). Error bars on the last stage shown; the others are similar."),
-            pn.FlexBox(*rows, sizing_mode="stretch_width"))
+            "PSF). Error bars on the last stage shown; the others are similar."), self._subsample_selector(),
+            pn.FlexBox(*self._profile_pair(curves, title, "corr",
+                                           **self._refs(f, *self._SUBSAMPLE, "stages", "subsample")),
+                       sizing_mode="stretch_width"))
 
     def _tab_table(self):
         f = self.feeds["table"]

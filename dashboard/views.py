@@ -47,13 +47,23 @@ def good_stars(table):
     return (np.asarray(table["flags"]) & STAR_BAD) == 0
 
 
+_COMBINED = {}
+
+
 def star_table(result, field):
-    """One star field's table, or every field stacked for ``"combined"``."""
+    """One star field's table, or every field stacked for ``"combined"``
+    (kept per star-table dict, which the pipeline caches: vstack is slow)."""
     if field in result.stars:
         return result.stars[field]
-    names = list(result.params.star_fields) or list(result.stars)
-    tables = [result.stars[n] for n in names if n in result.stars]
-    return vstack(tables, metadata_conflicts="silent") if tables else None
+    names = tuple(result.params.star_fields) or tuple(result.stars)
+    key = (id(result.stars), names)
+    hit = _COMBINED.get(key)
+    if hit is None or hit[0] is not result.stars:
+        if len(_COMBINED) >= 16:
+            _COMBINED.pop(next(iter(_COMBINED)))
+        tables = [result.stars[n] for n in names if n in result.stars]
+        hit = _COMBINED[key] = (result.stars, vstack(tables, metadata_conflicts="silent") if tables else None)
+    return hit[1]
 
 
 def combined_label(result):

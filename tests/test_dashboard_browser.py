@@ -5,7 +5,7 @@ data in the page's Bokeh document, never on pixels."""
 import numpy as np
 import pytest
 
-from dashboard_server import CHROMIUM, CHROMIUM_ARGS, figure_data, serve, wait_for_figures
+from dashboard.testing import CHROMIUM, CHROMIUM_ARGS, figure_data, serve, wait_for_figures
 
 pytestmark = pytest.mark.browser
 
@@ -15,8 +15,8 @@ TAB_FIGURES = {
     "PSF": ["stars_0", "stars_1", "psf_fit", "model_psf", "stamps"],
     "PSF fit QA": ["residual_fit", "residual_heldout", "residual_mag", "residual_order"],
     "Profiles (fig:inst)": ["inst_e1r", "inst_e2r"],
-    "Galaxies vs model": ["er_small_e1r", "er_small_e2r", "er_large_e1r", "er_large_e2r"],
-    "Corrections": ["corr_small_e1r", "corr_small_e2r", "corr_large_e1r", "corr_large_e2r"],
+    "Galaxies vs model": ["er_e1r", "er_e2r"],
+    "Corrections": ["corr_e1r", "corr_e2r"],
     "Validity (fig:errors)": ["errors_a", "errors_b", "errors_c"],
     "Recovered shear": ["shear"],
     "Teaching": ["whatif_image", "whatif_stages"],
@@ -45,7 +45,8 @@ def console_errors(page):
 def open_app(page, url):
     errors = console_errors(page)
     page.set_viewport_size({"width": 1600, "height": 1000})
-    page.goto(url, timeout=120000)
+    # the tiny data set has no galaxy with d' < 1.5 px (conftest.py): show the large ones
+    page.goto(url + "?subsample=large", timeout=120000)
     wait_for_figures(page, ["wf_shear"], timeout=120000)
     return errors
 
@@ -78,8 +79,6 @@ def test_every_tab_renders_its_plots(page, app_url):
         for name in names:
             data = figure_data(page, name)
             assert data is not None, f"{tab}: no figure {name}"
-            if name.startswith("corr_small"):
-                continue  # the tiny data set has no galaxy with d' < 1.5 px (conftest.py)
             assert any(len(next(iter(d.values()), [])) for d in data), f"{tab}: {name} has no data"
     page.locator(".bk-tab", has_text="Table (tab:stats)").first.click()
     page.get_by_text("camera distortion").first.wait_for(timeout=60000)

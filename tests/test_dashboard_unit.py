@@ -56,8 +56,12 @@ def test_profile_keeps_its_layers_whatever_the_samples():
                          title="t", name="p")
     empty = plots.profile([{"label": "a", "table": None}], "e1r", title="t", name="p")
     assert [type(e).__name__ for e in full] == [type(e).__name__ for e in empty]
-    scatter = full.get(4)
+    scatter = full.get(2)
     assert list(scatter.data["v"]) == [0.01, 0.02, 0.01, 0.02], "the NaN (empty) bin is not drawn"
+    # solid layer: the zero line, the solid curve (1 segment) and its 2 error bars, of +-1 sigma
+    solid = {k: np.asarray(full.get(0).dimension_values(k)) for k in ("r", "v", "r1", "v1")}
+    bar = solid["r"] == solid["r1"]
+    assert len(solid["r"]) == 1 + 1 + 2 + 2 and np.allclose((solid["v1"] - solid["v"])[bar], 0.002), solid
 
 
 # --- state, URL, arguments -------------------------------------------------------------
@@ -178,8 +182,8 @@ def test_hidden_tabs_do_not_follow(dash):
 
 
 def test_stages_and_e_cut(dash):
-    dash.state.view = "corrections"
-    fig = figure(dash, "corr_large_e1r")
+    dash.state.param.update(view="corrections", subsample="large")
+    fig = figure(dash, "corr_e1r")
 
     def samples():
         data = next(s.data for s in sources(fig) if "v" in s.data and "err" in s.data)
