@@ -40,6 +40,12 @@ ORDER_SCAN = range(0, 8)  # PSF fit orders of the residual-vs-order view
 KEY_PSF, KEY_SMALL = 0.1, 0.01  # |e| of the scale key: PSF whiskers, distortion and residual whiskers
 
 
+_SHOW_LOADING_JS = f"""
+const extra = ['pn-loading', 'pn-{pn.config.loading_spinner}'];
+target.css_classes = [...target.css_classes.filter((c) => !extra.includes(c)), ...extra];
+"""
+
+
 def _dmap(function, **references):
     """A DynamicMap of ``function`` bound to parameters (updates in place)."""
     return hv.DynamicMap(pn.bind(function, **references))
@@ -102,6 +108,8 @@ class Dashboard(pn.viewable.Viewer):
 
     def __init__(self, pipeline, *, location=None, **params):
         super().__init__(**params)
+        # the page's main column, filled on first view; the loading indicator goes on it
+        self._layout = pn.Column(sizing_mode="stretch_width", name="dashboard")
         self.pipeline = pipeline
         self.dataset = pipeline.dataset
         self.state = DashboardState.for_dataset(self.dataset)
@@ -121,7 +129,6 @@ class Dashboard(pn.viewable.Viewer):
         self.state.param.watch(lambda *events: self._sync_feed(), display)
         self.param.watch(lambda event: self._memo.clear(), "result")
         self.param.watch(lambda event: self._sync_feed(), "inspect")
-        self._layout = None
 
     def _sync_feed(self, view=None):
         """Copy the result and controls to the tab on show (changed values only)."""
@@ -132,6 +139,11 @@ class Dashboard(pn.viewable.Viewer):
         changed = {k: v for k, v in values.items() if not _same(getattr(feed, k), v)}
         if changed:
             feed.param.update(**changed)
+        if self._layout.objects and not self.busy:
+            # clear an indicator the browser showed (see _busy_link): the server's own value is
+            # False already, so set and unset it; the two changes reach the page as one
+            self._layout.loading = True
+            self._layout.loading = False
 
     # -- recomputation ----------------------------------------------------------
 
@@ -159,16 +171,14 @@ class Dashboard(pn.viewable.Viewer):
         # Show the indicator first: the change is sent when this callback returns,
         # and the work runs on the next tick of the event loop.
         self.busy = True
-        if self._layout is not None:
-            self._layout.loading = True
+        self._layout.loading = True
 
         def finish():
             try:
                 self._recompute(names)
             finally:
                 self.busy = False
-                if self._layout is not None:
-                    self._layout.loading = False
+                self._layout.loading = False
         pn.state.execute(finish, schedule=True)
 
     def _cached(self, key, make):
@@ -350,7 +360,7 @@ class Dashboard(pn.viewable.Viewer):
             # the stamps sit inside the FlexBox: a figure after a FlexBox leaves the FlexBox's
             # figures unpainted (Panel 1.9 / Bokeh 3.9)
             pn.FlexBox(*stars, _dmap(fitted, **self._refs(f, "psf_grid", "whisker_scale", "chips", "fit_order")),
-                       pn.Column(pn.widgets.Select.from_param(self.state.param.focus, width=200),
+                       pn.Column(self._busy_link(pn.widgets.Select.from_param(self.state.param.focus, width=200)),
                                  _dmap(model, **self._refs(f, "model_psf", "focus", "whisker_scale", "chips"))),
                        stamps, sizing_mode="stretch_width"),
             table)
@@ -399,8 +409,8 @@ class Dashboard(pn.viewable.Viewer):
     _SUBSAMPLE = ("galaxies", "radial_bins", "chips", "small_range", "large_min_figures", "e_max")
 
     def _subsample_selector(self):
-        return pn.widgets.RadioButtonGroup.from_param(self.state.param.subsample, button_type="primary",
-                                                      button_style="outline", css_classes=["ctl-subsample"])
+        return self._busy_link(pn.widgets.RadioButtonGroup.from_param(
+            self.state.param.subsample, button_type="primary", button_style="outline", css_classes=["ctl-subsample"]))
 
     def _tab_galaxies(self):
         f = self.feeds["galaxies"]
@@ -462,7 +472,8 @@ class Dashboard(pn.viewable.Viewer):
                       "ω = max(ω_min, d), corrected, and compared with the true weighted ellipticity; "
                       "Δe = Δe(0) + f(e) ê (eq:error_model), h = [f' + f/e]/2 (eq:delta_delta_e). "
                       "The first view of a new setting takes a few seconds." + note),
-            pn.widgets.RadioButtonGroup.from_param(self.state.param.validity_psf),
+            self._busy_link(pn.widgets.RadioButtonGroup.from_param(self.state.param.validity_psf,
+                                                                   button_type="primary", button_style="outline")),
             pn.FlexBox(
                 panel(lambda t: plots.validity_constant(t, title="fig:errors (a): constant term Δe(0)",
                                                         name="errors_a")),
@@ -530,10 +541,18 @@ class Dashboard(pn.viewable.Viewer):
         if "description" in kind.param:  # a tooltip where the widget has one (sliders do not)
             kwargs["description"] = p.doc
         if kind in (pn.widgets.RadioButtonGroup, pn.widgets.CheckButtonGroup):
-            widget = kind.from_param(p, button_type="primary", button_style="outline", **kwargs)
+            widget = self._busy_link(kind.from_param(p, button_type="primary", button_style="outline", **kwargs))
             return pn.Column(pn.pane.HTML(f"<span style='font-size: 0.9em'>{p.label}</span>",
                                           margin=(5, 10, -8, 10)), widget, sizing_mode="stretch_width")
-        return kind.from_param(p, **kwargs)
+        widget = kind.from_param(p, **kwargs)
+        return self._busy_link(widget)
+
+    def _busy_link(self, widget):
+        """Show the loading indicator the moment the widget changes, in the
+        browser (a server callback cannot show it before its own work is
+        done); :meth:`_sync_feed` clears it when the plots are updated."""
+        widget.jslink(self._layout, code={"value": _SHOW_LOADING_JS})
+        return widget
 
     def controls(self):
         """The sidebar: the pipeline and display controls, grouped."""
@@ -593,11 +612,11 @@ class Dashboard(pn.viewable.Viewer):
         self.state.param.watch(lambda event: self._ensure_built(event.new), "view")
         self.state.param.watch(lambda event: setattr(tabs, "active", VIEWS.index(event.new)), "view")
         self.tabs = tabs
-        return pn.Column(*self._header(), tabs, sizing_mode="stretch_width")
+        return [*self._header(), tabs]
 
     def __panel__(self):
-        if self._layout is None:
-            self._layout = self._build()
+        if not self._layout.objects:
+            self._layout.objects = self._build()
         return self._layout
 
 
