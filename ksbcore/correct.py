@@ -73,16 +73,12 @@ Limits
     and -2% to -7% for large galaxies (``benchmarks/shear_recovery.py``).
     :mod:`ksbcore.deconvolve` measures the intrinsic ``omega_g``-weighted
     moments exactly for any PSF from an oversampled star image and replaces
-    stages a and i (then ``stages="d"`` here).
+    stages a and i (and d, given the camera's ``phi``).
 
 Conventions: :mod:`ksbcore.conventions`; tensors: :mod:`ksbcore.tensors`.
 """
 
-import sys
-import types
-
 import numpy as np
-from astropy.table import Table
 
 from . import flags as fl
 from .distortion import _inv_omega2, sixth_moment_contraction, undistort_moments
@@ -395,14 +391,3 @@ def merge_stages(stage_tables, columns=("e1", "e2", "d2", "lam", "mu1", "mu2", "
             out[f"{col}_{stage}"] = tab[col]
     return out
 
-
-class _CallableModule(types.ModuleType):
-    """The public contract calls ``ksbcore.correct(...)``, but importing the
-    submodule ``ksbcore.correct`` binds the *module* to that package attribute;
-    making the module callable keeps both spellings working."""
-
-    def __call__(self, *args, **kwargs):
-        return correct(*args, **kwargs)
-
-
-sys.modules[__name__].__class__ = _CallableModule

@@ -16,9 +16,6 @@ handedness; it is reported as a check, not used.  The shear is
 ``G = 2``.  Conventions: :mod:`ksbcore.conventions`.
 """
 
-import sys
-import types
-
 import numpy as np
 
 from .errors import DataError
@@ -123,14 +120,3 @@ def shear(corrected, *, weights=None):
     out["sigma_e"] = float(np.sqrt((w * (e1**2 + e2**2)).sum() / sw / 2))
     return {k: (float(v) if k not in ("n", "n_rejected") else v) for k, v in out.items()}
 
-
-class _CallableModule(types.ModuleType):
-    """The public contract calls ``ksbcore.shear(table)``, but importing the
-    submodule ``ksbcore.shear`` binds the *module* to that package attribute;
-    making the module callable keeps both spellings working."""
-
-    def __call__(self, *args, **kwargs):
-        return shear(*args, **kwargs)
-
-
-sys.modules[__name__].__class__ = _CallableModule

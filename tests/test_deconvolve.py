@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from numpy.testing import assert_allclose
 
-from closed_forms import covariance, gauss_j4, moments
+from closed_forms import covariance, moments
 from ksbcore import flags as fl
 from ksbcore.deconvolve import DeconvolvedWeight, deconvolved_moments, interlace_stars
 from ksbcore.errors import DataError
