@@ -105,6 +105,28 @@ def test_a_control_changes_the_plotted_data(page, app_url):
     assert errors == [], errors
 
 
+def test_selecting_stars_shows_their_stamps(page, app_url):
+    errors = open_app(page, app_url)
+    page.locator(".bk-tab", has_text="PSF").first.click()
+    wait_for_figures(page, ["stars_0", "stamps"])
+    # what the tap / box-select tools do: set the selection of the star markers
+    page.evaluate("""() => {
+        const fig = Bokeh.documents[0].get_model_by_name('stars_0');
+        const markers = fig.renderers.find((r) => r.glyph && r.glyph.type === 'Scatter');
+        markers.data_source.selected.indices = [0, 1, 2];
+    }""")
+    # three stamps, each normalised to its peak (1), appear in the strip; the rest stays blank
+    page.wait_for_function("""() => {
+        const fig = Bokeh.documents[0].get_model_by_name('stamps');
+        const image = fig.renderers[0].data_source.data.image[0];
+        const flat = ArrayBuffer.isView(image) ? image : image.flat();
+        return Math.max(...flat) > 0.99;
+    }""", timeout=60000)
+    # and the table of their moments with the fitted PSF there
+    page.get_by_text("model g").first.wait_for(timeout=30000)
+    assert errors == [], errors
+
+
 def test_the_url_reproduces_the_view(page, app_url):
     errors = console_errors(page)
     page.goto(app_url + "?view=profiles&radial_bins=5", timeout=120000)
