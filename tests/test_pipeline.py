@@ -6,7 +6,6 @@ distortion (hence ``distortion="none"``).
 """
 
 import dataclasses
-import time
 
 import numpy as np
 import pytest
@@ -157,11 +156,9 @@ def test_cheap_parameter_changes_do_not_remeasure(tiny_dataset):
     base = pipe.run(PARAMS)
     calls = dict(pipe.calls)
     cheap = dataclasses.replace(PARAMS, e_max=0.7, small_range=(1.1, 1.6), large_min=2.0, radial_bins=4)
-    start = time.perf_counter()
     res = pipe.run(cheap)
-    elapsed = time.perf_counter() - start
     assert pipe.calls == calls, f"{calls} -> {pipe.calls}"
-    assert elapsed < 0.3, f"cheap re-run took {elapsed:.3f} s"
+    # How fast the cheap re-run is belongs to benchmarks/bench_pipeline.py, not to a test.
     assert len(res.profiles[("camera distortion", "")]) == 4
     assert res.galaxies["large"].sum() < base.galaxies["large"].sum()
     # a new fit order refits and re-corrects, but measures nothing
