@@ -167,7 +167,6 @@ def test_validity_errors_round_gaussian_psf_is_exact():
     """With a round Gaussian PSF and Gaussian galaxies the isotropic correction is
     exact (eq:jij_icorrection) and there is no anisotropy to correct, so the
     errors of eq:error_model vanish up to the rendering (< 1e-3)."""
-    pytest.importorskip("ksbcore.correct")
     table = dg.validity_errors((0.8, 0.0, 0.8), sizes=(1.5, 3.0), ellipticities=(0.0, 0.3, 0.6), scale=0.25)
     for name in ("de0_1", "de0_2", "f", "h", "de_rms"):
         worst = np.max(np.abs(table[name]))
@@ -179,7 +178,6 @@ def test_validity_errors_anisotropic_psf_is_corrected():
     """A Gaussian PSF with e^p = (0.05, 0) leaves a round galaxy with observed
     ellipticity f_d e^p (eq:fd); after the anisotropic correction (first order in
     e^p, eq:jij_acorrection) the residual Delta e(0) is much smaller."""
-    pytest.importorskip("ksbcore.correct")
     g2, ep = 0.8, 0.05
     table = dg.validity_errors((g2 * (1 + ep), 0.0, g2 * (1 - ep)), sizes=(1.5,), ellipticities=(0.0, 0.4),
                                scale=0.25)

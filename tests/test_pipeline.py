@@ -141,7 +141,6 @@ def test_shear_recovers_the_input(result):
     """Rings of 8 position angles cancel the intrinsic ellipticities, so the
     recovered shear per chip is the input one up to the method's response error
     (a few % of gamma) and the pixel noise (~1e-4)."""
-    pytest.importorskip("ksbcore.shear")
     shear = result.shear
     assert set(shear.colnames) >= {"pointing", "chip", "n", "G", "gamma1", "gamma2", "gamma1_err", "gamma2_err",
                                    "gamma1_true", "gamma2_true"}
@@ -189,7 +188,6 @@ def test_process_pointing_is_pure_and_matches_the_pipeline(pipe, result):
 
 
 def test_run_to_directory_and_cli(tiny_dataset, tmp_path):
-    pytest.importorskip("ksbcore.shear")
     out = tmp_path / "out"
     res = pl.run_to_directory(tiny_dataset, out, PARAMS)
     for name in ("galaxies.fits", "stars.fits", "psf_model.ecsv", "stats.ecsv", "shear.ecsv"):
