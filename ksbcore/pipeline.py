@@ -247,12 +247,12 @@ def _image_arrays(images):
 def sky_and_noise(image):
     """Sky level and pixel-noise rms of a sparse image, image units.
 
-    The median and 1.4826 x the median absolute deviation of every other
-    pixel, recomputed twice without the pixels more than 3 sigma above the
+    The median and 1.4826 x the median absolute deviation of every 4th pixel
+    along x and y, recomputed twice without the pixels more than 3 sigma above the
     sky (the objects).  For a sky-subtracted or noiseless image the sky is ~0
     and subtracting it changes nothing.
     """
-    sample = image[::2, ::2].ravel()
+    sample = image[::4, ::4].ravel()  # 40,000 pixels of a WFPC2 chip: ample for a median
     sample = sample[np.isfinite(sample)]
     if sample.size == 0:
         return 0.0, 0.0
@@ -443,7 +443,8 @@ def measure_pointing(images, catalogue, params):
         ``noise`` (pixel rms), ``dprime = sqrt(d2)`` (pixels), in catalogue order.
     """
     table = _measure_field(images, catalogue, galaxy_omega(catalogue, params), "galaxy catalogue")
-    table["dprime"] = np.sqrt(np.asarray(table["d2"], float))
+    with np.errstate(invalid="ignore"):  # NaN for a non-positive d2 (flagged)
+        table["dprime"] = np.sqrt(np.asarray(table["d2"], float))
     return table
 
 
@@ -592,11 +593,8 @@ class Pipeline:
     def _field_inputs(self, name):
         def read():
             spec = self.dataset.field(name)
-            images = spec.read_images()
-            catalogue = spec.read_catalogue()
-            from .io import check_on_image
-            check_on_image(catalogue, images, str(spec.catalogue))
-            return images, catalogue
+            # positions off the chip are flagged OFF_IMAGE per object, not an error
+            return spec.read_images(), spec.read_catalogue()
         return self._cached("inputs", name, read)
 
     # -- stars
@@ -680,8 +678,6 @@ class Pipeline:
             pieces = []
             for spec in self.dataset.of_kind("galaxies"):
                 images, catalogue = spec.read_images(), spec.read_catalogue()
-                from .io import check_on_image
-                check_on_image(catalogue, images, str(spec.catalogue))
                 self.calls["measure_galaxies"] += 1
                 table = measure_pointing(images, catalogue, params)
                 table["pointing"] = np.full(len(table), str(spec.meta.get("pointing", spec.name)))
