@@ -1,9 +1,15 @@
 """GalSim simulation of WFPC2 images (optional extra ``sim``: galsim, sep).
 
-Nothing else in ksbcore imports this package.  See :mod:`.optics` for the PSF
-model and :mod:`.fields` for the simulated data set (:func:`make_sample_data`).
+Nothing else in ksbcore imports this package.
+
+- :mod:`.optics`: the WFPC2 optical PSF from Tiny Tim's numbers
+  (:func:`wfpc2_psf`, :func:`draw_psf_stamp`, :class:`PSFState`);
+- :mod:`.render`: PSF grids, camera distortion, detector and noise;
+- :mod:`.fields`: model-PSF grids, star fields, Survey-Strip galaxy fields;
+- :mod:`.dataset`: :func:`make_sample_data`, the shipped sample data.
 """
 
-from .optics import draw_psf_stamp, wfpc2_psf  # noqa: F401
+from .dataset import make_sample_data
+from .optics import PSFState, draw_psf_stamp, wfpc2_psf
 
-__all__ = ["wfpc2_psf", "draw_psf_stamp"]
+__all__ = ["make_sample_data", "wfpc2_psf", "draw_psf_stamp", "PSFState"]

@@ -73,7 +73,7 @@ __all__ = [
     "HST_DIAMETER_M", "OBSCURATION", "STRUT_THICK", "PIXEL_SCALE_ARCSEC",
     "CAMERA_ROTATION_DEG", "TINYTIM_ZERNIKES", "TINYTIM_FIELD", "CHARGE_DIFFUSION_KERNEL",
     "tinytim_zernikes", "chip_frame_aberrations", "lam_over_diam_px",
-    "wfpc2_psf", "draw_psf_stamp", "charge_diffusion", "apply_jacobian", "PSFState",
+    "wfpc2_psf", "draw_psf_stamp", "charge_diffusion", "apply_jacobian", "PSFState", "PUPIL_SAMPLING",
 ]
 
 #: Effective wavelength of F814W used for the monochromatic PSF, nm (the
@@ -251,12 +251,20 @@ def lam_over_diam_px(chip, wavelength_nm=DEFAULT_WAVELENGTH_NM):
     return np.rad2deg(rad) * 3600.0 / PIXEL_SCALE_ARCSEC[_check_chip(chip)]
 
 
-@lru_cache(maxsize=4096)
-def _optical_psf(chip, wavelength_nm, aberrations):
+#: GalSim's pupil sampling ``(oversampling, pad_factor)``: the defaults
+#: (accurate: weighted e within ~1e-4 of a 2x finer pupil) and a coarse,
+#: ~10x faster setting (e within ~1e-3) for tests of the machinery.
+PUPIL_SAMPLING = {False: (1.5, 1.5), True: (1.0, 1.0)}
+
+
+@lru_cache(maxsize=8)
+def _optical_psf(chip, wavelength_nm, aberrations, fast=False):
+    oversampling, pad_factor = PUPIL_SAMPLING[bool(fast)]
     return galsim.OpticalPSF(
         lam_over_diam=lam_over_diam_px(chip, wavelength_nm), aberrations=list(aberrations),
         annular_zernike=True, obscuration=OBSCURATION, nstruts=4, strut_thick=STRUT_THICK,
-        strut_angle=-CAMERA_ROTATION_DEG[chip] * galsim.degrees)
+        strut_angle=-CAMERA_ROTATION_DEG[chip] * galsim.degrees,
+        oversampling=oversampling, pad_factor=pad_factor)
 
 
 def _as_wavelengths(wavelength_nm, weights):
@@ -271,7 +279,7 @@ def _as_wavelengths(wavelength_nm, weights):
 
 
 def wfpc2_psf(chip, x, y, focus_um=-1.5, wavelength_nm=DEFAULT_WAVELENGTH_NM, weights=None,
-              extra_aberrations=None, flux=1.0):
+              extra_aberrations=None, flux=1.0, fast=False):
     """The optical PSF of a WFPC2 chip at one position, as a GalSim profile.
 
     Parameters
@@ -291,6 +299,8 @@ def wfpc2_psf(chip, x, y, focus_um=-1.5, wavelength_nm=DEFAULT_WAVELENGTH_NM, we
         Extra Noll terms in the detector frame, waves RMS at 547 nm.
     flux : float
         Total flux.
+    fast : bool
+        Coarser pupil sampling (:data:`PUPIL_SAMPLING`), ~10x faster, for tests.
 
     Returns
     -------
@@ -311,7 +321,7 @@ def wfpc2_psf(chip, x, y, focus_um=-1.5, wavelength_nm=DEFAULT_WAVELENGTH_NM, we
         # Rounding keeps the cache useful for repeated positions without
         # changing the PSF (1e-7 waves is far below any effect).
         key = tuple(np.round(aber, 7).tolist())
-        parts.append(_optical_psf(int(chip), float(wave), key).withFlux(flux * weight))
+        parts.append(_optical_psf(int(chip), float(wave), key, bool(fast)).withFlux(flux * weight))
     return parts[0] if len(parts) == 1 else galsim.Sum(parts)
 
 
@@ -422,9 +432,12 @@ class PSFState:
         ``A`` above, waves RMS at 547 nm at 400 px from the chip centre.
     astig_waves : (float, float)
         Constant ``(Z5, Z6)``, waves RMS at 547 nm.
+    fast : bool
+        Build the PSFs with the coarse pupil sampling (tests only).
     """
 
-    def __init__(self, name, focus_um=-1.5, radial_astig_waves=0.0, astig_waves=(0.0, 0.0)):
+    def __init__(self, name, focus_um=-1.5, radial_astig_waves=0.0, astig_waves=(0.0, 0.0), fast=False):
+        self.fast = bool(fast)
         self.name = str(name)
         self.focus_um = float(focus_um)
         self.radial_astig_waves = float(radial_astig_waves)
@@ -453,7 +466,11 @@ class PSFState:
     def psf(self, chip, x, y, wavelength_nm=DEFAULT_WAVELENGTH_NM, weights=None, flux=1.0):
         """:func:`wfpc2_psf` at ``(x, y)`` in this state."""
         return wfpc2_psf(chip, x, y, self.focus_um, wavelength_nm, weights,
-                         self.extra_aberrations(x, y), flux)
+                         self.extra_aberrations(x, y), flux, self.fast)
+
+    def with_fast(self, fast=True):
+        """A copy with the coarse (``fast=True``) or accurate pupil sampling."""
+        return PSFState(self.name, self.focus_um, self.radial_astig_waves, self.astig_waves, fast)
 
 
 #: Radius at which :class:`PSFState` quotes its radial astigmatism, pixels.

@@ -1,0 +1,544 @@
+"""Assemble the simulated WFPC2 data set: :func:`make_sample_data`.
+
+Layout of the written directory (``dataset.toml`` is the manifest read by
+:func:`ksbcore.io.load_dataset`)::
+
+    dataset.toml                 simulated = true, fields, truth
+    README.md                    how it was made, what is true, measured facts
+    model_psf/model_m1.5.fits    model-PSF grids (kind "model_psf"), + .ecsv
+    model_psf/model_p2.0.fits
+    model_psf/model_m5.0.fits
+    stars/m4.fits, m4.ecsv       star fields (kind "stars")
+    stars/ngc6572.fits, .ecsv
+    strip/p01.fits, p01.ecsv     Survey-Strip pointings (kind "galaxies")
+    ...
+    truth/shear_truth.ecsv       pointing, chip, gamma1_true, gamma2_true
+    truth/galaxies.ecsv          every input galaxy, matched to the catalogue
+    truth/stars.ecsv             every input star, with why it is (not) usable
+    truth/psf_truth.ecsv         the true PSF of each field on a grid
+
+Images are multi-extension FITS, one ``SCI`` HDU per chip with ``DETECTOR``,
+Rice tile-compressed by :func:`ksbcore.io.write_chip_images` (quantisation
+noise 1/64 of the pixel noise, dithered, deterministic seeds).
+"""
+
+import os
+import sys
+import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from multiprocessing import get_context
+from pathlib import Path
+
+import numpy as np
+from astropy.table import Table, vstack
+
+from .. import flags as F
+from ..io import write_chip_images, write_manifest, write_table
+from .fields import (DEFAULT_SEED, MODEL_FOCUS_UM, STAR_FIELDS, STRIP_DETECTOR, STRIP_STATE, SimConfig,
+                     _rng, _KIND_GALAXIES, _KIND_SHEAR, _KIND_STARS, galaxy_chip, model_grid_chip,
+                     model_grid_positions, star_field_chip)
+from .optics import PSFState
+from .render import PSFGrid, render_chip
+
+__all__ = ["make_sample_data", "default_output_dir", "shear_truth", "measure_facts"]
+
+#: Grids of PSF nodes, filled in the parent before the render workers fork.
+_GRIDS = {}
+
+
+def default_output_dir():
+    """``<repository>/sample_data``, where the shipped sample data live."""
+    return Path(__file__).resolve().parents[2] / "sample_data"
+
+
+def _focus_tag(focus):
+    return ("m" if focus < 0 else "p") + f"{abs(focus):.1f}"
+
+
+def shear_truth(seed, n_pointings, chips=(2, 3, 4), rms=0.02):
+    """The input shear of every pointing and chip: each component drawn from
+    N(0, rms^2) with its own seed (``spawn_key = (3, pointing, chip)``), so a
+    pointing's shear does not depend on how many pointings are made."""
+    rows = []
+    for p in range(1, n_pointings + 1):
+        for chip in chips:
+            g1, g2 = _rng(seed, _KIND_SHEAR, p, chip).normal(0.0, rms, 2)
+            rows.append((f"{p:02d}", chip, float(g1), float(g2)))
+    return Table(rows=rows, names=("pointing", "chip", "gamma1_true", "gamma2_true"),
+                 dtype=(str, int, float, float))
+
+
+# --- tasks (run in worker processes) -------------------------------------------
+
+def _task_grid(key, chip, state, config):
+    grid = PSFGrid(chip, state.with_fast(config.fast_optics), nodes=config.psf_nodes,
+                   distortion=config.distortion)
+    return ("grid", key, chip), (grid.positions, grid.images)
+
+
+def _task_model(focus, chip, config):
+    return ("model", focus, chip), model_grid_chip(chip, focus, config)
+
+
+def _grid(key, chip):
+    positions, images = _GRIDS[(key, chip)]
+    state = STRIP_STATE if key == "strip" else STAR_FIELDS[key][0]
+    return PSFGrid(chip, state, positions, images, distortion=_GRIDS["distortion"])
+
+
+def _task_stars(name, index, chip, seed, config):
+    state, detector = STAR_FIELDS[name]
+    rng = _rng(seed, _KIND_STARS, index, chip)
+    return ("stars", name, chip), star_field_chip(chip, state, detector, rng, config, psf=_grid(name, chip))
+
+
+def _task_galaxies(pointing, chip, gamma, seed, config):
+    rng = _rng(seed, _KIND_GALAXIES, int(pointing), chip)
+    return ("galaxies", pointing, chip), galaxy_chip(chip, pointing, gamma, rng, config,
+                                                     psf=_grid("strip", chip))
+
+
+def _task_psf_truth(key, chip, config):
+    """Noiseless PSF (with distortion, pixel, diffusion) of a field on a 10 x 10
+    grid, measured at omega* = 2: the PSF the stars and galaxies of that field
+    really have."""
+    from ..moments import measure_moments
+    from ..psf import psf_moments
+
+    grid = _grid(key, chip)
+    xs, ys = model_grid_positions(10, config.shape)
+    sources = [{"x_true": x, "y_true": y, "flux": 1.0e5, "profile": None, "stamp": 33} for x, y in zip(xs, ys)]
+    image, x_obs, y_obs = render_chip(chip, grid, sources, config.shape, config.distortion)
+    m = measure_moments(image, x_obs, y_obs, 2.0)
+    p = psf_moments(m, 2.0, method="paper")
+    table = Table({"field": np.full(len(xs), key if key != "strip" else "strip"), "chip": np.full(len(xs), chip),
+                   "x": np.asarray(m["x"]), "y": np.asarray(m["y"]),
+                   "e1": np.asarray(m["e1"]), "e2": np.asarray(m["e2"]), "d2": np.asarray(m["d2"]),
+                   "p11": np.asarray(p["p11"]), "p12": np.asarray(p["p12"]), "p22": np.asarray(p["p22"]),
+                   "g": np.asarray(p["g"]), "flags": np.asarray(m["flags"])})
+    return ("psf_truth", key, chip), table
+
+
+# --- running tasks -------------------------------------------------------------
+
+class _Progress:
+    """tqdm when installed, else a plain line per finished task."""
+
+    def __init__(self, total, enabled):
+        self.enabled, self.total, self.done, self.start = enabled, total, 0, time.time()
+        self.bar = None
+        if enabled:
+            try:
+                from tqdm import tqdm
+
+                self.bar = tqdm(total=total, desc="simulating WFPC2 chips", unit="task")
+            except ImportError:
+                pass
+
+    def update(self, label):
+        self.done += 1
+        if self.bar is not None:
+            self.bar.set_postfix_str(label)
+            self.bar.update(1)
+        elif self.enabled:
+            print(f"[{self.done}/{self.total}] {label} ({time.time() - self.start:.0f} s)", file=sys.stderr)
+
+    def close(self):
+        if self.bar is not None:
+            self.bar.close()
+
+
+def _run(tasks, workers, progress):
+    """Run ``(function, args)`` tasks; results keyed by the task's own key."""
+    results = {}
+    if workers <= 1:
+        for fn, args in tasks:
+            key, value = fn(*args)
+            results[key] = value
+            progress.update("/".join(map(str, key)))
+        return results
+    with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("fork")) as pool:
+        futures = [pool.submit(fn, *args) for fn, args in tasks]
+        for future in as_completed(futures):
+            key, value = future.result()
+            results[key] = value
+            progress.update("/".join(map(str, key)))
+    return results
+
+
+# --- the data set -------------------------------------------------------------
+
+def make_sample_data(out_dir=None, seed=DEFAULT_SEED, n_pointings=6, progress=True, workers=None,
+                     config=SimConfig()):
+    """Simulate the WFPC2 data set and write it in the manifest format.
+
+    Parameters
+    ----------
+    out_dir : str or Path, optional
+        Output directory (created; files in it are overwritten).  Default the
+        repository's ``sample_data/``.
+    seed : int
+        Master seed (default :data:`~.fields.DEFAULT_SEED`, the shipped data).
+    n_pointings : int
+        Survey-Strip pointings (default 6, as shipped; 28 is the full strip).
+    progress : bool
+        Show progress (tqdm if installed, else one line per task on stderr).
+    workers : int, optional
+        Processes (default: the number of CPUs, at most 8).  1 runs everything
+        in this process.
+    config : SimConfig
+        Population, detector and grid knobs.
+
+    Returns
+    -------
+    Path
+        The output directory.
+
+    Notes
+    -----
+    The same seed and arguments give byte-identical files.  The full strip
+    (28 pointings) takes about 7 minutes on 2 cores (README of the sample
+    data).
+    """
+    if int(n_pointings) < 1:
+        raise ValueError(f"n_pointings={n_pointings}: need at least one pointing")
+    out = Path(out_dir) if out_dir is not None else default_output_dir()
+    workers = int(workers or min(os.cpu_count() or 1, 8))
+    chips = tuple(config.chips)
+    shear = shear_truth(seed, n_pointings, chips, config.shear_rms)
+    pointings = [f"{p:02d}" for p in range(1, n_pointings + 1)]
+    grid_keys = [*STAR_FIELDS, "strip"]
+    stage1 = ([(_task_grid, (k, c, STRIP_STATE if k == "strip" else STAR_FIELDS[k][0], config))
+               for k in grid_keys for c in chips]
+              + [(_task_model, (f, c, config)) for f in MODEL_FOCUS_UM for c in chips])
+    n_stage2 = len(chips) * (len(STAR_FIELDS) + n_pointings + len(grid_keys))
+    bar = _Progress(len(stage1) + n_stage2, progress)
+    t0 = time.time()
+    try:
+        results = _run(stage1, workers, bar)
+        _GRIDS.clear()
+        _GRIDS.update({(k, c): results.pop(("grid", k, c)) for k in grid_keys for c in chips})
+        _GRIDS["distortion"] = config.distortion
+        gamma = {(str(r["pointing"]), int(r["chip"])): (float(r["gamma1_true"]), float(r["gamma2_true"]))
+                 for r in shear}
+        stage2 = ([(_task_stars, (name, i + 1, c, seed, config)) for i, name in enumerate(STAR_FIELDS)
+                   for c in chips]
+                  + [(_task_galaxies, (p, c, gamma[(p, c)], seed, config)) for p in pointings for c in chips]
+                  + [(_task_psf_truth, (k, c, config)) for k in grid_keys for c in chips])
+        results.update(_run(stage2, workers, bar))
+    finally:
+        _GRIDS.clear()
+        bar.close()
+    elapsed = time.time() - t0
+    _write(out, results, shear, pointings, chips, seed, config)
+    facts = measure_facts(out)
+    _write_readme(out, seed, n_pointings, config, facts)
+    if progress:
+        print(f"simulated {n_pointings} pointings in {elapsed:.0f} s with {workers} process(es)", file=sys.stderr)
+    return out
+
+
+def _header(kind, name, seed, **cards):
+    header = {"SIMULATE": (True, "simulated by ksbcore.simulate, not HST data"),
+              "ORIGIN": "ksbcore.simulate (GalSim)", "INSTRUME": "WFPC2", "FILTNAM1": "F814W",
+              "FIELD": name, "DATAKIND": kind, "SIMSEED": int(seed)}
+    header.update(cards)
+    return header
+
+
+def _write(out, results, shear, pointings, chips, seed, config):
+    out.mkdir(parents=True, exist_ok=True)
+    fields = []
+    # model-PSF grids
+    for focus in MODEL_FOCUS_UM:
+        tag = _focus_tag(focus)
+        images = {c: results[("model", focus, c)][0] for c in chips}
+        cat = vstack([results[("model", focus, c)][1] for c in chips])
+        image, catalogue = f"model_psf/model_{tag}.fits", f"model_psf/model_{tag}.ecsv"
+        write_chip_images(out / image, images, _header("model_psf", f"model {focus:+.1f}um", seed,
+                                                       FOCUS=focus), compress=True)
+        write_table(_rounded(cat), out / catalogue)
+        fields.append({"name": f"model{focus:+.1f}um", "kind": "model_psf", "image": image,
+                       "catalogue": catalogue, "focus_um": focus, "noiseless": True,
+                       "description": "Tiny-Tim-like model PSF grid (GalSim), camera distortion applied"})
+    # star fields
+    star_truth = []
+    for name, (state, detector) in STAR_FIELDS.items():
+        images = {c: results[("stars", name, c)][0] for c in chips}
+        cat = vstack([results[("stars", name, c)][1] for c in chips])
+        truth = vstack([results[("stars", name, c)][2] for c in chips])
+        truth.add_column(np.full(len(truth), name), name="field", index=0)
+        star_truth.append(truth)
+        stem = name.lower()
+        image, catalogue = f"stars/{stem}.fits", f"stars/{stem}.ecsv"
+        write_chip_images(out / image, images, _header("stars", name, seed, FOCUS=state.focus_um,
+                                                       EXPTIME=detector.exptime_s,
+                                                       ATODGAIN=detector.gain), compress=True)
+        write_table(_rounded(cat), out / catalogue)
+        fields.append({"name": name, "kind": "stars", "image": image, "catalogue": catalogue,
+                       **_plain(state.as_dict()), **detector.as_dict()})
+    # galaxy pointings
+    galaxy_truth = []
+    for p in pointings:
+        images = {c: results[("galaxies", p, c)][0] for c in chips}
+        cat = vstack([results[("galaxies", p, c)][1] for c in chips])
+        truth = vstack([results[("galaxies", p, c)][2] for c in chips])
+        truth.add_column(np.full(len(truth), p), name="pointing", index=0)
+        galaxy_truth.append(truth)
+        image, catalogue = f"strip/p{p}.fits", f"strip/p{p}.ecsv"
+        write_chip_images(out / image, images, _header("galaxies", f"p{p}", seed, FOCUS=STRIP_STATE.focus_um,
+                                                       EXPTIME=STRIP_DETECTOR.exptime_s,
+                                                       ATODGAIN=STRIP_DETECTOR.gain), compress=True)
+        write_table(_rounded(cat), out / catalogue)
+        fields.append({"name": f"p{p}", "kind": "galaxies", "pointing": p, "image": image,
+                       "catalogue": catalogue, **_plain(STRIP_STATE.as_dict()), **STRIP_DETECTOR.as_dict(),
+                       "detection": f"sep, {config.detect_thresh} sigma, minarea {config.detect_minarea}",
+                       "mag_limit": config.catalogue_mag_limit})
+    write_table(_rounded(shear), out / "truth/shear_truth.ecsv")
+    write_table(_rounded(vstack(galaxy_truth)), out / "truth/galaxies.ecsv")
+    write_table(_rounded(vstack(star_truth)), out / "truth/stars.ecsv")
+    psf_truth = vstack([results[("psf_truth", k, c)] for k in [*STAR_FIELDS, "strip"] for c in chips])
+    write_table(_rounded(psf_truth), out / "truth/psf_truth.ecsv")
+    manifest = {"name": "Simulated WFPC2 (F814W): model PSF grids, M4 and NGC 6572 star fields, "
+                        f"{len(pointings)} Survey-Strip pointings",
+                "simulated": True,
+                "description": "Simulated with GalSim by ksbcore.simulate from published WFPC2 facts "
+                               "(Tiny Tim optics, camera distortion, detector); NOT archival HST data. "
+                               "Input shears in truth/shear_truth.ecsv; see README.md.",
+                "seed": int(seed), "truth": "truth/shear_truth.ecsv", "fields": fields}
+    write_manifest(out, manifest)
+
+
+#: Decimals kept in written tables, by column: positions to 1e-4 px, the
+#: rest to what the truth needs (the files stay small; nothing measurable is lost).
+_DECIMALS = {"x": 4, "y": 4, "x_true": 4, "y_true": 4, "mag": 4, "flux_e": 2, "flux_dn": 3, "peak_dn": 3,
+             "nearest_px": 3, "disk_hlr_px": 4, "bulge_hlr_px": 4, "bulge_fraction": 4, "e1_int": 6,
+             "e2_int": 6, "gamma1": 7, "gamma2": 7, "det_separation_px": 4, "e1": 6, "e2": 6, "d2": 6,
+             "p11": 6, "p12": 6, "p22": 6, "g": 6, "gamma1_true": 7, "gamma2_true": 7}
+
+
+def _rounded(table):
+    """A copy of ``table`` with float columns rounded per :data:`_DECIMALS`."""
+    table = table.copy()
+    for name in table.colnames:
+        if name in _DECIMALS and table[name].dtype.kind == "f":
+            table[name] = np.round(np.asarray(table[name], float), _DECIMALS[name])
+    return table
+
+
+def _plain(d):
+    return {k: (round(v, 6) if isinstance(v, float) else v) for k, v in d.items()}
+
+
+# --- facts of a data set ------------------------------------------------------
+
+def measure_facts(directory, omega_star=2.0):
+    """The numbers the README reports, measured on a written data set.
+
+    Star fields: per field the raw star moments at ``omega_star`` of the
+    stars the pipeline's selection keeps (:func:`ksbcore.pipeline.select_stars`),
+    mean ``e1r, e2r, e1, e2``, the median PSF radius ``g`` (eq:pij_decomp,
+    with the paper's eq:pij_correction; ``g_improved`` with the exact
+    Gaussian inversion of :func:`ksbcore.psf.psf_moments`) and the kept
+    stars per chip.  Model grids: the
+    same means.  Galaxies: catalogue counts per chip and the fractions of
+    small (1.0 < d' < 1.5) and large (d' > 1.5) galaxies with |e| < 1 and
+    good moments, measured with omega = max(2, sqrt(A/pi)).
+
+    Returns
+    -------
+    dict
+    """
+    from ..io import load_dataset
+    from ..moments import measure_moments
+    from ..pipeline import Params, measure_pointing, select_stars
+    from ..psf import psf_moments
+    from ..shapes import rotate_ellipticity
+
+    ds = load_dataset(directory)
+    params = Params()
+    facts = {"stars": {}, "model_psf": {}, "galaxies": {}}
+
+    def moments(spec):
+        images, cat = spec.read_images(), spec.read_catalogue()
+        pieces = []
+        for chip, im in images.items():
+            sel = np.asarray(cat["chip"]) == chip
+            sub = cat[sel]
+            noise = 1.4826 * np.median(np.abs(im.data[::2, ::2] - np.median(im.data[::2, ::2])))
+            var = noise ** 2 if noise > 0 else None
+            m = measure_moments(im.data, sub["x"], sub["y"], omega_star, variance=var)
+            m["chip"] = np.full(len(m), chip)
+            pieces.append((m, sub))
+        return images, pieces
+
+    def summary(m):
+        e1r, e2r = rotate_ellipticity(m["e1"], m["e2"], m["x"], m["y"])
+        out = {k: float(np.mean(v)) for k, v in (("e1r", e1r), ("e2r", e2r), ("e1", m["e1"]), ("e2", m["e2"]))}
+        # medians: the series inversion of faint stars has a noisy tail
+        out["g"] = float(np.nanmedian(psf_moments(m, omega_star, method="paper")["g"]))
+        out["g_improved"] = float(np.nanmedian(psf_moments(m, omega_star, method="improved")["g"]))
+        out["n"] = len(m)
+        return out
+
+    for spec in ds.of_kind("stars"):
+        images, pieces = moments(spec)
+        kept, per_chip = [], {}
+        for m, sub in pieces:
+            if "flux_err" not in m.colnames:
+                m["flux_err"] = np.zeros(len(m))
+            flags, _ = select_stars(m, sub, images, params, spec.meta)
+            good = m[flags == 0]
+            per_chip[int(m["chip"][0])] = len(good)
+            kept.append(good)
+        facts["stars"][spec.name] = {**summary(vstack(kept)), "per_chip": per_chip,
+                                     "catalogued": int(sum(len(s) for _, s in pieces))}
+    for spec in ds.of_kind("model_psf"):
+        _, pieces = moments(spec)
+        m = vstack([m[(np.asarray(m["flags"]) & F.BAD_MOMENTS) == 0] for m, _ in pieces])
+        facts["model_psf"][spec.name] = summary(m)
+    counts, small, large, total = {}, 0, 0, 0
+    for spec in ds.of_kind("galaxies"):
+        images, cat = spec.read_images(), spec.read_catalogue()
+        m = measure_pointing(images, cat, params)
+        d = np.asarray(m["dprime"])
+        ok = ((np.asarray(m["flags"]) & F.BAD_MOMENTS) == 0) & (np.hypot(m["e1"], m["e2"]) < 1)
+        small += int(np.sum(ok & (d > 1.0) & (d < 1.5)))
+        large += int(np.sum(ok & (d > 1.5)))
+        total += len(m)
+        for chip in images:
+            counts[(spec.meta.get("pointing", spec.name), chip)] = int(np.sum(np.asarray(cat["chip"]) == chip))
+    facts["galaxies"] = {"n": total, "per_chip_mean": float(np.mean(list(counts.values()))) if counts else 0.0,
+                         "per_chip_min": min(counts.values(), default=0),
+                         "per_chip_max": max(counts.values(), default=0),
+                         "small_fraction": small / total if total else float("nan"),
+                         "large_fraction": large / total if total else float("nan")}
+    return facts
+
+
+def _write_readme(out, seed, n_pointings, config, facts):
+    star_lines = []
+    for name, f in facts["stars"].items():
+        per_chip = ", ".join(f"WF{c}: {n}" for c, n in sorted(f["per_chip"].items()))
+        star_lines.append(f"| {name} | {f['catalogued']} | {per_chip} | {f['e1r']:+.4f} | {f['e2r']:+.4f} | "
+                          f"{f['e1']:+.4f} | {f['e2']:+.4f} | {f['g']:.3f} | {f['g_improved']:.3f} |")
+    model_lines = [f"| {name} | {f['n']} | {f['e1r']:+.4f} | {f['e2r']:+.4f} | {f['e1']:+.4f} | {f['e2']:+.4f} | "
+                   f"{f['g']:.3f} | {f['g_improved']:.3f} |" for name, f in facts["model_psf"].items()]
+    g = facts["galaxies"]
+    states = "\n".join(f"- {name}: {state!r}; {det.exptime_s:.0f} s, sky {det.sky_dn:.1f} DN"
+                       for name, (state, det) in STAR_FIELDS.items())
+    text = README_TEMPLATE.format(
+        seed=seed, n_pointings=n_pointings, command=_command(seed, n_pointings),
+        star_rows="\n".join(star_lines), model_rows="\n".join(model_lines),
+        n_gal=g["n"], per_chip=g["per_chip_mean"], per_chip_min=g["per_chip_min"], per_chip_max=g["per_chip_max"],
+        small=100 * g["small_fraction"], large=100 * g["large_fraction"],
+        star_states=states, strip_state=repr(STRIP_STATE), config=config,
+        exptime=STRIP_DETECTOR.exptime_s, sky=STRIP_DETECTOR.sky_dn, sky_sigma=STRIP_DETECTOR.sky_sigma_dn)
+    (out / "README.md").write_text(text)
+
+
+def _command(seed, n_pointings):
+    args = []
+    if seed != DEFAULT_SEED:
+        args.append(f"--seed {seed}")
+    if n_pointings != 6:
+        args.append(f"--pointings {n_pointings}")
+    return " ".join(["ksbcore simulate", *args])
+
+
+README_TEMPLATE = """\
+# Simulated WFPC2 sample data (NOT archival HST data)
+
+Everything in this directory was **simulated** by `ksbcore.simulate` with
+GalSim from published facts about the HST WFPC2 camera (Tiny Tim's optical
+model of the WF chips, the Trauger/Holtzman camera-distortion polynomials,
+the WFPC2 detector: gain 7 e-/DN, read noise 5 e-, 12-bit ADC, charge
+diffusion).  No pixel comes from an HST observation.  It stands in for the
+data of Rhodes, Refregier & Groth (2000): the Tiny Tim PSF grids, the M4 and
+NGC 6572 star fields and the Survey Strip, so that `ksbcore run` and the
+dashboard work out of the box and their results can be checked against a
+known truth.
+
+## How it was made
+
+    {command}
+
+(the seed {seed} and {n_pointings} pointings are the defaults; the CLI calls
+`ksbcore.simulate.make_sample_data(out_dir, seed={seed}, n_pointings={n_pointings})`).
+The same command rewrites byte-identical files.  `ksbcore simulate
+--pointings 28 --out DIR` makes the full 28-pointing strip (about 7 minutes
+on 2 cores; `benchmarks/simulate_strip.py` times it).
+
+The model, in the order light meets it (section "Overview of the Method" of
+the paper): galaxy (exponential disk + de Vaucouleurs bulge) -> lensing
+shear -> PSF (GalSim `OpticalPSF`: HST pupil, Tiny Tim's Zernike
+coefficients of each chip and their field dependence, focus, 800 nm) ->
+camera distortion (`ksbcore.wfpc2`, "trauger" solution at 800 nm, applied to
+positions and shapes) -> 0.0996" pixels -> charge diffusion -> Poisson and
+read noise, clipping at the ADC saturation.  Images are in DN with the known
+sky level subtracted; each field's exposure, sky, gain, read noise and
+saturation level (in those units) are in `dataset.toml`.  Details:
+`ksbcore/simulate/optics.py`, `render.py`, `fields.py`.
+
+PSF states (the real PSF differs from the model and changes within days):
+
+- model grids: the Tiny Tim model alone, focus -1.5, +2.0, -5.0 um
+{star_states}
+- Survey Strip: {strip_state}
+
+`radial_astig_waves` is a third-order astigmatism about the chip centre
+(waves RMS at 547 nm at 400 px) that the model grid lacks; the cluster values
+were chosen so that the raw star moments reproduce the paper's <e1r>
+(-0.040 for M4, -0.053 for NGC 6572).
+
+Survey Strip: F814W, {exptime:.0f} s, sky {sky:.1f} DN ({sky_sigma:.2f} DN rms per pixel),
+galaxies to I = 27.5 with number counts d log N / dm = 0.33, catalogued by
+`sep` (1.5 sigma on the 3x3-filtered image, 5 pixels, deblended) down to a
+Kron magnitude I < 26.  Catalogue positions are 0-based pixels (x = column),
+`area` is sep's detection area in pixels^2 (the A of omega = max(2, sqrt(A/pi))).
+
+## Files
+
+| path | what |
+|---|---|
+| `dataset.toml` | the manifest (`ksbcore.io.load_dataset`) |
+| `model_psf/model_*.fits, .ecsv` | noiseless model-PSF stamps, 12 x 12 per chip (fig:tt role) |
+| `stars/m4.*`, `stars/ngc6572.*` | star fields: all catalogued stars, including saturated, faint and close pairs |
+| `strip/pNN.*` | Survey-Strip pointings: images and sep catalogues |
+| `truth/shear_truth.ecsv` | **the input shear** of each pointing and chip (`gamma1_true, gamma2_true`) |
+| `truth/galaxies.ecsv` | every input galaxy: true and observed position, magnitude, profile, intrinsic e (a distortion), shear, `det_id` of its detection (-1: not detected), `in_catalogue` |
+| `truth/stars.ecsv` | every input star: position, magnitude, `peak_dn`, `saturated`, `nearest_px`, `companion_of` |
+| `truth/psf_truth.ecsv` | the true PSF of M4, NGC6572 and the strip on a 10 x 10 grid per chip: noiseless moments at omega* = 2 (`e1, e2, d2`) and `p11, p12, p22, g` (eq:pij_correction) |
+
+Images are Rice tile-compressed FITS (`ksbcore.io.write_chip_images`,
+quantisation step 1/64 of the pixel noise, subtractive dithering); the
+compression changes measured ellipticities by far less than 1e-4 on average
+(`tests/test_simulate.py::test_compression_does_not_bias_moments`).
+
+## Measured facts (computed on these files when they were written)
+
+Star fields, stars kept by `ksbcore.pipeline.select_stars` (default
+parameters), raw moments at omega* = 2 px (rotated e about the chip centre;
+g: median PSF radius of eq:pij_decomp with the paper's eq:pij_correction,
+and with the exact Gaussian inversion of `ksbcore.psf.psf_moments`):
+
+| field | catalogued | kept per chip | <e1r> | <e2r> | <e1> | <e2> | g (px) | g improved (px) |
+|---|---|---|---|---|---|---|---|---|
+{star_rows}
+
+Model-PSF grids, all stamps:
+
+| grid | n | <e1r> | <e2r> | <e1> | <e2> | g (px) | g improved (px) |
+|---|---|---|---|---|---|---|---|
+{model_rows}
+
+Paper (tab:stats, section "Globular Clusters"): <e1r> of M4 -0.040, NGC 6572
+-0.053, Tiny Tim -1.5 um -0.035, +2.0 um -0.033, -5.0 um -0.038; g ~ 0.89 px.
+
+Galaxies: {n_gal} catalogued (I < 26), {per_chip:.1f} per chip on average
+({per_chip_min}-{per_chip_max}); with omega = max(2, sqrt(A/pi)), good moments and
+|e| < 1: {small:.0f}% small (1.0 < d' < 1.5 px), {large:.0f}% large (d' > 1.5 px)
+(paper: 41% and 51%).
+
+Configuration: `{config}`
+"""
