@@ -46,6 +46,21 @@ Methods
                      centred on a pixel corner as PSF image (hsm's adaptive
                      moments collapse on a WF star centred on a pixel).
 
+Results of the default run (598 s on 2 cores; worst over the 4 PSFs and both
+profiles; alpha over the PSFs with |e^p| > 0.05):
+    method     large d' > 1.5: m          small 1 < d' < 1.5: m     |alpha|
+    paper      -17% .. -23%               -3% .. -16%               <= 0.054
+    improved   -2.2% .. -6.9%             +5.7% .. +14.6%           <= 0.020
+    impr@w     +1.6% .. +6.4%             +6.7% .. +19.6%           <= 0.016
+    exact      +0.01% .. +0.04%           +0.07% .. +0.16%          <= 1e-4
+    KSB        +2.7% .. +35%              +10% .. +72% (+failures)  <= 0.32
+and |c| < 1e-5 for every RRG method (the half-pixel phases remove aliasing).
+``--control`` (Gaussian PSFs): improved |m| <= 0.3%, |alpha| <= 0.0012: the
+chain is right; the WFPC2 PSF is not Gaussian, so the first-order picture of
+a Gaussian isotropic part plus a compact anisotropic part is what limits it.
+``--camera``: exact |m| <= 0.24%, |c| <= 1e-5; improved adds |c| up to 1.6e-3
+for small galaxies at a chip edge.
+
 Size bins use d' = sqrt(d2) of the raw weighted moments (the paper's binning):
 small 1.0 < d' < 1.5 px, large d' > 1.5 px.  The default run takes a few
 minutes on one core; ``--quick`` uses two PSFs and fewer sizes; ``--control``

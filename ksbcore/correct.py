@@ -69,7 +69,7 @@ Limits
     eq:pi_Gaussian).  On Gaussian PSFs the improved chain is unbiased (tests
     here; ``benchmarks/shear_recovery.py --control``).  On the WFPC2 optical
     PSF, whose weighted moments depend on the weight, it is not: the
-    multiplicative shear bias is about +9% to +18% for small (1 < d' < 1.5 px)
+    multiplicative shear bias is about +6% to +15% for small (1 < d' < 1.5 px)
     and -2% to -7% for large galaxies (``benchmarks/shear_recovery.py``).
     :mod:`ksbcore.deconvolve` measures the intrinsic ``omega_g``-weighted
     moments exactly for any PSF from an oversampled star image and replaces

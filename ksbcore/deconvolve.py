@@ -8,9 +8,9 @@ Why
     (eq:omega_g).  The WFPC2 PSF is not Gaussian (a core of ~1 px, Airy rings,
     spikes): its weighted moments depend on the weight (section
     "shortcomings"), and with it the chain's multiplicative shear bias is
-    +9% to +18% for small galaxies (1 < d' < 1.5 px) and -2% to -7% for large
+    +6% to +15% for small galaxies (1 < d' < 1.5 px) and -2% to -7% for large
     ones, depending on size and profile, while the same chain on Gaussian PSFs
-    of the same size and shape is unbiased to ~0.1-1%
+    of the same size and shape is unbiased to <= 0.3%
     (``benchmarks/shear_recovery.py``, and its ``--control`` run).  No single
     ``g`` fixes this; measuring the stars at each galaxy's own omega moves the
     large-galaxy bias to +2% to +6%.
@@ -54,11 +54,13 @@ The PSF
     of the galaxies the aliasing vanishes (the mean of a sampled sum over a
     uniform phase is the integral).
 
-Accuracy (``benchmarks/shear_recovery.py``, noiseless GalSim exponential and
+Accuracy (``benchmarks/shear_recovery.py``: noiseless GalSim exponential and
 de Vaucouleurs rings in the WFPC2 optical PSF at four chip positions / focus
 values, |e^p| up to 0.22, 4 x 4 interlaced star phases)
-    |m| <= 0.04% for d' > 1.5 px, <= 0.16% for 1 < d' < 1.5 px, |alpha| <=
-    1e-4, |c| < 1e-5; about 1.5 ms per galaxy.
+    |m| <= 0.04% for d' > 1.5 px and <= 0.16% for 1 < d' < 1.5 px,
+    |alpha| <= 1e-4, |c| < 1e-5; with the camera distortion of a chip edge
+    (kappa ~ 0.012) folded in, |m| <= 0.24%.  About 5 ms per galaxy with
+    96-px stamps (``measure_moments``: 0.06 ms).
 
 Noise
     ``K`` has more high-frequency power than the plain Gaussian weight, so the
@@ -276,8 +278,17 @@ def _sums(image, kernel, x0, powers, fill_bad):
     stamps = image[ys[:, :, None], xs[:, None, :]]  # (G, S, S) in wrapped order
     finite = np.all(np.isfinite(stamps), axis=(1, 2))
     stamps = np.where(np.isfinite(stamps), stamps, fill_bad)
-    K = kernel.at_pixels(powers, delta)
     flags = np.where(inside, 0, fl.EDGE) | np.where(finite, 0, fl.NONFINITE)
+    if kernel.out_of_band < ALIAS_TOLERANCE:
+        # Parseval: sum_m o[m] K(m - delta) = S^-2 sum_j O[j] conj(K^[j] e^{-2 pi i nu_j delta}) / N^2,
+        # one FFT per stamp instead of one inverse FFT per kernel.
+        nu = np.fft.fftfreq(S)
+        bx = np.exp(2j * np.pi * nu[None, :] * delta[:, :1])
+        by = np.exp(2j * np.pi * nu[None, :] * delta[:, 1:])
+        O = np.fft.fft2(stamps) * by[:, :, None] * bx[:, None, :]
+        K = np.stack([np.conj(kernel._central[pw]) for pw in powers])
+        return np.einsum("gyx,pyx->gp", O, K).real / (S * S * kernel.N**2), flags
+    K = kernel.at_pixels(powers, delta)
     return np.einsum("gyx,gpyx->gp", stamps, K), flags
 
 
