@@ -361,7 +361,7 @@ def correct_stages(galaxies, psf=None, *, phi=None, stages="dai", method="improv
                     with np.errstate(invalid="ignore", divide="ignore"):
                         factor = np.abs(trace_in / (trace_in - 2 * g**2 * omega**2 / (g**2 + omega**2)))
                     e_err = (e_err[0] * factor, e_err[1] * factor)
-        ok = usable(J, J4) & np.isfinite(w)
+        ok = usable(J, J4) & (w > 0)  # omega = inf (unweighted moments) is allowed
         flags = flags | np.where(alive & ~ok, fl.CORRECTION_FAILED, 0)
         alive &= ok
         J = np.where(alive[:, None, None], J, np.nan)

@@ -186,6 +186,22 @@ def test_every_stage_is_kept(rng):
                 "flags"]) <= set(last.colnames)
 
 
+def test_unweighted_moments_are_corrected_exactly():
+    """omega -> inf (stars, unweighted moments): C -> identity and the i stage
+    subtracts g^2, so d, a, i return Sigma exactly from Sigma + P (any P).  The
+    first-order anisotropic correction of J_ijkl leaves exactly
+    -3 P^a_(ij P^a_kl) (the 3 pairings), second order in P^a."""
+    Sigma = covariance(np.array([1.5, 2.0, 0.5]), 0.3, 0.5)
+    P = np.broadcast_to(_psf(0.1, -0.05), (3, 2, 2))
+    Pa = P - G_PSF**2 * np.eye(2)
+    J, J4 = moments(Sigma + P, np.inf)
+    out = correct(moments_table(J, J4, np.inf), psf_table(P))
+    assert list(out["flags"]) == [0, 0, 0]
+    assert_allclose(quad_tensor(out), Sigma, rtol=1e-12, atol=1e-12)
+    assert_allclose(quartic_tensor(out), gauss_j4(Sigma) - gauss_j4(Pa), rtol=1e-12, atol=1e-12)
+    assert np.all(np.isinf(out["omega_g"])) and np.all(out["lam"] == 0)
+
+
 def test_flags_propagate():
     """Bad moments stay flagged; a flagged PSF gives PSF_INVALID from stage a on;
     a galaxy smaller than the PSF fails the i stage (CORRECTION_FAILED), NaN after."""
