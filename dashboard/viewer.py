@@ -14,6 +14,7 @@ at once.  Problems (a fit that cannot be made, bad data) are shown in the page
 as an alert; the previous result stays on show.
 """
 
+import contextlib
 import dataclasses
 import logging
 import time
@@ -71,11 +72,18 @@ class Feed(param.Parameterized):
     inspect = param.Parameter(default=None)
 
 
-#: Result pieces a plot may depend on; the pipeline caches each on the
-#: parameters it needs, so e.g. a new e_max leaves ``stars`` the same object
-#: and the star plots are not redrawn.
+#: Result pieces a plot may depend on (feed parameter: Result attribute); the
+#: pipeline caches each on the parameters it needs, so e.g. a new e_max leaves
+#: ``stars`` the same object and the star plots are not redrawn.
 PIECES = {"distortion_grid": "distortion", "stars": "stars", "psf_grid": "psf_grid", "model_psf": "model_psf",
-          "galaxies": "galaxies", "psf_model": "psf_model", "stats": "stats", "shear": "shear"}  # feed: Result
+          "galaxies": "galaxies", "psf_model": "psf_model", "stats": "stats", "shear": "shear"}
+#: The pieces each tab shows: only these are computed while it is on show.
+TAB_PIECES = {
+    "distortion": ("distortion_grid",), "psf": ("stars", "psf_grid", "model_psf", "psf_model"),
+    "psf_qa": ("psf_model",), "profiles": ("stars", "model_psf", "distortion_grid"),
+    "galaxies": ("galaxies", "stars", "distortion_grid"), "corrections": ("galaxies",), "table": ("stats",),
+    "validity": ("psf_model",), "shear": ("shear",), "teaching": (),
+}
 for _name in PIECES:
     Feed.param.add_parameter(_name, param.Parameter(default=None))
 
@@ -108,8 +116,11 @@ class Dashboard(pn.viewable.Viewer):
 
     def __init__(self, pipeline, *, location=None, **params):
         super().__init__(**params)
-        # the page's main column, filled on first view; the loading indicator goes on it
+        # the page's main column, filled on first view; expensive changes mark it as loading
         self._layout = pn.Column(sizing_mode="stretch_width", name="dashboard")
+        # the indicator of quick changes: empty, pinned to the window's top right corner
+        self._spinner = pn.pane.HTML("", width=36, height=36, margin=0, css_classes=["busy-spinner"],
+                                     styles={"position": "fixed", "top": "64px", "right": "24px", "z-index": "1000"})
         self.pipeline = pipeline
         self.dataset = pipeline.dataset
         self.state = DashboardState.for_dataset(self.dataset)
@@ -119,11 +130,14 @@ class Dashboard(pn.viewable.Viewer):
         self._whatif = {}
         #: (changed parameter names, seconds) of each recomputation, newest last
         self.timings = []
-        self.result = self.pipeline.run(self.state.to_params())  # raises on bad data: nothing to show
+        # raises on bad data: nothing to show
+        self.result = views.LazyResult(self.pipeline, self.state.to_params())
+        self._pieces(self.result, self.state.view)
         self.state.set_focus_labels(self.result.model_psf)
         self.feeds = {view: Feed() for view in VIEWS}
-        for view in VIEWS:  # every tab starts complete; afterwards only the one on show follows
-            self._sync_feed(view)
+        # only the tab on show is fed (and its pieces computed); another catches up when shown,
+        # before its content is first built
+        self._sync_feed(self.state.view)
         self.state.param.watch(self._on_pipeline_change, list(PIPELINE_PARAMETERS))
         display = [n for n in self.state.param if n not in PIPELINE_PARAMETERS and n != "name"]
         self.state.param.watch(lambda *events: self._sync_feed(), display)
@@ -132,25 +146,45 @@ class Dashboard(pn.viewable.Viewer):
 
     def _sync_feed(self, view=None):
         """Copy the result and controls to the tab on show (changed values only)."""
-        feed = self.feeds[view or self.state.view]
-        values = {"result": self.result, "inspect": self.inspect,
-                  **{n: getattr(self.result, attr) for n, attr in PIECES.items()},
+        view = view or self.state.view
+        feed = self.feeds[view]
+        try:
+            pieces = self._pieces(self.result, view)
+        except KsbcoreError as exc:  # e.g. a fit order too high for the stars of a chip
+            self.message = str(exc)
+            pieces = {}
+        values = {"result": self.result, "inspect": self.inspect, **pieces,
                   **{n: getattr(self.state, n) for n in self.state.param if n != "name"}}
         changed = {k: v for k, v in values.items() if not _same(getattr(feed, k), v)}
         if changed:
-            feed.param.update(**changed)
-        if self._layout.objects and not self.busy:
-            # clear an indicator the browser showed (see _busy_link): the server's own value is
-            # False already, so set and unset it; the two changes reach the page as one
-            self._layout.loading = True
-            self._layout.loading = False
+            # One freeze around every plot's update: Bokeh re-walks the whole document's
+            # model graph when the outermost freeze ends, once instead of once per plot.
+            doc = pn.state.curdoc
+            with doc.models.freeze() if doc is not None else contextlib.nullcontext():
+                feed.param.update(**changed)
+        if not self.busy:
+            self._clear_spinner()
+
+    @staticmethod
+    def _pieces(result, view):
+        """The result pieces ``view`` shows, computed now (errors surface here)."""
+        return {n: getattr(result, PIECES[n]) for n in TAB_PIECES[view]}
+
+    def _clear_spinner(self):
+        """Clear the indicator the browser showed (see :meth:`_busy_link`): the
+        server's own value is False already, so set and unset it; the two
+        changes reach the page as one."""
+        if self._layout.objects:
+            self._spinner.loading = True
+            self._spinner.loading = False
 
     # -- recomputation ----------------------------------------------------------
 
     def _recompute(self, names=()):
         start = time.perf_counter()
         try:
-            result = self.pipeline.run(self.state.to_params())
+            result = views.LazyResult(self.pipeline, self.state.to_params())
+            self._pieces(result, self.state.view)
         except KsbcoreError as exc:
             self.message = str(exc)
         except Exception as exc:  # a bug must not blank the page: say it, log it
@@ -179,6 +213,7 @@ class Dashboard(pn.viewable.Viewer):
             finally:
                 self.busy = False
                 self._layout.loading = False
+                self._clear_spinner()
         pn.state.execute(finish, schedule=True)
 
     def _cached(self, key, make):
@@ -548,10 +583,12 @@ class Dashboard(pn.viewable.Viewer):
         return self._busy_link(widget)
 
     def _busy_link(self, widget):
-        """Show the loading indicator the moment the widget changes, in the
-        browser (a server callback cannot show it before its own work is
-        done); :meth:`_sync_feed` clears it when the plots are updated."""
-        widget.jslink(self._layout, code={"value": _SHOW_LOADING_JS})
+        """Show the loading indicator (a spinner pinned to the top right of the
+        window) the moment the widget changes, in the browser: a server
+        callback cannot show it before its own work is done.
+        :meth:`_sync_feed` clears it when the plots are updated.  (Marking the
+        whole page as loading instead costs BokehJS a re-layout of every plot.)"""
+        widget.jslink(self._spinner, code={"value": _SHOW_LOADING_JS})
         return widget
 
     def controls(self):
@@ -612,7 +649,7 @@ class Dashboard(pn.viewable.Viewer):
         self.state.param.watch(lambda event: self._ensure_built(event.new), "view")
         self.state.param.watch(lambda event: setattr(tabs, "active", VIEWS.index(event.new)), "view")
         self.tabs = tabs
-        return [*self._header(), tabs]
+        return [self._spinner, *self._header(), tabs]
 
     def __panel__(self):
         if not self._layout.objects:

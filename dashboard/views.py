@@ -10,6 +10,8 @@ Galaxy stages are named as in tab:stats: ``"raw"`` (suffix ``""``), ``"d"``,
 ``"d,a"``, ``"d,a,i"`` (column suffixes of :data:`STAGE_SUFFIX`).
 """
 
+import dataclasses
+import functools
 import io
 
 import numpy as np
@@ -19,6 +21,61 @@ from ksbcore import diagnostics
 from ksbcore import flags as fl
 
 STAGE_SUFFIX = {"raw": "", "d": "_d", "d,a": "_da", "d,a,i": "_dai"}
+
+
+class LazyResult:
+    """A :class:`ksbcore.pipeline.Result` whose pieces are fetched from the
+    pipeline only when asked for.
+
+    Each attribute calls the pipeline method that makes it (cached there on
+    the parameters it depends on): a tab that shows only galaxy profiles never
+    waits for tab:stats or the shear, and one that shows only stars never
+    waits for the galaxies to be re-corrected.  ``stats`` and ``shear`` come
+    from :meth:`ksbcore.pipeline.Pipeline.run`.  Attributes as ``Result``.
+    """
+
+    def __init__(self, pipeline, params):
+        self.pipeline = pipeline
+        # which star fields are used (the default names fall back to the data set's own)
+        self.params = dataclasses.replace(params, star_fields=pipeline.star_fields(params))
+        self._asked = params
+
+    @functools.cached_property
+    def distortion(self):
+        return self.pipeline.distortion_grid(self._asked)
+
+    @functools.cached_property
+    def stars(self):
+        return self.pipeline.stars(self._asked)
+
+    @functools.cached_property
+    def psf_grid(self):
+        return self.pipeline.psf_grid(self._asked)
+
+    @functools.cached_property
+    def model_psf(self):
+        return self.pipeline.model_psf(self._asked)
+
+    @functools.cached_property
+    def psf_model(self):
+        return self.pipeline.psf_model(self._asked)
+
+    @functools.cached_property
+    def galaxies(self):
+        return self.pipeline.galaxies(self._asked)
+
+    @functools.cached_property
+    def full(self):
+        """The pipeline's complete Result (tab:stats, the shear, ...)."""
+        return self.pipeline.run(self._asked)
+
+    @property
+    def stats(self):
+        return self.full.stats
+
+    @property
+    def shear(self):
+        return self.full.shear
 STAGE_LABELS = {"raw": "raw (no correction)", "d": "d: camera distortion", "d,a": "d,a: + PSF anisotropy",
                 "d,a,i": "d,a,i: + isotropic PSF"}
 STAR_BAD = fl.BAD_MOMENTS | fl.PSF_INVALID | fl.STAR_REJECTED
