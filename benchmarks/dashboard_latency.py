@@ -15,7 +15,9 @@ page with Playwright:
    frames have passed (the new data painted).  Every change uses a value not
    seen before, so the pipeline's cache never hides the work.  Cheap controls
    (correction stages, the e < cut and the size range, radial bins) and
-   expensive ones (omega*, PSF fit order) each on the tab that shows them.
+   expensive ones (omega*, PSF fit order) on the profiles tab (stars re-measured,
+   PSF re-fitted), and omega* again on the corrections tab, where every galaxy
+   is re-corrected too (the worst case).
 3. Memory per extra browser session: the server's resident memory after the
    first page, and again after ``--sessions`` more pages are loaded and kept
    open.
@@ -172,6 +174,10 @@ def main(argv=None):
             orders = [4, 3, 2, 6, 1, 7, 0][:max(1, min(n, 7))]
             expensive.append(measure(page, "fit_order", "value", orders, "inst_e1r", 120000))
             summary("PSF fit order (profiles)", expensive[-1], GOALS["expensive_p95_ms"])
+            show_tab(page, "Corrections", "corr_e1r")
+            omegas = list(np.round(2.0 - 0.05 * np.arange(1, n + 1), 3))
+            expensive.append(measure(page, "omega_star", "value", omegas, "corr_e1r", 120000))
+            summary("omega* (corrections: + galaxies)", expensive[-1], GOALS["expensive_p95_ms"])
             expensive_p95 = summary("all expensive controls", np.concatenate(expensive), GOALS["expensive_p95_ms"])
 
             print("\nmemory")
