@@ -80,9 +80,9 @@ class DashboardState(param.Parameterized):
     radial_bins = param.Integer(default=8, bounds=(2, 20), label="Radial bins",
                                 doc="Number of equal bins in radius from the chip centre (0 to the corner, "
                                     "566 px) for the rotated-ellipticity profiles.")
-    whisker_scale = param.Number(default=60.0, bounds=(10.0, 200.0), step=5.0, label="Whisker scale (px)",
+    whisker_scale = param.Number(default=40.0, bounds=(10.0, 200.0), step=5.0, label="Whisker scale (px)",
                                  doc="Length on the plot, WF pixels, of the scale-key whisker (|e| = 0.1 "
-                                     "for PSFs, 0.01 for the camera distortion and residuals).")
+                                     "for PSFs and their residuals, 0.01 for the camera distortion).")
     focus = param.Selector(default=None, objects=[], allow_None=True, label="Model PSF focus",
                            doc="Which model-PSF field (focus) the fig:tt whisker view shows.")
     validity_psf = param.Selector(default="optics", objects=["optics", "gaussian"], label="PSF of the simulation",

@@ -1,17 +1,24 @@
 """The dashboard Viewer: controls -> cached pipeline -> views, updated in place.
 
 :class:`Dashboard` owns one :class:`~dashboard.state.DashboardState` (the
-controls) and the current :class:`ksbcore.pipeline.Result` (a parameter, so
-every plot that depends on it updates when it changes).  Plots are
-``hv.DynamicMap`` objects bound to ``result`` and to display settings: a
-change replaces the data of the existing Bokeh figures (zoom survives), and
-only the plots of the visible tab are computed (``pn.Tabs(dynamic=True)``).
+controls, kept in the URL) and the current result, a
+:class:`dashboard.views.LazyResult`: a view of the pipeline whose pieces (stars,
+PSF model, galaxies, tab:stats, ...) are computed only when a tab on show asks
+for them, each cached by the pipeline on the few parameters it depends on.
 
-A change of an expensive control (one that re-measures or re-fits:
-:data:`dashboard.state.EXPENSIVE`) first shows the loading indicator, then
-recomputes on the next tick of the server's event loop; cheap ones recompute
-at once.  Problems (a fit that cannot be made, bad data) are shown in the page
-as an alert; the previous result stays on show.
+Plots are ``hv.DynamicMap`` objects bound to a per-tab :class:`Feed` (a copy
+of the result's pieces and of the controls).  Only the feed of the tab on
+show follows changes, and only with the values that changed, so a control
+change redraws the plots it affects on the tab in view and nothing else; the
+existing Bokeh figures get new data (zoom survives).  A tab's content is
+built the first time it is shown.
+
+Indicators: any control change shows a spinner (pinned to the window corner)
+at once, in the browser, and the server clears it when the plots are
+updated; an expensive change (one that re-measures or re-fits:
+:data:`dashboard.state.EXPENSIVE`) also greys the page, recomputing on the
+next tick of the server's event loop.  Problems (a fit that cannot be made,
+a bad setting) are shown in the page as an alert; the previous plots stay.
 """
 
 import contextlib
@@ -38,7 +45,9 @@ VIEW_TITLES = {
     "validity": "Validity (fig:errors)", "shear": "Recovered shear", "teaching": "Teaching",
 }
 ORDER_SCAN = range(0, 8)  # PSF fit orders of the residual-vs-order view
-KEY_PSF, KEY_SMALL = 0.1, 0.01  # |e| of the scale key: PSF whiskers, distortion and residual whiskers
+# |e| of the scale key: PSF whiskers and their residuals (star - model: same scale, so comparable), and
+# the camera distortion (ten times smaller)
+KEY_PSF, KEY_SMALL = 0.1, 0.01
 
 
 _SHOW_LOADING_JS = f"""
@@ -406,7 +415,7 @@ class Dashboard(pn.viewable.Viewer):
         def residual_whiskers(which, name, title, color):
             def draw(psf_model, whisker_scale, chips):
                 return plots.whiskers(self.residuals(psf_model)[which], e1="de1", e2="de2", chips=chips,
-                                      scale=whisker_scale / KEY_SMALL, key_e=KEY_SMALL, name=name, color=color,
+                                      scale=whisker_scale / KEY_PSF, key_e=KEY_PSF, name=name, color=color,
                                       title=title)
             return _dmap(draw, **self._refs(f, "psf_model", "whisker_scale", "chips"))
 
