@@ -216,7 +216,6 @@ def correction_curves(result, sample, *, bins, chips, small_range, large_min, e_
 
 # --- tab:stats ----------------------------------------------------------------
 
-STATS_FORMAT = {"n": "{:d}", "sigma_e": "{:.2f}"}
 
 
 def stats_frame(stats):
