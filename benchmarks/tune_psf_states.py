@@ -10,7 +10,7 @@ of ``make_sample_data`` (same seeds); only the PSF changes.
 
 Usage::
 
-    python benchmarks/tune_psf_states.py [--workers 2]
+    python benchmarks/tune_psf_states.py [--workers 2] [--trials M4:0.0053,NGC6572:0.0102]
 
 Prints, per field and trial, <e1r>, <e1>, <e2>, g and the kept stars per
 chip, then the fitted ``A`` and a check run with it.
@@ -74,8 +74,18 @@ def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--step", type=float, default=0.006, help="second trial A, waves")
+    parser.add_argument("--trials", default=None,
+                        help="only evaluate these, e.g. 'M4:0.0044,NGC6572:0.0102' (field:A, the field's focus)")
     args = parser.parse_args()
     t0 = time.time()
+    if args.trials:
+        trials = []
+        for item in args.trials.split(","):
+            name, amp = item.split(":")
+            trials.append((name, STAR_FIELDS[name][0].focus_um, float(amp)))
+        run(trials, args.workers)
+        print(f"total {time.time() - t0:.0f} s")
+        return
     trials = []
     for name, (state, _) in STAR_FIELDS.items():
         trials += [(name, state.focus_um, 0.0), (name, state.focus_um, args.step)]

@@ -209,11 +209,11 @@ def test_psf_radius_g(model_psf_facts):
     assert 0.84 < g.mean() < 0.97, f"mean g = {g.mean():.3f} px (paper 0.89), range {g.min():.3f}-{g.max():.3f}"
 
 
-def test_defocus_grows_the_psf():
+def test_defocus_grows_the_psf(model_psf_facts):
     """The WF chips sit at negative Z4, so more negative focus means more
     defocus and a larger PSF: g(+2) < g(-1.5) < g(-5) at the chip centres."""
-    g = {}
-    for focus in (2.0, -1.5, -5.0):
+    g = {-1.5: float(np.mean([model_psf_facts[(c, "centre")][1] for c in (2, 3, 4)]))}
+    for focus in (2.0, -5.0):
         vals = []
         for chip in (2, 3, 4):
             stamp = optics.draw_psf_stamp(chip, 399.5, 399.5, focus_um=focus, size=31)
@@ -465,8 +465,8 @@ def test_compression_does_not_bias_moments(tmp_path):
         assert packed.stat().st_size < 0.6 * plain.stat().st_size
 
 
-TINY = fields.SimConfig(shape=(96, 96), model_grid=2, stars_per_chip=6, galaxies_per_chip=300.0,
-                        psf_nodes=4, fast_optics=True)
+TINY = fields.SimConfig(chips=(2,), shape=(96, 96), model_grid=2, stars_per_chip=6, galaxies_per_chip=3000.0,
+                        psf_nodes=4, psf_truth_grid=2, psf_truth_phases=1, fast_optics=True)
 
 
 def _digest(directory):
@@ -478,17 +478,17 @@ def _digest(directory):
 
 def test_tiny_data_set_round_trips_and_is_deterministic(tmp_path):
     a = make_sample_data(tmp_path / "a", seed=5, n_pointings=1, progress=False, workers=1, config=TINY)
-    b = make_sample_data(tmp_path / "b", seed=5, n_pointings=1, progress=False, workers=1, config=TINY)
-    assert _digest(a) == _digest(b), "same seed, different files"
+    b = make_sample_data(tmp_path / "b", seed=5, n_pointings=1, progress=False, workers=2, config=TINY)
+    assert _digest(a) == _digest(b), "same seed, different files (in one process and in two)"
     ds = load_dataset(a)
     assert ds.simulated
     kinds = [f.kind for f in ds.fields]
     assert kinds.count("model_psf") == 3 and kinds.count("stars") == 2 and kinds.count("galaxies") == 1
     truth = ds.read_truth()
-    assert len(truth) == 3 and set(truth["chip"]) == {2, 3, 4} and set(truth["pointing"]) == {"01"}
+    assert len(truth) == 1 and set(truth["chip"]) == {2} and set(truth["pointing"]) == {"01"}
     for spec in ds.fields:
         images = spec.read_images()
-        assert sorted(images) == [2, 3, 4] and images[2].data.shape == (96, 96)
+        assert sorted(images) == [2] and images[2].data.shape == (96, 96)
         cat = spec.read_catalogue()
         inside = (cat["x"] > -0.5) & (cat["x"] < 95.5) & (cat["y"] > -0.5) & (cat["y"] < 95.5)
         assert inside.mean() > 0.9, f"{spec.name}: positions off the chip"

@@ -22,6 +22,9 @@ Rice tile-compressed by :func:`ksbcore.io.write_chip_images` (quantisation
 noise 1/64 of the pixel noise, dithered, deterministic seeds).
 """
 
+import contextlib
+import functools
+import gzip
 import os
 import sys
 import time
@@ -36,7 +39,7 @@ from .. import flags as F
 from ..io import write_chip_images, write_manifest, write_table
 from .fields import (DEFAULT_SEED, MODEL_FOCUS_UM, STAR_FIELDS, STRIP_DETECTOR, STRIP_STATE, SimConfig,
                      _rng, _KIND_GALAXIES, _KIND_SHEAR, _KIND_STARS, galaxy_chip, model_grid_chip,
-                     model_grid_positions, star_field_chip)
+                     phased_grid, star_field_chip)
 from .optics import PSFState
 from .render import PSFGrid, render_chip
 
@@ -99,23 +102,38 @@ def _task_galaxies(pointing, chip, gamma, seed, config):
 
 
 def _task_psf_truth(key, chip, config):
-    """Noiseless PSF (with distortion, pixel, diffusion) of a field on a 10 x 10
-    grid, measured at omega* = 2: the PSF the stars and galaxies of that field
-    really have."""
+    """The true PSF of a field on a grid (``config.psf_truth_grid``):
+    noiseless stars (with distortion, pixel, diffusion) measured at
+    omega* = 2, their moments averaged over ``psf_truth_phases`` squared
+    sub-pixel positions, since a single undersampled star's moments depend on
+    where it falls in its pixel."""
     from ..moments import measure_moments
     from ..psf import psf_moments
+    from ..tensors import QUAD_SUFFIXES, QUARTIC_SUFFIXES
 
     grid = _grid(key, chip)
-    xs, ys = model_grid_positions(10, config.shape)
-    sources = [{"x_true": x, "y_true": y, "flux": 1.0e5, "profile": None, "stamp": 33} for x, y in zip(xs, ys)]
-    image, x_obs, y_obs = render_chip(chip, grid, sources, config.shape, config.distortion)
-    m = measure_moments(image, x_obs, y_obs, 2.0)
-    p = psf_moments(m, 2.0, method="paper")
-    table = Table({"field": np.full(len(xs), key if key != "strip" else "strip"), "chip": np.full(len(xs), chip),
-                   "x": np.asarray(m["x"]), "y": np.asarray(m["y"]),
-                   "e1": np.asarray(m["e1"]), "e2": np.asarray(m["e2"]), "d2": np.asarray(m["d2"]),
+    names = ["j" + s for s in (*QUAD_SUFFIXES, *QUARTIC_SUFFIXES)] + ["x", "y"]
+    phases, n_grid = int(config.psf_truth_phases), int(config.psf_truth_grid)
+    offsets = (np.arange(phases) + 0.5) / phases - 0.5
+    total = None
+    for px in offsets:
+        for py in offsets:
+            xt, yt, xo, yo = phased_grid(chip, n_grid, config.shape, config.distortion, phase=(px, py))
+            sources = [{"x_true": x, "y_true": y, "flux": 1.0e5, "profile": None, "stamp": 33}
+                       for x, y in zip(xt, yt)]
+            image, x_obs, y_obs = render_chip(chip, grid, sources, config.shape, config.distortion)
+            m = measure_moments(image, x_obs, y_obs, 2.0)
+            values = np.stack([np.asarray(m[n], float) for n in names])
+            total = values if total is None else total + values
+    mean = Table(dict(zip(names, total / phases ** 2)))
+    mean["flags"] = np.zeros(len(mean), np.int64)
+    j11, j12, j22 = (np.asarray(mean[n]) for n in ("j11", "j12", "j22"))
+    p = psf_moments(mean, 2.0, method="paper")
+    table = Table({"field": np.full(len(mean), key), "chip": np.full(len(mean), chip),
+                   "x": np.asarray(mean["x"]), "y": np.asarray(mean["y"]),
+                   "e1": (j11 - j22) / (j11 + j22), "e2": 2 * j12 / (j11 + j22), "d2": (j11 + j22) / 2,
                    "p11": np.asarray(p["p11"]), "p12": np.asarray(p["p12"]), "p22": np.asarray(p["p22"]),
-                   "g": np.asarray(p["g"]), "flags": np.asarray(m["flags"])})
+                   "g": np.asarray(p["g"])})
     return ("psf_truth", key, chip), table
 
 
@@ -230,12 +248,41 @@ def make_sample_data(out_dir=None, seed=DEFAULT_SEED, n_pointings=6, progress=Tr
         _GRIDS.clear()
         bar.close()
     elapsed = time.time() - t0
-    _write(out, results, shear, pointings, chips, seed, config)
+    with _deterministic_gzip():
+        _write(out, results, shear, pointings, chips, seed, config)
     facts = measure_facts(out)
     _write_readme(out, seed, n_pointings, config, facts)
     if progress:
         print(f"simulated {n_pointings} pointings in {elapsed:.0f} s with {workers} process(es)", file=sys.stderr)
     return out
+
+
+@contextlib.contextmanager
+def _deterministic_gzip():
+    """Make FITS tile compression reproducible.
+
+    Tiles that cannot be quantised (noise estimate 0: the empty rows of the
+    noiseless model-PSF images) are stored losslessly with GZIP, and
+    astropy's GZIP codec (``astropy.io.fits.hdu.compressed._codecs``) writes
+    the current time into each gzip header, so the same data would give
+    different bytes.  Within this context the codec writes ``mtime = 0``.
+    A private astropy name: if it is ever missing, nothing is patched (and
+    the determinism test says so).
+    """
+    try:
+        from astropy.io.fits.hdu.compressed import _codecs
+    except ImportError:  # pragma: no cover - other astropy layouts
+        yield
+        return
+    original = getattr(_codecs, "gzip_compress", None)
+    if original is None:  # pragma: no cover
+        yield
+        return
+    _codecs.gzip_compress = functools.partial(gzip.compress, mtime=0)
+    try:
+        yield
+    finally:
+        _codecs.gzip_compress = original
 
 
 def _header(kind, name, seed, **cards):
@@ -400,14 +447,16 @@ def measure_facts(directory, omega_star=2.0):
     counts, small, large, total = {}, 0, 0, 0
     for spec in ds.of_kind("galaxies"):
         images, cat = spec.read_images(), spec.read_catalogue()
+        for chip in images:
+            counts[(spec.meta.get("pointing", spec.name), chip)] = int(np.sum(np.asarray(cat["chip"]) == chip))
+        if len(cat) == 0:
+            continue
         m = measure_pointing(images, cat, params)
         d = np.asarray(m["dprime"])
         ok = ((np.asarray(m["flags"]) & F.BAD_MOMENTS) == 0) & (np.hypot(m["e1"], m["e2"]) < 1)
         small += int(np.sum(ok & (d > 1.0) & (d < 1.5)))
         large += int(np.sum(ok & (d > 1.5)))
         total += len(m)
-        for chip in images:
-            counts[(spec.meta.get("pointing", spec.name), chip)] = int(np.sum(np.asarray(cat["chip"]) == chip))
     facts["galaxies"] = {"n": total, "per_chip_mean": float(np.mean(list(counts.values()))) if counts else 0.0,
                          "per_chip_min": min(counts.values(), default=0),
                          "per_chip_max": max(counts.values(), default=0),
@@ -484,18 +533,26 @@ PSF states (the real PSF differs from the model and changes within days):
 
 - model grids: the Tiny Tim model alone, focus -1.5, +2.0, -5.0 um
 {star_states}
-- Survey Strip: {strip_state}
+- Survey Strip: {strip_state} (the same for every pointing)
 
 `radial_astig_waves` is a third-order astigmatism about the chip centre
 (waves RMS at 547 nm at 400 px) that the model grid lacks; the cluster values
-were chosen so that the raw star moments reproduce the paper's <e1r>
-(-0.040 for M4, -0.053 for NGC 6572).
+were chosen (`benchmarks/tune_psf_states.py`) so that the raw star moments
+reproduce the paper's <e1r> (-0.040 for M4, -0.053 for NGC 6572) within
+0.003, both more tangential than the model grid, as the paper finds.
 
 Survey Strip: F814W, {exptime:.0f} s, sky {sky:.1f} DN ({sky_sigma:.2f} DN rms per pixel),
 galaxies to I = 27.5 with number counts d log N / dm = 0.33, catalogued by
 `sep` (1.5 sigma on the 3x3-filtered image, 5 pixels, deblended) down to a
 Kron magnitude I < 26.  Catalogue positions are 0-based pixels (x = column),
 `area` is sep's detection area in pixels^2 (the A of omega = max(2, sqrt(A/pi))).
+
+The WF pixel (0.0996") undersamples the PSF, so a star's measured
+ellipticity depends on where it falls within its pixel: by up to ~0.1 in e1
+between a star on a pixel centre and one on a pixel edge.  Stars at random
+positions average over this; the model-PSF grids put their stamps at evenly
+spread sub-pixel phases for the same reason, and `truth/psf_truth.ecsv`
+averages over 9 phases.
 
 ## Files
 
@@ -508,12 +565,14 @@ Kron magnitude I < 26.  Catalogue positions are 0-based pixels (x = column),
 | `truth/shear_truth.ecsv` | **the input shear** of each pointing and chip (`gamma1_true, gamma2_true`) |
 | `truth/galaxies.ecsv` | every input galaxy: true and observed position, magnitude, profile, intrinsic e (a distortion), shear, `det_id` of its detection (-1: not detected), `in_catalogue` |
 | `truth/stars.ecsv` | every input star: position, magnitude, `peak_dn`, `saturated`, `nearest_px`, `companion_of` |
-| `truth/psf_truth.ecsv` | the true PSF of M4, NGC6572 and the strip on a 10 x 10 grid per chip: noiseless moments at omega* = 2 (`e1, e2, d2`) and `p11, p12, p22, g` (eq:pij_correction) |
+| `truth/psf_truth.ecsv` | the true PSF of M4, NGC6572 and the strip on a 10 x 10 grid per chip: noiseless star moments at omega* = 2 averaged over 3 x 3 sub-pixel positions (`e1, e2, d2`), and `p11, p12, p22, g` (eq:pij_correction) |
 
 Images are Rice tile-compressed FITS (`ksbcore.io.write_chip_images`,
 quantisation step 1/64 of the pixel noise, subtractive dithering); the
 compression changes measured ellipticities by far less than 1e-4 on average
-(`tests/test_simulate.py::test_compression_does_not_bias_moments`).
+(`tests/test_simulate.py::test_compression_does_not_bias_moments`: mean
+change -5e-6 +- 5e-6 over 400 noisy galaxies).  The noiseless model-PSF
+images cannot be quantised (no noise) and are stored losslessly.
 
 ## Measured facts (computed on these files when they were written)
 

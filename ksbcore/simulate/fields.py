@@ -5,7 +5,8 @@ Three kinds of fields, in the manifest format of :mod:`ksbcore.io`:
 Model-PSF grids (``kind = "model_psf"``, the Tiny Tim role, fig:tt)
     Noiseless PSF stamps of :mod:`.optics`' Tiny Tim model on a 12 x 12
     grid per chip, at focus -1.5, +2.0 and -5.0 um, each drawn directly
-    (no interpolation) with the camera distortion applied.
+    (no interpolation) with the camera distortion applied, at evenly spread
+    sub-pixel phases (:func:`phased_grid`).
 
 Star fields (``kind = "stars"``, M4 and NGC 6572, section "Globular Clusters")
     About 300 stars per chip over a wide range of magnitudes: some saturate
@@ -48,7 +49,7 @@ from .render import CHIP_SHAPE, DetectorModel, PSFGrid, add_noise, render_chip
 __all__ = [
     "DEFAULT_SEED", "MODEL_FOCUS_UM", "MODEL_STATES", "STAR_FIELDS", "STRIP_STATE", "STRIP_DETECTOR",
     "SimConfig", "model_grid_chip", "star_field_chip", "galaxy_chip",
-    "detect_sources", "match_detections", "ExactPSF",
+    "detect_sources", "match_detections", "ExactPSF", "phased_grid", "model_grid_positions",
 ]
 
 #: Seed of the shipped sample data.
@@ -59,18 +60,20 @@ MODEL_STATES = {f: PSFState(f"model {f:+.1f}um", focus_um=f) for f in MODEL_FOCU
 
 #: The cluster fields: name -> (PSF state, detector).  The focus offsets
 #: stand for orbital breathing about -1.5 um (fig:focus); the radial
-#: astigmatism amplitudes were fitted so that the raw star moments give the
-#: paper's <e1r> (benchmarks/tune_psf_states.py).
+#: astigmatism amplitudes were fitted (benchmarks/tune_psf_states.py) so that
+#: the raw star moments give <e1r> within 0.003 of the paper's -0.040 and
+#: -0.053, both more tangential than the model grid's (-0.042 here; the
+#: paper's Tiny Tim -0.035), as the paper finds.
 STAR_FIELDS = {
-    "M4": (PSFState("M4", focus_um=-1.3, radial_astig_waves=0.0044),
+    "M4": (PSFState("M4", focus_um=-1.3, radial_astig_waves=0.0040),
            DetectorModel(exptime_s=400.0, sky_dn_per_s=0.005)),
-    "NGC6572": (PSFState("NGC6572", focus_um=-1.9, radial_astig_waves=0.0077),
+    "NGC6572": (PSFState("NGC6572", focus_um=-1.9, radial_astig_waves=0.0102),
                 DetectorModel(exptime_s=400.0, sky_dn_per_s=0.005)),
 }
 #: PSF state of the Survey Strip pointings: the mean focus of fig:focus and
 #: a radial astigmatism between the two clusters', so the combined-star PSF
 #: model is close to, but not exactly, the galaxies' PSF.
-STRIP_STATE = PSFState("Survey Strip", focus_um=-1.5, radial_astig_waves=0.0060)
+STRIP_STATE = PSFState("Survey Strip", focus_um=-1.5, radial_astig_waves=0.0071)
 #: Survey Strip F814W exposure: 2800 s, sky 22.0 mag/arcsec^2 in I
 #: (0.0072 DN/s per WF pixel at the gain-7 zero point 21.66), so the sky is
 #: 20 DN = 141 e- per pixel and the pixel noise 1.84 DN: an I = 26 galaxy
@@ -127,6 +130,10 @@ class SimConfig:
         sep minimum area, pixels.
     psf_nodes : int
         PSF-grid nodes per axis (:class:`~.render.PSFGrid`).
+    psf_truth_grid : int
+        Positions per axis of ``truth/psf_truth.ecsv``.
+    psf_truth_phases : int
+        Sub-pixel phases per axis averaged in ``truth/psf_truth.ecsv``.
     distortion : bool
         Apply the camera distortion.
     fast_optics : bool
@@ -154,6 +161,8 @@ class SimConfig:
     detect_thresh: float = 1.5
     detect_minarea: int = 5
     psf_nodes: int = 10
+    psf_truth_grid: int = 10
+    psf_truth_phases: int = 3
     distortion: bool = True
     fast_optics: bool = False
 
@@ -185,6 +194,54 @@ def model_grid_positions(n, shape=CHIP_SHAPE):
     return X.ravel(), Y.ravel()
 
 
+#: Steps of the R2 low-discrepancy sequence (Roberts 2018): sub-pixel
+#: phases ``frac(0.5 + k a)`` that fill the unit square evenly.
+_R2_STEPS = (0.7548776662466927, 0.5698402909980532)
+
+
+def phased_grid(chip, n, shape=CHIP_SHAPE, distortion=True, phase=None):
+    """Positions of an ``n`` x ``n`` grid of cell centres, each moved within
+    its pixel to a chosen sub-pixel phase of its *observed* position.
+
+    Why: the WF pixel undersamples the PSF, so a star's measured e depends
+    on where it falls within a pixel (by up to ~0.1 in e1 between a star on
+    a pixel centre and one on a pixel edge).  Stars at random positions
+    average over that; a regular grid would not, so the grid's phases are
+    spread evenly (R2 sequence) unless ``phase`` fixes them.
+
+    Parameters
+    ----------
+    chip : int
+        WFPC2 chip.
+    n : int
+        Grid positions per axis.
+    shape : (int, int)
+        Chip shape.
+    distortion : bool
+        Observed positions include the camera distortion.
+    phase : (float, float), optional
+        Offset of every observed position from its pixel centre, pixels, in
+        [-0.5, 0.5).
+
+    Returns
+    -------
+    x_true, y_true, x_obs, y_obs : ndarray
+        0-based pixels.
+    """
+    from .. import wfpc2
+
+    xt, yt = model_grid_positions(n, shape)
+    xo, yo = wfpc2.observed_position(chip, xt, yt) if distortion else (xt, yt)
+    k = np.arange(xt.size)
+    if phase is None:
+        px, py = (0.5 + k * _R2_STEPS[0]) % 1.0 - 0.5, (0.5 + k * _R2_STEPS[1]) % 1.0 - 0.5
+    else:
+        px, py = np.full(xt.size, phase[0]), np.full(xt.size, phase[1])
+    xo, yo = np.floor(np.asarray(xo) + 0.5) + px, np.floor(np.asarray(yo) + 0.5) + py
+    xt, yt = wfpc2.corrected_position(chip, xo, yo) if distortion else (xo, yo)
+    return np.asarray(xt), np.asarray(yt), xo, yo
+
+
 def model_grid_chip(chip, focus_um, config=SimConfig(), psf=None):
     """Noiseless model-PSF stamps of one chip (the paper's Tiny Tim grid).
 
@@ -209,7 +266,7 @@ def model_grid_chip(chip, focus_um, config=SimConfig(), psf=None):
     """
     psf = psf or ExactPSF(chip, PSFState(f"model {focus_um:+.1f}um", focus_um=focus_um,
                                           fast=config.fast_optics))
-    xt, yt = model_grid_positions(config.model_grid, config.shape)
+    xt, yt, _, _ = phased_grid(chip, config.model_grid, config.shape, config.distortion)
     # 25 px (2.5") holds the core and first rings that omega* = 2 px moments see
     stamp = int(min(25, 2 * (config.shape[1] // config.model_grid // 2) - 1))
     sources = [{"x_true": x, "y_true": y, "flux": config.model_flux_dn, "profile": None, "stamp": stamp}

@@ -6,19 +6,24 @@ The image of each object is made in the order of the paper's overview
     intrinsic profile -> lensing shear -> PSF (*) -> camera distortion -> pixels
 
 * the PSF is :mod:`.optics`' GalSim model for the object's detector position
-  in a :class:`~.optics.PSFState`, taken from a :class:`PSFGrid` (Catmull-Rom
-  interpolation of oversampled node images, see :class:`PSFGrid` for the
-  measured accuracy);
+  in a :class:`~.optics.PSFState`;
 * the camera distortion is :mod:`ksbcore.wfpc2`: each object is drawn at its
-  observed position ``x' = observed_position(x)`` with its profile distorted
-  by the local Jacobian ``dx'/dx = I + phi`` (eq:deltax, eq:phi_def);
-* the pixel response is GalSim's ``method="auto"``, then the whole chip is
+  observed position ``x' = observed_position(x)`` with its profile (and its
+  PSF) distorted by the local Jacobian ``dx'/dx = I + phi`` (eq:deltax,
+  eq:phi_def);
+* the pixel response is the 0.0996" square pixel, then the whole chip is
   convolved with the 3x3 charge-diffusion kernel.
 
+Two ways to draw, same result (``tests/test_simulate.py`` checks both against
+the closed form for Gaussians): with a :class:`PSFGrid` (fast, ~7 ms per
+galaxy) the already distorted PSF is interpolated from finely sampled node
+images and convolved with the object's analytic Fourier transform by FFT;
+with any other PSF source GalSim draws ``(object * PSF)`` distorted, with
+``method="auto"`` (exact, ~0.1 s per object plus the PSF's construction).
+
 Pixels are 0-based, ``(x, y)`` = (column, row), centres on integers
-(:mod:`ksbcore.conventions`): GalSim images here get ``setOrigin(0, 0)`` so
-GalSim's pixel ``(i, j)`` is numpy's ``image[j, i]`` with its centre at
-``(i, j)``.
+(:mod:`ksbcore.conventions`); a stamp's central pixel is the integer pixel
+nearest the object, and the sub-pixel offset is drawn explicitly.
 """
 
 import galsim
