@@ -214,9 +214,9 @@ def make_sample_data(out_dir=None, seed=DEFAULT_SEED, n_pointings=6, progress=Tr
 
     Notes
     -----
-    The same seed and arguments give byte-identical files.  The full strip
-    (28 pointings) takes about 7 minutes on 2 cores (README of the sample
-    data).
+    The same seed and arguments give byte-identical files.  The shipped
+    data (6 pointings) take about 4.5 minutes on 2 cores, the full strip
+    (28 pointings) 8 minutes (``benchmarks/simulate_strip.py``).
     """
     if int(n_pointings) < 1:
         raise ValueError(f"n_pointings={n_pointings}: need at least one pointing")
@@ -515,8 +515,9 @@ known truth.
 (the seed {seed} and {n_pointings} pointings are the defaults; the CLI calls
 `ksbcore.simulate.make_sample_data(out_dir, seed={seed}, n_pointings={n_pointings})`).
 The same command rewrites byte-identical files.  `ksbcore simulate
---pointings 28 --out DIR` makes the full 28-pointing strip (about 7 minutes
-on 2 cores; `benchmarks/simulate_strip.py` times it).
+--pointings 28 --out DIR` makes the full 28-pointing strip (8 minutes on 2
+cores, 78 MB, 9459 catalogued galaxies; `benchmarks/simulate_strip.py`
+times it); its first six pointings are byte-identical to these.
 
 The model, in the order light meets it (section "Overview of the Method" of
 the paper): galaxy (exponential disk + de Vaucouleurs bulge) -> lensing
