@@ -20,7 +20,7 @@ import numpy as np
 
 from .errors import DataError
 
-__all__ = ["shear", "SHEAR_KEYS"]
+__all__ = ["shear", "compare_to_truth", "SHEAR_KEYS"]
 
 #: Keys of the dict :func:`shear` returns.
 SHEAR_KEYS = ("n", "n_rejected", "G", "G_err", "G2", "G2_err", "gamma1", "gamma2", "gamma1_err", "gamma2_err",
@@ -120,3 +120,60 @@ def shear(corrected, *, weights=None):
     out["sigma_e"] = float(np.sqrt((w * (e1**2 + e2**2)).sum() / sw / 2))
     return {k: (float(v) if k not in ("n", "n_rejected") else v) for k, v in out.items()}
 
+
+
+def compare_to_truth(table):
+    """How well recovered shears match known input shears (a simulation's truth).
+
+    The model is ``gamma_rec = (1 + m) gamma_true + c_i`` for both components
+    i = 1, 2 at once (one multiplicative bias ``m``, an additive ``c_i`` per
+    component), fitted by weighted least squares with the quoted errors.
+
+    Parameters
+    ----------
+    table : astropy.table.Table
+        One row per chip (``shear.ecsv``): ``gamma1, gamma2, gamma1_err,
+        gamma2_err, gamma1_true, gamma2_true``.  Rows with a non-finite value
+        or a non-positive error are left out and counted in ``n_rejected``.
+
+    Returns
+    -------
+    dict
+        ``n``: chips used; ``n_rejected``; ``chi2_1, chi2_2``: sum over chips
+        of ``((gamma_i - gamma_i_true) / gamma_i_err)^2`` (no free
+        parameter), ``dof = 2 n``, ``chi2 = chi2_1 + chi2_2``; ``m, m_err,
+        c1, c1_err, c2, c2_err`` of the fit above (errors from the quoted
+        errors alone, not rescaled by the fit's chi2).
+
+    Raises
+    ------
+    DataError
+        If a column is missing, or fewer than 2 chips are usable.
+    """
+    missing = [c for c in ("gamma1", "gamma2", "gamma1_err", "gamma2_err", "gamma1_true", "gamma2_true")
+               if c not in table.colnames]
+    if missing:
+        raise DataError(f"shear table has no column {', '.join(missing)} (a truth table is needed)")
+    cols = {c: np.asarray(table[c], float) for c in ("gamma1", "gamma2", "gamma1_err", "gamma2_err",
+                                                       "gamma1_true", "gamma2_true")}
+    with np.errstate(invalid="ignore"):
+        ok = np.all([np.isfinite(v) for v in cols.values()], axis=0) & (cols["gamma1_err"] > 0) & \
+            (cols["gamma2_err"] > 0)
+    n = int(ok.sum())
+    if n < 2:
+        raise DataError(f"only {n} chips have a finite shear and error: at least 2 are needed")
+    out = {"n": n, "n_rejected": int(len(ok) - n)}
+    rec, true, w, design = [], [], [], []
+    for k in (1, 2):
+        g, err, t = cols[f"gamma{k}"][ok], cols[f"gamma{k}_err"][ok], cols[f"gamma{k}_true"][ok]
+        out[f"chi2_{k}"] = float((((g - t) / err) ** 2).sum())
+        # gamma_rec - gamma_true = m gamma_true + c_k
+        rec.append(g - t)
+        w.append(err ** -2.0)
+        design.append(np.column_stack([t, np.full(n, k == 1, float), np.full(n, k == 2, float)]))
+    y, w, a = np.concatenate(rec), np.concatenate(w), np.vstack(design)
+    cov = np.linalg.inv(a.T @ (w[:, None] * a))
+    m, c1, c2 = cov @ (a.T @ (w * y))
+    out.update(chi2=out["chi2_1"] + out["chi2_2"], dof=2 * n, m=float(m), m_err=float(np.sqrt(cov[0, 0])),
+               c1=float(c1), c1_err=float(np.sqrt(cov[1, 1])), c2=float(c2), c2_err=float(np.sqrt(cov[2, 2])))
+    return out

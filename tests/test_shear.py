@@ -9,7 +9,7 @@ from closed_forms import covariance, moments, shear_matrix, transform
 from ksbcore import flags as fl
 from ksbcore.errors import DataError
 from ksbcore.shapes import shape_columns
-from ksbcore.shear import SHEAR_KEYS, shear
+from ksbcore.shear import SHEAR_KEYS, compare_to_truth, shear
 
 
 @pytest.fixture
@@ -121,3 +121,43 @@ def test_public_name_is_callable_after_the_submodule_import():
     t = {"e1": [0.1], "e2": [0.0], "lam": [0.0], "mu1": [0.0], "mu2": [0.0], "flags": [0]}
     assert_allclose(ksbcore.shear(t)["gamma1"], 0.1 / 1.99, rtol=1e-14)
     assert ksbcore.correct is not None and callable(ksbcore.correct)
+
+
+def _shear_table(true1, true2, rec1, rec2, err1, err2):
+    return Table({"gamma1": rec1, "gamma2": rec2, "gamma1_err": err1, "gamma2_err": err2,
+                  "gamma1_true": true1, "gamma2_true": true2})
+
+
+def test_compare_to_truth_recovers_an_exact_linear_bias(rng):
+    """gamma_rec = 1.1 gamma_true + (0.01, -0.02) exactly: the fit returns m
+    and c exactly, and chi2 is the sum of the known pulls."""
+    t1, t2 = rng.normal(0, 0.02, 12), rng.normal(0, 0.02, 12)
+    e1, e2 = rng.uniform(0.01, 0.03, 12), rng.uniform(0.01, 0.03, 12)
+    out = compare_to_truth(_shear_table(t1, t2, 1.1 * t1 + 0.01, 1.1 * t2 - 0.02, e1, e2))
+    assert_allclose([out["m"], out["c1"], out["c2"]], [0.1, 0.01, -0.02], atol=1e-12)
+    assert_allclose(out["chi2_1"], np.sum(((0.1 * t1 + 0.01) / e1) ** 2), rtol=1e-12)
+    assert out["dof"] == 24 and out["n"] == 12 and out["n_rejected"] == 0
+
+
+def test_compare_to_truth_errors_match_the_scatter_of_realisations(rng):
+    """Noisy recoveries with the quoted errors: chi2/dof ~ 1 and the scatter of
+    the fitted m over realisations equals the quoted m_err."""
+    t1, t2 = rng.normal(0, 0.02, 18), rng.normal(0, 0.02, 18)
+    err = np.full(18, 0.02)
+    fits = [compare_to_truth(_shear_table(t1, t2, t1 + rng.normal(0, 0.02, 18), t2 + rng.normal(0, 0.02, 18),
+                                          err, err)) for _ in range(2000)]
+    m = np.array([f["m"] for f in fits])
+    assert abs(np.mean([f["chi2"] / f["dof"] for f in fits]) - 1) < 0.02
+    assert abs(m.mean()) < 4 * fits[0]["m_err"] / np.sqrt(len(m))
+    assert_allclose(m.std(), fits[0]["m_err"], rtol=0.05)
+
+
+def test_compare_to_truth_bad_input():
+    good = np.array([0.01, 0.02, -0.01])
+    with pytest.raises(DataError, match="gamma1_true"):
+        compare_to_truth(Table({"gamma1": good, "gamma2": good, "gamma1_err": good, "gamma2_err": good}))
+    bad = _shear_table(good, good, [np.nan, 0.02, 0.0], good, [0.01, 0.0, 0.01], np.abs(good))
+    with pytest.raises(DataError, match="only 1 chips"):
+        compare_to_truth(bad)
+    out = compare_to_truth(_shear_table(good, good, good, good, np.abs(good), [0.01, 0.01, np.inf]))
+    assert out["n"] == 2 and out["n_rejected"] == 1

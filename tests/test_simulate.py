@@ -558,3 +558,48 @@ def test_sample_galaxies(sample_facts):
     assert g["n"] >= 1800 and 90 <= g["per_chip_mean"] <= 130, g
     assert 0.33 <= g["small_fraction"] <= 0.49, f"small {g['small_fraction']:.2f} (paper 0.41)"
     assert 0.42 <= g["large_fraction"] <= 0.60, f"large {g['large_fraction']:.2f} (paper 0.51)"
+
+
+def _chi2_quantile(p_upper, dof):
+    """Wilson-Hilferty approximation of the chi2 quantile with upper tail
+    ``p_upper`` (0.1% accurate at dof >= 10; numpy has no chi2 ppf)."""
+    from statistics import NormalDist
+
+    z = NormalDist().inv_cdf(1 - p_upper)
+    return dof * (1 - 2 / (9 * dof) + z * np.sqrt(2 / (9 * dof))) ** 3
+
+
+@pytest.fixture(scope="module")
+def sample_shear():
+    from ksbcore.pipeline import Params, Pipeline
+
+    return Pipeline(load_dataset(SAMPLE)).run(Params()).shear
+
+
+@needs_sample
+def test_sample_shear_is_recovered_within_errors(sample_shear):
+    """The whole chain (default parameters) on the shipped sample data
+    recovers the input shear of every chip within the quoted errors: chi2
+    below its 0.1% tail, and gamma_rec = (1 + m) gamma_true + c with m and c
+    consistent with zero at 3 sigma."""
+    from ksbcore.shear import compare_to_truth
+
+    fit = compare_to_truth(sample_shear)
+    assert fit["n"] == 18 and fit["n_rejected"] == 0
+    assert fit["chi2"] < _chi2_quantile(1e-3, fit["dof"]), fit
+    assert abs(fit["m"]) < 3 * fit["m_err"], fit
+    assert abs(fit["c1"]) < 3 * fit["c1_err"] and abs(fit["c2"]) < 3 * fit["c2_err"], fit
+
+
+@needs_sample
+def test_sample_shear_test_can_tell_the_truth_from_another_chips(sample_shear):
+    """The same criteria reject the truth of the wrong chips (rolled by one),
+    i.e. the sample data carry enough galaxies to detect the input shear."""
+    from ksbcore.shear import compare_to_truth
+
+    wrong = sample_shear.copy()
+    for k in ("gamma1_true", "gamma2_true"):
+        wrong[k] = np.roll(wrong[k], 1)
+    fit = compare_to_truth(wrong)
+    assert fit["chi2"] > _chi2_quantile(1e-3, fit["dof"]), fit
+    assert abs(fit["m"]) > 3 * fit["m_err"], fit

@@ -1,0 +1,61 @@
+"""Published values of Rhodes, Refregier & Groth (2000) to compare results with.
+
+Only numbers printed in the paper are here, each with the paper's own label,
+so that a benchmark or the dashboard can put a measured table beside the
+paper's without anyone copying numbers by hand again.
+"""
+
+from astropy.table import Table
+
+#: tab:stats of the paper: (sample, corrections, <e1r>, err, <e2r>, err,
+#: <e1>, err, <e2>, err, sigma_e).  Sample names follow
+#: :func:`ksbcore.diagnostics.stats_table`; "model PSF" rows are the paper's
+#: Tiny Tim rows; sigma_e is NaN where the paper prints none.
+_TAB_STATS = (
+    ("camera distortion", "", 0.007, 0.001, -0.000, 0.001, 0.000, 0.001, -0.000, 0.001, None),
+    ("stars M4+NGC6572", "", -0.047, 0.001, 0.001, 0.001, -0.014, 0.001, -0.020, 0.002, None),
+    ("stars M4+NGC6572", "d,a", -0.003, 0.001, 0.000, 0.001, -0.002, 0.001, 0.002, 0.001, None),
+    ("stars M4", "", -0.040, 0.002, -0.001, 0.001, -0.010, 0.001, -0.020, 0.002, None),
+    ("stars M4", "d,a", 0.004, 0.001, 0.000, 0.001, 0.003, 0.001, 0.003, 0.001, None),
+    ("stars NGC6572", "", -0.053, 0.002, 0.003, 0.002, -0.019, 0.002, -0.020, 0.003, None),
+    ("stars NGC6572", "d,a", -0.009, 0.001, -0.000, 0.001, -0.007, 0.001, 0.001, 0.001, None),
+    ("model PSF -1.5um", "", -0.035, 0.003, -0.000, 0.003, -0.032, 0.002, -0.031, 0.003, None),
+    ("model PSF +2.0um", "", -0.033, 0.003, -0.001, 0.002, -0.025, 0.001, -0.023, 0.003, None),
+    ("model PSF -5.0um", "", -0.038, 0.004, -0.000, 0.003, -0.038, 0.002, -0.037, 0.004, None),
+    ("small galaxies", "", -0.009, 0.004, -0.002, 0.004, 0.005, 0.004, -0.005, 0.004, 0.24),
+    ("small galaxies", "d", -0.013, 0.004, -0.001, 0.004, 0.004, 0.004, -0.004, 0.004, 0.24),
+    ("small galaxies", "d,a", 0.004, 0.004, 0.000, 0.004, 0.011, 0.004, 0.005, 0.004, 0.24),
+    ("large galaxies", "", 0.004, 0.003, -0.000, 0.003, 0.006, 0.003, -0.005, 0.003, 0.24),
+    ("large galaxies", "d", 0.001, 0.003, -0.000, 0.003, 0.007, 0.003, -0.006, 0.003, 0.24),
+    ("large galaxies", "d,a", 0.005, 0.003, 0.000, 0.003, 0.009, 0.003, -0.003, 0.003, 0.24),
+    ("large galaxies", "d,a,i", 0.008, 0.004, -0.000, 0.004, 0.009, 0.004, -0.001, 0.004, 0.31),
+)
+
+#: Columns of :func:`paper_stats`, as those of :data:`ksbcore.diagnostics.STATS_COLUMNS` without ``n``.
+PAPER_STATS_COLUMNS = ("sample", "corrections", "e1r", "e1r_err", "e2r", "e2r_err", "e1", "e1_err",
+                       "e2", "e2_err", "sigma_e")
+
+
+def paper_stats():
+    """tab:stats of the paper as a Table (columns :data:`PAPER_STATS_COLUMNS`).
+
+    Ellipticities are dimensionless, chip-averaged over WF2-4 as in the paper;
+    ``sigma_e`` is NaN for the rows where the paper gives none.
+
+    >>> t = paper_stats()
+    >>> float(t[0]["e1r"]), t[0]["sample"]
+    (0.007, 'camera distortion')
+    """
+    rows = [row[:-1] + (float("nan") if row[-1] is None else row[-1],) for row in _TAB_STATS]
+    table = Table(rows=rows, names=PAPER_STATS_COLUMNS, dtype=[str, str] + [float] * 9)
+    table.meta["source"] = "Rhodes, Refregier & Groth (2000), ApJ 536, 79, tab:stats"
+    return table
+
+
+def find_stats_row(table, sample, corrections):
+    """The row of ``table`` (``paper_stats()`` or a measured stats table) for
+    ``sample`` and ``corrections``, or None if it has none."""
+    for row in table:
+        if row["sample"] == sample and (row["corrections"] or "") == corrections:
+            return row
+    return None
