@@ -225,6 +225,23 @@ def test_table_downloads(dash):
     assert list(frame["sample"]) == list(stats["sample"])
 
 
+def test_table_shows_the_papers_values_beside_ours():
+    from ksbcore.reference import paper_stats
+
+    stats = paper_stats()
+    stats["n"] = 1
+    stats.add_row({"sample": "stars only-here", "corrections": "", "n": 3, "e1r": 0.1, "e1r_err": 0.01,
+                   "e2r": 0.0, "e2r_err": 0.01, "e1": 0.0, "e1_err": 0.01, "e2": 0.0, "e2_err": 0.01,
+                   "sigma_e": float("nan")})
+    frame = views.stats_frame(stats)
+    camera = frame.iloc[0]
+    assert camera["sample"] == "camera distortion" and camera["paper <e1r>"] == "+0.007 ± 0.001"
+    assert camera["<e1r>"] == camera["paper <e1r>"]
+    large = frame[(frame["sample"] == "large galaxies") & (frame["corrections"] == "d,a,i")].iloc[0]
+    assert large["paper <e2>"] == "-0.001 ± 0.004" and large["paper sigma_e"] == "0.31"
+    assert frame.iloc[-1]["paper <e1r>"] == "" and frame.iloc[-1]["<e1r>"] == "+0.100 ± 0.010"
+
+
 def test_selecting_stars_shows_stamps_and_the_model(dash):
     dash.state.view = "psf"
     dash._on_select("M4", [0, 1])
@@ -258,6 +275,10 @@ def test_shear_view_against_the_truth(dash):
     assert len(points) == 2 and all(len(p["true"]) == 3 for p in points)
     from conftest import SHEAR
     assert sorted(points[0]["true"]) == sorted(g[0] for g in SHEAR.values())
+    from ksbcore.shear import compare_to_truth
+    fit = compare_to_truth(dash.result.shear)
+    texts = [m.text for m in dash.root.references() if "χ²" in str(getattr(m, "text", ""))]
+    assert len(texts) == 1 and f"m = {fit['m']:+.3f} ± {fit['m_err']:.3f}" in texts[0], texts
 
 
 def test_validity_is_exact_for_a_gaussian_psf(dash):

@@ -1,0 +1,134 @@
+"""tab:stats of a data set beside the paper's, and the shear against the truth.
+
+    python benchmarks/sample_table.py [--data DIR] [--method improved|paper] [--markdown]
+
+Runs the whole chain (:class:`ksbcore.pipeline.Pipeline`, default parameters)
+on the shipped simulated sample data (or ``--data``) and prints:
+
+1. every row of tab:stats, measured value +- standard error beside the
+   paper's (Rhodes, Refregier & Groth 2000, :func:`ksbcore.reference.paper_stats`);
+2. the paper's story, one line per claim, with the measured numbers;
+3. with a truth table: the recovered shear of each chip against the input
+   (:func:`ksbcore.shear.compare_to_truth`: chi2 and the fit
+   ``gamma_rec = (1 + m) gamma_true + c``).
+"""
+
+import argparse
+import time
+
+import numpy as np
+
+from ksbcore.io import load_dataset
+from ksbcore.pipeline import Params, Pipeline, sample_data_path
+from ksbcore.reference import find_stats_row, paper_stats
+from ksbcore.shear import compare_to_truth
+
+QUANTITIES = ("e1r", "e2r", "e1", "e2")
+
+
+def _value(row, key):
+    if row is None or not np.isfinite(row[key]):
+        return "-"
+    return f"{row[key]:+.3f}±{row[key + '_err']:.3f}"
+
+
+def print_table(stats, paper, markdown):
+    head = ["sample", "corr", "n"] + [f"{q} {who}" for q in QUANTITIES for who in ("ours", "paper")] + \
+        ["σe ours", "σe paper"]
+    lines = [head]
+    for row in stats:
+        ref = find_stats_row(paper, row["sample"], row["corrections"] or "")
+        cells = [row["sample"], row["corrections"] or "-", str(row["n"])]
+        for q in QUANTITIES:
+            cells += [_value(row, q), _value(ref, q)]
+        sig = ref["sigma_e"] if ref is not None else np.nan
+        cells += [f"{row['sigma_e']:.2f}" if "galax" in row["sample"] else "",
+                  f"{sig:.2f}" if np.isfinite(sig) else ""]
+        lines.append(cells)
+    if markdown:
+        print("| " + " | ".join(head) + " |")
+        print("|" + "---|" * len(head))
+        for cells in lines[1:]:
+            print("| " + " | ".join(cells) + " |")
+        return
+    widths = [max(len(c[i]) for c in lines) for i in range(len(head))]
+    for cells in lines:
+        print("  ".join(c.ljust(w) for c, w in zip(cells, widths)))
+
+
+def story(stats, fit):
+    """The paper's claims, each with the measured numbers and whether they hold."""
+    def row(sample, corr=""):
+        return find_stats_row(stats, sample, corr)
+
+    def mean_abs(r):
+        return max(abs(r[q]) for q in QUANTITIES)
+
+    out = []
+    cam = row("camera distortion")
+    out.append(("camera distortion <e1r> about 0.007", abs(cam["e1r"] - 0.007) <= 0.001,
+                f"{cam['e1r']:+.4f}"))
+    fields = [r for r in stats if r["sample"].startswith("stars ") and "+" not in r["sample"]]
+    raw = [r for r in fields if not r["corrections"]]
+    out.append(("star fields' raw <e1r> about -0.04 to -0.05 (paper -0.040, -0.053)",
+                all(-0.058 <= r["e1r"] <= -0.037 for r in raw),
+                ", ".join(f"{r['sample'][6:]} {r['e1r']:+.4f}" for r in raw)))
+    if len(raw) == 2:
+        out.append(("the two star fields differ by about 0.013 in <e1r>", 0.006 <= abs(raw[0]["e1r"] - raw[1]["e1r"]),
+                    f"{abs(raw[0]['e1r'] - raw[1]['e1r']):.4f}"))
+    both = [r for r in stats if r["sample"].startswith("stars ") and "+" in r["sample"] and r["corrections"] == "d,a"]
+    for r in both or [r for r in fields if r["corrections"] == "d,a"]:
+        worst = mean_abs(r)
+        err = max(r[q + "_err"] for q in QUANTITIES)
+        out.append((f"{r['sample']} after d,a: |<e>| 0.003 or less (paper 0.003)", worst <= max(0.003, 2 * err),
+                    ", ".join(f"{q} {r[q]:+.4f}" for q in QUANTITIES) + f" (errors <= {err:.4f})"))
+    small, large = row("small galaxies"), row("large galaxies")
+    out.append(("small galaxies tangential before correction (<e1r> < 0)", small["e1r"] < -2 * small["e1r_err"],
+                f"{small['e1r']:+.4f} ± {small['e1r_err']:.4f} (paper -0.009 ± 0.004)"))
+    out.append(("large galaxies about zero before correction", abs(large["e1r"]) < 3 * large["e1r_err"],
+                f"{large['e1r']:+.4f} ± {large['e1r_err']:.4f} (paper +0.004 ± 0.003)"))
+    for sample, corr in (("small galaxies", "d,a"), ("large galaxies", "d,a,i")):
+        r = row(sample, corr)
+        out.append((f"{sample} after {corr}: <e1r>, <e2r> consistent with 0 (no PSF left)",
+                    all(abs(r[q]) < 3 * r[q + "_err"] for q in ("e1r", "e2r")),
+                    f"e1r {r['e1r']:+.4f} ± {r['e1r_err']:.4f}, e2r {r['e2r']:+.4f} ± {r['e2r_err']:.4f}"))
+    if fit is not None:
+        out.append(("corrected galaxies consistent with the input shear (chi2, m, c within 3 sigma)",
+                    abs(fit["m"]) < 3 * fit["m_err"] and abs(fit["c1"]) < 3 * fit["c1_err"]
+                    and abs(fit["c2"]) < 3 * fit["c2_err"],
+                    f"chi2 {fit['chi2']:.1f} / {fit['dof']}, m {fit['m']:+.3f} ± {fit['m_err']:.3f}"))
+    return out
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--data", default=None, help="data set directory (default: the shipped sample data)")
+    ap.add_argument("--method", default="improved", choices=("improved", "paper"))
+    ap.add_argument("--markdown", action="store_true", help="print the table as Markdown")
+    args = ap.parse_args()
+    path = args.data or sample_data_path()
+    dataset = load_dataset(path)
+    t0 = time.perf_counter()
+    result = Pipeline(dataset).run(Params(method=args.method))
+    print(f"data set: {dataset.name} ({'SIMULATED' if dataset.simulated else 'observed'}); "
+          f"method {args.method}; chain ran in {time.perf_counter() - t0:.1f} s\n")
+    print("tab:stats (chip-averaged over WF2-4; ± standard error of the mean)")
+    print_table(result.stats, paper_stats(), args.markdown)
+
+    fit = None
+    shear = result.shear
+    if "gamma1_true" in shear.colnames:
+        fit = compare_to_truth(shear)
+        print(f"\nshear of {fit['n']} chips against the input (sample: {shear.meta.get('sample', 'large')} "
+              f"galaxies, d,a,i): chi2 = {fit['chi2_1']:.1f} (gamma1) + {fit['chi2_2']:.1f} (gamma2) = "
+              f"{fit['chi2']:.1f} for {fit['dof']} dof; m = {fit['m']:+.3f} ± {fit['m_err']:.3f}, "
+              f"c1 = {fit['c1']:+.4f} ± {fit['c1_err']:.4f}, c2 = {fit['c2']:+.4f} ± {fit['c2_err']:.4f}; "
+              f"median 1-sigma error per chip {np.median(shear['gamma1_err']):.3f}, input rms "
+              f"{np.sqrt(np.mean(np.concatenate([shear['gamma1_true'], shear['gamma2_true']]) ** 2)):.3f}")
+    print("\nthe paper's story:")
+    for claim, holds, numbers in story(result.stats, fit):
+        print(f"  [{'yes' if holds else 'NO '}] {claim}: {numbers}")
+
+
+if __name__ == "__main__":
+    main()
