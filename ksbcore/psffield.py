@@ -33,12 +33,17 @@ from . import flags as fl
 from .errors import DataError, FitError
 from .psf import PSF_COLUMNS, psf_size_ellipticity
 
-__all__ = ["PSFFieldModel", "select_order", "polynomial_terms", "DEFAULT_ORDER"]
+__all__ = ["PSFFieldModel", "select_order", "polynomial_terms", "DEFAULT_ORDER", "CLIP_COLUMNS"]
 
 DEFAULT_ORDER = 5  # the paper's fifth-order fit
 _CHIP_SIZE = 800  # pixels, WFPC2 (ksbcore.wfpc2.CHIP_SIZE)
 _MAD_TO_SIGMA = 1.4826  # sigma of a Gaussian per median absolute deviation
 _PASS_THROUGH = ("id", "x", "y", "chip")
+#: Components whose residuals decide the sigma clipping by default: the
+#: second-order moments that set ``P^a`` and ``g`` (eq:pij_decomp).  The
+#: fourth-order ones are noisier with longer tails, and testing eight
+#: components at once rejects far more than the outliers.
+CLIP_COLUMNS = ("p11", "p12", "p22")
 
 
 def polynomial_terms(order):
@@ -124,7 +129,8 @@ class PSFFieldModel:
 
     @classmethod
     def fit(cls, table, columns=PSF_COLUMNS, order=DEFAULT_ORDER, clip_sigma=None, *,
-            chip_col="chip", x_col="x", y_col="y", max_iter=10, chip_size=_CHIP_SIZE, chips=None):
+            chip_col="chip", x_col="x", y_col="y", max_iter=10, chip_size=_CHIP_SIZE, chips=None,
+            clip_columns=None, clip_window=50):
         """Least-squares fit of each column, per chip, with optional sigma clipping.
 
         Parameters
@@ -143,7 +149,8 @@ class PSFFieldModel:
             If given, iteratively reject stars whose standardised residual
             ``r_i / sqrt(1 - h_ii)`` in *any* component exceeds ``clip_sigma``
             robust standard deviations (1.4826 x the median absolute
-            deviation of those residuals on the chip), refitting until the
+            deviation of the residuals of all usable stars of the chip),
+            refitting until the
             set of rejected stars stops changing or ``max_iter`` passes; every
             usable star is re-tested on each pass (rejected ones against the
             prediction, scaled by ``sqrt(1 + h_ii)``), so a star rejected
@@ -152,7 +159,12 @@ class PSFFieldModel:
             ``h_ii`` is the star's leverage (up to ~0.5 near the chip corners
             at order 5): a residual ``r_i`` has variance ``sigma^2 (1 -
             h_ii)``, so the raw residual would let high-leverage outliers
-            hide by pulling the fit.
+            hide by pulling the fit.  If the table has a column ``snr``
+            (signal-to-noise), the robust scale is that of the
+            ``clip_window`` stars nearest in S/N, since faint stars'
+            moments scatter more: one scale per chip would reject the faint
+            stars for their noise (on the sample data: 3 of 4 stars of
+            S/N < 100), not as outliers.
         chip_col, x_col, y_col : str
             Column names.
         max_iter : int
@@ -161,6 +173,12 @@ class PSFFieldModel:
             Chip side, pixels (800 for WFPC2).
         chips : sequence of int or None
             Chips to fit; default every chip with a row in ``table``.
+        clip_columns : sequence of str or None
+            Components tested by the clipping; default those of
+            :data:`CLIP_COLUMNS` that are fitted (else all).
+        clip_window : int
+            Stars per local robust scale when ``snr`` is given (at most all
+            usable stars of the chip).
 
         Returns
         -------
@@ -184,6 +202,12 @@ class PSFFieldModel:
             raise DataError(msg)
         terms = polynomial_terms(order)
         model = cls({}, order, columns, chip_size=chip_size, clip_sigma=clip_sigma)
+        clip_columns = [c for c in columns if c in CLIP_COLUMNS] if clip_columns is None else list(clip_columns)
+        clip_columns = clip_columns or list(columns)
+        unknown = [c for c in clip_columns if c not in columns]
+        if unknown:
+            raise DataError(f"clip_columns {', '.join(unknown)} are not fitted columns")
+        clip_index = [columns.index(c) for c in clip_columns]
 
         x = np.asarray(table[x_col], dtype=float)
         y = np.asarray(table[y_col], dtype=float)
@@ -194,6 +218,7 @@ class PSFFieldModel:
         flags = in_flags.copy()
         on_chip = model._on_chip(x, y)
         flags[~on_chip] |= fl.OFF_IMAGE
+        snr = np.asarray(table["snr"], dtype=float) if "snr" in table.colnames else None
         finite = np.all(np.isfinite(values), axis=-1)
         flags[~finite] |= fl.NONFINITE
         usable = (in_flags == 0) & on_chip & finite
@@ -211,7 +236,8 @@ class PSFFieldModel:
             keep = np.ones(sel.size, dtype=bool)
             coef = _lstsq(A[keep], values[sel][keep], c, order)
             for _ in range(max_iter if clip_sigma is not None else 0):
-                new_keep = ~_clip(A, values[sel], keep, coef, clip_sigma)
+                new_keep = ~_clip(A, values[sel][:, clip_index], keep, coef[:, clip_index], clip_sigma,
+                              None if snr is None else snr[sel], clip_window)
                 if np.array_equal(new_keep, keep) or new_keep.sum() < len(terms):
                     break
                 keep = new_keep
@@ -457,25 +483,45 @@ def _lstsq(A, b, chip, order):
     return coef
 
 
-def _clip(A, values, keep, coef, clip_sigma):
+def _clip(A, values, keep, coef, clip_sigma, snr=None, window=50):
     """Stars to leave out of the next fit: those whose standardised residual
     exceeds ``clip_sigma`` robust sigmas in any component.
 
     Residuals of stars in the fit are divided by ``sqrt(1 - h)``, those of
     stars left out (predictions) by ``sqrt(1 + h)``, with ``h = a^T (A^T
     A)^-1 a`` from the QR of the kept design, so both have variance
-    ``sigma^2``; the robust sigma comes from the kept stars.  Every usable
-    star is re-tested each pass, so one rejected while the fit was still
-    pulled by a worse outlier comes back.
+    ``sigma^2``; the robust sigma (median absolute deviation) comes from all
+    the usable stars of the chip, or with ``snr`` from the ``window`` nearest
+    in S/N to each star.
+    Every usable star is re-tested each pass, so one rejected while the fit
+    was still pulled by a worse outlier comes back.
     """
     _, R = np.linalg.qr(A[keep])
     h = np.sum(np.linalg.solve(R.T, A.T) ** 2, axis=0)
     scale = np.sqrt(np.where(keep, np.maximum(1.0 - h, 1e-12), 1.0 + h))
     std = (values - A @ coef) / scale[:, None]
-    med = np.median(std[keep], axis=0)
-    sigma = _MAD_TO_SIGMA * np.median(np.abs(std[keep] - med), axis=0)
+    # the MAD is robust by itself: taking it over the kept stars only would
+    # shrink it at each pass (a truncated sample) and reject ever more
+    if snr is None:
+        med = np.median(std, axis=0)
+        sigma = _MAD_TO_SIGMA * np.median(np.abs(std - med), axis=0)
+    else:
+        med, sigma = _local_robust_scale(std, np.nan_to_num(snr, nan=0.0, posinf=np.finfo(float).max), window)
     # a component fitted exactly (sigma = 0) says nothing about outliers
     return np.any((np.abs(std - med) > clip_sigma * sigma) & (sigma > 0), axis=-1)
+
+
+def _local_robust_scale(std, snr, window):
+    """Median and MAD sigma of ``std`` over the ``window`` rows nearest in
+    ``snr`` to each row: arrays of the shape of ``std``."""
+    order = np.argsort(snr, kind="stable")
+    ref_snr, ref = snr[order], std[order]
+    n = len(ref)
+    w = min(int(window), n)
+    start = np.clip(np.searchsorted(ref_snr, snr) - w // 2, 0, n - w)
+    local = ref[start[:, None] + np.arange(w)]  # (rows, w, components)
+    med = np.median(local, axis=1)
+    return med, _MAD_TO_SIGMA * np.median(np.abs(local - med[:, None, :]), axis=1)
 
 
 def select_order(table, orders=range(0, 7), columns=PSF_COLUMNS, *, k=5, rng=0, clip_sigma=None,

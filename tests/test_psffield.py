@@ -111,7 +111,7 @@ def test_clipping_rejects_injected_outliers(rng):
     cols = rng.choice(list(BASE), 15)
     for i, c in zip(bad, cols):
         stars[c][i] += 25 * sigma * rng.choice([-1, 1])
-    model = PSFFieldModel.fit(stars, order=5, clip_sigma=4.0)
+    model = PSFFieldModel.fit(stars, order=5, clip_sigma=4.0, clip_columns=list(BASE))
     rejected = (model.stars["flags"] & fl.STAR_REJECTED) != 0
     assert rejected[bad].all(), f"missed outliers: {sorted(set(bad) - set(np.flatnonzero(rejected)))}"
     false = np.setdiff1d(np.flatnonzero(rejected), bad)
@@ -240,3 +240,57 @@ def test_bad_arguments(rng):
 
 def test_term_count():
     assert len(polynomial_terms(5)) == 21 and len(polynomial_terms(0)) == 1
+
+
+def test_default_clipping_tests_the_second_order_moments_only(rng):
+    """An outlier in a fourth-order moment alone is kept by default (those are
+    noisy with long tails); one in p12 is rejected."""
+    truth = truth_coefficients(2, rng)
+    stars = make_stars(truth, 200, rng, sigma=0.003)
+    stars["p1111"][0] += 1.0
+    stars["p12"][1] += 0.1
+    model = PSFFieldModel.fit(stars, order=2, clip_sigma=4.0)
+    rejected = (model.stars["flags"] & fl.STAR_REJECTED) != 0
+    assert not rejected[0] and rejected[1]
+    assert (PSFFieldModel.fit(stars, order=2, clip_sigma=4.0, clip_columns=["p1111"]).stars["flags"][0]
+            & fl.STAR_REJECTED)
+    with pytest.raises(DataError, match="clip_columns"):
+        PSFFieldModel.fit(stars, order=2, clip_sigma=4.0, clip_columns=["e1"])
+
+
+def test_clipping_scale_follows_the_snr(rng):
+    """Noise of sigma 0.3/snr px^2 with S/N from 30 to 3000 and no outliers:
+    with an ``snr`` column the 3-sigma clipping rejects about the Gaussian
+    fraction at every S/N; one scale per chip rejects the faint stars for
+    their noise.  Outliers of 10 times the local scatter are caught at any
+    S/N (for the bright stars the scatter is the fit's own error, 5e-4 px^2:
+    the equal-weight fit is pulled by the faint stars' noise)."""
+    truth = truth_coefficients(3, rng)
+    n = 400
+    stars = make_stars(truth, n, rng)
+    snr = np.exp(rng.uniform(np.log(30), np.log(3000), len(stars)))
+    for col in ("p11", "p12", "p22"):
+        stars[col] += rng.normal(0, 0.3 / snr)
+    stars["snr"] = snr
+    faint = snr < 100
+    bad = np.concatenate([rng.choice(np.flatnonzero(faint), 5, replace=False),
+                          rng.choice(np.flatnonzero(snr > 1000), 5, replace=False)])
+    stars["p12"][bad] += np.where(faint[bad], 10 * 0.3 / snr[bad], 5e-3)
+    good = np.setdiff1d(np.arange(len(stars)), bad)
+
+    model = PSFFieldModel.fit(stars, order=3, clip_sigma=3.0)
+    rejected = (np.asarray(model.stars["flags"]) & fl.STAR_REJECTED) != 0
+    assert rejected[bad].all()
+    # 3 sigma in any of 3 components is 0.8% for exact sigmas; the MAD of 50
+    # stars scatters by ~20% and gives ~3% (10 seeds: 1.3-5.2%), and the
+    # brightest stars, whose residual is the fit's error varying over the
+    # chip, ~8% (3-13%)
+    rate = {name: rejected[np.intersect1d(good, np.flatnonzero(sel))].mean()
+            for name, sel in (("faint", faint), ("middle", ~faint & (snr < 1000)), ("bright", snr >= 1000))}
+    assert rate["faint"] < 0.07 and rate["middle"] < 0.07 and rate["bright"] < 0.16, rate
+
+    del stars["snr"]
+    plain = PSFFieldModel.fit(stars, order=3, clip_sigma=3.0)
+    rejected = (np.asarray(plain.stars["flags"]) & fl.STAR_REJECTED) != 0
+    # one scale per chip: 9 in 10 faint stars rejected (10 seeds: 91-95%)
+    assert rejected[np.intersect1d(good, np.flatnonzero(faint))].mean() > 0.6
