@@ -101,6 +101,10 @@ class Params:
         Stars with weighted-flux S/N below this are rejected as faint.
     star_min_separation : float
         Stars with a catalogue neighbour closer than this are rejected, pixels.
+    star_max_contamination : float
+        Stars whose catalogue neighbours, farther than that, still add more
+        than this to their ellipticity (the estimate of
+        :func:`neighbour_contamination`) are rejected.
     saturation_fraction : float
         Stars whose peak pixel exceeds this fraction of the image's saturation
         level (header SATURATE/SATLEVEL/ATODSAT) are rejected.
@@ -124,6 +128,7 @@ class Params:
     chips: tuple = (2, 3, 4)
     star_snr_min: float = 30.0
     star_min_separation: float = 5.0
+    star_max_contamination: float = 0.003
     saturation_fraction: float = 0.9
     shear_sample: str = "large"
 
@@ -151,6 +156,9 @@ class Params:
             problems.append(f"small_range={self.small_range!r} (must be (lo, hi) with lo < hi)")
         if int(self.radial_bins) != self.radial_bins or self.radial_bins < 1:
             problems.append(f"radial_bins={self.radial_bins!r} (must be an integer >= 1)")
+        if not self.star_max_contamination > 0:
+            problems.append(f"star_max_contamination={self.star_max_contamination!r} (must be a positive "
+                            "ellipticity; use inf to keep every star)")
         if problems:
             raise DataError("Params: " + "; ".join(problems))
 
@@ -159,7 +167,8 @@ class Params:
         return (float(self.omega_star),)
 
     def selection_key(self):
-        return (float(self.star_snr_min), float(self.star_min_separation), float(self.saturation_fraction))
+        return (float(self.star_snr_min), float(self.star_min_separation), float(self.star_max_contamination),
+                float(self.saturation_fraction))
 
     def psf_star_key(self):
         return (self.star_key(), self.method, self.distortion, self.selection_key())
@@ -323,24 +332,95 @@ def _phi(chip, x, y, distortion):
     return np.where(np.isfinite(phi), phi, 0.0)
 
 
-def _close_pairs(x, y, chip, separation):
-    """True for objects with another object of the same chip closer than
-    ``separation`` pixels (sweep over x-sorted neighbours, vectorised per shift)."""
+def _neighbour_pairs(x, y, chip, reach):
+    """Index pairs ``(i, j)`` of objects of the same chip closer than
+    ``reach`` pixels, and their separations (a sweep over x-sorted
+    neighbours, vectorised per shift)."""
     n = len(x)
-    close = np.zeros(n, bool)
-    if n < 2 or separation <= 0:
-        return close
+    first, second, dist = [], [], []
+    if n < 2 or reach <= 0:
+        return np.zeros(0, int), np.zeros(0, int), np.zeros(0)
     order = np.lexsort((x, chip))
     xs, ys, cs = x[order], y[order], chip[order]
     for shift in range(1, n):
         dx = xs[shift:] - xs[:-shift]
-        candidates = (cs[shift:] == cs[:-shift]) & (dx < separation)
+        candidates = (cs[shift:] == cs[:-shift]) & (dx < reach)
         if not candidates.any():
             break
-        hit = candidates & (np.hypot(dx, ys[shift:] - ys[:-shift]) < separation)
-        close[order[shift:][hit]] = True
-        close[order[:-shift][hit]] = True
+        r = np.hypot(dx, ys[shift:] - ys[:-shift])
+        hit = candidates & (r < reach)
+        first.append(order[:-shift][hit])
+        second.append(order[shift:][hit])
+        dist.append(r[hit])
+    if not first:
+        return np.zeros(0, int), np.zeros(0, int), np.zeros(0)
+    return np.concatenate(first), np.concatenate(second), np.concatenate(dist)
+
+
+def _close_pairs(x, y, chip, separation):
+    """True for objects with another object of the same chip closer than
+    ``separation`` pixels."""
+    close = np.zeros(len(x), bool)
+    i, j, _ = _neighbour_pairs(x, y, chip, separation)
+    close[i] = close[j] = True
     return close
+
+
+def neighbour_contamination(x, y, chip, flux, d2, omega):
+    """Estimated change of each star's weighted ellipticity by its neighbours.
+
+    For a Gaussian PSF of variance ``sigma_p^2`` (from the star's own
+    ``d^2 = (J11 + J22) / 2 = (sigma_p^-2 + omega^-2)^-1``, eq:w_Gaussian), the
+    Gaussian weight of width ``omega`` times a neighbour of flux ``F_n`` at
+    distance ``r`` is a Gaussian of mean ``r omega^2 / s^2`` and weight
+    ``exp(-r^2 / 2 s^2)`` relative to the star's, ``s^2 = omega^2 +
+    sigma_p^2``; to first order in the neighbours' light the star's
+    ellipticity changes by
+
+    .. math::  \delta e = \sum_n \frac{F_n}{F} \left(\frac{\omega^2}{s^2}\right)^2
+               \frac{r_n^2}{d^2} \exp\left(-\frac{r_n^2}{2 s^2}\right).
+
+    It ranks stars (a Gaussian PSF has no wings); it is not a correction.  At
+    ``omega = 2`` px and ``d^2 = 0.70`` px^2 (stars on the WF chips) an equal
+    neighbour gives 0.003 at 9.7 px, one ten times fainter at 8.3 px.
+
+    Parameters
+    ----------
+    x, y, chip : arrays
+        Positions (pixels) and chips of every catalogued object.
+    flux : array
+        Fluxes in any common unit (weighted fluxes are fine); a non-finite or
+        non-positive flux counts as equal to the star's.
+    d2 : array
+        Weighted ``d^2 = (J11 + J22) / 2`` of each object (the ``d2`` column
+        of :func:`ksbcore.measure_moments`), pixels^2; only the star's own
+        enters its estimate.
+    omega : float
+        Weight width, pixels.
+
+    Returns
+    -------
+    ndarray
+        ``delta e`` per object (0 for isolated ones).
+    """
+    x, y, chip = np.asarray(x, float), np.asarray(y, float), np.asarray(chip)
+    flux, d2 = np.asarray(flux, float), np.asarray(d2, float)
+    w2 = float(omega) ** 2
+    with np.errstate(divide="ignore", invalid="ignore"):
+        good_d2 = np.isfinite(d2) & (d2 > 0) & (d2 < w2)
+        sigma_p2 = np.where(good_d2, 1.0 / (1.0 / np.where(good_d2, d2, 1.0) - 1.0 / w2), 0.0)
+    s2 = w2 + sigma_p2
+    d2_ref = np.where(good_d2, d2, w2 / 2)
+    # beyond 6 s a neighbour 1e6 times brighter adds < 1e-3
+    i, j, r = _neighbour_pairs(x, y, chip, 6.0 * np.sqrt(s2.max(initial=w2)))
+    good_flux = np.isfinite(flux) & (flux > 0)
+    contamination = np.zeros(len(x))
+    for star, other in ((i, j), (j, i)):
+        ratio = np.where(good_flux[star] & good_flux[other],
+                         flux[other] / np.where(good_flux[star], flux[star], 1.0), 1.0)
+        np.add.at(contamination, star, ratio * (w2 / s2[star]) ** 2 * r**2 / (2 * d2_ref[star])
+                  * np.exp(-r**2 / (2 * s2[star])))
+    return contamination
 
 
 def _peak(image, x, y, half=2):
@@ -376,8 +456,10 @@ def select_stars(stars, catalogue, images, params, meta=None):
     a peak above ``saturation_fraction`` of the saturation level of the
     header or of the field's ``meta["saturation_dn"]``),
     faint (weighted-flux S/N below ``star_snr_min``), confused (a catalogue
-    neighbour within ``star_min_separation`` pixels) or badly measured (any
-    other flag bit).
+    neighbour within ``star_min_separation`` pixels, or neighbours that change
+    its ellipticity by more than ``star_max_contamination`` by the estimate
+    of :func:`neighbour_contamination`) or badly measured (any other flag
+    bit).
 
     Returns
     -------
@@ -403,6 +485,8 @@ def select_stars(stars, catalogue, images, params, meta=None):
     snr = np.where(np.asarray(stars["flux_err"], float) == 0, np.inf, snr)
     reject |= ~(snr >= params.star_snr_min)
     reject |= _close_pairs(x_in, y_in, chip, params.star_min_separation)
+    reject |= neighbour_contamination(x_in, y_in, chip, stars["flux"], stars["d2"], params.omega_star) \
+        > params.star_max_contamination
     return flags | np.where(reject, F.STAR_REJECTED, 0), snr
 
 

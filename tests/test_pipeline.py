@@ -203,3 +203,38 @@ def test_run_to_directory_and_cli(tiny_dataset, tmp_path):
     shear = Table.read(out2 / "shear.ecsv")
     assert {"pointing", "chip", "n", "G", "gamma1", "gamma2", "gamma1_true"} <= set(shear.colnames)
     assert len(shear) == 3
+
+
+@pytest.mark.parametrize("r", [12.0, 16.0, 20.0])
+def test_neighbour_contamination_is_the_measured_change_of_e(r):
+    """A Gaussian star (sigma 1.6 px, omega 4 px) and a Gaussian neighbour of
+    a twentieth of its flux at distance r: the estimate is the change of the
+    measured ellipticity to first order in the neighbour's light."""
+    from ksbcore.moments import measure_moments
+
+    sigma, omega, q = 1.6, 4.0, 0.05
+    yy, xx = np.mgrid[0:96, 0:96].astype(float)
+
+    def gauss(x0, y0, flux):
+        return flux * np.exp(-((xx - x0) ** 2 + (yy - y0) ** 2) / (2 * sigma**2))
+
+    x0 = y0 = 48.0
+    xn, yn = x0 + r * np.cos(0.5), y0 + r * np.sin(0.5)
+    alone = measure_moments(gauss(x0, y0, 1.0), [x0], [y0], omega)
+    both = measure_moments(gauss(x0, y0, 1.0) + gauss(xn, yn, q), [x0], [y0], omega)
+    measured = np.hypot(both["e1"][0] - alone["e1"][0], both["e2"][0] - alone["e2"][0])
+    d2 = float(alone["d2"][0])
+    assert d2 == pytest.approx(1 / (1 / sigma**2 + 1 / omega**2), rel=1e-6)
+    estimate = pl.neighbour_contamination([x0, xn], [y0, yn], [2, 2], [1.0, q], [d2, d2], omega)
+    # second order in q: 2% at r = 12 (delta e = 0.008), < 0.3% beyond
+    assert estimate[0] == pytest.approx(measured, rel=0.03 if r < 14 else 3e-3)
+    # the neighbour's own estimate scales with the inverse flux ratio
+    assert estimate[1] == pytest.approx(estimate[0] / q**2, rel=1e-12)
+
+
+def test_neighbour_contamination_edge_cases():
+    # other chips and far neighbours do not count; a bad flux counts as equal
+    c = pl.neighbour_contamination([0, 3, 100], [0, 0, 0], [2, 3, 2], [1.0, 1.0, 1.0], [0.7] * 3, 2.0)
+    assert np.all(c == 0)
+    c = pl.neighbour_contamination([0, 9], [0, 0], [2, 2], [1.0, np.nan], [0.7, 0.7], 2.0)
+    assert c[0] == c[1] > 0.003
