@@ -145,7 +145,7 @@ class SimConfig:
     shape: tuple = CHIP_SHAPE
     model_grid: int = 12
     model_flux_dn: float = 1.0e5
-    stars_per_chip: int = 280
+    stars_per_chip: int = 310
     pair_fraction: float = 0.08
     star_mag_range: tuple = (16.3, 23.6)
     galaxies_per_chip: float = 600.0
