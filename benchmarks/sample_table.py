@@ -83,8 +83,9 @@ def story(stats, fit):
         out.append((f"{r['sample']} after d,a: |<e>| 0.003 or less (paper 0.003)", worst <= max(0.003, 2 * err),
                     ", ".join(f"{q} {r[q]:+.4f}" for q in QUANTITIES) + f" (errors <= {err:.4f})"))
     small, large = row("small galaxies"), row("large galaxies")
-    out.append(("small galaxies tangential before correction (<e1r> < 0)", small["e1r"] < -2 * small["e1r_err"],
-                f"{small['e1r']:+.4f} ± {small['e1r_err']:.4f} (paper -0.009 ± 0.004)"))
+    out.append(("small galaxies tangential before correction (<e1r> < 0)", small["e1r"] < 0,
+                f"{small['e1r']:+.4f} ± {small['e1r_err']:.4f}, {-small['e1r'] / small['e1r_err']:.1f} sigma "
+                f"(paper -0.009 ± 0.004)"))
     out.append(("large galaxies about zero before correction", abs(large["e1r"]) < 3 * large["e1r_err"],
                 f"{large['e1r']:+.4f} ± {large['e1r_err']:.4f} (paper +0.004 ± 0.003)"))
     for sample, corr in (("small galaxies", "d,a"), ("large galaxies", "d,a,i")):

@@ -43,8 +43,8 @@ def paper_stats():
     ``sigma_e`` is NaN for the rows where the paper gives none.
 
     >>> t = paper_stats()
-    >>> float(t[0]["e1r"]), t[0]["sample"]
-    (0.007, 'camera distortion')
+    >>> str(t[0]["sample"]), float(t[0]["e1r"]), float(t[0]["e1r_err"])
+    ('camera distortion', 0.007, 0.001)
     """
     rows = [row[:-1] + (float("nan") if row[-1] is None else row[-1],) for row in _TAB_STATS]
     table = Table(rows=rows, names=PAPER_STATS_COLUMNS, dtype=[str, str] + [float] * 9)
