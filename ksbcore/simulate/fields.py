@@ -9,7 +9,7 @@ Model-PSF grids (``kind = "model_psf"``, the Tiny Tim role, fig:tt)
     sub-pixel phases (:func:`phased_grid`).
 
 Star fields (``kind = "stars"``, M4 and NGC 6572, section "Globular Clusters")
-    About 300 stars per chip over a wide range of magnitudes: some saturate
+    About 330 stars per chip over a wide range of magnitudes: some saturate
     (clipped at the ADC level), some are too faint, some are close pairs, so
     that a selection like the paper's keeps about 160 per chip.  Each field
     has its own :class:`~.optics.PSFState` (focus and a radial astigmatism
