@@ -439,7 +439,8 @@ def measure_facts(directory, omega_star=2.0):
             per_chip[int(m["chip"][0])] = len(good)
             kept.append(good)
         facts["stars"][spec.name] = {**summary(vstack(kept)), "per_chip": per_chip,
-                                     "catalogued": int(sum(len(s) for _, s in pieces))}
+                                     "catalogued": int(sum(len(s) for _, s in pieces)),
+                                     "e1r_true": _true_e1r(Path(directory), spec.name)}
     for spec in ds.of_kind("model_psf"):
         _, pieces = moments(spec)
         m = vstack([m[(np.asarray(m["flags"]) & F.BAD_MOMENTS) == 0] for m, _ in pieces])
@@ -465,11 +466,28 @@ def measure_facts(directory, omega_star=2.0):
     return facts
 
 
+def _true_e1r(directory, field):
+    """Mean rotated ellipticity of a field's true PSF (``truth/psf_truth.ecsv``:
+    noiseless, averaged over sub-pixel phases, on a uniform grid), or NaN."""
+    from ..io import read_catalogue
+    from ..shapes import rotate_ellipticity
+
+    path = directory / "truth/psf_truth.ecsv"
+    if not path.is_file():
+        return float("nan")
+    truth = read_catalogue(path, required=("field", "x", "y", "e1", "e2"))
+    rows = truth[np.asarray(truth["field"]) == field]
+    if len(rows) == 0:
+        return float("nan")
+    return float(np.mean(rotate_ellipticity(rows["e1"], rows["e2"], rows["x"], rows["y"])[0]))
+
+
 def _write_readme(out, seed, n_pointings, config, facts):
     star_lines = []
     for name, f in facts["stars"].items():
         per_chip = ", ".join(f"WF{c}: {n}" for c, n in sorted(f["per_chip"].items()))
-        star_lines.append(f"| {name} | {f['catalogued']} | {per_chip} | {f['e1r']:+.4f} | {f['e2r']:+.4f} | "
+        star_lines.append(f"| {name} | {f['catalogued']} | {per_chip} | {f['e1r']:+.4f} | "
+                          f"{f.get('e1r_true', float('nan')):+.4f} | {f['e2r']:+.4f} | "
                           f"{f['e1']:+.4f} | {f['e2']:+.4f} | {f['g']:.3f} | {f['g_improved']:.3f} |")
     model_lines = [f"| {name} | {f['n']} | {f['e1r']:+.4f} | {f['e2r']:+.4f} | {f['e1']:+.4f} | {f['e2']:+.4f} | "
                    f"{f['g']:.3f} | {f['g_improved']:.3f} |" for name, f in facts["model_psf"].items()]
@@ -537,10 +555,15 @@ PSF states (the real PSF differs from the model and changes within days):
 - Survey Strip: {strip_state} (the same for every pointing)
 
 `radial_astig_waves` is a third-order astigmatism about the chip centre
-(waves RMS at 547 nm at 400 px) that the model grid lacks; the cluster values
-were chosen (`benchmarks/tune_psf_states.py`) so that the raw star moments
-reproduce the paper's <e1r> (-0.040 for M4, -0.053 for NGC 6572) within
-0.003, both more tangential than the model grid, as the paper finds.
+(waves RMS at 547 nm at 400 px) that the model grid lacks.  The cluster
+values (fitted with `benchmarks/tune_psf_states.py`) make both clusters'
+true PSFs more tangential than the model grid's, as the paper finds: by
+0.006 (M4) and 0.016 (NGC 6572) in <e1r>, where the paper's clusters lie
+0.005 and 0.018 beyond Tiny Tim's -0.035.  This simulation's model grid is
+itself 0.007 more tangential than the paper's Tiny Tim grid (-0.042), so
+the clusters' absolute values are too: the true <e1r> below is -0.048
+(M4) and -0.058 (NGC 6572) against the paper's -0.040 and -0.053, and the
+measured star samples scatter about those (below).
 
 Survey Strip: F814W, {exptime:.0f} s, sky {sky:.1f} DN ({sky_sigma:.2f} DN rms per pixel),
 galaxies to I = 27.5 with number counts d log N / dm = 0.33, catalogued by
@@ -582,9 +605,15 @@ parameters), raw moments at omega* = 2 px (rotated e about the chip centre;
 g: median PSF radius of eq:pij_decomp with the paper's eq:pij_correction,
 and with the exact Gaussian inversion of `ksbcore.psf.psf_moments`):
 
-| field | catalogued | kept per chip | <e1r> | <e2r> | <e1> | <e2> | g (px) | g improved (px) |
-|---|---|---|---|---|---|---|---|---|
+| field | catalogued | kept per chip | <e1r> | true <e1r> | <e2r> | <e1> | <e2> | g (px) | g improved (px) |
+|---|---|---|---|---|---|---|---|---|---|
 {star_rows}
+
+"true <e1r>" is the mean over the noiseless PSF of `truth/psf_truth.ecsv` (a
+uniform grid, averaged over sub-pixel phases); the mean of ~480 stars at
+random positions scatters about it by its standard error, about 0.004
+(positions and pixel phases more than noise: the M4 stars rendered without
+noise give the same mean as measured).
 
 Model-PSF grids, all stamps:
 

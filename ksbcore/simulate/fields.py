@@ -60,10 +60,10 @@ MODEL_STATES = {f: PSFState(f"model {f:+.1f}um", focus_um=f) for f in MODEL_FOCU
 
 #: The cluster fields: name -> (PSF state, detector).  The focus offsets
 #: stand for orbital breathing about -1.5 um (fig:focus); the radial
-#: astigmatism amplitudes were fitted (benchmarks/tune_psf_states.py) so that
-#: the raw star moments give <e1r> within 0.003 of the paper's -0.040 and
-#: -0.053, both more tangential than the model grid's (-0.042 here; the
-#: paper's Tiny Tim -0.035), as the paper finds.
+#: astigmatism amplitudes (fitted with benchmarks/tune_psf_states.py) make
+#: the true PSFs' <e1r> -0.048 and -0.058, 0.006 and 0.016 more tangential
+#: than the model grid's -0.042, as the paper's clusters (-0.040, -0.053) are
+#: 0.005 and 0.018 beyond its Tiny Tim grid (-0.035).
 STAR_FIELDS = {
     "M4": (PSFState("M4", focus_um=-1.3, radial_astig_waves=0.0040),
            DetectorModel(exptime_s=400.0, sky_dn_per_s=0.005)),
