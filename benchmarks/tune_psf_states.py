@@ -14,6 +14,11 @@ Usage::
 
 Prints, per field and trial, <e1r>, <e1>, <e2>, g and the kept stars per
 chip, then the fitted ``A`` and a check run with it.
+
+This fits one draw of stars, so it also fits that draw's scatter (about
+0.004 in <e1r>).  The shipped states were fitted on the earlier draw of 280
+stars per chip; the README of the sample data gives the true (noiseless)
+<e1r> they produce beside the measured one.
 """
 
 import argparse
