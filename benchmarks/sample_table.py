@@ -120,8 +120,8 @@ def main():
     shear = result.shear
     if "gamma1_true" in shear.colnames:
         fit = compare_to_truth(shear)
-        print(f"\nshear of {fit['n']} chips against the input (sample: {shear.meta.get('sample', 'large')} "
-              f"galaxies, d,a,i): chi2 = {fit['chi2_1']:.1f} (gamma1) + {fit['chi2_2']:.1f} (gamma2) = "
+        print(f"\nshear of {fit['n']} chips against the input ({shear.meta.get('sample', 'large galaxies')}): "
+              f"chi2 = {fit['chi2_1']:.1f} (gamma1) + {fit['chi2_2']:.1f} (gamma2) = "
               f"{fit['chi2']:.1f} for {fit['dof']} dof; m = {fit['m']:+.3f} ± {fit['m_err']:.3f}, "
               f"c1 = {fit['c1']:+.4f} ± {fit['c1_err']:.4f}, c2 = {fit['c2']:+.4f} ± {fit['c2_err']:.4f}; "
               f"median 1-sigma error per chip {np.median(shear['gamma1_err']):.3f}, input rms "
