@@ -4,7 +4,9 @@ No state, no physics: every number plotted comes from :mod:`ksbcore` through
 :mod:`dashboard.views`; the only computation here is drawing geometry (where a
 whisker starts and ends).  Each function returns an element or an overlay with
 the same layers whatever the data, so that a ``hv.DynamicMap`` built on it
-updates its Bokeh figure in place (zoom survives a control change).
+updates its Bokeh figure in place (zoom survives a control change).  The
+rotated-ellipticity profiles, which every cheap control changes, are plain
+Bokeh figures (:class:`ProfileFigure`) whose data are replaced in place.
 
 Conventions are those of :mod:`ksbcore.conventions`: chip pixels are 0-based
 ``(x, y)`` = (column, row); ``e1, e2`` are ellipticities (distortions), never
@@ -201,8 +203,11 @@ def star_points(table, chips=wfpc2.WF_CHIPS):
 
 # --- profiles ----------------------------------------------------------------
 
-def profile(curves, component, *, title, name, ylim=None):
-    """A rotated-ellipticity profile against radius from the chip centre.
+_PROFILE_LABELS = {"e1r": "<e1r> (radial +, tangential -)", "e2r": "<e2r> (anti-clockwise swirl +)"}
+
+
+def profile_data(curves, component):
+    """The columns of a rotated-ellipticity profile figure.
 
     Parameters
     ----------
@@ -214,29 +219,22 @@ def profile(curves, component, *, title, name, ylim=None):
         models and limits) and ``errors`` (default True).
     component : {"e1r", "e2r"}
         Which rotated component to plot.
-    title, name : str
-        Plot title and Bokeh figure name.
 
     Returns
     -------
-    hv.Overlay
-        Three layers whatever the number of samples (each layer costs an
-        update, so few keep a control change quick and in place): solid
-        segments (the solid curves, the 1-sigma error bars -- standard error
-        of the mean in each radial bin -- and the zero line), dashed segments
-        (models and limits), and markers carrying the legend (one entry per
-        sample).
+    solid, dashed, points : dict of arrays
+        Segments ``r, v, r1, v1, color``: the solid curves, their 1-sigma
+        error bars (standard error of the mean in each radial bin) and the
+        zero line; the dashed curves (models and limits); and markers ``r, v,
+        err, sample, color``, one per bin and sample.  Empty bins (NaN) are
+        not drawn.
     """
-    label = {"e1r": "<e1r> (radial +, tangential -)", "e2r": "<e2r> (anti-clockwise swirl +)"}[component]
-    value = hv.Dimension("v", label=label)
     zero = {"r": [0.0], "v": [0.0], "r1": [CHIP_CORNER], "v1": [0.0], "color": ["#999999"]}
     solid, dashed = [zero], []
-    points = {"r": [], "v": [], "err": [], "sample": []}
-    colors = {}
+    points = {"r": [], "v": [], "err": [], "sample": [], "color": []}
     for index, curve in enumerate(curves):
         table = curve.get("table")
         color = curve.get("color", PALETTE[index % len(PALETTE)])
-        colors[curve["label"]] = color
         if table is None or len(table) == 0:
             continue
         r, v = _column(table, "r"), _column(table, component)
@@ -247,30 +245,67 @@ def profile(curves, component, *, title, name, ylim=None):
             {"r": r[:-1], "v": v[:-1], "r1": r[1:], "v1": v[1:], "color": [color] * max(len(r) - 1, 0)})
         if curve.get("errors", True):
             solid.append({"r": r, "v": v - err, "r1": r, "v1": v + err, "color": ["#555555"] * len(r)})
-        for key, values in (("r", r), ("v", v), ("err", err), ("sample", [curve["label"]] * len(r))):
+        for key, values in (("r", r), ("v", v), ("err", err), ("sample", [curve["label"]] * len(r)),
+                            ("color", [color] * len(r))):
             points[key].extend(values)
 
     def stack(parts):
-        if not parts:
-            return {"r": np.zeros(0), "v": np.zeros(0), "r1": np.zeros(0), "v1": np.zeros(0),
-                    "color": np.array([], dtype=object)}
-        out = {k: np.concatenate([np.asarray(p[k], float) for p in parts]) for k in ("r", "v", "r1", "v1")}
-        out["color"] = np.array([c for p in parts for c in p["color"]], dtype=object)
+        out = {k: np.concatenate([np.asarray(p[k], float) for p in parts]) if parts else np.zeros(0)
+               for k in ("r", "v", "r1", "v1")}
+        out["color"] = [c for p in parts for c in p["color"]]
         return out
-    points = {k: np.array(v, dtype=object if k == "sample" else float) for k, v in points.items()}
-    kdims = [_R, value, "r1", "v1"]
-    layers = [
-        hv.Segments(stack(solid), kdims=kdims, vdims=["color"]).opts(color="color", line_width=2),
-        hv.Segments(stack(dashed), kdims=kdims, vdims=["color"]).opts(color="color", line_width=2,
-                                                                       line_dash="dashed"),
-        hv.Scatter(points, kdims=_R, vdims=[value, "err", "sample"]).opts(
-            color="sample", cmap=colors, size=6, tools=["hover"], show_legend=True),
-    ]
-    return hv.Overlay(layers).opts(hv.opts.Overlay(
-        title=title, frame_width=PROFILE_FRAME[0], frame_height=PROFILE_FRAME[1], legend_position="right",
-        legend_opts={"label_text_font_size": "8pt", "spacing": 0, "padding": 4},
-        hooks=[named(name)], ylim=ylim or (None, None), xlim=(0, 580), show_grid=True,
-        xlabel="radius from chip centre (px)", ylabel=label))
+    points = {k: (list(v) if k in ("sample", "color") else np.asarray(v, float)) for k, v in points.items()}
+    return stack(solid), stack(dashed), points
+
+
+class ProfileFigure:
+    """A rotated-ellipticity profile against radius, drawn with Bokeh directly.
+
+    The profiles change with every cheap control (stages, cuts, bins), and a
+    HoloViews update of one costs ~100 ms of server time whatever its size;
+    replacing the data of three Bokeh sources costs a few.  The figure is
+    built once; :meth:`update` replaces its data and title in place, so zoom
+    and pan survive.
+
+    Parameters
+    ----------
+    component : {"e1r", "e2r"}
+        Which rotated component to plot.
+    name : str
+        Bokeh figure name (tests and benchmarks find it by name).
+    ylim : (float, float), optional
+        Fixed y range; default automatic.
+    """
+
+    def __init__(self, component, name, ylim=None):
+        from bokeh.models import ColumnDataSource, DataRange1d, HoverTool, Legend, LegendItem, Range1d
+        from bokeh.plotting import figure
+
+        self.component = component
+        label = _PROFILE_LABELS[component]
+        self.figure = figure(
+            name=name, frame_width=PROFILE_FRAME[0], frame_height=PROFILE_FRAME[1], output_backend="canvas",
+            x_range=Range1d(0, 580), y_range=Range1d(*ylim) if ylim else DataRange1d(),
+            x_axis_label="radius from chip centre (px)", y_axis_label=label,
+            tools="pan,wheel_zoom,box_zoom,reset,save", toolbar_location="right")
+        self.solid = ColumnDataSource({"r": [], "v": [], "r1": [], "v1": [], "color": []})
+        self.dashed = ColumnDataSource({"r": [], "v": [], "r1": [], "v1": [], "color": []})
+        self.points = ColumnDataSource({"r": [], "v": [], "err": [], "sample": [], "color": []})
+        self.figure.segment("r", "v", "r1", "v1", source=self.solid, line_color="color", line_width=2)
+        self.figure.segment("r", "v", "r1", "v1", source=self.dashed, line_color="color", line_width=2,
+                            line_dash="dashed")
+        markers = self.figure.scatter("r", "v", source=self.points, color="color", size=6)
+        self.figure.add_tools(HoverTool(renderers=[markers], tooltips=[
+            ("sample", "@sample"), ("r", "@r{0} px"), (component, "@v{+0.0000} ± @err{0.0000}")]))
+        legend = Legend(items=[LegendItem(label={"field": "sample"}, renderers=[markers])],
+                        label_text_font_size="8pt", spacing=0, padding=4)
+        self.figure.add_layout(legend, "right")
+
+    def update(self, curves, title):
+        """Draw ``curves`` (see :func:`profile_data`) under ``title``."""
+        solid, dashed, points = profile_data(curves, self.component)
+        self.solid.data, self.dashed.data, self.points.data = solid, dashed, points
+        self.figure.title.text = title
 
 
 # --- PSF QA ------------------------------------------------------------------

@@ -51,6 +51,9 @@ ORDER_SCAN = range(0, 8)  # PSF fit orders of the residual-vs-order view
 KEY_PSF, KEY_SMALL = 0.1, 0.01
 
 
+#: Controls whose change shows the loading spinner at once (see Dashboard._busy_link):
+#: those that re-measure or re-fit, and the validity simulation's PSF.
+_SPINNER_CONTROLS = (*EXPENSIVE, "validity_psf")
 _SHOW_LOADING_JS = f"""
 const extra = ['pn-loading', 'pn-{pn.config.loading_spinner}'];
 target.css_classes = [...target.css_classes.filter((c) => !extra.includes(c)), ...extra];
@@ -150,7 +153,7 @@ class Dashboard(pn.viewable.Viewer):
         self._sync_feed(self.state.view)
         self.state.param.watch(self._on_pipeline_change, list(PIPELINE_PARAMETERS))
         display = [n for n in self.state.param if n not in PIPELINE_PARAMETERS and n != "name"]
-        self.state.param.watch(lambda *events: self._sync_feed(), display)
+        self.state.param.watch(self._on_display_change, display)
         self.param.watch(lambda event: self._memo.clear(), "result")
         self.param.watch(lambda event: self._sync_feed(), "inspect")
 
@@ -172,7 +175,10 @@ class Dashboard(pn.viewable.Viewer):
             doc = pn.state.curdoc
             with doc.models.freeze() if doc is not None else contextlib.nullcontext():
                 feed.param.update(**changed)
-        if not self.busy:
+
+    def _on_display_change(self, *events):
+        self._sync_feed()
+        if any(e.name in _SPINNER_CONTROLS for e in events):
             self._clear_spinner()
 
     @staticmethod
@@ -294,15 +300,19 @@ class Dashboard(pn.viewable.Viewer):
     # -- plots ----------------------------------------------------------------------
 
     def _profile_pair(self, curves_of, title, name, **refs):
-        """Two DynamicMaps (<e1r>, <e2r>) of the same curves, side by side.
-        ``title`` is a string or a callable of the bound values."""
-        def panel(component):
-            def draw(**values):
-                heading = title(**values) if callable(title) else title
-                return plots.profile(curves_of(**values), component, title=f"{heading}: <{component}>",
-                                     name=f"{name}_{component}")
-            return _dmap(draw, **refs)
-        return [panel("e1r"), panel("e2r")]
+        """Two profile figures (<e1r>, <e2r>) of the same curves, side by side,
+        redrawn in place when a bound value changes.  ``title`` is a string or
+        a callable of the bound values."""
+        figures = [plots.ProfileFigure(c, f"{name}_{c}") for c in ("e1r", "e2r")]
+
+        def draw(**values):
+            curves = curves_of(**values)
+            heading = title(**values) if callable(title) else title
+            for fig in figures:
+                fig.update(curves, f"{heading}: <{fig.component}>")
+        draw(**{k: getattr(ref.owner, ref.name) for k, ref in refs.items()})
+        pn.bind(draw, watch=True, **refs)
+        return [pn.pane.Bokeh(fig.figure) for fig in figures]
 
     @staticmethod
     def _refs(feed, *names):
@@ -405,7 +415,7 @@ class Dashboard(pn.viewable.Viewer):
             # the stamps sit inside the FlexBox: a figure after a FlexBox leaves the FlexBox's
             # figures unpainted (Panel 1.9 / Bokeh 3.9)
             pn.FlexBox(*stars, _dmap(fitted, **self._refs(f, "psf_grid", "whisker_scale", "chips", "fit_order")),
-                       pn.Column(self._busy_link(pn.widgets.Select.from_param(self.state.param.focus, width=200)),
+                       pn.Column(pn.widgets.Select.from_param(self.state.param.focus, width=200),
                                  _dmap(model, **self._refs(f, "model_psf", "focus", "whisker_scale", "chips"))),
                        stamps, sizing_mode="stretch_width"),
             table)
@@ -454,8 +464,8 @@ class Dashboard(pn.viewable.Viewer):
     _SUBSAMPLE = ("galaxies", "radial_bins", "chips", "small_range", "large_min_figures", "e_max")
 
     def _subsample_selector(self):
-        return self._busy_link(pn.widgets.RadioButtonGroup.from_param(
-            self.state.param.subsample, button_type="primary", button_style="outline", css_classes=["ctl-subsample"]))
+        return pn.widgets.RadioButtonGroup.from_param(
+            self.state.param.subsample, button_type="primary", button_style="outline", css_classes=["ctl-subsample"])
 
     def _tab_galaxies(self):
         f = self.feeds["galaxies"]
@@ -518,7 +528,8 @@ class Dashboard(pn.viewable.Viewer):
                       "Δe = Δe(0) + f(e) ê (eq:error_model), h = [f' + f/e]/2 (eq:delta_delta_e). "
                       "The first view of a new setting takes a few seconds." + note),
             self._busy_link(pn.widgets.RadioButtonGroup.from_param(self.state.param.validity_psf,
-                                                                   button_type="primary", button_style="outline")),
+                                                                   button_type="primary", button_style="outline"),
+                            "validity_psf"),
             pn.FlexBox(
                 panel(lambda t: plots.validity_constant(t, title="fig:errors (a): constant term Δe(0)",
                                                         name="errors_a")),
@@ -595,19 +606,26 @@ class Dashboard(pn.viewable.Viewer):
         if "description" in kind.param:  # a tooltip where the widget has one (sliders do not)
             kwargs["description"] = p.doc
         if kind in (pn.widgets.RadioButtonGroup, pn.widgets.CheckButtonGroup):
-            widget = self._busy_link(kind.from_param(p, button_type="primary", button_style="outline", **kwargs))
+            widget = self._busy_link(kind.from_param(p, button_type="primary", button_style="outline", **kwargs),
+                                     name)
             return pn.Column(pn.pane.HTML(f"<span style='font-size: 0.9em'>{p.label}</span>",
                                           margin=(5, 10, -8, 10)), widget, sizing_mode="stretch_width")
         widget = kind.from_param(p, **kwargs)
-        return self._busy_link(widget)
+        return self._busy_link(widget, name)
 
-    def _busy_link(self, widget):
+    def _busy_link(self, widget, name):
         """Show the loading indicator (a spinner pinned to the top right of the
         window) the moment the widget changes, in the browser: a server
-        callback cannot show it before its own work is done.
-        :meth:`_sync_feed` clears it when the plots are updated.  (Marking the
-        whole page as loading instead costs BokehJS a re-layout of every plot.)"""
-        widget.jslink(self._spinner, code={"value": _SHOW_LOADING_JS})
+        callback cannot show it before its own work is done.  The
+        recomputation clears it when the plots are updated.  (Marking the
+        whole page as loading instead costs BokehJS a re-layout of every plot.)
+
+        Only the slow controls (:data:`_SPINNER_CONTROLS`, by the name of
+        their parameter) get it: the others update the page in ~0.2 s, and
+        showing and clearing the spinner would add ~90 ms of browser work to
+        that."""
+        if name in _SPINNER_CONTROLS:
+            widget.jslink(self._spinner, code={"value": _SHOW_LOADING_JS})
         return widget
 
     def controls(self):

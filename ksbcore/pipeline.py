@@ -367,7 +367,7 @@ def _close_pairs(x, y, chip, separation):
 
 
 def neighbour_contamination(x, y, chip, flux, d2, omega):
-    """Estimated change of each star's weighted ellipticity by its neighbours.
+    r"""Estimated change of each star's weighted ellipticity by its neighbours.
 
     For a Gaussian PSF of variance ``sigma_p^2`` (from the star's own
     ``d^2 = (J11 + J22) / 2 = (sigma_p^-2 + omega^-2)^-1``, eq:w_Gaussian), the
@@ -378,7 +378,7 @@ def neighbour_contamination(x, y, chip, flux, d2, omega):
     ellipticity changes by
 
     .. math::  \delta e = \sum_n \frac{F_n}{F} \left(\frac{\omega^2}{s^2}\right)^2
-               \frac{r_n^2}{d^2} \exp\left(-\frac{r_n^2}{2 s^2}\right).
+               \frac{r_n^2}{2 d^2} \exp\left(-\frac{r_n^2}{2 s^2}\right).
 
     It ranks stars (a Gaussian PSF has no wings); it is not a correction.  At
     ``omega = 2`` px and ``d^2 = 0.70`` px^2 (stars on the WF chips) an equal

@@ -105,6 +105,33 @@ def test_a_control_changes_the_plotted_data(page, app_url):
     assert errors == [], errors
 
 
+SPINNER_STATE_JS = """() => {
+    const doc = Bokeh.documents[0];
+    for (const m of doc._all_models.values()) {
+        if (m.css_classes && m.css_classes.includes('busy-spinner')) return m.css_classes.includes('pn-loading');
+    }
+    throw new Error('no spinner');
+}"""
+
+
+def test_the_spinner_shows_for_slow_controls_only(page, app_url):
+    errors = open_app(page, app_url)
+    page.locator(".bk-tab", has_text="Profiles (fig:inst)").first.click()
+    wait_for_figures(page, ["inst_e1r"])
+    assert page.evaluate(SPINNER_STATE_JS) is False
+    # a cheap control: no spinner, the plot just changes
+    page.locator(".ctl-radial_bins .noUi-handle").first.press("ArrowLeft")
+    page.wait_for_function("() => window.location.search.includes('radial_bins=7')", timeout=30000)
+    assert page.evaluate(SPINNER_STATE_JS) is False
+    # an expensive one (the PSF fit order re-fits the PSF): the spinner at once, cleared when done
+    page.locator(".ctl-fit_order .noUi-handle").first.press("ArrowLeft")
+    assert page.evaluate(SPINNER_STATE_JS) is True
+    page.wait_for_function(SPINNER_STATE_JS.replace("return m.css_classes.includes('pn-loading')",
+                                                    "return !m.css_classes.includes('pn-loading')"), timeout=60000)
+    assert "fit_order=" in page.url, page.url
+    assert errors == [], errors
+
+
 def test_selecting_stars_shows_their_stamps(page, app_url):
     errors = open_app(page, app_url)
     page.locator(".bk-tab", has_text="PSF").first.click()

@@ -49,19 +49,23 @@ def test_nonfinite_ellipticity_is_a_zero_length_whisker():
     assert seg["X0"][0] == seg["X1"][0] and seg["Y0"][0] == seg["Y1"][0]
 
 
-def test_profile_keeps_its_layers_whatever_the_samples():
+def test_profile_figure_draws_its_curves_and_redraws_in_place():
     table = Table({"r": [50.0, 150.0, 250.0], "e1r": [0.01, 0.02, np.nan], "e2r": [0.0, 0.0, 0.0],
                    "e1r_err": [0.001] * 3, "e2r_err": [0.001] * 3, "n": [3, 3, 0]})
-    full = plots.profile([{"label": "a", "table": table}, {"label": "b", "table": table, "dash": "dashed"}], "e1r",
-                         title="t", name="p")
-    empty = plots.profile([{"label": "a", "table": None}], "e1r", title="t", name="p")
-    assert [type(e).__name__ for e in full] == [type(e).__name__ for e in empty]
-    scatter = full.get(2)
-    assert list(scatter.data["v"]) == [0.01, 0.02, 0.01, 0.02], "the NaN (empty) bin is not drawn"
-    # solid layer: the zero line, the solid curve (1 segment) and its 2 error bars, of +-1 sigma
-    solid = {k: np.asarray(full.get(0).dimension_values(k)) for k in ("r", "v", "r1", "v1")}
+    fig = plots.ProfileFigure("e1r", "p")
+    renderers = list(fig.figure.renderers)
+    fig.update([{"label": "a", "table": table}, {"label": "b", "table": table, "dash": "dashed"}], "t")
+    assert fig.figure.name == "p" and fig.figure.title.text == "t" and fig.figure.renderers == renderers
+    assert list(fig.points.data["v"]) == [0.01, 0.02, 0.01, 0.02], "the NaN (empty) bin is not drawn"
+    assert list(fig.points.data["sample"]) == ["a", "a", "b", "b"]
+    # solid: the zero line, the solid curve (1 segment) and the 2 error bars of both samples, of +-1 sigma
+    solid = {k: np.asarray(fig.solid.data[k]) for k in ("r", "v", "r1", "v1")}
     bar = solid["r"] == solid["r1"]
     assert len(solid["r"]) == 1 + 1 + 2 + 2 and np.allclose((solid["v1"] - solid["v"])[bar], 0.002), solid
+    assert len(fig.dashed.data["r"]) == 1
+    fig.update([{"label": "a", "table": None}], "empty")
+    assert len(fig.points.data["r"]) == 0 and len(fig.solid.data["r"]) == 1 and len(fig.dashed.data["r"]) == 0
+    assert fig.figure.renderers == renderers
 
 
 # --- state, URL, arguments -------------------------------------------------------------
