@@ -93,3 +93,22 @@ def test_help_for_every_command(capsys):
             main([command, "--help"])
         assert info.value.code == 0
         assert "usage: ksbcore " + command in capsys.readouterr().out
+
+
+def test_run_writes_the_products_and_a_summary(tiny_dataset, tmp_path, capsys):
+    from astropy.table import Table
+
+    from ksbcore.shear import compare_to_truth
+
+    out = tmp_path / "out"
+    assert main(["run", "--data", str(tiny_dataset), "--out", str(out), "--quiet"]) == 0
+    for name in ("galaxies.fits", "stars.fits", "psf_model.ecsv", "stats.ecsv", "shear.ecsv"):
+        assert (out / name).is_file(), name
+    printed = capsys.readouterr().out
+    stars = Table.read(out / "stars.fits")
+    stars.convert_bytestring_to_unicode()
+    for field in np.unique(np.asarray(stars["field"])):
+        mine = stars[np.asarray(stars["field"]) == field]
+        assert f"stars {field}: {int(np.sum(mine['selected']))} of {len(mine)} selected" in printed, printed
+    fit = compare_to_truth(Table.read(out / "shear.ecsv"))
+    assert f"chi2 {fit['chi2']:.1f} for {fit['dof']} dof, m = {fit['m']:+.3f}" in printed, printed
