@@ -31,9 +31,8 @@ import numpy as np
 import panel as pn
 import param
 
-from ksbcore.errors import DataError, KsbcoreError
+from ksbcore.errors import KsbcoreError
 from ksbcore.shapes import rotate_spinor
-from ksbcore.shear import compare_to_truth
 
 from . import plots, views
 from .state import EXPENSIVE, PIPELINE_PARAMETERS, VIEWS, DashboardState
@@ -231,12 +230,6 @@ class Dashboard(pn.viewable.Viewer):
                 self._layout.loading = False
                 self._clear_spinner()
         pn.state.execute(finish, schedule=True)
-
-    def _cached(self, key, make):
-        """Per-result memo (cleared when the result changes)."""
-        if key not in self._memo:
-            self._memo[key] = make()
-        return self._memo[key]
 
     # -- data for views (pure functions of the result and settings, see dashboard.views) --
 
@@ -548,15 +541,11 @@ class Dashboard(pn.viewable.Viewer):
         def caption(shear):
             truth = ("Input shear from the simulation's truth table." if "gamma1_true" in shear.colnames
                      else "This data set has no truth table: the input axis shows 0.")
-            if "gamma1_true" in shear.colnames and len(shear) >= 2:
-                try:
-                    fit = compare_to_truth(shear)
-                except DataError as err:
-                    truth += f" No fit: {err}."
-                else:
-                    truth += (f" χ² = {fit['chi2']:.1f} for {fit['dof']} dof; fit γ_rec = (1 + m) γ_true + c: "
-                              f"m = {fit['m']:+.3f} ± {fit['m_err']:.3f}, c₁ = {fit['c1']:+.4f} ± "
-                              f"{fit['c1_err']:.4f}, c₂ = {fit['c2']:+.4f} ± {fit['c2_err']:.4f}.")
+            fit = views.shear_fit(shear)
+            if fit is not None:
+                truth += (f" χ² = {fit['chi2']:.1f} for {fit['dof']} dof; fit γ_rec = (1 + m) γ_true + c: "
+                          f"m = {fit['m']:+.3f} ± {fit['m_err']:.3f}, c₁ = {fit['c1']:+.4f} ± "
+                          f"{fit['c1_err']:.4f}, c₂ = {fit['c2']:+.4f} ± {fit['c2_err']:.4f}.")
             return _markdown(f"Shear from {shear.meta.get('sample', 'the galaxies')}; 1σ errors. {truth}")
         table = pn.widgets.Tabulator(pn.bind(lambda shear: shear.to_pandas(), f.param.shear), disabled=True,
                                      show_index=False, sizing_mode="stretch_width", height=300)

@@ -163,7 +163,7 @@ def compare_to_truth(table):
     if n < 2:
         raise DataError(f"only {n} chips have a finite shear and error: at least 2 are needed")
     out = {"n": n, "n_rejected": int(len(ok) - n)}
-    rec, true, w, design = [], [], [], []
+    rec, w, design = [], [], []
     for k in (1, 2):
         g, err, t = cols[f"gamma{k}"][ok], cols[f"gamma{k}_err"][ok], cols[f"gamma{k}_true"][ok]
         out[f"chi2_{k}"] = float((((g - t) / err) ** 2).sum())

@@ -204,6 +204,7 @@ def test_stages_and_e_cut(dash):
 
 
 def test_expensive_change_recomputes(dash):
+    dash.state.view = "psf"  # a tab that shows the stars (hidden tabs compute nothing)
     before = dash.pipeline.calls["measure_stars"]
     dash.state.omega_star = 2.5
     assert dash.result.params.omega_star == 2.5 and not dash.busy and dash.message == ""

@@ -40,7 +40,6 @@ from ..io import write_chip_images, write_manifest, write_table
 from .fields import (DEFAULT_SEED, MODEL_FOCUS_UM, STAR_FIELDS, STRIP_DETECTOR, STRIP_STATE, SimConfig,
                      _rng, _KIND_GALAXIES, _KIND_SHEAR, _KIND_STARS, galaxy_chip, model_grid_chip,
                      phased_grid, star_field_chip)
-from .optics import PSFState
 from .render import PSFGrid, render_chip
 
 __all__ = ["make_sample_data", "default_output_dir", "shear_truth", "measure_facts"]
