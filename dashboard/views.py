@@ -221,7 +221,8 @@ def correction_curves(result, sample, *, bins, chips, small_range, large_min, e_
 def stats_frame(stats):
     """tab:stats as a DataFrame for display: means with their errors, 3
     decimals, each beside the paper's value for the same row (blank where the
-    paper has no such row)."""
+    paper has no such row).  Column names use the angle brackets U+27E8/9: the
+    table renders names as HTML, where ``<e1r>`` would be an (invisible) tag."""
     import pandas as pd
 
     from ksbcore.reference import find_stats_row, paper_stats
@@ -230,16 +231,16 @@ def stats_frame(stats):
     rows = []
     columns = ["sample", "corrections", "n"]
     for c in ("e1r", "e2r", "e1", "e2"):
-        columns += [f"<{c}>", f"paper <{c}>"]
-    columns += ["sigma_e", "paper sigma_e"]
+        columns += [f"⟨{c}⟩", f"paper ⟨{c}⟩"]
+    columns += ["σ_e", "paper σ_e"]
     for row in stats:
         ref = find_stats_row(paper, row["sample"], row["corrections"] or "")
         out = {"sample": row["sample"], "corrections": row["corrections"] or "-", "n": int(row["n"])}
         for c in ("e1r", "e2r", "e1", "e2"):
-            out[f"<{c}>"] = f"{row[c]:+.3f} ± {row[c + '_err']:.3f}" if np.isfinite(row[c]) else "-"
-            out[f"paper <{c}>"] = f"{ref[c]:+.3f} ± {ref[c + '_err']:.3f}" if ref is not None else ""
-        out["sigma_e"] = f"{row['sigma_e']:.2f}" if np.isfinite(row["sigma_e"]) else ""
-        out["paper sigma_e"] = f"{ref['sigma_e']:.2f}" if ref is not None and np.isfinite(ref["sigma_e"]) else ""
+            out[f"⟨{c}⟩"] = f"{row[c]:+.3f} ± {row[c + '_err']:.3f}" if np.isfinite(row[c]) else "-"
+            out[f"paper ⟨{c}⟩"] = f"{ref[c]:+.3f} ± {ref[c + '_err']:.3f}" if ref is not None else ""
+        out["σ_e"] = f"{row['sigma_e']:.2f}" if np.isfinite(row["sigma_e"]) else ""
+        out["paper σ_e"] = f"{ref['sigma_e']:.2f}" if ref is not None and np.isfinite(ref["sigma_e"]) else ""
         rows.append(out)
     return pd.DataFrame(rows, columns=columns)
 

@@ -240,11 +240,13 @@ def test_table_shows_the_papers_values_beside_ours():
                    "sigma_e": float("nan")})
     frame = views.stats_frame(stats)
     camera = frame.iloc[0]
-    assert camera["sample"] == "camera distortion" and camera["paper <e1r>"] == "+0.007 ± 0.001"
-    assert camera["<e1r>"] == camera["paper <e1r>"]
+    assert camera["sample"] == "camera distortion" and camera["paper ⟨e1r⟩"] == "+0.007 ± 0.001"
+    assert camera["⟨e1r⟩"] == camera["paper ⟨e1r⟩"]
     large = frame[(frame["sample"] == "large galaxies") & (frame["corrections"] == "d,a,i")].iloc[0]
-    assert large["paper <e2>"] == "-0.001 ± 0.004" and large["paper sigma_e"] == "0.31"
-    assert frame.iloc[-1]["paper <e1r>"] == "" and frame.iloc[-1]["<e1r>"] == "+0.100 ± 0.010"
+    assert large["paper ⟨e2⟩"] == "-0.001 ± 0.004" and large["paper σ_e"] == "0.31"
+    assert frame.iloc[-1]["paper ⟨e1r⟩"] == "" and frame.iloc[-1]["⟨e1r⟩"] == "+0.100 ± 0.010"
+    # the table renders column names as HTML: none may look like a tag
+    assert not any("<" in c or ">" in c for c in frame.columns)
 
 
 def test_selecting_stars_shows_stamps_and_the_model(dash):
