@@ -21,7 +21,6 @@ import numpy as np
 from ksbcore.io import load_dataset
 from ksbcore.pipeline import Params, Pipeline, sample_data_path
 from ksbcore.reference import find_stats_row, paper_stats
-from ksbcore.shear import compare_to_truth
 
 QUANTITIES = ("e1r", "e2r", "e1", "e2")
 
@@ -116,10 +115,9 @@ def main():
     print("tab:stats (chip-averaged over WF2-4; ± standard error of the mean)")
     print_table(result.stats, paper_stats(), args.markdown)
 
-    fit = None
     shear = result.shear
-    if "gamma1_true" in shear.colnames:
-        fit = compare_to_truth(shear)
+    fit = shear.meta.get("truth_fit")  # Pipeline.shear_table fits it when the data set has a truth
+    if fit is not None:
         print(f"\nshear of {fit['n']} chips against the input ({shear.meta.get('sample', 'large galaxies')}): "
               f"chi2 = {fit['chi2_1']:.1f} (gamma1) + {fit['chi2_2']:.1f} (gamma2) = "
               f"{fit['chi2']:.1f} for {fit['dof']} dof; m = {fit['m']:+.3f} ± {fit['m_err']:.3f}, "

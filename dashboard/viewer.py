@@ -541,11 +541,13 @@ class Dashboard(pn.viewable.Viewer):
         def caption(shear):
             truth = ("Input shear from the simulation's truth table." if "gamma1_true" in shear.colnames
                      else "This data set has no truth table: the input axis shows 0.")
-            fit = views.shear_fit(shear)
+            fit = shear.meta.get("truth_fit")  # computed with the shear table (Pipeline.shear_table)
             if fit is not None:
                 truth += (f" χ² = {fit['chi2']:.1f} for {fit['dof']} dof; fit γ_rec = (1 + m) γ_true + c: "
                           f"m = {fit['m']:+.3f} ± {fit['m_err']:.3f}, c₁ = {fit['c1']:+.4f} ± "
                           f"{fit['c1_err']:.4f}, c₂ = {fit['c2']:+.4f} ± {fit['c2_err']:.4f}.")
+            elif "truth_fit_error" in shear.meta:
+                truth += f" No fit against the input: {shear.meta['truth_fit_error']}."
             return _markdown(f"Shear from {shear.meta.get('sample', 'the galaxies')}; 1σ errors. {truth}")
         table = pn.widgets.Tabulator(pn.bind(lambda shear: shear.to_pandas(), f.param.shear), disabled=True,
                                      show_index=False, sizing_mode="stretch_width", height=300)

@@ -245,21 +245,6 @@ def stats_frame(stats):
     return pd.DataFrame(rows, columns=columns)
 
 
-def shear_fit(shear):
-    """The fit of the recovered shear against the input
-    (:func:`ksbcore.shear.compare_to_truth`), or None without a truth table
-    or with fewer than 2 usable chips."""
-    from ksbcore.errors import DataError
-    from ksbcore.shear import compare_to_truth
-
-    if shear is None or "gamma1_true" not in shear.colnames:
-        return None
-    try:
-        return compare_to_truth(shear)
-    except DataError:
-        return None
-
-
 def stats_ecsv(stats):
     """tab:stats as ECSV text (the same as ``ksbcore run`` writes)."""
     buf = io.StringIO()

@@ -121,24 +121,19 @@ def _summary(result):
     with a truth table, the recovered shear against the input."""
     import numpy as np
 
-    from .shear import compare_to_truth
-
     lines = []
     for field, stars in result.stars.items():
         chips = np.asarray(stars["chip"])
         selected = np.asarray(stars["selected"], bool)
         per_chip = ", ".join(f"WF{c}: {int(np.sum(selected & (chips == c)))}" for c in result.params.chips)
         lines.append(f"  stars {field}: {int(selected.sum())} of {len(stars)} selected ({per_chip})")
-    shear = result.shear
-    if "gamma1_true" in shear.colnames and len(shear) >= 2:
-        try:
-            fit = compare_to_truth(shear)
-        except KsbcoreError as exc:
-            lines.append(f"  shear against the input: not computed ({exc})")
-        else:
-            lines.append(f"  shear against the input ({fit['n']} chips): chi2 {fit['chi2']:.1f} for {fit['dof']} "
-                         f"dof, m = {fit['m']:+.3f} +- {fit['m_err']:.3f}, c = ({fit['c1']:+.4f}, {fit['c2']:+.4f})"
-                         f" +- ({fit['c1_err']:.4f}, {fit['c2_err']:.4f})")
+    fit, problem = result.shear.meta.get("truth_fit"), result.shear.meta.get("truth_fit_error")
+    if fit is not None:
+        lines.append(f"  shear against the input ({fit['n']} chips): chi2 {fit['chi2']:.1f} for {fit['dof']} "
+                     f"dof, m = {fit['m']:+.3f} +- {fit['m_err']:.3f}, c = ({fit['c1']:+.4f}, {fit['c2']:+.4f})"
+                     f" +- ({fit['c1_err']:.4f}, {fit['c2_err']:.4f})")
+    elif problem is not None:
+        lines.append(f"  shear against the input: not computed ({problem})")
     return lines
 
 

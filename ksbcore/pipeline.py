@@ -876,8 +876,11 @@ class Pipeline:
     def shear_table(self, galaxies, params=Params()):
         """``shear.ecsv``: the shear of each pointing and chip from the
         ``shear_sample`` galaxies at the last stage (d,a,i) with ``|e| <
-        e_max`` (eq:gamma_epsilon, :func:`ksbcore.shear.shear`)."""
-        from .shear import shear
+        e_max`` (eq:gamma_epsilon, :func:`ksbcore.shear.shear`).  With a
+        truth table, ``gamma1_true, gamma2_true`` and, in ``meta``, the fit
+        of :func:`ksbcore.shear.compare_to_truth` as ``truth_fit`` (or why
+        there is none as ``truth_fit_error``)."""
+        from .shear import compare_to_truth, shear
 
         with np.errstate(invalid="ignore"):
             keep = np.hypot(galaxies["e1_dai"], galaxies["e2_dai"]) < params.e_max
@@ -909,6 +912,10 @@ class Pipeline:
             values = np.array([lookup.get((str(r["pointing"]), int(r["chip"])), (np.nan, np.nan)) for r in table])
             table["gamma1_true"] = values[:, 0] if len(table) else np.zeros(0)
             table["gamma2_true"] = values[:, 1] if len(table) else np.zeros(0)
+            try:
+                table.meta["truth_fit"] = compare_to_truth(table)
+            except DataError as exc:
+                table.meta["truth_fit_error"] = str(exc)
         table.meta["sample"] = f"{params.shear_sample} galaxies, stage d,a,i, |e| < {params.e_max}"
         return table
 

@@ -121,7 +121,6 @@ def shear(corrected, *, weights=None):
     return {k: (float(v) if k not in ("n", "n_rejected") else v) for k, v in out.items()}
 
 
-
 def compare_to_truth(table):
     """How well recovered shears match known input shears (a simulation's truth).
 
@@ -150,12 +149,11 @@ def compare_to_truth(table):
     DataError
         If a column is missing, or fewer than 2 chips are usable.
     """
-    missing = [c for c in ("gamma1", "gamma2", "gamma1_err", "gamma2_err", "gamma1_true", "gamma2_true")
-               if c not in table.colnames]
+    names = ("gamma1", "gamma2", "gamma1_err", "gamma2_err", "gamma1_true", "gamma2_true")
+    missing = [c for c in names if c not in table.colnames]
     if missing:
         raise DataError(f"shear table has no column {', '.join(missing)} (a truth table is needed)")
-    cols = {c: np.asarray(table[c], float) for c in ("gamma1", "gamma2", "gamma1_err", "gamma2_err",
-                                                       "gamma1_true", "gamma2_true")}
+    cols = {c: np.asarray(table[c], float) for c in names}
     with np.errstate(invalid="ignore"):
         ok = np.all([np.isfinite(v) for v in cols.values()], axis=0) & (cols["gamma1_err"] > 0) & \
             (cols["gamma2_err"] > 0)

@@ -148,6 +148,9 @@ def test_shear_recovers_the_input(result):
         for k in (1, 2):
             got, true = row[f"gamma{k}"], row[f"gamma{k}_true"]
             assert abs(got - true) < 0.05 * abs(true) + 1e-3, f"chip {row['chip']} gamma{k}: {got:.5f} vs {true:.5f}"
+    # the fit against the input travels with the table (shear.ecsv, the CLI summary, the dashboard)
+    from ksbcore.shear import compare_to_truth
+    assert shear.meta["truth_fit"] == compare_to_truth(shear) and "truth_fit_error" not in shear.meta
 
 
 def test_cheap_parameter_changes_do_not_remeasure(tiny_dataset):
