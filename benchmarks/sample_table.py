@@ -20,37 +20,21 @@ import numpy as np
 
 from ksbcore.io import load_dataset
 from ksbcore.pipeline import Params, Pipeline, sample_data_path
-from ksbcore.reference import find_stats_row, paper_stats
+from ksbcore.reference import BESIDE_PAPER_COLUMNS, find_stats_row, stats_beside_paper
 
 QUANTITIES = ("e1r", "e2r", "e1", "e2")
 
 
-def _value(row, key):
-    if row is None or not np.isfinite(row[key]):
-        return "-"
-    return f"{row[key]:+.3f}±{row[key + '_err']:.3f}"
-
-
-def print_table(stats, paper, markdown):
-    head = ["sample", "corr", "n"] + [f"{q} {who}" for q in QUANTITIES for who in ("ours", "paper")] + \
-        ["σe ours", "σe paper"]
-    lines = [head]
-    for row in stats:
-        ref = find_stats_row(paper, row["sample"], row["corrections"] or "")
-        cells = [row["sample"], row["corrections"] or "-", str(row["n"])]
-        for q in QUANTITIES:
-            cells += [_value(row, q), _value(ref, q)]
-        sig = ref["sigma_e"] if ref is not None else np.nan
-        cells += [f"{row['sigma_e']:.2f}" if "galax" in row["sample"] else "",
-                  f"{sig:.2f}" if np.isfinite(sig) else ""]
-        lines.append(cells)
+def print_table(stats, markdown):
+    rows = stats_beside_paper(stats)
+    lines = [list(BESIDE_PAPER_COLUMNS)] + [[str(r[c]) for c in BESIDE_PAPER_COLUMNS] for r in rows]
     if markdown:
-        print("| " + " | ".join(head) + " |")
-        print("|" + "---|" * len(head))
+        print("| " + " | ".join(lines[0]) + " |")
+        print("|" + "---|" * len(lines[0]))
         for cells in lines[1:]:
             print("| " + " | ".join(cells) + " |")
         return
-    widths = [max(len(c[i]) for c in lines) for i in range(len(head))]
+    widths = [max(len(c[i]) for c in lines) for i in range(len(lines[0]))]
     for cells in lines:
         print("  ".join(c.ljust(w) for c, w in zip(cells, widths)))
 
@@ -113,7 +97,7 @@ def main():
     print(f"data set: {dataset.name} ({'SIMULATED' if dataset.simulated else 'observed'}); "
           f"method {args.method}; chain ran in {time.perf_counter() - t0:.1f} s\n")
     print("tab:stats (chip-averaged over WF2-4; ± standard error of the mean)")
-    print_table(result.stats, paper_stats(), args.markdown)
+    print_table(result.stats, args.markdown)
 
     shear = result.shear
     fit = shear.meta.get("truth_fit")  # Pipeline.shear_table fits it when the data set has a truth

@@ -13,11 +13,12 @@ change redraws the plots it affects on the tab in view and nothing else; the
 existing Bokeh figures get new data (zoom survives).  A tab's content is
 built the first time it is shown.
 
-Indicators: any control change shows a spinner (pinned to the window corner)
-at once, in the browser, and the server clears it when the plots are
-updated; an expensive change (one that re-measures or re-fits:
-:data:`dashboard.state.EXPENSIVE`) also greys the page, recomputing on the
-next tick of the server's event loop.  Problems (a fit that cannot be made,
+Indicators: a change of a slow control (one that re-measures or re-fits,
+:data:`dashboard.state.EXPENSIVE`, and the validity simulation's PSF) shows
+a spinner (pinned to the window corner) at once, in the browser, and the
+server clears it when the plots are updated; an expensive change also greys
+the page, recomputing on the next tick of the server's event loop.  Cheap
+changes update the page in ~0.25 s without either.  Problems (a fit that cannot be made,
 a bad setting) are shown in the page as an alert; the previous plots stay.
 """
 

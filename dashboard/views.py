@@ -216,33 +216,14 @@ def correction_curves(result, sample, *, bins, chips, small_range, large_min, e_
 
 # --- tab:stats ----------------------------------------------------------------
 
-
-
 def stats_frame(stats):
-    """tab:stats as a DataFrame for display: means with their errors, 3
-    decimals, each beside the paper's value for the same row (blank where the
-    paper has no such row).  Column names use the angle brackets U+27E8/9: the
-    table renders names as HTML, where ``<e1r>`` would be an (invisible) tag."""
+    """tab:stats as a DataFrame for display, each mean beside the paper's
+    (:func:`ksbcore.reference.stats_beside_paper`)."""
     import pandas as pd
 
-    from ksbcore.reference import find_stats_row, paper_stats
+    from ksbcore.reference import BESIDE_PAPER_COLUMNS, stats_beside_paper
 
-    paper = paper_stats()
-    rows = []
-    columns = ["sample", "corrections", "n"]
-    for c in ("e1r", "e2r", "e1", "e2"):
-        columns += [f"⟨{c}⟩", f"paper ⟨{c}⟩"]
-    columns += ["σ_e", "paper σ_e"]
-    for row in stats:
-        ref = find_stats_row(paper, row["sample"], row["corrections"] or "")
-        out = {"sample": row["sample"], "corrections": row["corrections"] or "-", "n": int(row["n"])}
-        for c in ("e1r", "e2r", "e1", "e2"):
-            out[f"⟨{c}⟩"] = f"{row[c]:+.3f} ± {row[c + '_err']:.3f}" if np.isfinite(row[c]) else "-"
-            out[f"paper ⟨{c}⟩"] = f"{ref[c]:+.3f} ± {ref[c + '_err']:.3f}" if ref is not None else ""
-        out["σ_e"] = f"{row['sigma_e']:.2f}" if np.isfinite(row["sigma_e"]) else ""
-        out["paper σ_e"] = f"{ref['sigma_e']:.2f}" if ref is not None and np.isfinite(ref["sigma_e"]) else ""
-        rows.append(out)
-    return pd.DataFrame(rows, columns=columns)
+    return pd.DataFrame(stats_beside_paper(stats), columns=list(BESIDE_PAPER_COLUMNS))
 
 
 def stats_ecsv(stats):

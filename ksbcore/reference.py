@@ -59,3 +59,37 @@ def find_stats_row(table, sample, corrections):
         if row["sample"] == sample and (row["corrections"] or "") == corrections:
             return row
     return None
+
+
+#: Columns of :func:`stats_beside_paper`.  The angle brackets are U+27E8/9:
+#: tables that render names as HTML would take ``<e1r>`` for a tag.
+BESIDE_PAPER_COLUMNS = ("sample", "corrections", "n", "⟨e1r⟩", "paper ⟨e1r⟩", "⟨e2r⟩", "paper ⟨e2r⟩",
+                        "⟨e1⟩", "paper ⟨e1⟩", "⟨e2⟩", "paper ⟨e2⟩", "σ_e", "paper σ_e")
+
+
+def stats_beside_paper(stats):
+    """A measured tab:stats (:func:`ksbcore.diagnostics.stats_table`) with the
+    paper's value beside each mean, as text for display.
+
+    Returns
+    -------
+    list of dict
+        One dict per row of ``stats``, keys :data:`BESIDE_PAPER_COLUMNS`:
+        means as ``"+0.007 ± 0.001"`` (3 decimals), ``sigma_e`` with 2;
+        ``"-"`` for a non-finite measured mean, blank where the paper has no
+        such row or value.
+    """
+    import math
+
+    paper = paper_stats()
+    rows = []
+    for row in stats:
+        ref = find_stats_row(paper, row["sample"], row["corrections"] or "")
+        out = {"sample": str(row["sample"]), "corrections": row["corrections"] or "-", "n": int(row["n"])}
+        for c in ("e1r", "e2r", "e1", "e2"):
+            out[f"⟨{c}⟩"] = f"{row[c]:+.3f} ± {row[c + '_err']:.3f}" if math.isfinite(row[c]) else "-"
+            out[f"paper ⟨{c}⟩"] = f"{ref[c]:+.3f} ± {ref[c + '_err']:.3f}" if ref is not None else ""
+        out["σ_e"] = f"{row['sigma_e']:.2f}" if math.isfinite(row["sigma_e"]) else ""
+        out["paper σ_e"] = f"{ref['sigma_e']:.2f}" if ref is not None and math.isfinite(ref["sigma_e"]) else ""
+        rows.append(out)
+    return rows
