@@ -483,7 +483,7 @@ def _lstsq(A, b, chip, order):
     return coef
 
 
-def _clip(A, values, keep, coef, clip_sigma, snr=None, window=50):
+def _clip(A, values, keep, coef, clip_sigma, snr, window):
     """Stars to leave out of the next fit: those whose standardised residual
     exceeds ``clip_sigma`` robust sigmas in any component.
 

@@ -72,7 +72,8 @@ def _deconvolved(psf, image, galaxies, omega):
         stamp.setOrigin(0, 0)
         psf.drawImage(image=stamp, center=galsim.PositionD(STAMP // 2 + a, STAMP // 2 + b))
         stamps.append(stamp.array)
-    g2 = float(np.mean(_psf_table(psf, 1, "improved")["p11"] + _psf_table(psf, 1, "improved")["p22"])) / 2
+    moments = _psf_table(psf, 1, "improved")
+    g2 = float(moments["p11"][0] + moments["p22"][0]) / 2
     kernel = DeconvolvedWeight(interlace_stars(stamps, phases, 4), 4, np.sqrt(omega**2 + g2), size=STAMP)
     return deconvolved_moments(image, galaxies["x"], galaxies["y"], kernel)
 
@@ -110,7 +111,7 @@ def _biases(psf, method, gamma=np.array([0.03, -0.02])):
     m = (plus - minus) / (2 * gamma) - 1
     c = (plus + minus) / 2
     c_rot = (_recovered(rotated, gamma, method) + _recovered(rotated, -gamma, method)) / 2
-    return m, c, c, c_rot
+    return m, c, c_rot
 
 
 @pytest.fixture(scope="module")
@@ -120,9 +121,9 @@ def gaussian_psf():
 
 
 def test_improved_chain_recovers_the_shear_of_exponential_discs(gaussian_psf):
-    m, c, c_plus, c_minus = _biases(gaussian_psf, "improved")
+    m, c, c_rot = _biases(gaussian_psf, "improved")
     e_psf = np.array([0.04, -0.03]) * 2 / (1 + 0.05**2)  # the PSF's distortion, |e^p| = 0.1
-    alpha = (c_plus - c_minus) / (2 * e_psf)
+    alpha = (c - c_rot) / (2 * e_psf)
     assert np.all(np.abs(m) < 1e-3), f"m = {m}"
     assert np.all(np.abs(c) < 5e-5), f"c = {c}"
     assert np.all(np.abs(alpha) < 1e-3), f"alpha = {alpha}"
@@ -132,7 +133,7 @@ def test_the_papers_chain_misses_on_the_same_images(gaussian_psf):
     """The same images through the paper's prescription (eq:pij_correction,
     eq:jijkl_correction): a shear low by tens of per cent (the issue's
     15-50%), so the bounds above are ones the chain can fail."""
-    m, _, _, _ = _biases(gaussian_psf, "paper")
+    m, _, _ = _biases(gaussian_psf, "paper")
     assert np.all(m < -0.05), f"m = {m}"
 
 
@@ -150,8 +151,8 @@ def test_exact_method_meets_the_goals_in_the_wfpc2_optical_psf():
     p11, p12, p22 = (float(stars[c][0]) for c in ("p11", "p12", "p22"))
     e_psf = np.array([p11 - p22, 2 * p12]) / (p11 + p22)
     assert np.hypot(*e_psf) > 0.15  # a chip corner
-    m, c, c_plus, c_minus = _biases(psf, "exact")
-    alpha = (c_plus - c_minus) / (2 * e_psf)
+    m, c, c_rot = _biases(psf, "exact")
+    alpha = (c - c_rot) / (2 * e_psf)
     assert np.all(np.abs(m) < 1e-3), f"m = {m}"
     assert np.all(np.abs(c) < 1e-5), f"c = {c}"
     assert np.all(np.abs(alpha) < 1e-4), f"alpha = {alpha}"
