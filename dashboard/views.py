@@ -23,6 +23,12 @@ from ksbcore import flags as fl
 STAGE_SUFFIX = {"raw": "", "d": "_d", "d,a": "_da", "d,a,i": "_dai"}
 
 
+def _piece(method):
+    """A Result piece made by the pipeline method ``method`` on first access
+    (the pipeline caches it on the parameters it depends on)."""
+    return functools.cached_property(lambda self: getattr(self.pipeline, method)(self._asked))
+
+
 class LazyResult:
     """A :class:`ksbcore.pipeline.Result` whose pieces are fetched from the
     pipeline only when asked for.
@@ -40,29 +46,12 @@ class LazyResult:
         self.params = dataclasses.replace(params, star_fields=pipeline.star_fields(params))
         self._asked = params
 
-    @functools.cached_property
-    def distortion(self):
-        return self.pipeline.distortion_grid(self._asked)
-
-    @functools.cached_property
-    def stars(self):
-        return self.pipeline.stars(self._asked)
-
-    @functools.cached_property
-    def psf_grid(self):
-        return self.pipeline.psf_grid(self._asked)
-
-    @functools.cached_property
-    def model_psf(self):
-        return self.pipeline.model_psf(self._asked)
-
-    @functools.cached_property
-    def psf_model(self):
-        return self.pipeline.psf_model(self._asked)
-
-    @functools.cached_property
-    def galaxies(self):
-        return self.pipeline.galaxies(self._asked)
+    distortion = _piece("distortion_grid")
+    stars = _piece("stars")
+    psf_grid = _piece("psf_grid")
+    model_psf = _piece("model_psf")
+    psf_model = _piece("psf_model")
+    galaxies = _piece("galaxies")
 
     @functools.cached_property
     def full(self):
