@@ -17,10 +17,11 @@ from pathlib import Path
 
 import panel as pn
 
-try:
-    import dashboard  # noqa: F401  (installed with the package: pip install -e .)
-except ImportError:  # served from a checkout that was not installed
-    sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+# Serve the code beside this file: a checkout's own dashboard and ksbcore come before an
+# installed copy (``pip install -e`` of another checkout would otherwise win).
+_ROOT = str(Path(__file__).resolve().parent.parent)
+if sys.path[:1] != [_ROOT]:
+    sys.path.insert(0, _ROOT)
 
 from dashboard import data  # noqa: E402
 from dashboard.viewer import Dashboard  # noqa: E402

@@ -2,7 +2,10 @@
 (used by tests/test_dashboard_browser.py and benchmarks/dashboard_latency.py).
 
 The server is ``panel serve dashboard/app.py`` exactly as the README says, on
-127.0.0.1 and a free port; it is always terminated (its whole process group).
+127.0.0.1 and a free port, with this checkout first on ``PYTHONPATH``; it is
+always terminated (its whole process group).  The helpers below wait on
+conditions in the page (figures with data, BokehJS's idle state, the query
+string, a recorded loading history), never on a fixed delay.
 """
 
 import contextlib
@@ -11,6 +14,7 @@ import signal
 import socket
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -39,45 +43,84 @@ def free_port():
         return s.getsockname()[1]
 
 
-@contextlib.contextmanager
-def serve(data=None, port=None, timeout=90.0, log=None):
-    """Run ``panel serve dashboard/app.py [--args --data DATA]``; yield the app URL.
+def _start(command, log, env):
+    return subprocess.Popen(command, cwd=REPO, stdout=log, stderr=subprocess.STDOUT, start_new_session=True,
+                            env=env, preexec_fn=_die_with_parent if sys.platform.startswith("linux") else None)
 
-    Waits until the port accepts connections.  The server's output goes to
-    ``log`` (a path) or is discarded.
-    """
-    port = port or free_port()
-    command = [sys.executable, "-m", "panel", "serve", str(APP), "--address", "127.0.0.1", "--port", str(port),
-               "--allow-websocket-origin", f"127.0.0.1:{port}", "--num-procs", "1"]
-    if data is not None:
-        command += ["--args", "--data", str(data)]
-    out = open(log, "w") if log else subprocess.DEVNULL
-    process = subprocess.Popen(command, cwd=REPO, stdout=out, stderr=subprocess.STDOUT, start_new_session=True,
-                               env={**os.environ, "PYTHONWARNINGS": "ignore"},
-                               preexec_fn=_die_with_parent if sys.platform.startswith("linux") else None)
+
+def _stop(process):
+    with contextlib.suppress(ProcessLookupError):
+        os.killpg(process.pid, signal.SIGTERM)
     try:
-        deadline = time.monotonic() + timeout
-        while True:
-            if process.poll() is not None:
-                raise RuntimeError(f"panel serve exited with status {process.returncode} (see {log or 'its output'})")
-            with socket.socket() as s:
-                if s.connect_ex(("127.0.0.1", port)) == 0:
-                    break
-            if time.monotonic() > deadline:
-                raise TimeoutError(f"panel serve did not listen on port {port} within {timeout:.0f} s")
-            time.sleep(0.2)
-        yield f"http://127.0.0.1:{port}/app", process
-    finally:
+        process.wait(10)
+    except subprocess.TimeoutExpired:
         with contextlib.suppress(ProcessLookupError):
-            os.killpg(process.pid, signal.SIGTERM)
+            os.killpg(process.pid, signal.SIGKILL)
+        process.wait(10)
+
+
+def _listening(log_path, port):
+    """Has *our* server bound the port?  Bokeh logs this line only after its own
+    bind succeeded; a connect() alone could reach another process that holds
+    the port between :func:`free_port` and the bind (six test runs share this
+    machine)."""
+    try:
+        text = Path(log_path).read_text(errors="replace")
+    except OSError:
+        return False
+    return f"Bokeh app running at: http://127.0.0.1:{port}/" in text
+
+
+def server_environment():
+    """The server's environment: this checkout's ``dashboard`` and ``ksbcore``
+    first on the path (an installed copy elsewhere must not be served instead)."""
+    path = [str(REPO), *filter(None, os.environ.get("PYTHONPATH", "").split(os.pathsep))]
+    return {**os.environ, "PYTHONPATH": os.pathsep.join(dict.fromkeys(path)), "PYTHONWARNINGS": "ignore"}
+
+
+@contextlib.contextmanager
+def serve(data=None, port=None, timeout=90.0, log=None, attempts=3, extra_args=()):
+    """Run ``panel serve dashboard/app.py [--args --data DATA]``; yield ``(url, process)``.
+
+    Waits until the server says it listens (its log line, not a probe of the
+    port: see :func:`_listening`); a port taken in the meantime gets a new
+    free port, up to ``attempts`` times.  The server's output goes to ``log``
+    (a path; a temporary file otherwise).
+    """
+    env = server_environment()
+    with contextlib.ExitStack() as stack:
+        if log is None:
+            log = Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="ksbcore-serve-"))) / "panel.log"
+        for attempt in range(attempts):
+            chosen = port or free_port()
+            command = [sys.executable, "-m", "panel", "serve", str(APP), "--address", "127.0.0.1",
+                       "--port", str(chosen), "--allow-websocket-origin", f"127.0.0.1:{chosen}", "--num-procs", "1",
+                       *extra_args]
+            if data is not None:
+                command += ["--args", "--data", str(data)]
+            with open(log, "w") as out:
+                process = _start(command, out, env)
+            deadline = time.monotonic() + timeout
+            try:
+                while not _listening(log, chosen):
+                    if process.poll() is not None:
+                        break
+                    if time.monotonic() > deadline:
+                        raise TimeoutError(f"panel serve did not listen on port {chosen} within {timeout:.0f} s "
+                                           f"(see {log})")
+                    time.sleep(0.1)
+            except BaseException:
+                _stop(process)
+                raise
+            if process.poll() is None:
+                break
+            text = Path(log).read_text(errors="replace")
+            if "already in use" not in text or port is not None or attempt == attempts - 1:
+                raise RuntimeError(f"panel serve exited with status {process.returncode}: {text[-2000:]}")
         try:
-            process.wait(10)
-        except subprocess.TimeoutExpired:
-            with contextlib.suppress(ProcessLookupError):
-                os.killpg(process.pid, signal.SIGKILL)
-            process.wait(10)
-        if out is not subprocess.DEVNULL:
-            out.close()
+            yield f"http://127.0.0.1:{chosen}/app", process
+        finally:
+            _stop(process)
 
 
 #: JavaScript: the data of every renderer of the figure named ``name`` (null when absent).
@@ -116,3 +159,66 @@ def figure_data(page, name):
 
 def wait_for_figures(page, names, timeout=60000):
     page.wait_for_function(FIGURES_PRESENT_JS, arg=list(names), timeout=timeout)
+
+
+#: JavaScript: is the document ready, does it hold every named figure, and has
+#: each at least one renderer with data (a figure's data can follow the figure)?
+FIGURES_WITH_DATA_JS = """(names) => {
+    if (!window.Bokeh || !Bokeh.documents.length) return false;
+    const doc = Bokeh.documents[0];
+    return names.every((n) => {
+        const fig = doc.get_model_by_name(n);
+        if (!fig) return false;
+        return fig.renderers.some((r) => {
+            const d = r.data_source && r.data_source.data;
+            if (!d) return false;
+            const columns = d instanceof Map ? Array.from(d.values()) : Object.values(d);
+            return columns.length > 0 && columns[0].length > 0;
+        });
+    });
+}"""
+
+#: JavaScript: has the first document rendered every root (BokehJS's own idle state)?
+IDLE_JS = "() => !!(window.Bokeh && Bokeh.documents.length && Bokeh.documents[0].is_idle)"
+
+#: JavaScript: start recording whether the model with css class ``cls`` is
+#: loading (Panel's ``pn-loading`` class), at every change, in
+#: ``window.__loading[cls]`` (a list of booleans, the current value first).
+RECORD_LOADING_JS = """(cls) => {
+    window.__loading = window.__loading || {};
+    for (const m of Bokeh.documents[0]._all_models.values()) {
+        if (m.css_classes && m.css_classes.includes(cls)) {
+            const log = window.__loading[cls] = [m.css_classes.includes('pn-loading')];
+            m.property('css_classes').change.connect(() => log.push(m.css_classes.includes('pn-loading')));
+            return log;
+        }
+    }
+    throw new Error('no model with css class ' + cls);
+}"""
+
+
+def wait_for_data(page, names, timeout=120000):
+    """Wait until every named figure is in the document with some data."""
+    page.wait_for_function(FIGURES_WITH_DATA_JS, arg=list(names), timeout=timeout)
+
+
+def wait_for_idle(page, timeout=120000):
+    """Wait until BokehJS has rendered the document (``Document.is_idle``)."""
+    page.wait_for_function(IDLE_JS, timeout=timeout)
+
+
+def wait_for_url(page, text, timeout=60000):
+    """Wait until the page's query string holds ``text`` (the server syncs the
+    URL in its own message, which may come after the plots' data)."""
+    page.wait_for_function("(text) => window.location.search.includes(text)", arg=text, timeout=timeout)
+
+
+def record_loading(page, cls):
+    """Record the loading state of the model with css class ``cls`` from now on
+    (see :func:`loading_history`)."""
+    return page.evaluate(RECORD_LOADING_JS, cls)
+
+
+def loading_history(page, cls):
+    """The loading states recorded since :func:`record_loading` (oldest first)."""
+    return page.evaluate("(cls) => Array.from(window.__loading[cls])", cls)

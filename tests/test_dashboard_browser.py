@@ -1,11 +1,16 @@
 """The dashboard in a real headless Chromium (Debian's /usr/bin/chromium),
 against ``panel serve dashboard/app.py`` on localhost.  Assertions are on the
-data in the page's Bokeh document, never on pixels."""
+data in the page's Bokeh document, never on pixels.
+
+No test sleeps or races the server: each waits on a condition in the page (a
+figure with data, a data value, BokehJS's idle state, the query string, a
+recorded history of the spinner's state) before it asserts."""
 
 import numpy as np
 import pytest
 
-from dashboard.testing import CHROMIUM, CHROMIUM_ARGS, figure_data, serve, wait_for_figures
+from dashboard.testing import (CHROMIUM, CHROMIUM_ARGS, figure_data, serve, wait_for_data, wait_for_idle,
+                               wait_for_url)
 
 pytestmark = pytest.mark.browser
 
@@ -42,12 +47,16 @@ def console_errors(page):
     return errors
 
 
-def open_app(page, url):
+def open_app(page, url, query="?subsample=large"):
+    """Open the page (by default on the large galaxies: the tiny data set has
+    none with d' < 1.5 px, see conftest.py) and wait until it has rendered."""
     errors = console_errors(page)
+    # generous: the machine's two cores may be busy with other work
+    page.set_default_timeout(120000)
     page.set_viewport_size({"width": 1600, "height": 1000})
-    # the tiny data set has no galaxy with d' < 1.5 px (conftest.py): show the large ones
-    page.goto(url + "?subsample=large", timeout=120000)
-    wait_for_figures(page, ["wf_shear"], timeout=120000)
+    page.goto(url + query, timeout=120000)
+    wait_for_data(page, ["wf_shear"])
+    wait_for_idle(page)
     return errors
 
 
@@ -64,9 +73,8 @@ def profile_radii(page, name):
 
 def test_page_loads_without_console_errors_and_says_simulated(page, app_url):
     errors = open_app(page, app_url)
-    page.wait_for_timeout(1000)
+    page.get_by_text("Simulated data.").first.wait_for()
     assert errors == [], errors
-    assert page.get_by_text("Simulated data.").count() >= 1
     whiskers = [d for d in figure_data(page, "wf_shear") if "kind" in d][0]
     assert "whisker" in whiskers["kind"] and "key" in whiskers["kind"]
 
@@ -75,20 +83,20 @@ def test_every_tab_renders_its_plots(page, app_url):
     errors = open_app(page, app_url)
     for tab, names in TAB_FIGURES.items():
         page.locator(".bk-tab", has_text=tab).first.click()
-        wait_for_figures(page, names, timeout=120000)
+        wait_for_data(page, names)
         for name in names:
             data = figure_data(page, name)
             assert data is not None, f"{tab}: no figure {name}"
             assert any(len(next(iter(d.values()), [])) for d in data), f"{tab}: {name} has no data"
     page.locator(".bk-tab", has_text="Table (tab:stats)").first.click()
-    page.get_by_text("camera distortion").first.wait_for(timeout=60000)
+    page.get_by_text("camera distortion").first.wait_for()
     assert errors == [], errors
 
 
 def test_a_control_changes_the_plotted_data(page, app_url):
     errors = open_app(page, app_url)
     page.locator(".bk-tab", has_text="Profiles (fig:inst)").first.click()
-    wait_for_figures(page, ["inst_e1r"])
+    wait_for_data(page, ["inst_e1r"])
     before = profile_radii(page, "inst_e1r")
     np.testing.assert_allclose(before, centres(8)[:len(before)], rtol=1e-6)
     # the radial-bins slider, as a user moves it with the keyboard: 8 -> 7
@@ -98,44 +106,69 @@ def test_a_control_changes_the_plotted_data(page, app_url):
         const fig = Bokeh.documents[0].get_model_by_name(name);
         return fig.renderers.some((r) => r.data_source && r.data_source.data.err !== undefined
                                   && Math.abs(r.data_source.data.r[0] - first) < 1e-6);
-    }""", arg=["inst_e1r", float(expected[0])], timeout=30000)
+    }""", arg=["inst_e1r", float(expected[0])])
     after = profile_radii(page, "inst_e1r")
     np.testing.assert_allclose(after, expected[:len(after)], rtol=1e-6)
-    assert "radial_bins=7" in page.url, page.url
+    wait_for_url(page, "radial_bins=7")
     assert errors == [], errors
 
 
-SPINNER_STATE_JS = """() => {
-    const doc = Bokeh.documents[0];
-    for (const m of doc._all_models.values()) {
-        if (m.css_classes && m.css_classes.includes('busy-spinner')) return m.css_classes.includes('pn-loading');
+#: JavaScript: record every change of the spinner's loading state, with the query
+#: string at that moment, in window.__spinner (the current state first).
+RECORD_SPINNER_JS = """() => {
+    for (const m of Bokeh.documents[0]._all_models.values()) {
+        if (m.css_classes && m.css_classes.includes('busy-spinner')) {
+            const entry = () => ({loading: m.css_classes.includes('pn-loading'), search: window.location.search});
+            window.__spinner = [entry()];
+            if (!m.__recorded) {
+                m.property('css_classes').change.connect(() => window.__spinner.push(entry()));
+                m.__recorded = true;
+            }
+            return window.__spinner;
+        }
     }
     throw new Error('no spinner');
 }"""
 
 
+def spinner_history(page):
+    return page.evaluate("() => window.__spinner")
+
+
 def test_the_spinner_shows_for_slow_controls_only(page, app_url):
     errors = open_app(page, app_url)
     page.locator(".bk-tab", has_text="Profiles (fig:inst)").first.click()
-    wait_for_figures(page, ["inst_e1r"])
-    assert page.evaluate(SPINNER_STATE_JS) is False
-    # a cheap control: no spinner, the plot just changes
+    wait_for_data(page, ["inst_e1r"])
+    assert page.evaluate(RECORD_SPINNER_JS)[0]["loading"] is False
+    # a cheap control: no spinner at any moment, the plot just changes
     page.locator(".ctl-radial_bins .noUi-handle").first.press("ArrowLeft")
-    page.wait_for_function("() => window.location.search.includes('radial_bins=7')", timeout=30000)
-    assert page.evaluate(SPINNER_STATE_JS) is False
-    # an expensive one (the PSF fit order re-fits the PSF): the spinner at once, cleared when done
+    page.wait_for_function("""(first) => {
+        const fig = Bokeh.documents[0].get_model_by_name('inst_e1r');
+        return fig.renderers.some((r) => r.data_source && r.data_source.data.err !== undefined
+                                  && Math.abs(r.data_source.data.r[0] - first) < 1e-6);
+    }""", arg=float(centres(7)[0]))
+    wait_for_url(page, "radial_bins=7")
+    assert [e["loading"] for e in spinner_history(page)] == [False], spinner_history(page)
+    # an expensive one (the PSF fit order re-fits the PSF): the spinner shows in the browser before
+    # the server has answered (the query string does not hold the new value yet), and the server
+    # clears it when done
+    page.evaluate(RECORD_SPINNER_JS)
     page.locator(".ctl-fit_order .noUi-handle").first.press("ArrowLeft")
-    assert page.evaluate(SPINNER_STATE_JS) is True
-    page.wait_for_function(SPINNER_STATE_JS.replace("return m.css_classes.includes('pn-loading')",
-                                                    "return !m.css_classes.includes('pn-loading')"), timeout=60000)
-    assert "fit_order=" in page.url, page.url
+    page.wait_for_function("""() => window.__spinner.some((e) => e.loading)
+                                    && !window.__spinner[window.__spinner.length - 1].loading""")
+    wait_for_url(page, "fit_order=4")
+    history = spinner_history(page)
+    shown = [e for e in history if e["loading"]]
+    assert history[0]["loading"] is False and shown, history
+    assert "fit_order=4" not in shown[0]["search"], f"the spinner came only with the server's answer: {history}"
+    assert history[-1]["loading"] is False, history
     assert errors == [], errors
 
 
 def test_selecting_stars_shows_their_stamps(page, app_url):
     errors = open_app(page, app_url)
     page.locator(".bk-tab", has_text="PSF").first.click()
-    wait_for_figures(page, ["stars_0", "stamps"])
+    wait_for_data(page, ["stars_0", "stamps"])
     # what the tap / box-select tools do: set the selection of the star markers
     page.evaluate("""() => {
         const fig = Bokeh.documents[0].get_model_by_name('stars_0');
@@ -148,16 +181,17 @@ def test_selecting_stars_shows_their_stamps(page, app_url):
         const image = fig.renderers[0].data_source.data.image[0];
         const flat = ArrayBuffer.isView(image) ? image : image.flat();
         return Math.max(...flat) > 0.99;
-    }""", timeout=60000)
+    }""")
     # and the table of their moments with the fitted PSF there
-    page.get_by_text("model g").first.wait_for(timeout=30000)
+    page.get_by_text("model g").first.wait_for()
     assert errors == [], errors
 
 
 def test_the_url_reproduces_the_view(page, app_url):
     errors = console_errors(page)
+    page.set_default_timeout(120000)
     page.goto(app_url + "?view=profiles&radial_bins=5", timeout=120000)
-    wait_for_figures(page, ["inst_e1r"], timeout=120000)
+    wait_for_data(page, ["inst_e1r"])
     radii = profile_radii(page, "inst_e1r")
     np.testing.assert_allclose(radii, centres(5)[:len(radii)], rtol=1e-6)
     assert errors == [], errors
@@ -165,6 +199,7 @@ def test_the_url_reproduces_the_view(page, app_url):
 
 def test_a_bad_data_path_shows_the_message(page, tmp_path):
     with serve(tmp_path / "no_such_data") as (url, _):
+        page.set_default_timeout(120000)
         page.goto(url, timeout=120000)
-        page.get_by_text("data directory not found").first.wait_for(timeout=60000)
-        assert page.get_by_text("The dashboard cannot start").count() >= 1
+        page.get_by_text("data directory not found").first.wait_for()
+        page.get_by_text("The dashboard cannot start").first.wait_for()

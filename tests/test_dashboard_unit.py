@@ -2,6 +2,7 @@
 the app puts on the page as controls change (Panel's doc/how_to/test/pytest.md:
 drive the parameters, assert on the state and the plotted data)."""
 
+import os
 
 import holoviews as hv
 import numpy as np
@@ -89,6 +90,14 @@ def test_url_round_trip():
     again = DashboardState()
     again.sync_url(Location(search=location.search))
     assert again.e_max == 0.7 and again.radial_bins == 5, location.search
+
+
+def test_the_test_server_serves_this_checkout():
+    # the browser tests must exercise this tree's dashboard and ksbcore, not an installed copy
+    from dashboard import testing
+
+    path = testing.server_environment()["PYTHONPATH"].split(os.pathsep)
+    assert path[0] == str(testing.REPO) and testing.APP == testing.REPO / "dashboard" / "app.py"
 
 
 def test_data_argument():
