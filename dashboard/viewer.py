@@ -36,6 +36,7 @@ from ksbcore.errors import KsbcoreError
 from ksbcore.shapes import rotate_spinor
 
 from . import plots, views
+from .text import literal
 from .state import EXPENSIVE, PIPELINE_PARAMETERS, VIEWS, DashboardState
 
 log = logging.getLogger(__name__)
@@ -548,8 +549,9 @@ class Dashboard(pn.viewable.Viewer):
                           f"m = {fit['m']:+.3f} ± {fit['m_err']:.3f}, c₁ = {fit['c1']:+.4f} ± "
                           f"{fit['c1_err']:.4f}, c₂ = {fit['c2']:+.4f} ± {fit['c2_err']:.4f}.")
             elif "truth_fit_error" in shear.meta:
-                truth += f" No fit against the input: {shear.meta['truth_fit_error']}."
-            return _markdown(f"Shear from {shear.meta.get('sample', 'the galaxies')}; 1σ errors. {truth}")
+                truth += f" No fit against the input: {literal(shear.meta['truth_fit_error'])}."
+            sample = literal(shear.meta.get("sample", "the galaxies"))
+            return _markdown(f"Shear from {sample}; 1σ errors. {truth}")
         table = pn.widgets.Tabulator(pn.bind(lambda shear: shear.to_pandas(), f.param.shear), disabled=True,
                                      show_index=False, sizing_mode="stretch_width", height=300)
         return pn.Column(pn.bind(caption, f.param.shear), _dmap(draw, shear=f.param.shear), table)
@@ -642,10 +644,10 @@ class Dashboard(pn.viewable.Viewer):
         items = []
         if self.dataset.simulated:
             items.append(pn.pane.Alert(
-                f"**Simulated data.** *{self.dataset.name}* was made by ksbcore's own simulator from published "
+                f"**Simulated data.** *{literal(self.dataset.name)}* was made by ksbcore's own simulator from published "
                 "WFPC2 facts; it is not archival HST data. Its input shear is known, so the results can be "
                 "checked against it.", alert_type="warning", sizing_mode="stretch_width", name="simulated_note"))
-        items.append(pn.pane.Alert(self.param.message, alert_type="danger", sizing_mode="stretch_width",
+        items.append(pn.pane.Alert(pn.bind(literal, self.param.message), alert_type="danger", sizing_mode="stretch_width",
                                    visible=self.param.message.rx.bool(), name="error_alert"))
         return items
 

@@ -6,6 +6,9 @@ No test sleeps or races the server: each waits on a condition in the page (a
 figure with data, a data value, BokehJS's idle state, the query string, a
 recorded history of the spinner's state) before it asserts."""
 
+import shutil
+import tomllib
+
 import numpy as np
 import pytest
 
@@ -203,3 +206,112 @@ def test_a_bad_data_path_shows_the_message(page, tmp_path):
         page.goto(url, timeout=120000)
         page.get_by_text("data directory not found").first.wait_for()
         page.get_by_text("The dashboard cannot start").first.wait_for()
+
+
+# --- text from data is shown, never run (issue 14) -----------------------------------------
+
+#: Markup that runs script if a page inserts it as HTML (each sets a different value).
+INJECT = "<img src=x onerror=window.__injected=1>"
+DATASET_NAME = f"{INJECT} <b>not bold</b> *not italic* [a link](javascript:window.__injected=2)"
+FIELD_NAMES = {"M4": "M4 <img src=y onerror=window.__injected=3>", "NGC6572": "<b>NGC</b>6572 & co"}
+POINTING = "<i>01</i>"
+
+INJECTED_JS = """() => ({
+    injected: window.__injected === undefined ? null : window.__injected,
+    // elements made from the markup; Bokeh and Panel draw inside shadow roots: look through every one
+    elements: (function find(root) {
+        const made = Array.from(root.querySelectorAll('img[src=x], img[src=y], img[src=z], b, i, a[href^=javascript]'))
+            .filter((e) => e.tagName === 'IMG' || e.tagName === 'A' || ['not bold', 'NGC', '01', 'f'].includes(e.textContent))
+            .map((e) => e.outerHTML);
+        for (const el of root.querySelectorAll('*')) if (el.shadowRoot) made.push(...find(el.shadowRoot));
+        return made;
+    })(document),
+})"""
+NOTHING_INJECTED = {"injected": None, "elements": []}
+
+
+@pytest.fixture(scope="module")
+def markup_dataset(tiny_dataset, tmp_path_factory):
+    """The tiny data set with markup in its name, star field names and pointing label."""
+    from astropy.table import Table
+
+    from ksbcore.io import write_manifest, write_table
+
+    root = tmp_path_factory.mktemp("markup") / "data"
+    shutil.copytree(tiny_dataset, root)
+    manifest = tomllib.loads((root / "dataset.toml").read_text())
+    manifest["name"] = DATASET_NAME
+    for field in manifest["fields"]:
+        field["name"] = FIELD_NAMES.get(field["name"], field["name"])
+        if field.get("pointing") == "01":
+            field["pointing"] = POINTING
+    (root / "dataset.toml").unlink()
+    write_manifest(root, manifest)
+    truth = Table.read(root / manifest["truth"])
+    truth["pointing"] = [POINTING] * len(truth)
+    (root / manifest["truth"]).unlink()
+    write_table(truth, root / manifest["truth"])
+    return root
+
+
+def test_markup_in_the_data_is_shown_as_text_and_never_runs(page, markup_dataset):
+    with serve(markup_dataset) as (url, _):
+        errors = open_app(page, url, query="?subsample=large&distortion=none")
+        # the name shows literally, in the "simulated data" note
+        page.get_by_text(DATASET_NAME).first.wait_for()
+        assert page.evaluate(INJECTED_JS) == NOTHING_INJECTED
+        for tab, names in (("PSF", ["stars_0", "stars_1"]), ("Profiles (fig:inst)", ["inst_e1r"]),
+                           ("Recovered shear", ["shear"])):
+            page.locator(".bk-tab", has_text=tab).first.click()
+            wait_for_data(page, names)
+        page.get_by_text(POINTING).first.wait_for()  # the pointing label in the shear table, as text
+        page.locator(".bk-tab", has_text="Table (tab:stats)").first.click()
+        page.get_by_text("camera distortion").first.wait_for()
+        wait_for_idle(page)
+        assert page.evaluate(INJECTED_JS) == NOTHING_INJECTED
+        assert errors == [], errors
+
+
+def test_markup_in_an_error_message_is_shown_as_text(page, tmp_path):
+    # a manifest value and the data path itself, both quoted by the message
+    root = tmp_path / f"data {INJECT}"
+    root.mkdir()
+    (root / "dataset.toml").write_text(
+        'name = "x"\n\n[[fields]]\nname = "<b>f</b>"\nkind = "<img src=z onerror=window.__injected=4>"\n'
+        'image = "i.fits"\ncatalogue = "c.ecsv"\n')
+    with serve(root) as (url, _):
+        errors = console_errors(page)
+        page.set_default_timeout(120000)
+        page.goto(url, timeout=120000)
+        page.get_by_text("The dashboard cannot start").first.wait_for()
+        page.get_by_text("<img src=z onerror=window.__injected=4>").first.wait_for()
+        page.get_by_text(str(root)).first.wait_for()
+        assert page.evaluate(INJECTED_JS) == NOTHING_INJECTED
+        assert errors == [], errors
+
+
+def test_eight_sessions_opened_at_once_each_render(browser, app_url):
+    """Eight pages requested together (the server builds them in turn): each
+    renders its own view, with its own radial bins from its URL."""
+    context = browser.new_context(viewport={"width": 1280, "height": 720})
+    try:
+        pages = [context.new_page() for _ in range(8)]
+        errors = [console_errors(p) for p in pages]
+        bins = [3 + k for k in range(len(pages))]
+        for p in pages:
+            p.set_default_timeout(300000)
+            p.goto("about:blank")
+        for p, n in zip(pages, bins):  # navigate without waiting: all eight requests are in flight at once
+            p.evaluate("(url) => { setTimeout(() => { window.location.href = url; }, 0); }",
+                       f"{app_url}?view=profiles&radial_bins={n}")
+        for p, n in zip(pages, bins):
+            p.wait_for_url(f"**radial_bins={n}**", wait_until="commit")
+            wait_for_data(p, ["inst_e1r", "inst_e2r"], timeout=300000)
+            radii = profile_radii(p, "inst_e1r")
+            assert len(radii) >= 2, (n, radii)
+            np.testing.assert_allclose(radii, centres(n)[:len(radii)], rtol=1e-6)
+        for p in pages:
+            wait_for_idle(p, timeout=300000)
+        assert errors == [[]] * len(pages), errors
+    finally:
+        context.close()
