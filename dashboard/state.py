@@ -5,12 +5,14 @@ Every parameter has a ``label`` (the widget's name) and a ``doc`` (its
 tooltip).  :meth:`DashboardState.to_params` builds the ``Params`` the pipeline
 runs with; :data:`PIPELINE_PARAMETERS` and :data:`EXPENSIVE` say which changes
 re-run what.  :meth:`DashboardState.sync_url` keeps every parameter in the
-page's URL, so that a link reproduces the view.
+page's URL (:mod:`dashboard.urlstate`), so that a link reproduces the view.
 """
 
 import param
 
 from ksbcore import wfpc2
+
+from . import urlstate
 
 COMBINED = "combined"
 STAGES = ("raw", "d", "d,a", "d,a,i")
@@ -57,7 +59,7 @@ class DashboardState(param.Parameterized):
                              doc="Lower bound of the 'rrg' galaxy weight width, pixels (paper: 2, as ω*).")
     omega_fixed = param.Number(default=2.0, bounds=(1.0, 6.0), step=0.25, label="ω fixed (px)",
                                doc="Galaxy weight width of the 'fixed' rule, pixels.")
-    small_range = param.Range(default=(1.0, 1.5), bounds=(0.5, 4.0), label="Small galaxies d' (px)",
+    small_range = param.Range(default=(1.0, 1.5), bounds=(0.5, 4.0), step=0.05, label="Small galaxies d' (px)",
                               doc="Observed radius d' bounds of the small-galaxy subsample, pixels "
                                   "(paper: 1.0 < d' < 1.5).")
     large_min = param.Number(default=1.5, bounds=(0.5, 4.0), step=0.05, label="Large galaxies d' > (px), table",
@@ -149,9 +151,33 @@ class DashboardState(param.Parameterized):
                       radial_bins=int(self.radial_bins), chips=tuple(sorted(int(c) for c in chips)))
 
     def url_parameters(self):
-        """Parameter name -> URL query key for every synced parameter."""
-        return {name: name for name in self.param if name != "name"}
+        """The parameters kept in the URL (query key = parameter name)."""
+        return [name for name in self.param if name != "name"]
+
+    def url_sync(self, location):
+        """A :class:`dashboard.urlstate.QuerySync` of every parameter with
+        ``location`` (``pn.state.location``); nothing is read or written yet."""
+        return urlstate.QuerySync(self, location, self.url_parameters())
+
+    def apply(self, values, sync):
+        """Set ``values`` (from :meth:`QuerySync.read`) one by one, so that one
+        the declaration refuses costs only itself; the notes of those refused."""
+        notes = []
+        for name, value in values.items():
+            before = getattr(self, name)
+            try:
+                setattr(self, name, value)
+            except Exception as exc:  # param's own check: say it, keep the value in use
+                reason = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+                notes.append(urlstate.Note(name, sync.query.get(name, ""), urlstate.serialize(self.param[name], before),
+                                           reason))
+        return notes
 
     def sync_url(self, location):
-        """Keep every parameter in ``location``'s query string (``pn.state.location``)."""
-        location.sync(self, self.url_parameters())
+        """Take the controls from ``location``'s query string and keep them
+        there; the :class:`dashboard.urlstate.Note` of each value not used as given."""
+        sync = self.url_sync(location)
+        values, notes, _ = sync.read()
+        notes += self.apply(values, sync)
+        sync.start()
+        return notes

@@ -138,16 +138,34 @@ class Dashboard(pn.viewable.Viewer):
         self.pipeline = pipeline
         self.dataset = pipeline.dataset
         self.state = DashboardState.for_dataset(self.dataset)
-        if location is not None:
-            self.state.sync_url(location)
+        #: What the page's URL asked for that could not be used as given (shown in the page).
+        self.url_notes = []
+        sync = self.state.url_sync(location) if location is not None else None
+        if sync is not None:
+            values, notes, pending = sync.read()
+            before = {n: getattr(self.state, n) for n in values}
+            self.url_notes += notes + self.state.apply(values, sync)
         self._memo = {}
         self._whatif = {}
         #: (changed parameter names, seconds) of each recomputation, newest last
         self.timings = []
-        # raises on bad data: nothing to show
-        self.result = views.LazyResult(self.pipeline, self.state.to_params())
-        self._pieces(self.result, self.state.view)
+        try:
+            self.result = self._first_result()
+        except KsbcoreError as exc:
+            linked = [n for n in before if n in PIPELINE_PARAMETERS] if sync is not None else []
+            if not linked:
+                raise  # bad data: nothing to show
+            # the link's settings together are what the pipeline refuses: the defaults instead
+            given = ", ".join(f"{n}={sync.query[n]}" for n in linked)
+            self.state.param.update(**{n: before[n] for n in linked})
+            self.url_notes.append(f"the link's settings {given} cannot be used together ({exc}); "
+                                  "the defaults are used instead")
+            self.result = self._first_result()  # raises on bad data: nothing to show
         self.state.set_focus_labels(self.result.model_psf)
+        if sync is not None:
+            values, notes, _ = sync.read(pending)  # choices known only now (e.g. the model-PSF focus)
+            self.url_notes += notes + self.state.apply(values, sync)
+            sync.start()
         self.feeds = {view: Feed() for view in VIEWS}
         # only the tab on show is fed (and its pieces computed); another catches up when shown,
         # before its content is first built
@@ -157,6 +175,11 @@ class Dashboard(pn.viewable.Viewer):
         self.state.param.watch(self._on_display_change, display)
         self.param.watch(lambda event: self._memo.clear(), "result")
         self.param.watch(lambda event: self._sync_feed(), "inspect")
+
+    def _first_result(self):
+        result = views.LazyResult(self.pipeline, self.state.to_params())
+        self._pieces(result, self.state.view)
+        return result
 
     def _sync_feed(self, view=None):
         """Copy the result and controls to the tab on show (changed values only)."""
@@ -647,6 +670,11 @@ class Dashboard(pn.viewable.Viewer):
                 f"**Simulated data.** *{literal(self.dataset.name)}* was made by ksbcore's own simulator from published "
                 "WFPC2 facts; it is not archival HST data. Its input shear is known, so the results can be "
                 "checked against it.", alert_type="warning", sizing_mode="stretch_width", name="simulated_note"))
+        if self.url_notes:
+            items.append(pn.pane.Alert(
+                "**Not all of the link's settings could be used:** "
+                + "; ".join(literal(note) for note in self.url_notes) + ".",
+                alert_type="warning", sizing_mode="stretch_width", name="url_note", css_classes=["url-note"]))
         items.append(pn.pane.Alert(pn.bind(literal, self.param.message), alert_type="danger", sizing_mode="stretch_width",
                                    visible=self.param.message.rx.bool(), name="error_alert"))
         return items

@@ -315,3 +315,23 @@ def test_eight_sessions_opened_at_once_each_render(browser, app_url):
         assert errors == [[]] * len(pages), errors
     finally:
         context.close()
+
+
+def test_bad_url_values_are_a_note_and_the_page_stays(page, app_url):
+    from urllib.parse import quote
+
+    errors = console_errors(page)
+    page.set_default_timeout(120000)
+    query = ("?view=profiles&radial_bins=99&fit_order=abc&small_range=" + quote("[3,1]")
+             + "&stages=" + quote(INJECT) + "&foo=bar")
+    page.goto(app_url + query, timeout=120000)
+    wait_for_data(page, ["inst_e1r"])
+    radii = profile_radii(page, "inst_e1r")
+    np.testing.assert_allclose(radii, centres(20)[:len(radii)], rtol=1e-6)  # 99 bins: the maximum, 20
+    for text in ("fit_order=abc: not a number; 5 is used instead", "radial_bins=99: above the highest allowed",
+                 "small_range=[3,1]: its lower end is above its upper end", f"stages={INJECT}: not a list"):
+        page.get_by_text(text).first.wait_for()
+    wait_for_url(page, "radial_bins=20")
+    assert "foo=bar" in page.url and "view=profiles" in page.url, page.url
+    assert page.evaluate(INJECTED_JS) == NOTHING_INJECTED
+    assert errors == [], errors

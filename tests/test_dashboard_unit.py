@@ -3,6 +3,7 @@ the app puts on the page as controls change (Panel's doc/how_to/test/pytest.md:
 drive the parameters, assert on the state and the plotted data)."""
 
 import os
+from urllib.parse import parse_qsl
 
 import holoviews as hv
 import numpy as np
@@ -13,7 +14,7 @@ from bokeh.models import ColumnDataSource, Plot
 from numpy.testing import assert_allclose
 from panel.io.location import Location
 
-from dashboard import data, plots, views
+from dashboard import data, plots, urlstate, views
 from dashboard.app import build_page
 from dashboard.state import DashboardState
 from dashboard.viewer import Dashboard
@@ -92,6 +93,41 @@ def test_url_round_trip():
     assert again.e_max == 0.7 and again.radial_bins == 5, location.search
 
 
+def test_a_bad_url_value_is_a_note_and_the_rest_of_the_query_is_kept():
+    location = Location(search="?fit_order=abc&radial_bins=99&view=nonsense&small_range=%5B3%2C+1%5D"
+                               "&chips=%5B2%2C+9%5D&e_max=0.30000000000000004&foo=bar&omega_star=2.1")
+    state = DashboardState()
+    notes = {note.name: note for note in state.sync_url(location)}
+    # omega_star=2.1 is rounded to the slider's step (0.25) without a note, as a slider would
+    assert set(notes) == {"fit_order", "radial_bins", "view", "small_range", "chips"}, notes
+    assert str(notes["fit_order"]) == "fit_order=abc: not a number; 5 is used instead"
+    assert str(notes["radial_bins"]) == "radial_bins=99: above the highest allowed value 20; 20 is used instead"
+    assert "view=nonsense: not one of distortion, psf" in str(notes["view"]) and notes["view"].used == "distortion"
+    assert notes["small_range"].used == "[1.0, 1.5]" and "lower end is above" in notes["small_range"].reason
+    assert "9 not among the choices" in str(notes["chips"])
+    assert (state.fit_order, state.radial_bins, state.view, state.small_range) == (5, 20, "distortion", (1.0, 1.5))
+    assert state.chips == [2] and state.e_max == 0.3 and state.omega_star == 2.0
+    query = dict(parse_qsl(location.search.lstrip("?")))
+    assert query["foo"] == "bar" and query["radial_bins"] == "20" and query["e_max"] == "0.3", query
+
+
+def test_floats_in_the_url_are_rounded_to_the_widget_step():
+    location = Location(search="")
+    state = DashboardState()
+    state.sync_url(location)
+    state.wi_e1 = 0.1499999999999999  # as a slider's arithmetic gives it
+    state.small_range = (1.1500000000000001, 1.6)
+    query = dict(parse_qsl(location.search.lstrip("?")))
+    assert query["wi_e1"] == "0.15" and query["small_range"] == "[1.15, 1.6]", query
+    assert urlstate.round_to_step(2.1, 0.25) == 2.0 and urlstate.round_to_step(1 / 3, None) == 0.333333333333
+
+
+def test_a_huge_url_value_is_quoted_short():
+    state = DashboardState()
+    notes = state.sync_url(Location(search="?view=" + "x" * 70000))
+    assert len(notes) == 1 and len(str(notes[0])) < 200 and state.view == "distortion"
+
+
 def test_the_test_server_serves_this_checkout():
     # the browser tests must exercise this tree's dashboard and ksbcore, not an installed copy
     from dashboard import testing
@@ -147,6 +183,13 @@ def whisker_data(fig):
     data = next(s.data for s in sources(fig) if "kind" in s.data)
     whisker = np.asarray(data["kind"]) == "whisker"
     return {k: np.asarray(v)[whisker] for k, v in data.items()}
+
+
+def test_url_settings_the_pipeline_refuses_together_fall_back_to_the_defaults(dash):
+    other = Dashboard(dash.pipeline, location=Location(search="?distortion=none&small_range=%5B1.4%2C+1.4%5D"
+                                                                 "&radial_bins=5"))
+    assert other.state.small_range == (1.0, 1.5) and other.state.radial_bins == 8
+    assert len(other.url_notes) == 1 and "small_range=[1.4, 1.4]" in other.url_notes[0], other.url_notes
 
 
 def test_whiskers_update_in_place(dash):
