@@ -14,7 +14,9 @@ internal error, whose traceback ``KSBCORE_DEBUG=1`` shows), never a traceback.
 
 import argparse
 import os
+import signal
 import sys
+import threading
 
 import numpy as np
 
@@ -47,6 +49,7 @@ def _parser():
                          help="pixel noise sigma (image units) for e1_err, e2_err")
     measure.add_argument("--one-based", action="store_true",
                          help="catalogue positions are 1-based (SExtractor, IRAF, FOCAS): subtract 1")
+    measure.add_argument("--overwrite", action="store_true", help="replace an existing output file")
 
     run = sub.add_parser("run", help="the whole correction chain on a data set",
                          description="Star fields -> PSF model per chip; galaxy fields -> corrected catalogue "
@@ -58,12 +61,18 @@ def _parser():
                      help="4th-order and star-weight corrections (default improved)")
     run.add_argument("--omega-star", type=float, default=2.0, help="star weight width, px (default 2.0)")
     run.add_argument("--fit-order", type=int, default=5, help="PSF polynomial order per chip (default 5)")
+    run.add_argument("--overwrite", action="store_true",
+                     help="replace a previous ksbcore run result in --out (never other files)")
     run.add_argument("--quiet", action="store_true", help="no progress messages")
 
     simulate = sub.add_parser("simulate", help="regenerate the simulated WFPC2 sample data",
                               description="Simulate the WFPC2 sample data set with GalSim from published "
                                           "instrument facts (not archival HST data).")
-    simulate.add_argument("--out", default=None, help="output directory (default: the shipped sample_data/)")
+    simulate.add_argument("--out", default=None,
+                          help="output directory (default: the shipped sample_data/, which is replaced only "
+                               "with --overwrite)")
+    simulate.add_argument("--overwrite", action="store_true",
+                          help="replace an existing simulated data set at --out (never other files)")
     simulate.add_argument("--seed", type=int, default=None, help="random seed (default: the sample data's seed)")
     simulate.add_argument("--pointings", type=int, default=None,
                           help="number of Survey-Strip-like pointings (default: as shipped; 28 is the full strip)")
@@ -74,8 +83,11 @@ def _parser():
 def _measure(args):
     from .io import check_on_image, read_catalogue, read_chip_images, write_table
     from .moments import measure_moments
+    from .outputs import check_output_path
     from astropy.table import vstack
 
+    inputs = (args.image, args.catalogue)
+    check_output_path(args.out, inputs=inputs, overwrite=args.overwrite)  # before any work
     images = read_chip_images(args.image)
     catalogue = read_catalogue(args.catalogue, one_based=args.one_based)
     check_on_image(catalogue, images, args.catalogue)
@@ -100,7 +112,7 @@ def _measure(args):
         order.append(rows)
     result = vstack(pieces)
     result = result[np.argsort(np.concatenate(order), kind="stable")]
-    write_table(result, args.out)
+    write_table(result, args.out, inputs=inputs, overwrite=args.overwrite)
     print(f"measured {len(result)} objects, {int(np.sum(result['flags'] != 0))} flagged -> {args.out}")
 
 
@@ -109,7 +121,7 @@ def _run(args):
 
     params = Params(method=args.method, omega_star=args.omega_star, fit_order=args.fit_order)
     progress = None if args.quiet else (lambda message: print(message, file=sys.stderr))
-    result = run_to_directory(args.data, args.out, params=params, progress=progress)
+    result = run_to_directory(args.data, args.out, params=params, progress=progress, overwrite=args.overwrite)
     print(f"wrote corrected catalogue, PSF model, stats.ecsv and shear.ecsv to {args.out} "
           f"({len(result.galaxies)} galaxies)")
     for line in _summary(result):
@@ -140,20 +152,45 @@ def _summary(result):
 def _simulate(args):
     try:
         from .simulate import make_sample_data
+        from .simulate.dataset import default_output_dir
     except ImportError as exc:
         raise KsbcoreError(f"ksbcore simulate needs the sim extra (pip install 'ksbcore[sim]'): {exc}") from None
     kwargs = {key: value for key, value in (("seed", args.seed), ("n_pointings", args.pointings))
               if value is not None}
-    out = make_sample_data(args.out, progress=not args.quiet, **kwargs)
+    out = args.out if args.out is not None else default_output_dir()
+    out = make_sample_data(out, progress=not args.quiet, overwrite=args.overwrite, **kwargs)
     print(f"wrote the simulated sample data to {out}")
 
 
 COMMANDS = {"measure": _measure, "run": _run, "simulate": _simulate}
 
 
+class _Terminated(KeyboardInterrupt):
+    """SIGTERM, handled as SIGINT is: outputs in progress are discarded."""
+
+    def __init__(self, signum):
+        super().__init__(signum)
+        self.signum = signum
+
+
+def _raise_terminated(signum, frame):
+    raise _Terminated(signum)
+
+
 def main(argv=None):
     """Entry point of the ``ksbcore`` console script; returns the exit status."""
     args = _parser().parse_args(argv)
+    previous = None
+    if threading.current_thread() is threading.main_thread():
+        previous = signal.signal(signal.SIGTERM, _raise_terminated)
+    try:
+        return _dispatch(args)
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
+
+
+def _dispatch(args):
     try:
         COMMANDS[args.command](args)
     except KsbcoreError as exc:
@@ -162,9 +199,11 @@ def main(argv=None):
     except (OSError, MemoryError) as exc:
         print(f"ksbcore {args.command}: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
-    except KeyboardInterrupt:
-        print(f"ksbcore {args.command}: interrupted", file=sys.stderr)
-        return 130
+    except KeyboardInterrupt as exc:
+        signum = getattr(exc, "signum", signal.SIGINT)
+        print(f"ksbcore {args.command}: interrupted ({signal.Signals(signum).name}); "
+              "nothing was written in place", file=sys.stderr)
+        return 128 + int(signum)
     except Exception as exc:  # a bug: still one line for the user, the traceback on request
         if os.environ.get("KSBCORE_DEBUG"):
             raise

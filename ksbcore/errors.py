@@ -18,3 +18,8 @@ class DataError(KsbcoreError, ValueError):
 
 class FitError(KsbcoreError, ValueError):
     """A fit cannot be made, e.g. fewer stars than polynomial terms."""
+
+
+class OutputError(KsbcoreError, ValueError):
+    """An output path would destroy something (an input, a non-regular file,
+    an existing file without ``overwrite``) or is locked by another run."""

@@ -41,13 +41,13 @@ Data sets
 import dataclasses
 import os
 import tomllib
-import warnings
 from pathlib import Path
 
 import numpy as np
 from astropy.io import fits
 from astropy.table import Table
 
+from . import outputs
 from .errors import DataError
 
 MANIFEST_NAME = "dataset.toml"
@@ -156,13 +156,15 @@ def read_chip_images(path, chip=None):
     return images
 
 
-def write_chip_images(path, images, header=None, compress=False):
+def write_chip_images(path, images, header=None, compress=False, *, overwrite=False, inputs=()):
     """Write chip images as one multi-extension FITS file.
 
     Parameters
     ----------
     path : str or Path
-        Output file (overwritten).
+        Output file, written atomically (:func:`ksbcore.outputs.write_file`:
+        an existing file only with ``overwrite``; never an input in ``inputs``
+        or a non-regular file).
     images : dict of int -> 2-D array
         Pixels ``[y, x]`` per chip number.
     header : dict or fits.Header, optional
@@ -188,8 +190,7 @@ def write_chip_images(path, images, header=None, compress=False):
         hdu.header["EXTVER"] = int(number)
         hdu.header["DETECTOR"] = (int(number), "chip number")
         hdus.append(hdu)
-    Path(path).parent.mkdir(parents=True, exist_ok=True)
-    fits.HDUList(hdus).writeto(path, overwrite=True)
+    outputs.write_file(path, lambda tmp: fits.HDUList(hdus).writeto(tmp), overwrite=overwrite, inputs=inputs)
 
 
 def read_catalogue(path, required=("x", "y"), one_based=False):
@@ -285,15 +286,10 @@ def _only_chip(images, name):
     return next(iter(images))
 
 
-def write_table(table, path):
-    """Write a table as ECSV (``.ecsv``) or FITS (otherwise), overwriting."""
-    path = os.fspath(path)
-    Path(path).parent.mkdir(parents=True, exist_ok=True)
-    fmt = "ascii.ecsv" if path.lower().endswith(".ecsv") else "fits"
-    with warnings.catch_warnings():
-        # Long meta keys become HIERARCH cards in FITS, which is what we want.
-        warnings.filterwarnings("ignore", message=".*HIERARCH card will be created", category=fits.verify.VerifyWarning)
-        table.write(path, format=fmt, overwrite=True)
+def write_table(table, path, *, overwrite=False, inputs=()):
+    """Write a table as ECSV (``.ecsv``) or FITS (otherwise), atomically;
+    an existing file only with ``overwrite`` (:func:`ksbcore.outputs.write_table`)."""
+    return outputs.write_table(table, path, overwrite=overwrite, inputs=inputs)
 
 
 # --- data sets ---------------------------------------------------------------
@@ -401,11 +397,10 @@ def _toml_value(value):
     raise TypeError(f"manifest value {value!r} is not a string, number or boolean")
 
 
-def write_manifest(directory, manifest):
+def write_manifest(directory, manifest, *, overwrite=False):
     """Write ``dataset.toml`` from a dict: top-level scalars plus a list
     ``fields`` of dicts (see the module docstring for the keys)."""
     lines = [f"{key} = {_toml_value(value)}" for key, value in manifest.items() if key != "fields"]
     for entry in manifest.get("fields", []):
         lines += ["", "[[fields]]"] + [f"{key} = {_toml_value(value)}" for key, value in entry.items()]
-    Path(directory).mkdir(parents=True, exist_ok=True)
-    (Path(directory) / MANIFEST_NAME).write_text("\n".join(lines) + "\n")
+    outputs.write_text(Path(directory) / MANIFEST_NAME, "\n".join(lines) + "\n", overwrite=overwrite)

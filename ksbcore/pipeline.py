@@ -29,7 +29,6 @@ Conventions (pixels, e, gamma, rotated e) are in :mod:`ksbcore.conventions`.
 
 import collections
 import dataclasses
-import json
 import threading
 from pathlib import Path
 
@@ -39,7 +38,8 @@ from astropy.table import Table, vstack
 from . import diagnostics as dg
 from . import flags as F
 from .errors import DataError
-from .io import Dataset, load_dataset, write_table
+from .io import Dataset, load_dataset
+from .outputs import RUN_KIND, ResultSet, write_run_products
 
 __all__ = ["Params", "Pipeline", "Result", "measure_pointing", "correct_pointing", "process_pointing",
            "run_to_directory", "sample_data_path", "STAGES", "DISTORTION_NONE"]
@@ -984,35 +984,27 @@ class Pipeline:
         self._cache.clear()
 
 
-def _plain_meta(params, result, fits=False):
-    """Provenance for the written tables: the data set and every parameter
-    (as one JSON card in FITS files, whose keywords are 8 characters)."""
-    values = {k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(params).items()}
-    meta = {"dataset": result.meta.get("dataset", ""), "simulated": bool(result.meta.get("simulated", False))}
-    if fits:
-        return {"DATASET": meta["dataset"], "SIMULATD": meta["simulated"], "PARAMS": json.dumps(values)}
-    meta["params"] = values
-    return meta
-
-
-def run_to_directory(data, out, params=Params(), progress=None):
+def run_to_directory(data, out, params=Params(), progress=None, overwrite=False):
     """Run the chain on a data set and write its products (``ksbcore run``).
 
-    Writes to ``out``: ``galaxies.fits`` (every galaxy, every stage),
-    ``stars.fits`` (the star fields, raw and self-corrected, with the
-    selection), ``psf_model.ecsv`` (the fitted PSF on a grid per chip),
-    ``psf_coefficients.ecsv`` (the fit's coefficients, when the model provides
-    them), ``stats.ecsv`` (tab:stats) and ``shear.ecsv``.
+    The products (:func:`ksbcore.outputs.write_run_products`: galaxies.fits,
+    stars.fits, psf_model.ecsv, psf_coefficients.ecsv, stats.ecsv,
+    shear.ecsv) are written as one :class:`ksbcore.outputs.ResultSet`:
+    ``out`` is locked and checked before any work, and appears complete or
+    not at all.
 
     Parameters
     ----------
     data : str, Path, Dataset or None
         Data set (None: the shipped sample data).
     out : str or Path
-        Output directory (created).
+        Output directory (created; an existing result set is replaced only
+        with ``overwrite``).
     params : Params
     progress : callable, optional
         Called with a one-line message before each step.
+    overwrite : bool
+        Replace a previous ``ksbcore run`` result in ``out``.
 
     Returns
     -------
@@ -1021,35 +1013,15 @@ def run_to_directory(data, out, params=Params(), progress=None):
     say = progress or (lambda message: None)
     say("reading the data set")
     pipe = Pipeline(data)
-    if pipe.dataset.simulated:
-        say(f"data set {pipe.dataset.name!r} is simulated (not archival HST data)")
-    say("measuring stars and fitting the PSF model")
-    pipe.psf_model(params)
-    say("measuring galaxies")
-    pipe.galaxy_moments(params)
-    say("correcting galaxies and computing statistics")
-    result = pipe.run(params)
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    meta, fits_meta = _plain_meta(params, result), _plain_meta(params, result, fits=True)
-    say(f"writing results to {out}")
-    galaxies = result.galaxies.copy()
-    galaxies.meta = dict(fits_meta)
-    write_table(galaxies, out / "galaxies.fits")
-    stars = vstack([t for t in result.stars.values()], metadata_conflicts="silent") if result.stars else Table()
-    if result.stars:
-        stars.add_column(np.concatenate([np.full(len(t), n) for n, t in result.stars.items()]), name="field",
-                         index=0)
-    stars.meta = dict(fits_meta)
-    write_table(stars, out / "stars.fits")
-    grid = result.psf_grid.copy()
-    grid.meta = dict(meta)
-    write_table(grid, out / "psf_model.ecsv")
-    to_table = getattr(result.psf_model, "to_table", None)
-    if callable(to_table):
-        write_table(to_table(), out / "psf_coefficients.ecsv")
-    for name, table in (("stats.ecsv", result.stats), ("shear.ecsv", result.shear)):
-        table = table.copy()
-        table.meta.update(meta)
-        write_table(table, out / name)
+    with ResultSet(out, kind=RUN_KIND, overwrite=overwrite, inputs=[pipe.dataset.path]) as result_set:
+        if pipe.dataset.simulated:
+            say(f"data set {pipe.dataset.name!r} is simulated (not archival HST data)")
+        say("measuring stars and fitting the PSF model")
+        pipe.psf_model(params)
+        say("measuring galaxies")
+        pipe.galaxy_moments(params)
+        say("correcting galaxies and computing statistics")
+        result = pipe.run(params)
+        say(f"writing results to {out}")
+        write_run_products(result_set, result, params)
     return result

@@ -36,7 +36,9 @@ import numpy as np
 from astropy.table import Table, vstack
 
 from .. import flags as F
-from ..io import write_chip_images, write_manifest, write_table
+from ..errors import DataError, OutputError
+from ..io import load_dataset, write_chip_images, write_manifest, write_table
+from ..outputs import ResultSet, write_text
 from .fields import (DEFAULT_SEED, MODEL_FOCUS_UM, STAR_FIELDS, STRIP_DETECTOR, STRIP_STATE, SimConfig,
                      _rng, _KIND_GALAXIES, _KIND_SHEAR, _KIND_STARS, galaxy_chip, model_grid_chip,
                      phased_grid, star_field_chip)
@@ -44,6 +46,8 @@ from .render import PSFGrid, render_chip
 
 __all__ = ["make_sample_data", "default_output_dir", "shear_truth", "measure_facts"]
 
+#: Most pointings one call simulates (the Survey Strip has 28; more is a typo, not a plan).
+MAX_POINTINGS = 1000
 #: Grids of PSF nodes, filled in the parent before the render workers fork.
 _GRIDS = {}
 
@@ -185,15 +189,19 @@ def _run(tasks, workers, progress):
 
 # --- the data set -------------------------------------------------------------
 
-def make_sample_data(out_dir=None, seed=DEFAULT_SEED, n_pointings=6, progress=True, workers=None,
-                     config=SimConfig()):
+def make_sample_data(out_dir, seed=DEFAULT_SEED, n_pointings=6, progress=True, workers=None,
+                     config=SimConfig(), overwrite=False):
     """Simulate the WFPC2 data set and write it in the manifest format.
 
     Parameters
     ----------
-    out_dir : str or Path, optional
-        Output directory (created; files in it are overwritten).  Default the
-        repository's ``sample_data/``.
+    out_dir : str or Path
+        Output directory.  Written as one :class:`ksbcore.outputs.ResultSet`
+        (checked and locked before any work, renamed into place when
+        complete).  An existing non-empty directory is refused unless
+        ``overwrite`` and it is a simulated data set (its ``dataset.toml``
+        says ``simulated = true``); nothing else is ever replaced.  The
+        shipped data are :func:`default_output_dir`.
     seed : int
         Master seed (default :data:`~.fields.DEFAULT_SEED`, the shipped data).
     n_pointings : int
@@ -205,6 +213,8 @@ def make_sample_data(out_dir=None, seed=DEFAULT_SEED, n_pointings=6, progress=Tr
         in this process.
     config : SimConfig
         Population, detector and grid knobs.
+    overwrite : bool
+        Replace an existing simulated data set at ``out_dir``.
 
     Returns
     -------
@@ -217,9 +227,38 @@ def make_sample_data(out_dir=None, seed=DEFAULT_SEED, n_pointings=6, progress=Tr
     data (6 pointings) take about 4.5 minutes on 2 cores, the full strip
     (28 pointings) 8 minutes (``benchmarks/simulate_strip.py``).
     """
-    if int(n_pointings) < 1:
-        raise ValueError(f"n_pointings={n_pointings}: need at least one pointing")
-    out = Path(out_dir) if out_dir is not None else default_output_dir()
+    seed, n_pointings = _check_arguments(seed, n_pointings, workers)
+    if out_dir is None:
+        raise OutputError("make_sample_data: give the output directory (the shipped data are "
+                          "default_output_dir(); replacing them needs overwrite=True)")
+    with ResultSet(out_dir, kind="ksbcore simulate", overwrite=overwrite, recognise=_is_simulated_dataset,
+                   record=False) as result_set:
+        return _make(result_set, seed, n_pointings, progress, workers, config)
+
+
+def _check_arguments(seed, n_pointings, workers):
+    """Validate before any work; one-line DataError otherwise."""
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or not 0 <= seed < 2**63:
+        raise DataError(f"seed={seed!r}: must be an integer in [0, 2**63)")
+    if (isinstance(n_pointings, bool) or not isinstance(n_pointings, (int, np.integer))
+            or not 1 <= n_pointings <= MAX_POINTINGS):
+        raise DataError(f"pointings={n_pointings!r}: must be an integer from 1 to {MAX_POINTINGS}")
+    if workers is not None and (isinstance(workers, bool) or not isinstance(workers, (int, np.integer))
+                                or workers < 1):
+        raise DataError(f"workers={workers!r}: must be a positive integer")
+    return int(seed), int(n_pointings)
+
+
+def _is_simulated_dataset(directory):
+    """True for a directory holding a data set this simulator wrote (replaceable)."""
+    try:
+        return load_dataset(directory).simulated
+    except DataError:
+        return False
+
+
+def _make(result_set, seed, n_pointings, progress, workers, config):
+    out = result_set.directory
     workers = int(workers or min(os.cpu_count() or 1, 8))
     chips = tuple(config.chips)
     shear = shear_truth(seed, n_pointings, chips, config.shear_rms)
@@ -253,7 +292,7 @@ def make_sample_data(out_dir=None, seed=DEFAULT_SEED, n_pointings=6, progress=Tr
     _write_readme(out, seed, n_pointings, config, facts)
     if progress:
         print(f"simulated {n_pointings} pointings in {elapsed:.0f} s with {workers} process(es)", file=sys.stderr)
-    return out
+    return result_set.out
 
 
 @contextlib.contextmanager
@@ -500,7 +539,7 @@ def _write_readme(out, seed, n_pointings, config, facts):
         small=100 * g["small_fraction"], large=100 * g["large_fraction"],
         star_states=states, strip_state=repr(STRIP_STATE), config=config,
         exptime=STRIP_DETECTOR.exptime_s, sky=STRIP_DETECTOR.sky_dn, sky_sigma=STRIP_DETECTOR.sky_sigma_dn)
-    (out / "README.md").write_text(text)
+    write_text(out / "README.md", text)
 
 
 def _command(seed, n_pointings):
