@@ -8,6 +8,7 @@ The public contract (see the README and ``shared/DESIGN.md``):
 - :func:`shear` -- shear susceptibility G and the shear of an ensemble
 - :func:`rotate_ellipticity` -- rotated ellipticities about a chip centre
 - :mod:`ksbcore.wfpc2` -- the WFPC2 instrument, ``distortion_matrix``
+- :func:`sample_data_path` -- the shipped (simulated) sample data, from any directory
 
 Conventions (pixels, e, gamma, rotations) are stated once in
 :mod:`ksbcore.conventions`.
@@ -22,7 +23,9 @@ from .psf import psf_moments
 from .correct import correct
 from .shear import shear
 from .shapes import rotate_ellipticity
+from .io import sample_data_path
 
 __version__ = "0.1.0"
 
-__all__ = ["measure_moments", "psf_moments", "correct", "shear", "rotate_ellipticity", "__version__"]
+__all__ = ["measure_moments", "psf_moments", "correct", "shear", "rotate_ellipticity", "sample_data_path",
+           "__version__"]

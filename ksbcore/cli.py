@@ -117,11 +117,15 @@ def _measure(args):
 
 
 def _run(args):
-    from .pipeline import Params, run_to_directory
+    from .manifest import dataset_warnings
+    from .pipeline import Params, Pipeline, run_to_directory
 
     params = Params(method=args.method, omega_star=args.omega_star, fit_order=args.fit_order)
     progress = None if args.quiet else (lambda message: print(message, file=sys.stderr))
-    result = run_to_directory(args.data, args.out, params=params, progress=progress, overwrite=args.overwrite)
+    dataset = Pipeline(args.data).dataset  # reads the manifest only
+    for line in dataset_warnings(dataset):
+        print(f"ksbcore run: warning: {line}", file=sys.stderr)
+    result = run_to_directory(dataset, args.out, params=params, progress=progress, overwrite=args.overwrite)
     print(f"wrote corrected catalogue, PSF model, stats.ecsv and shear.ecsv to {args.out} "
           f"({len(result.galaxies)} galaxies)")
     for line in _summary(result):

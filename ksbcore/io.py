@@ -28,7 +28,7 @@ Data sets
         kind = "stars"                     # "stars", "model_psf" or "galaxies"
         image = "stars/m4.fits"            # relative to the directory
         catalogue = "stars/m4.ecsv"
-        focus_um = -1.5                    # any other keys are kept as metadata
+        focus_um = -1.5                    # every key: ksbcore.manifest (README "Data sets")
 
         [[fields]]
         name = "p01"
@@ -49,9 +49,9 @@ from astropy.table import Table
 
 from . import outputs
 from .errors import DataError
+from .manifest import FIELD_KINDS, parse_manifest
 
 MANIFEST_NAME = "dataset.toml"
-FIELD_KINDS = ("stars", "model_psf", "galaxies")
 # Header keywords that carry the chip number, in order of preference.
 CHIP_KEYWORDS = ("DETECTOR", "CHIP", "CCDCHIP")
 # Lossy tile compression quantisation: noise sigma / q.  q = 64 keeps the
@@ -294,6 +294,23 @@ def write_table(table, path, *, overwrite=False, inputs=()):
 
 # --- data sets ---------------------------------------------------------------
 
+#: Environment variable that points ksbcore at the sample data when the
+#: package is installed away from its repository.
+SAMPLE_DATA_ENV = "KSBCORE_SAMPLE_DATA"
+
+
+def sample_data_path():
+    """The shipped sample data directory, found from any working directory.
+
+    ``$KSBCORE_SAMPLE_DATA`` if set, else ``<repository>/sample_data`` next to
+    the installed package (an editable or source install, as the README's).
+    """
+    override = os.environ.get(SAMPLE_DATA_ENV)
+    if override:
+        return Path(override)
+    return Path(__file__).resolve().parent.parent / "sample_data"
+
+
 @dataclasses.dataclass(frozen=True)
 class FieldSpec:
     """One field of a data set, as the manifest describes it (paths resolved)."""
@@ -311,7 +328,7 @@ class FieldSpec:
     def read_catalogue(self):
         """The field's validated catalogue, checked against its images' chips."""
         return read_catalogue(self.catalogue, required=("x", "y", "chip"),
-                              one_based=bool(self.meta.get("one_based", False)))
+                              one_based=self.meta.get("one_based", False))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -324,6 +341,9 @@ class Dataset:
     description: str
     fields: tuple
     truth: Path | None
+    instrument: str = "WFPC2"
+    #: One line per unknown manifest key (see :func:`ksbcore.manifest.dataset_warnings`).
+    warnings: tuple = ()
 
     def of_kind(self, kind):
         """The fields of one kind, in manifest order."""
@@ -343,13 +363,16 @@ class Dataset:
 
 
 def load_dataset(directory):
-    """Read a data set's manifest (``dataset.toml``) and check its files exist.
+    """Read a data set's manifest (``dataset.toml``), check it against the
+    schema (:mod:`ksbcore.manifest`) and check that its files exist.
 
     Raises
     ------
     DataError
-        Missing directory or manifest, TOML syntax errors, missing keys,
-        unknown field kinds, missing image or catalogue files.
+        Missing directory or manifest, TOML syntax errors, any value of the
+        wrong type or outside its allowed values (no coercion), repeated field
+        names or pointing labels, missing image, catalogue or truth files; one
+        line naming the manifest, the field and the key.
     """
     directory = Path(directory)
     manifest = directory / MANIFEST_NAME
@@ -358,33 +381,25 @@ def load_dataset(directory):
     if not manifest.is_file():
         raise DataError(f"{directory}: no {MANIFEST_NAME} manifest (see the README for its format)")
     try:
-        spec = tomllib.loads(manifest.read_text())
+        spec = tomllib.loads(manifest.read_text(encoding="utf-8"))
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
         raise DataError(f"{manifest}: invalid TOML ({_first_line(exc)})") from None
+    except OSError as exc:
+        raise DataError(f"{manifest}: cannot be read ({exc.strerror})") from None
+    top, entries, notes = parse_manifest(spec, manifest, directory)
     fields = []
-    for index, entry in enumerate(spec.get("fields", [])):
-        where = f"{manifest}: field {index + 1}"
-        missing = [k for k in ("name", "kind", "image", "catalogue") if k not in entry]
-        if missing:
-            raise DataError(f"{where} lacks {', '.join(missing)}")
-        if entry["kind"] not in FIELD_KINDS:
-            raise DataError(f"{where} ({entry['name']}) has kind {entry['kind']!r}, expected one of {', '.join(FIELD_KINDS)}")
-        paths = {}
+    for index, entry in enumerate(entries):
+        where = f"{manifest}: field {index + 1} ({entry['name']})"
         for key in ("image", "catalogue"):
-            paths[key] = directory / entry[key]
-            if not paths[key].is_file():
-                raise DataError(f"{where} ({entry['name']}): {key} {paths[key]} not found")
+            if not entry[key].is_file():
+                raise DataError(f"{where}: key {key} file {entry[key]} not found")
         meta = {k: v for k, v in entry.items() if k not in ("name", "kind", "image", "catalogue")}
-        fields.append(FieldSpec(str(entry["name"]), entry["kind"], paths["image"], paths["catalogue"], meta))
-    if not fields:
-        raise DataError(f"{manifest}: no [[fields]] listed")
-    truth = spec.get("truth")
-    if truth is not None:
-        truth = directory / truth
-        if not truth.is_file():
-            raise DataError(f"{manifest}: truth table {truth} not found")
-    return Dataset(directory, str(spec.get("name", directory.name)), bool(spec.get("simulated", False)),
-                   str(spec.get("description", "")), tuple(fields), truth)
+        fields.append(FieldSpec(entry["name"], entry["kind"], entry["image"], entry["catalogue"], meta))
+    truth = top["truth"]
+    if truth is not None and not truth.is_file():
+        raise DataError(f"{manifest}: key truth file {truth} not found")
+    return Dataset(directory, top["name"], top["simulated"], top["description"], tuple(fields), truth,
+                   instrument=top["instrument"], warnings=tuple(notes))
 
 
 def _toml_value(value):

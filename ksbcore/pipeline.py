@@ -38,7 +38,7 @@ from astropy.table import Table, vstack
 from . import diagnostics as dg
 from . import flags as F
 from .errors import DataError
-from .io import Dataset, load_dataset
+from .io import Dataset, load_dataset, sample_data_path
 from .outputs import RUN_KIND, ResultSet, write_run_products
 
 __all__ = ["Params", "Pipeline", "Result", "measure_pointing", "correct_pointing", "process_pointing",
@@ -243,11 +243,6 @@ class Result:
 
 
 # --- helpers ------------------------------------------------------------------------
-
-def sample_data_path():
-    """The shipped sample data: ``<repository>/sample_data``."""
-    return Path(__file__).resolve().parent.parent / "sample_data"
-
 
 def _image_arrays(images):
     return {int(c): np.asarray(getattr(im, "data", im), dtype=float) for c, im in images.items()}
