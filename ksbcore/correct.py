@@ -82,6 +82,7 @@ import numpy as np
 
 from . import flags as fl
 from .distortion import _inv_omega2, sixth_moment_contraction, undistort_moments
+from . import arguments
 from .errors import DataError
 from .shapes import is_positive_definite, shape_columns
 from .tensors import QUAD_SUFFIXES, QUARTIC_SUFFIXES, quad_columns, quad_tensor, quartic_columns, quartic_tensor
@@ -247,7 +248,7 @@ def _validate(galaxies, psf, phi, stages, method):
             msg = f"psf table has {len(psf)} rows for {n} galaxies (one PSF row per galaxy is needed)"
             raise DataError(msg)
     if phi is not None:
-        phi = np.asarray(phi, dtype=float)
+        phi = arguments.numbers(phi, "phi", unit=None, ndim=3)
         if phi.shape not in ((2, 2), (n, 2, 2)):
             msg = f"phi must have shape (2, 2) or ({n}, 2, 2), got {phi.shape}"
             raise DataError(msg)

@@ -22,6 +22,7 @@ OFF_IMAGE = 1 << 7
 PSF_INVALID = 1 << 8
 CORRECTION_FAILED = 1 << 9
 STAR_REJECTED = 1 << 10
+WEIGHT_TOO_LARGE = 1 << 11
 
 FLAG_BITS = {
     "EDGE": (EDGE, "stamp runs off or across the image edge"),
@@ -35,11 +36,13 @@ FLAG_BITS = {
     "PSF_INVALID": (PSF_INVALID, "PSF moments could not be computed or evaluated here"),
     "CORRECTION_FAILED": (CORRECTION_FAILED, "a correction stage gave a non-positive-definite tensor or non-finite value"),
     "STAR_REJECTED": (STAR_REJECTED, "star rejected by the selection (saturated, faint, close pair, clipped)"),
+    "WEIGHT_TOO_LARGE": (WEIGHT_TOO_LARGE, "the weight's stamp (2 ceil(5 omega) + 1 px) is larger than the image: "
+                         "not measured"),
 }
 
 #: Bits that make a moment measurement unusable.
 BAD_MOMENTS = (EDGE | MASKED | NONFINITE | CENTROID_NOT_CONVERGED | CENTROID_SHIFT
-               | NONPOSITIVE_FLUX | NOT_POSITIVE_DEFINITE | OFF_IMAGE)
+               | NONPOSITIVE_FLUX | NOT_POSITIVE_DEFINITE | OFF_IMAGE | WEIGHT_TOO_LARGE)
 
 __all__ = ["FLAG_BITS", "BAD_MOMENTS", "describe", "explain", *FLAG_BITS]
 

@@ -42,6 +42,7 @@ from astropy import units as u
 from astropy.table import Table
 from numpy.lib.stride_tricks import sliding_window_view
 
+from . import arguments
 from . import flags as F
 from .errors import DataError
 from .shapes import is_positive_definite, shape_columns
@@ -64,6 +65,15 @@ STAMP_MARGIN = 1
 #: of ``CHUNK_PIXELS // (2h + 1)^2`` (at least 16), which bounds the memory
 #: and keeps a chunk's stamps in cache across the centroid iterations.
 CHUNK_PIXELS = 1 << 19
+#: Bounded work per call: an object whose stamp side ``2 ceil(5 omega) + 1``
+#: exceeds twice the image's larger side (its weight reaches past the image
+#: wherever it sits) or this many pixels is flagged ``WEIGHT_TOO_LARGE`` and
+#: not measured (no stamp is cut), so a chunk holds at most
+#: ``max(CHUNK_PIXELS, (MAX_STAMP_SIDE + 2)**2)`` stamp pixels.  Memory
+#: ceiling: the working memory of one call beyond its inputs and output table
+#: stays under 64 MiB (33 MiB measured with tracemalloc at the largest stamp,
+#: omega = 102 px; tests/test_arguments.py checks it).
+MAX_STAMP_SIDE = 1025
 #: The Newton Jacobian ``1 - C / omega^2`` is damped (a multiple of the unit
 #: matrix added) so that its smallest eigenvalue is at least this, which bounds
 #: how much noise in the weighted mean offset a step can amplify (x 50).
@@ -537,6 +547,11 @@ def measure_moments(image, x, y, omega, *, variance=None, mask=None, stamp_radiu
         and ``e2_err`` are returned.
     mask : (ny, nx) array_like of bool, optional
         True where a pixel is bad; such pixels are left out (flag ``MASKED``).
+        A masked ``image`` (or ``variance``) adds its own mask to this one.
+        Positions and widths may be :class:`astropy.units.Quantity` in pixels
+        (angles are refused: the pixel scale is the caller's to apply);
+        strings, booleans and arrays of unequal lengths are refused
+        (:mod:`ksbcore.arguments`).
     stamp_radius : int, optional
         Stamp half-width ``h``, pixels, for every object (stamps are
         ``(2h+1)^2``, plus a margin of :data:`STAMP_MARGIN` pixel on each
@@ -585,7 +600,7 @@ def measure_moments(image, x, y, omega, *, variance=None, mask=None, stamp_radiu
             Bits of :mod:`ksbcore.flags` (0 = good).
 
         Every value that could not be computed is NaN: all of them for
-        ``OFF_IMAGE``; ``x, y`` (when recentering), the moments and shapes for
+        ``OFF_IMAGE`` and ``WEIGHT_TOO_LARGE`` (see :data:`MAX_STAMP_SIDE`); ``x, y`` (when recentering), the moments and shapes for
         ``NONPOSITIVE_FLUX``.  Objects flagged ``EDGE``, ``MASKED`` or
         ``NONFINITE`` are measured from their usable pixels (see the module
         docstring); ``CENTROID_NOT_CONVERGED`` and ``CENTROID_SHIFT`` objects
@@ -658,6 +673,9 @@ def measure_moments(image, x, y, omega, *, variance=None, mask=None, stamp_radiu
     >>> print(f"{t['x'][0]:.6f} {t['y'][0]:.6f} {t['j11'][0]:.6f} {t['e1'][0]:.6f} {t['flags'][0]}")
     30.300000 31.600000 2.000000 0.000000 0
     """
+    image, mask, variance = arguments.image_inputs(image, mask, variance)
+    x, y = arguments.pixels(x, "x"), arguments.pixels(y, "y")
+    omega = arguments.pixels(omega, "omega")
     image = _as_image(image, "image")
     x, y = _as_positions(x, y)
     n = x.size
@@ -667,11 +685,14 @@ def measure_moments(image, x, y, omega, *, variance=None, mask=None, stamp_radiu
     max_iter = _as_count(max_iter, "max_iter")
     centroid_tol = _as_positive(centroid_tol, "centroid_tol")
     if stamp_radius is None:
-        h_all = np.ceil(TRUNCATION_K * omega).astype(np.intp)
+        h_wanted = np.ceil(TRUNCATION_K * omega)
     else:
-        h_all = np.full(n, _as_count(stamp_radius, "stamp_radius", minimum=1), dtype=np.intp)
+        h_wanted = np.full(n, float(_as_count(stamp_radius, "stamp_radius", minimum=1)))
 
     rows, cols = image.shape
+    # Bounded work: a stamp wider than the image is never cut (see MAX_STAMP_SIDE).
+    too_large = 2 * h_wanted + 1 > min(2 * max(rows, cols) + 1, MAX_STAMP_SIDE)
+    h_all = np.where(too_large, 0, h_wanted).astype(np.intp)
     with np.errstate(invalid="ignore"):
         off = ~(np.isfinite(x) & np.isfinite(y) & (x >= -0.5) & (x < cols - 0.5)
                 & (y >= -0.5) & (y < rows - 0.5))
@@ -680,10 +701,11 @@ def measure_moments(image, x, y, omega, *, variance=None, mask=None, stamp_radiu
     y0 = np.full(n, np.nan)
     M = np.full((n, _ORDER + 1, _ORDER + 1), np.nan)
     V = None if variance is None else np.full((n, _ORDER + 1, _ORDER + 1), np.nan)
-    flags = np.where(off, F.OFF_IMAGE, 0).astype(np.int64)
+    too_large &= ~off
+    flags = np.where(off, F.OFF_IMAGE, 0).astype(np.int64) | np.where(too_large, F.WEIGHT_TOO_LARGE, 0)
     n_iter = np.zeros(n, dtype=np.int64)
 
-    good = np.flatnonzero(~off)
+    good = np.flatnonzero(~off & ~too_large)
     for h in np.unique(h_all[good]):
         group = good[h_all[good] == h]
         # Bands of rows, then columns: a chunk's gathers stay close together
@@ -691,7 +713,7 @@ def measure_moments(image, x, y, omega, *, variance=None, mask=None, stamp_radiu
         group = group[np.lexsort((x[group], np.floor(y[group] / (2 * h + 1))))]
         margin = STAMP_MARGIN if recenter else 0
         cutter = _Stamps(image, mask, variance, int(h) + margin)
-        step = max(16, CHUNK_PIXELS // cutter.m**2)
+        step = max(1 if cutter.m**2 > CHUNK_PIXELS else 16, CHUNK_PIXELS // cutter.m**2)
         for start in range(0, group.size, step):
             idx = group[start:start + step]
             cx0, cy0, cM, cV, cflags, cn = _measure_chunk(
@@ -700,7 +722,8 @@ def measure_moments(image, x, y, omega, *, variance=None, mask=None, stamp_radiu
             if V is not None:
                 V[idx] = cV
 
-    return _table(x, y, omega, x0, y0, M, V, flags, n_iter, recenter)
+    with np.errstate(over="ignore"):  # omega^2 of an absurd omega (WEIGHT_TOO_LARGE, all NaN anyway)
+        return _table(x, y, omega, x0, y0, M, V, flags, n_iter, recenter)
 
 
 def _as_count(value, name, minimum=0):

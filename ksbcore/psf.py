@@ -50,6 +50,7 @@ from astropy.table import Table
 
 from . import flags as fl
 from .distortion import undistort_moments
+from . import arguments
 from .errors import DataError
 from .shapes import is_positive_definite
 from .tensors import QUAD_SUFFIXES, QUARTIC_SUFFIXES, quad_columns, quad_tensor, quartic_columns, quartic_tensor
@@ -226,7 +227,11 @@ def psf_moments(stars, omega_star=None, *, method="improved", kurtosis=False):
     if omega_star is None:
         _require(stars, ["omega"], "star")
         omega_star = np.asarray(stars["omega"], dtype=float)
-    omega_star = np.broadcast_to(np.asarray(omega_star, dtype=float), (len(stars),))
+    omega_star = arguments.pixels(omega_star, "omega_star")
+    if omega_star.ndim == 1 and omega_star.size != len(stars):
+        msg = f"omega_star: has {omega_star.size} values for {len(stars)} stars (one, or one per star)"
+        raise DataError(msg)
+    omega_star = np.broadcast_to(omega_star, (len(stars),))
     if not np.all((omega_star > 0) & np.isfinite(omega_star)):
         msg = "omega_star must be positive and finite (pixels)"
         raise DataError(msg)

@@ -7,6 +7,7 @@ All functions take batched tensors (see :mod:`ksbcore.tensors`), shapes
 
 import numpy as np
 
+from . import arguments
 from .conventions import CHIP_CENTER
 
 
@@ -165,7 +166,10 @@ def rotate_ellipticity(e1, e2, x, y, center=CHIP_CENTER):
     >>> print(round(float(e1r), 12), round(float(e2r), 12))
     1.0 0.0
     """
-    return rotate_spinor(np.asarray(e1, float), np.asarray(e2, float), 2, polar_angle(x, y, center))
+    e1, e2 = arguments.numbers(e1, "e1", unit=None), arguments.numbers(e2, "e2", unit=None)
+    x, y = arguments.pixels(x, "x"), arguments.pixels(y, "y")
+    arguments.matching_lengths(e1=e1, e2=e2, x=x, y=y)
+    return rotate_spinor(e1, e2, 2, polar_angle(x, y, center))
 
 
 def shape_columns(J, J4, omega):

@@ -18,6 +18,7 @@ handedness; it is reported as a check, not used.  The shear is
 
 import numpy as np
 
+from . import arguments
 from .errors import DataError
 
 __all__ = ["shear", "compare_to_truth", "SHEAR_KEYS"]
@@ -86,7 +87,11 @@ def shear(corrected, *, weights=None):
     cols = {c: np.asarray(corrected[c], dtype=float) for c in _NEEDED if c != "flags"}
     flags = np.asarray(corrected["flags"])
     n_rows = len(flags)
-    w = np.ones(n_rows) if weights is None else np.asarray(weights, dtype=float)
+    lengths = {c: len(np.atleast_1d(corrected[c])) for c in _NEEDED}
+    if len(set(lengths.values())) > 1:
+        msg = f"corrected: columns of different lengths ({lengths}); nothing is broadcast"
+        raise DataError(msg)
+    w = np.ones(n_rows) if weights is None else arguments.numbers(weights, "weights", unit=None)
     if w.shape != (n_rows,):
         msg = f"weights must have one value per row ({n_rows}), got shape {w.shape}"
         raise DataError(msg)

@@ -53,6 +53,7 @@ from functools import lru_cache
 import numpy as np
 
 from .conventions import CHIP_CENTER
+from . import arguments
 from .errors import DataError
 
 __all__ = [
@@ -410,9 +411,9 @@ def linear_part(chip, solution=DEFAULT_SOLUTION, wavelength_nm=DEFAULT_WAVELENGT
 
 
 def _as_xy(x, y):
-    x = np.atleast_1d(np.asarray(x, dtype=float))
-    y = np.atleast_1d(np.asarray(y, dtype=float))
-    return np.broadcast_arrays(x, y)
+    x, y = arguments.pixels(x, "x"), arguments.pixels(y, "y")
+    arguments.matching_lengths(x=x, y=y)  # a scalar applies to all; unequal arrays are an error
+    return np.broadcast_arrays(np.atleast_1d(x), np.atleast_1d(y))
 
 
 def _per_chip(chip, x, y, func, tail):
