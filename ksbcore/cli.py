@@ -86,6 +86,10 @@ def _measure(args):
     from .outputs import check_output_path
     from astropy.table import vstack
 
+    if args.noise is not None and not (np.isfinite(args.noise) and args.noise >= 0):
+        raise DataError(f"--noise {args.noise}: must be a finite pixel noise sigma >= 0")
+    if not (np.isfinite(args.omega) and args.omega > 0):
+        raise DataError(f"--omega {args.omega}: must be a positive finite width in pixels")
     inputs = (args.image, args.catalogue)
     check_output_path(args.out, inputs=inputs, overwrite=args.overwrite)  # before any work
     images = read_chip_images(args.image)

@@ -41,11 +41,13 @@ Data sets
 import dataclasses
 import os
 import tomllib
+import warnings
 from pathlib import Path
 
 import numpy as np
 from astropy.io import fits
 from astropy.table import Table
+from astropy.utils.exceptions import AstropyUserWarning
 
 from . import outputs
 from .errors import DataError
@@ -110,6 +112,17 @@ def _image_data(hdu, path, where):
     return data
 
 
+def _has_pixels(hdu, path):
+    """True if an image HDU holds pixels; DataError if they cannot be read
+    (a truncated file: the header promises more data than the file holds)."""
+    try:
+        return hdu.data is not None and hdu.data.size > 0
+    except (OSError, ValueError, TypeError, IndexError) as exc:
+        where = f"HDU {hdu.name}" if hdu.name else "an HDU"
+        raise DataError(f"{path}: {where} cannot be read, the file is truncated or corrupt "
+                        f"({_first_line(exc)})") from None
+
+
 def read_chip_images(path, chip=None):
     """Read the chip images of one exposure.
 
@@ -134,8 +147,17 @@ def read_chip_images(path, chip=None):
         missing (several images, none labelled) or repeated.
     """
     path = os.fspath(path)
+    with warnings.catch_warnings():
+        # astropy warns (several lines) about truncated or odd files; what cannot
+        # be read becomes one DataError below, what can is read as it is
+        warnings.simplefilter("ignore", AstropyUserWarning)
+        warnings.simplefilter("ignore", fits.verify.VerifyWarning)
+        return _read_chip_images(path, chip)
+
+
+def _read_chip_images(path, chip):
     with _open_fits(path) as hdul:
-        hdus = [h for h in hdul if h.is_image and h.data is not None and h.data.size > 0]
+        hdus = [h for h in hdul if h.is_image and _has_pixels(h, path)]
         sci = [h for h in hdus if h.name == "SCI"]
         hdus = sci or hdus
         if not hdus:
@@ -236,6 +258,8 @@ def validate_catalogue(table, name, required=("x", "y"), one_based=False):
     missing = [c for c in required if c not in table.colnames]
     if missing:
         raise DataError(f"{name}: missing column(s) {', '.join(missing)} (has {', '.join(table.colnames) or 'none'})")
+    if len(table) == 0:
+        raise DataError(f"{name}: has no rows (no objects to measure)")
     table = table.copy()
     for col in ("x", "y", "area", "mag"):
         if col in table.colnames:
