@@ -71,7 +71,7 @@ TOP_KEYS = (
     Key("truth", "path", "Table of the input shear (columns pointing, chip, gamma1_true, gamma2_true): the "
         "recovered shear is compared with it.", reads="shear.ecsv (gamma*_true, truth_fit), dashboard"),
     Key("instrument", "choice", "The camera, which gives the chips and the camera distortion.",
-        default="WFPC2", choices=INSTRUMENTS, results=True, reads="camera distortion, chips"),
+        default="WFPC2", choices=INSTRUMENTS, results=True, reads="chips, camera distortion (only WFPC2 today)"),
     Key("seed", "int", "Seed of a simulated data set.", reads="recorded as metadata only"),
 )
 
@@ -283,6 +283,16 @@ def dataset_warnings(dataset):
     return lines
 
 
+def _default_text(value):
+    if value is None:
+        return ""
+    if isinstance(value, bool):
+        return f"`{str(value).lower()}`"
+    if value == "" or value in INSTRUMENTS:
+        return f'`"{value}"`'
+    return str(value)  # a description, e.g. "the field's name"
+
+
 def schema_markdown():
     """The key tables of the README's "Data sets" section (Markdown)."""
     def rows(keys, field):
@@ -290,9 +300,7 @@ def schema_markdown():
         lines = [head]
         for k in keys:
             kind = k.type if k.type != "choice" else " / ".join(f"`{c}`" for c in k.choices)
-            default = "**required**" if k.required else ("" if k.default is None else f"`{k.default}`"
-                                                         if not isinstance(k.default, str) or k.default
-                                                         in ("WFPC2", "") else k.default)
+            default = "**required**" if k.required else _default_text(k.default)
             where = f" ({', '.join(k.kinds)} only)" if field and k.kinds else ""
             lines.append(f"| `{k.name}` | {kind}{where} | {default} | {'yes' if k.results else ''} | "
                          f"{k.reads} | {k.doc} |")
