@@ -81,11 +81,26 @@ Conventions: :mod:`ksbcore.conventions`; tensors: :mod:`ksbcore.tensors`.
 import numpy as np
 
 from . import flags as fl
-from .distortion import _inv_omega2, sixth_moment_contraction, undistort_moments
+from .distortion import _inv_omega2, distortion_response, sixth_contraction_form
 from .errors import DataError
-from .shapes import is_positive_definite, shape_columns
-from .tensors import QUAD_SUFFIXES, QUARTIC_SUFFIXES, quad_columns, quad_tensor, quartic_columns, quartic_tensor
-from .tensors import sym_outer, symmetrize
+from .tensors import (
+    QUAD_SUFFIXES,
+    QUARTIC_SUFFIXES,
+    form_directional,
+    form_product,
+    from_form,
+    quad_components,
+    quad_dot,
+    quad_from_components,
+    quad_matrix_sym,
+    quartic_components,
+    quartic_contraction,
+    quartic_from_components,
+    table_components,
+    components_columns,
+    to_form,
+)
+from .shapes import component_shape_columns
 
 __all__ = [
     "correct",
@@ -140,7 +155,7 @@ def anisotropic_correction(J, J4, Pa, omega, *, method="improved"):
     Fourth order: unchanged for ``method="paper"`` (its PSF correction of
     ``J_ijkl`` is eq:jijkl_correction at the ``i`` stage); for
     ``"improved"`` the first-order response given in the module docstring is
-    subtracted.
+    subtracted.  Full-tensor form of :func:`anisotropic_components`.
 
     Parameters
     ----------
@@ -155,18 +170,35 @@ def anisotropic_correction(J, J4, Pa, omega, *, method="improved"):
     -------
     J, J4 : arrays, still weighted at ``omega``.
     """
-    J = np.asarray(J, dtype=float)
-    J4 = np.asarray(J4, dtype=float)
+    j2, j4 = anisotropic_components(quad_components(J), quartic_components(J4), Pa, omega, method=method)
+    return quad_from_components(j2), quartic_from_components(j4)
+
+
+def anisotropic_components(j2, j4, Pa, omega, *, method="improved"):
+    """Stage ``a`` on ``(3, N)`` and ``(5, N)`` components (:mod:`ksbcore.tensors`).
+
+    ``C_ijkl P_kl = P_ij - omega^-2 (J P + P J)_ij + omega^-4 (J_ijkl P_kl -
+    J_ij J_kl P_kl) / 2`` (eq:c_tensor contracted).  The fourth-order response
+    of the module docstring has the form ``6 P^a(u) J(u) - omega^-2 (P^a u) .
+    grad J4(u) + omega^-4 (A : grad grad J6(u) / 30 - J4(u) P^a : J) / 2``.
+    """
     Pa = np.asarray(Pa, dtype=float)
-    J_out = J - np.einsum("...ijkl,...kl->...ij", c_tensor(J, J4, omega), Pa)
+    inv2 = 1.0 / np.asarray(omega, dtype=float) ** 2
+    Pa_J = quad_dot(j2, Pa)
+    CP = (quad_components(Pa) - inv2 * quad_matrix_sym(j2, Pa)
+          + 0.5 * inv2**2 * (quartic_contraction(j4, Pa) - j2 * Pa_J))
+    j2_out = j2 - CP
     if method == "paper":
-        return J_out, J4.copy()
-    inv2 = _inv_omega2(omega, 4)
-    Pa_J = np.einsum("...mn,...mn->...", Pa, J)[..., None, None, None, None]
-    dJ4 = (6 * sym_outer(Pa, J)
-           - 4 * inv2 * symmetrize(np.einsum("...im,...mjkl->...ijkl", Pa, J4), 4)
-           + 0.5 * inv2**2 * (sixth_moment_contraction(Pa, J, J4) - J4 * Pa_J))
-    return J_out, J4 - dJ4
+        return j2_out, j4.copy()
+    j2_form, j4_form = to_form(j2), to_form(j4)
+    dJ4 = (6 * form_product(to_form(quad_components(Pa)), j2_form)
+           - inv2 * form_directional(Pa, j4_form)
+           + 0.5 * inv2**2 * (sixth_contraction_form(Pa, j2_form, j4_form) - j4_form * Pa_J))
+    return j2_out, j4 - from_form(dJ4)
+
+
+#: The form of the unit tensor ``delta_ij``, ``u1^2 + u2^2``.
+_DELTA_FORM = np.array([1.0, 0.0, 1.0])
 
 
 def isotropic_correction(J, J4, g, omega, *, method="improved", P=None, P4=None, J_conv=None, J4_conv=None):
@@ -177,7 +209,8 @@ def isotropic_correction(J, J4, g, omega, *, method="improved", P=None, P4=None,
     (eq:omega_g).  Fourth order: see the module docstring (``"improved"``:
     exact inversion; ``"paper"``: eq:jijkl_correction, which needs the full
     PSF moments ``P``, ``P4`` and the convolved moments ``J_conv``,
-    ``J4_conv`` that entered the PSF correction).
+    ``J4_conv`` that entered the PSF correction).  Full-tensor form of
+    :func:`isotropic_components`.
 
     Parameters
     ----------
@@ -193,28 +226,47 @@ def isotropic_correction(J, J4, g, omega, *, method="improved", P=None, P4=None,
     J, J4 : arrays, weighted at ``omega_g``.
     omega_g : ndarray, pixels.
     """
-    J = np.asarray(J, dtype=float)
-    J4 = np.asarray(J4, dtype=float)
+    if method not in _METHODS:
+        msg = f"method must be one of {_METHODS}, got {method!r}"
+        raise DataError(msg)
+    paper = method == "paper"
+    j2, j4, omega_g = isotropic_components(
+        quad_components(J), quartic_components(J4), g, omega, method=method,
+        p2=quad_components(P) if paper else None, p4=quartic_components(P4) if paper else None,
+        j2_conv=quad_components(J_conv) if paper else None, j4_conv=quartic_components(J4_conv) if paper else None)
+    return quad_from_components(j2), quartic_from_components(j4), omega_g
+
+
+def isotropic_components(j2, j4, g, omega, *, method="improved", p2=None, p4=None, j2_conv=None, j4_conv=None):
+    """Stage ``i`` on ``(3, N)`` and ``(5, N)`` components (:mod:`ksbcore.tensors`).
+
+    Improved: ``J4 = s^-4 [J'4(u) - 6 g_omega^2 delta(u) J'(u) + 3 g_omega^4
+    delta(u)^2]`` in forms; paper (eq:jijkl_correction): ``J'4 - P4 - 6 P(u)
+    J'(u) + 6 P(u)^2`` with the convolved ``j2_conv, j4_conv`` and the PSF
+    moments ``p2, p4``.  Returns ``(j2, j4, omega_g)``.
+    """
     g2 = np.asarray(g, dtype=float) ** 2
     omega2 = np.asarray(omega, dtype=float) ** 2
     omega_g = np.sqrt(omega2 + g2)
     with np.errstate(divide="ignore", invalid="ignore"):
         g_w2 = np.where(g2 > 0, 1.0 / (1.0 / np.where(g2 > 0, g2, 1.0) + 1.0 / omega2), 0.0)
         s = np.where(g2 > 0, g_w2 / np.where(g2 > 0, g2, 1.0), 1.0)  # (g_omega / g)^2
-    s_, gw2_ = s.reshape(s.shape + (1, 1)), g_w2.reshape(g_w2.shape + (1, 1))
-    eye = np.eye(2)
-    J_out = (J - gw2_ * eye) / s_**2
+    j2_out = j2 - g_w2 * _DELTA_FORM.reshape((3,) + (1,) * (j2.ndim - 1))
+    j2_out /= s**2
     if method == "improved":
-        s4, gw4 = s_[..., None, None], gw2_[..., None, None]
-        delta = np.broadcast_to(eye, J.shape)
-        J4_out = (J4 - 6 * gw4 * sym_outer(delta, J) + 3 * gw4**2 * sym_outer(delta, delta)) / s4**4
+        delta = _DELTA_FORM.reshape((3,) + (1,) * (j2.ndim - 1))
+        form = (to_form(j4) - 6 * g_w2 * form_product(delta, to_form(j2))
+                + 3 * g_w2**2 * form_product(delta, delta))
+        j4_out = from_form(form) / s**4
     elif method == "paper":
-        P = np.asarray(P, dtype=float)
-        J4_out = np.asarray(J4_conv, float) - np.asarray(P4, float) - 6 * sym_outer(P, J_conv) + 6 * sym_outer(P, P)
+        p2_form = to_form(p2)
+        form = (to_form(j4_conv) - to_form(p4) - 6 * form_product(p2_form, to_form(j2_conv))
+                + 6 * form_product(p2_form, p2_form))
+        j4_out = from_form(form)
     else:
         msg = f"method must be one of {_METHODS}, got {method!r}"
         raise DataError(msg)
-    return J_out, J4_out, omega_g
+    return j2_out, j4_out, omega_g
 
 
 def _parse_stages(stages):
@@ -293,46 +345,68 @@ def correct_stages(galaxies, psf=None, *, phi=None, stages="dai", method="improv
     """
     stages = _parse_stages(stages)
     phi = _validate(galaxies, psf, phi, stages, method)
+    columns = _stage_columns(galaxies, psf, phi, stages, method)
+    return {name: _stage_table(galaxies, cols) for name, cols in columns.items()}
+
+
+def _stage_table(galaxies, cols):
+    """A copy of ``galaxies`` with a stage's columns set (added after the
+    input's own columns, in :data:`STAGE_COLUMNS` order)."""
+    out = galaxies.copy(copy_data=True)
+    for col, values in cols.items():
+        out[col] = values
+    return out
+
+
+def _usable(j2, j4):
+    """Finite, positive-definite quadrupole and finite fourth-order moments."""
+    with np.errstate(invalid="ignore"):
+        det = j2[0] * j2[2] - j2[1] * j2[1]
+        return np.isfinite(det) & (j2[0] > 0) & (det > 0) & np.isfinite(j4).all(axis=0)
+
+
+def _stage_columns(galaxies, psf, phi, stages, method):
+    """Each stage's recomputed columns (:data:`STAGE_COLUMNS` and the scaled
+    ``e1_err, e2_err``), as arrays, in stage order; see :func:`correct_stages`.
+
+    The chain runs on ``(3, N)`` and ``(5, N)`` components (closed forms of
+    :mod:`ksbcore.tensors`); no table is touched until the caller builds one.
+    """
     n = len(galaxies)
-    J = quad_tensor(galaxies)
-    J4 = quartic_tensor(galaxies)
+    J, J4 = table_components(galaxies)
     omega = np.asarray(galaxies["omega"], dtype=float)
     flags = np.asarray(galaxies["flags"], dtype=np.int64).copy()
     nan = np.full(n, np.nan)
     psf_info = (nan, nan, nan)
     if psf is not None and ("a" in stages or "i" in stages):
-        P = quad_tensor(psf, "p")
-        g2 = 0.5 * (P[:, 0, 0] + P[:, 1, 1])
-        psf_ok = ((np.asarray(psf["flags"], dtype=np.int64) == 0) & is_positive_definite(P))
-        P4 = quartic_tensor(psf, "p") if method == "paper" else None
+        P, P4 = table_components(psf, "p") if method == "paper" else (table_components(psf, "p")[0], None)
+        g2 = 0.5 * (P[0] + P[2])
+        with np.errstate(invalid="ignore"):
+            det = P[0] * P[2] - P[1] * P[1]
+            psf_ok = (np.asarray(psf["flags"], dtype=np.int64) == 0) & np.isfinite(det) & (P[0] > 0) & (det > 0)
         if P4 is not None:
-            psf_ok &= np.all(np.isfinite(P4), axis=(1, 2, 3, 4))
+            psf_ok &= np.isfinite(P4).all(axis=0)
         with np.errstate(invalid="ignore"):
             g = np.sqrt(np.where(psf_ok, g2, np.nan))
-        Pa = P - g2[:, None, None] * np.eye(2)
-        psf_info = (g, (P[:, 0, 0] - P[:, 1, 1]) / (2 * g2), P[:, 0, 1] / g2)
+        Pa = quad_from_components(P - g2 * np.array([1.0, 0.0, 1.0])[:, None])
+        psf_info = (g, (P[0] - P[2]) / (2 * g2), P[1] / g2)
     e_err = None
     if "e1_err" in galaxies.colnames and "e2_err" in galaxies.colnames:
         e_err = (np.asarray(galaxies["e1_err"], float), np.asarray(galaxies["e2_err"], float))
 
-    def table(J, J4, w, flags, info, e_err):
-        out = galaxies.copy(copy_data=True)
-        cols = {**quad_columns(J, "j"), **quartic_columns(J4, "j"), "omega_g": w,
-                **shape_columns(J, J4, w), "psf_g": info[0], "psf_e1": info[1], "psf_e2": info[2]}
-        for col, values in cols.items():
-            out[col] = np.asarray(values, dtype=float)
+    def columns(J, J4, w, flags, info, e_err):
+        cols = {**components_columns(J, J4, "j"), "omega_g": w, **component_shape_columns(J, J4, w),
+                "psf_g": info[0], "psf_e1": info[1], "psf_e2": info[2]}
+        cols = {k: np.asarray(v, dtype=float) for k, v in cols.items()}
         if e_err is not None:
-            out["e1_err"], out["e2_err"] = e_err
-        out["flags"] = flags.copy()
-        return out
+            cols["e1_err"], cols["e2_err"] = e_err
+        cols["flags"] = flags.copy()
+        return cols
 
-    def usable(J, J4):
-        return is_positive_definite(J) & np.all(np.isfinite(J4), axis=(1, 2, 3, 4))
-
-    result = {"raw": table(J, J4, omega, flags, (nan, nan, nan), e_err)}
+    result = {"raw": columns(J, J4, omega, flags, (nan, nan, nan), e_err)}
     # Rows still carried through the chain; a row that a stage breaks gets
     # CORRECTION_FAILED once, and NaN from there on.
-    alive = usable(J, J4) & ((flags & fl.BAD_MOMENTS) == 0)
+    alive = _usable(J, J4) & ((flags & fl.BAD_MOMENTS) == 0)
     name = ""
     w = omega
     info = (nan, nan, nan)
@@ -342,7 +416,8 @@ def correct_stages(galaxies, psf=None, *, phi=None, stages="dai", method="improv
         name += stage
         if stage == "d":
             if phi is not None:
-                J, J4 = undistort_moments(J, J4, phi, omega, method=method)
+                dJ, dJ4 = distortion_response(J, J4, phi, omega, method)
+                J, J4 = J - dJ, J4 - dJ4
             J_conv, J4_conv = J, J4
         else:
             if not psf_used:
@@ -351,22 +426,22 @@ def correct_stages(galaxies, psf=None, *, phi=None, stages="dai", method="improv
                 info = psf_info
                 psf_used = True
             if stage == "a":
-                J, J4 = anisotropic_correction(J, J4, Pa, omega, method=method)
+                J, J4 = anisotropic_components(J, J4, Pa, omega, method=method)
             else:
-                trace_in = J[:, 0, 0] + J[:, 1, 1]
-                J, J4, w = isotropic_correction(J, J4, g, omega, method=method, P=P, P4=P4,
-                                                J_conv=J_conv, J4_conv=J4_conv)
+                trace_in = J[0] + J[2]
+                J, J4, w = isotropic_components(J, J4, g, omega, method=method, p2=P, p4=P4,
+                                                j2_conv=J_conv, j4_conv=J4_conv)
                 if e_err is not None:
                     # e = (J11 - J22, 2 J12) / trace, and the i stage lowers the trace by 2 g_omega^2
                     with np.errstate(invalid="ignore", divide="ignore"):
                         factor = np.abs(trace_in / (trace_in - 2 * g**2 * omega**2 / (g**2 + omega**2)))
                     e_err = (e_err[0] * factor, e_err[1] * factor)
-        ok = usable(J, J4) & (w > 0)  # omega = inf (unweighted moments) is allowed
+        ok = _usable(J, J4) & (w > 0)  # omega = inf (unweighted moments) is allowed
         flags = flags | np.where(alive & ~ok, fl.CORRECTION_FAILED, 0)
         alive &= ok
-        J = np.where(alive[:, None, None], J, np.nan)
-        J4 = np.where(alive[:, None, None, None, None], J4, np.nan)
-        result[name] = table(J, J4, w, flags, info, e_err)
+        J = np.where(alive, J, np.nan)
+        J4 = np.where(alive, J4, np.nan)
+        result[name] = columns(J, J4, w, flags, info, e_err)
     return result
 
 
@@ -377,7 +452,10 @@ def correct(galaxies, psf=None, *, phi=None, stages="dai", method="improved"):
     see there for the parameters and columns (at least ``j11 ... j2222,
     omega_g, d2, e1, e2, lam, mu1, mu2, nu1, nu2, flags``).
     """
-    return list(correct_stages(galaxies, psf, phi=phi, stages=stages, method=method).values())[-1]
+    stages = _parse_stages(stages)
+    phi = _validate(galaxies, psf, phi, stages, method)
+    columns = _stage_columns(galaxies, psf, phi, stages, method)
+    return _stage_table(galaxies, list(columns.values())[-1])
 
 
 def merge_stages(stage_tables, columns=("e1", "e2", "d2", "lam", "mu1", "mu2", "omega_g", "flags")):

@@ -25,7 +25,22 @@ Fourth-order moments
 
 import numpy as np
 
-from .tensors import quad_columns, quad_tensor, quartic_columns, quartic_tensor, symmetrize
+from .tensors import (
+    form_directional,
+    form_hessian_contraction,
+    form_product,
+    from_form,
+    quad_components,
+    quad_dot,
+    quad_from_components,
+    quad_matrix_sym,
+    quartic_components,
+    quartic_contraction,
+    quartic_from_components,
+    table_components,
+    components_columns,
+    to_form,
+)
 
 __all__ = [
     "phi_matrix",
@@ -35,6 +50,8 @@ __all__ = [
     "undistort_moments",
     "correct_distortion",
     "sixth_moment_contraction",
+    "sixth_contraction_form",
+    "distortion_response",
 ]
 
 
@@ -84,30 +101,31 @@ def sixth_moment_contraction(A, J, J4):
     ``J_ijklmn ~ 15 J_(ijkl J_mn) - 30 J_(ij J_kl J_mn)`` (fully symmetrised,
     15 distinct terms each), exact for an elliptical Gaussian, whose moments
     are ``J_ijkl = 3 J_(ij J_kl)`` and ``J_ijklmn = 15 J_(ij J_kl J_mn)``.
+    Computed in closed form over the components (:func:`sixth_contraction_form`).
 
     Parameters
     ----------
     A : (N, 2, 2) or (2, 2) array
-        Symmetric tensor contracted on two indices (the symmetric part is used).
+        Tensor contracted on two indices (the symmetric part is used).
     J, J4 : arrays
-        Quadrupole (pixels^2) and fourth-order (pixels^4) moments.
+        Quadrupole (pixels^2) and fully symmetric fourth-order (pixels^4) moments.
 
     Returns
     -------
     (N, 2, 2, 2, 2) array, pixels^6 times the units of ``A``.
     """
-    A = 0.5 * (A + np.swapaxes(A, -1, -2))
-    A_J = np.einsum("...mn,...mn->...", A, J)[..., None, None, None, None]
-    A_J4 = np.einsum("...mn,...mnkl->...kl", A, J4)
-    JA = np.einsum("...im,...mn->...in", J, A)
-    JAJ = np.einsum("...in,...nj->...ij", JA, J)
-    outer = "...ij,...kl->...ijkl"
-    # 15 sym(J4 J): A on the J pair (1 term), on a J4 pair (6), split (8).
-    term4 = (A_J * J4 + 6 * symmetrize(np.einsum(outer, A_J4, J), 4)
-             + 8 * symmetrize(np.einsum("...in,...njkl->...ijkl", JA, J4), 4))
-    # 15 sym(J J J) contracted: A on one J (3 sym(JJ) (A:J)) or split (12 sym(JAJ J)).
-    term2 = A_J * 3 * symmetrize(np.einsum(outer, J, J), 4) + 12 * symmetrize(np.einsum(outer, JAJ, J), 4)
-    return term4 - 2 * term2
+    form = sixth_contraction_form(A, to_form(quad_components(J)), to_form(quartic_components(J4)))
+    return quartic_from_components(from_form(form))
+
+
+def sixth_contraction_form(A, j2_form, j4_form):
+    """The binary form (:mod:`ksbcore.tensors`) of :func:`sixth_moment_contraction`.
+
+    The closure's rank-6 form is ``15 J4(u) J2(u) - 30 J2(u)^3`` and contracting
+    two indices with ``A`` is ``A : grad grad / 30`` of it.
+    """
+    six = 0.5 * form_product(j4_form, j2_form) - form_product(form_product(j2_form, j2_form), j2_form)
+    return form_hessian_contraction(A, six)
 
 
 def d_tensor(J, J4, omega):
@@ -137,19 +155,33 @@ def d_tensor(J, J4, omega):
     return first + _inv_omega2(omega, 4) * (np.einsum("...ij,...kl->...ijkl", J, J) - J4)
 
 
-def _distortion_response(J, J4, phi, omega, method):
-    """First-order changes ``(dJ, dJ4)`` of the moments under ``phi``."""
-    dJ = np.einsum("...ijkl,...kl->...ij", d_tensor(J, J4, omega), phi)
-    # Unweighted part of the fourth-order response: 4 phi_m[l J_ijk]m.
-    dJ4 = 4 * symmetrize(np.einsum("...lm,...mijk->...ijkl", phi, J4), 4)
-    if method == "improved":
-        # Weight term, as for eq:d_tensor: omega^-2 (J_ijkl J_mn - J_ijklmn) phi_mn.
-        phi_J = np.einsum("...mn,...mn->...", phi, J)[..., None, None, None, None]
-        dJ4 = dJ4 + _inv_omega2(omega, 4) * (J4 * phi_J - sixth_moment_contraction(phi, J, J4))
-    elif method != "paper":
+def distortion_response(j2, j4, phi, omega, method):
+    """First-order changes ``(dJ, dJ4)`` of the moments under ``phi``, as
+    ``(3, N)`` and ``(5, N)`` components (:mod:`ksbcore.tensors`).
+
+    ``dJ = D_ijkl phi_kl = phi J + J phi^T + omega^-2 (J (J : phi) - J4 : phi)``
+    (eq:d_tensor); ``dJ4 = 4 phi_m[l J_ijk]m`` (eq:jijkl_dcorrection), whose
+    form is ``(phi^T u) . grad J4(u)``, plus for ``method="improved"`` the
+    weight term ``omega^-2 (J_ijkl J_mn - J_ijklmn) phi_mn``.
+    """
+    if method not in ("paper", "improved"):
         msg = f"method must be 'paper' or 'improved', got {method!r}"
         raise ValueError(msg)
-    return dJ, dJ4
+    phi = np.asarray(phi, dtype=float)
+    inv2 = 1.0 / np.asarray(omega, dtype=float) ** 2
+    phi_J = quad_dot(j2, phi)
+    dJ = quad_matrix_sym(j2, np.swapaxes(phi, -1, -2)) + inv2 * (j2 * phi_J - quartic_contraction(j4, phi))
+    j4_form = to_form(j4)
+    dJ4 = form_directional(np.swapaxes(phi, -1, -2), j4_form)
+    if method == "improved":
+        dJ4 = dJ4 + inv2 * (j4_form * phi_J - sixth_contraction_form(phi, to_form(j2), j4_form))
+    return dJ, from_form(dJ4)
+
+
+def _tensor_response(J, J4, phi, omega, method):
+    """:func:`distortion_response` for full tensors."""
+    dJ, dJ4 = distortion_response(quad_components(J), quartic_components(J4), phi, omega, method)
+    return quad_from_components(dJ), quartic_from_components(dJ4)
 
 
 def distort_moments(J, J4, phi, omega, *, method="improved"):
@@ -168,7 +200,7 @@ def distort_moments(J, J4, phi, omega, *, method="improved"):
     """
     J = np.asarray(J, dtype=float)
     J4 = np.asarray(J4, dtype=float)
-    dJ, dJ4 = _distortion_response(J, J4, np.asarray(phi, dtype=float), omega, method)
+    dJ, dJ4 = _tensor_response(J, J4, phi, omega, method)
     return J + dJ, J4 + dJ4
 
 
@@ -203,7 +235,7 @@ def undistort_moments(J_obs, J4_obs, phi, omega, *, method="improved"):
     """
     J_obs = np.asarray(J_obs, dtype=float)
     J4_obs = np.asarray(J4_obs, dtype=float)
-    dJ, dJ4 = _distortion_response(J_obs, J4_obs, np.asarray(phi, dtype=float), omega, method)
+    dJ, dJ4 = _tensor_response(J_obs, J4_obs, phi, omega, method)
     return J_obs - dJ, J4_obs - dJ4
 
 
@@ -231,9 +263,9 @@ def correct_distortion(table, phi, *, omega=None, prefix="j", method="improved")
     """
     if omega is None:
         omega = np.asarray(table["omega"], dtype=float)
-    J, J4 = undistort_moments(quad_tensor(table, prefix), quartic_tensor(table, prefix), phi, omega,
-                              method=method)
+    j2, j4 = table_components(table, prefix)
+    dJ, dJ4 = distortion_response(j2, j4, phi, omega, method)
     out = table.copy()
-    for name, values in {**quad_columns(J, prefix), **quartic_columns(J4, prefix)}.items():
+    for name, values in components_columns(j2 - dJ, j4 - dJ4, prefix).items():
         out[name] = values
     return out

@@ -173,3 +173,25 @@ def shape_columns(J, J4, omega):
     mu2, nu1, nu2`` from ``J``, ``J4`` and their weight width ``omega``."""
     e1, e2 = ellipticity(J)
     return {"d2": d2(J), "e1": e1, "e2": e2, **spinors(J, J4, omega)}
+
+
+def component_shape_columns(j2, j4, omega):
+    """:func:`shape_columns` from ``(3, N)`` and ``(5, N)`` components
+    (:mod:`ksbcore.tensors`), with no tensor built: ``d2, e1, e2`` (eq:d_def,
+    eq:epsilon_def) and the spinors of :func:`spinors`."""
+    j11, j12, j22 = j2
+    q1111, q1112, q1122, q1222, q2222 = j4
+    trace = j11 + j22
+    with np.errstate(invalid="ignore", divide="ignore"):
+        good = trace > 0
+        e1 = np.where(good, (j11 - j22) / trace, np.nan)
+        e2 = np.where(good, 2.0 * j12 / trace, np.nan)
+        norm = trace * np.asarray(omega, dtype=float) ** 2  # 2 d^2 omega^2
+        return {
+            "d2": 0.5 * trace, "e1": e1, "e2": e2,
+            "lam": (q1111 + 2 * q1122 + q2222) / norm,
+            "mu1": (-q1111 + q2222) / norm,
+            "mu2": -2 * (q1112 + q1222) / norm,
+            "nu1": (q1111 - 6 * q1122 + q2222) / norm,
+            "nu2": 4 * (q1112 - q1222) / norm,
+        }
