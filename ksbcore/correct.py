@@ -81,6 +81,7 @@ Conventions: :mod:`ksbcore.conventions`; tensors: :mod:`ksbcore.tensors`.
 import numpy as np
 
 from . import flags as fl
+from . import arguments
 from .distortion import _inv_omega2, distortion_response, sixth_contraction_form
 from .errors import DataError
 from .tensors import (
@@ -299,7 +300,7 @@ def _validate(galaxies, psf, phi, stages, method):
             msg = f"psf table has {len(psf)} rows for {n} galaxies (one PSF row per galaxy is needed)"
             raise DataError(msg)
     if phi is not None:
-        phi = np.asarray(phi, dtype=float)
+        phi = arguments.numbers(phi, "phi", unit=None, ndim=3)
         if phi.shape not in ((2, 2), (n, 2, 2)):
             msg = f"phi must have shape (2, 2) or ({n}, 2, 2), got {phi.shape}"
             raise DataError(msg)
