@@ -13,14 +13,11 @@ Conventions (pixels, e, gamma, rotations) are stated once in
 :mod:`ksbcore.conventions`.
 """
 
-# The submodules ``correct`` and ``shear`` share their names with the
-# functions they define; importing the functions here, after the submodules,
-# makes ``ksbcore.correct`` and ``ksbcore.shear`` the functions of the public
-# contract (the modules stay importable as ``ksbcore.correct`` in sys.modules).
+# ``ksbcore.correct`` and ``ksbcore.shear`` are the modules, callable as the
+# functions of the public contract (ksbcore._callable): no function shadows a module.
+from . import correct, shear
 from .moments import measure_moments
 from .psf import psf_moments
-from .correct import correct
-from .shear import shear
 from .shapes import rotate_ellipticity
 
 __version__ = "0.1.0"

@@ -3,8 +3,10 @@
 ``ksbcore measure IMAGE CATALOGUE -o OUT``
     Weighted moments (eq:centroid, eq:iij_def, eq:jij_def) of every catalogue
     object on its chip; writes one row per input object, in input order.
-``ksbcore run [--data DIR] --out DIR``
-    The whole RRG chain on a data set (the shipped sample data by default).
+``ksbcore run [--data DIR] --out DIR [--params FILE.toml] [--param NAME=VALUE ...] [--NAME VALUE ...]``
+    The whole RRG chain on a data set (the shipped sample data by default),
+    with any parameter of :class:`ksbcore.params.Params` (later sources win:
+    the file, then ``--param``, then ``--NAME``).
 ``ksbcore simulate [--out DIR]``
     Regenerate the simulated WFPC2 sample data (needs the ``sim`` extra).
 
@@ -19,6 +21,7 @@ import sys
 import numpy as np
 
 from . import __version__
+from . import params as P
 from .errors import DataError, KsbcoreError
 
 EXIT_USAGE = 2
@@ -54,11 +57,8 @@ def _parser():
     run.add_argument("--data", default=None, help="data set directory with dataset.toml "
                                                   "(default: the shipped simulated sample data)")
     run.add_argument("--out", required=True, help="output directory")
-    run.add_argument("--method", choices=("improved", "paper"), default="improved",
-                     help="4th-order and star-weight corrections (default improved)")
-    run.add_argument("--omega-star", type=float, default=2.0, help="star weight width, px (default 2.0)")
-    run.add_argument("--fit-order", type=int, default=5, help="PSF polynomial order per chip (default 5)")
     run.add_argument("--quiet", action="store_true", help="no progress messages")
+    _add_parameter_options(run)
 
     simulate = sub.add_parser("simulate", help="regenerate the simulated WFPC2 sample data",
                               description="Simulate the WFPC2 sample data set with GalSim from published "
@@ -104,10 +104,51 @@ def _measure(args):
     print(f"measured {len(result)} objects, {int(np.sum(result['flags'] != 0))} flagged -> {args.out}")
 
 
-def _run(args):
-    from .pipeline import Params, run_to_directory
+def _add_parameter_options(command):
+    """``--params FILE``, ``--param NAME=VALUE`` and one ``--NAME VALUE`` per
+    parameter, generated from the parameters' metadata (:func:`ksbcore.params.specs`)."""
+    command.add_argument("--params", metavar="FILE", default=None,
+                         help="TOML file of parameters: NAME = VALUE, flat or in [group] tables "
+                              f"({', '.join(P.GROUPS)})")
+    command.add_argument("--param", metavar="NAME=VALUE", action="append", default=[],
+                         help="set one parameter (repeatable); tuples comma-separated, e.g. chips=2,3")
+    defaults = P.Params()
+    for title_key, title in P.GROUPS.items():
+        group = command.add_argument_group(f"parameters: {title.lower()}")
+        for name, spec in P.specs().items():
+            if spec.group != title_key:
+                continue
+            default = getattr(defaults, name)
+            shown = ",".join(map(str, default)) if isinstance(default, tuple) else default
+            allowed = spec.allowed()
+            choices = f" ({', '.join(map(str, allowed))})" if allowed else ""
+            unit = f", {spec.unit}" if spec.unit else ""
+            help_text = f"{spec.help}{choices} [{spec.label}{unit}; default {shown}]".replace("%", "%%")
+            group.add_argument("--" + name.replace("_", "-"), dest=f"param_{name}", metavar="VALUE", default=None,
+                               help=help_text)
 
-    params = Params(method=args.method, omega_star=args.omega_star, fit_order=args.fit_order)
+
+def _params_from_args(args):
+    """The :class:`ksbcore.params.Params` of ``--params``, ``--param`` and ``--NAME`` (in that order)."""
+    values = P.read_params_file(args.params) if args.params else {}
+    params = P.from_mapping(values)
+    changes = {}
+    for item in args.param:
+        name, sep, text = item.partition("=")
+        if not sep:
+            raise DataError(f"--param {item!r}: expected NAME=VALUE")
+        changes[name.strip()] = P.parse_value(name.strip(), text.strip())
+    for name in P.specs():
+        text = getattr(args, f"param_{name}")
+        if text is not None:
+            changes[name] = P.parse_value(name, text)
+    return P.from_mapping(changes, base=params)
+
+
+def _run(args):
+    from .pipeline import run_to_directory
+
+    params = _params_from_args(args)
     progress = None if args.quiet else (lambda message: print(message, file=sys.stderr))
     result = run_to_directory(args.data, args.out, params=params, progress=progress)
     print(f"wrote corrected catalogue, PSF model, stats.ecsv and shear.ecsv to {args.out} "

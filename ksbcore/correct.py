@@ -81,11 +81,13 @@ Conventions: :mod:`ksbcore.conventions`; tensors: :mod:`ksbcore.tensors`.
 import numpy as np
 
 from . import flags as fl
+from ._callable import make_callable
 from .distortion import _inv_omega2, sixth_moment_contraction, undistort_moments
 from .errors import DataError
 from .shapes import is_positive_definite, shape_columns
 from .tensors import QUAD_SUFFIXES, QUARTIC_SUFFIXES, quad_columns, quad_tensor, quartic_columns, quartic_tensor
 from .tensors import sym_outer, symmetrize
+from .vocabulary import MOMENT_METHODS
 
 __all__ = [
     "correct",
@@ -97,7 +99,7 @@ __all__ = [
     "STAGE_COLUMNS",
 ]
 
-_METHODS = ("improved", "paper")
+_METHODS = MOMENT_METHODS
 _MOMENT_COLUMNS = tuple("j" + s for s in QUAD_SUFFIXES + QUARTIC_SUFFIXES)
 #: Columns each stage table recomputes (the rest is copied from the input).
 STAGE_COLUMNS = (*_MOMENT_COLUMNS, "omega_g", "d2", "e1", "e2", "lam", "mu1", "mu2", "nu1", "nu2",
@@ -391,3 +393,6 @@ def merge_stages(stage_tables, columns=("e1", "e2", "d2", "lam", "mu1", "mu2", "
             out[f"{col}_{stage}"] = tab[col]
     return out
 
+
+# ksbcore.correct is this module, and calling it calls correct() (ksbcore._callable)
+make_callable(__name__)

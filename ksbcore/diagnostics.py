@@ -23,6 +23,7 @@ from astropy.table import Table
 
 from .conventions import CHIP_CENTER
 from .shapes import rotate_ellipticity
+from .vocabulary import Stage
 
 #: The three Wide Field chips the paper averages over.
 WF_CHIPS = (2, 3, 4)
@@ -31,9 +32,6 @@ CHIP_CORNER_RADIUS = float(np.hypot(400.0, 400.0))
 #: The paper's subsample bounds (section "Strip", tab:stats note d), pixels.
 SMALL_RANGE = (1.0, 1.5)
 LARGE_MIN = 1.5
-#: Large-galaxy bound of the paper's profile figures fig:er_large and
-#: fig:correction_large, pixels.
-LARGE_MIN_FIGURES = 1.2
 #: Upper bound on the ellipticity modulus (section "Strip": e < 1).
 E_MAX = 1.0
 #: Lower bound on the galaxy weight width, pixels (section "w_choice").
@@ -42,8 +40,6 @@ OMEGA_MIN = 2.0
 #: Columns of :func:`stats_table`, in order (shared/DESIGN.md, tab:stats).
 STATS_COLUMNS = ("sample", "corrections", "n", "e1r", "e2r", "e1", "e2", "sigma_e",
                  "e1r_err", "e2r_err", "e1_err", "e2_err")
-#: Correction stage label -> suffix of the e1/e2 columns holding it.
-STAGE_SUFFIX = {"": "", "d": "_d", "d,a": "_da", "d,a,i": "_dai"}
 
 
 # --- averages -----------------------------------------------------------------
@@ -188,8 +184,7 @@ def _good_star_rows(table):
 
 
 def _stage_columns(table, stage):
-    suffix = STAGE_SUFFIX[stage]
-    return table["e1" + suffix], table["e2" + suffix]
+    return table["e1" + stage.suffix], table["e2" + stage.suffix]
 
 
 def stats_table(distortion=None, stars=None, model_psf=None, galaxies=None, *,
@@ -251,11 +246,11 @@ def stats_table(distortion=None, stars=None, model_psf=None, galaxies=None, *,
         groups += list(stars.items())
         for name, table in groups:
             good = _good_star_rows(table)
-            for stage in ("", "d,a"):
-                if stage and "e1_da" not in table.colnames:
+            for stage in (Stage.RAW, Stage.DA):
+                if stage is not Stage.RAW and "e1" + stage.suffix not in table.colnames:
                     continue
                 e1, e2 = _stage_columns(table, stage)
-                rows.append(stats_row(f"stars {name}", stage, e1, e2, table["x"], table["y"], table["chip"],
+                rows.append(stats_row(f"stars {name}", stage.label, e1, e2, table["x"], table["y"], table["chip"],
                                       chips=chips, mask=good))
     for label, table in (model_psf or {}).items():
         good = np.asarray(table["flags"]) == 0 if "flags" in table.colnames else None
@@ -264,12 +259,12 @@ def stats_table(distortion=None, stars=None, model_psf=None, galaxies=None, *,
     if galaxies is not None:
         g = galaxies
         ok = (np.asarray(g["flags"]) & bad_bits) == 0
-        for sample, stages in (("small", ("", "d", "d,a")), ("large", ("", "d", "d,a", "d,a,i"))):
+        for sample, stages in (("small", (Stage.RAW, Stage.D, Stage.DA)), ("large", tuple(Stage))):
             for stage in stages:
                 e1, e2 = _stage_columns(g, stage)
                 with np.errstate(invalid="ignore"):
                     keep = ok & np.asarray(g[sample], bool) & (np.hypot(e1, e2) < e_max)
-                rows.append(stats_row(f"{sample} galaxies", stage, e1, e2, g["x"], g["y"], g["chip"],
+                rows.append(stats_row(f"{sample} galaxies", stage.label, e1, e2, g["x"], g["y"], g["chip"],
                                       chips=chips, mask=keep))
     table = Table(rows=[[row[c] for c in STATS_COLUMNS] for row in rows] or None, names=STATS_COLUMNS,
                   dtype=[str, str, int] + [float] * 9)

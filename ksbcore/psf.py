@@ -53,6 +53,7 @@ from .distortion import undistort_moments
 from .errors import DataError
 from .shapes import is_positive_definite
 from .tensors import QUAD_SUFFIXES, QUARTIC_SUFFIXES, quad_columns, quad_tensor, quartic_columns, quartic_tensor
+from .vocabulary import MOMENT_METHODS
 
 __all__ = ["psf_moments", "correct_psf_distortion", "psf_size_ellipticity", "invert_star_moments",
            "PSF_COLUMNS", "PASS_THROUGH"]
@@ -61,7 +62,7 @@ __all__ = ["psf_moments", "correct_psf_distortion", "psf_size_ellipticity", "inv
 PSF_COLUMNS = tuple("p" + s for s in QUAD_SUFFIXES + QUARTIC_SUFFIXES)
 #: Columns copied unchanged from the star table when present.
 PASS_THROUGH = ("id", "x", "y", "chip", "mag", "flux")
-_METHODS = ("improved", "paper")
+_METHODS = MOMENT_METHODS
 
 
 def psf_size_ellipticity(p11, p12, p22):

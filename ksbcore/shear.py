@@ -17,15 +17,20 @@ handedness; it is reported as a check, not used.  The shear is
 """
 
 import numpy as np
+from astropy.table import Table
 
+from . import flags as F
+from ._callable import make_callable
 from .errors import DataError
 
-__all__ = ["shear", "compare_to_truth", "SHEAR_KEYS"]
+__all__ = ["shear", "shear_table", "compare_to_truth", "SHEAR_KEYS", "SHEAR_TABLE_COLUMNS"]
 
 #: Keys of the dict :func:`shear` returns.
 SHEAR_KEYS = ("n", "n_rejected", "G", "G_err", "G2", "G2_err", "gamma1", "gamma2", "gamma1_err", "gamma2_err",
               "gamma1_err_full", "gamma2_err_full", "e1_mean", "e2_mean", "e1_err", "e2_err", "sigma_e")
 _NEEDED = ("e1", "e2", "lam", "mu1", "mu2", "flags")
+#: Columns of :func:`shear_table` (``shear.ecsv``), before the truth's.
+SHEAR_TABLE_COLUMNS = ("pointing", "chip", "n", "G", "gamma1", "gamma2", "gamma1_err", "gamma2_err")
 
 
 def _mean_and_error(x, w):
@@ -175,3 +180,72 @@ def compare_to_truth(table):
     out.update(chi2=out["chi2_1"] + out["chi2_2"], dof=2 * n, m=float(m), m_err=float(np.sqrt(cov[0, 0])),
                c1=float(c1), c1_err=float(np.sqrt(cov[1, 1])), c2=float(c2), c2_err=float(np.sqrt(cov[2, 2])))
     return out
+
+
+def shear_table(galaxies, *, chips, e_max, sample="large", truth=None):
+    """``shear.ecsv``: the shear of each pointing and chip (eq:gamma_epsilon, :func:`shear`).
+
+    Parameters
+    ----------
+    galaxies : Table
+        Corrected galaxies (:meth:`ksbcore.pipeline.Pipeline.galaxies`):
+        ``pointing, chip, flags``, the final stage ``e1_dai, e2_dai``,
+        ``lam_final, mu1_final, mu2_final, nu1_final, nu2_final, d2_final``,
+        ``omega_g`` and the boolean subsamples ``small, large``.
+    chips : sequence of int
+        Chips, one row each per pointing (in this order).
+    e_max : float
+        Galaxies with final ``|e| < e_max`` and no ``BAD_MOMENTS`` bit are used.
+    sample : {"large", "small", "all"}
+        Size subsample used.
+    truth : Table or None
+        ``pointing, chip, gamma1_true, gamma2_true`` (a simulation's input
+        shear): adds those columns and, in ``meta``, the fit of
+        :func:`compare_to_truth` as ``truth_fit`` (or why there is none as
+        ``truth_fit_error``).
+
+    Returns
+    -------
+    Table
+        :data:`SHEAR_TABLE_COLUMNS`, one row per pointing (sorted) and chip;
+        ``n = 0`` and NaN where a chip has no galaxy; ``meta["sample"]``
+        says which galaxies.
+    """
+    with np.errstate(invalid="ignore"):
+        keep = np.hypot(galaxies["e1_dai"], galaxies["e2_dai"]) < e_max
+    keep &= (np.asarray(galaxies["flags"]) & F.BAD_MOMENTS) == 0
+    if sample != "all":
+        keep &= np.asarray(galaxies[sample], bool)
+    keep &= np.isin(galaxies["chip"], chips)
+    sub = galaxies[keep]
+    final = Table({"e1": sub["e1_dai"], "e2": sub["e2_dai"], "lam": sub["lam_final"],
+                   "mu1": sub["mu1_final"], "mu2": sub["mu2_final"], "nu1": sub["nu1_final"],
+                   "nu2": sub["nu2_final"], "omega_g": sub["omega_g"], "d2": sub["d2_final"],
+                   "flags": np.zeros(len(sub), np.int64)})
+    rows = []
+    pointing = np.asarray(sub["pointing"]).astype(str)
+    chip = np.asarray(sub["chip"], int)
+    for p in sorted(set(np.asarray(galaxies["pointing"]).astype(str))):
+        for c in chips:
+            sel = (pointing == p) & (chip == c)
+            s = shear(final[sel]) if sel.any() else {"n": 0}
+            rows.append((p, c, int(s["n"]), *(float(s.get(k, np.nan)) for k in
+                         ("G", "gamma1", "gamma2", "gamma1_err", "gamma2_err"))))
+    table = Table(rows=rows or None, names=SHEAR_TABLE_COLUMNS,
+                  dtype=(str, int, int, float, float, float, float, float))
+    if truth is not None:
+        lookup = {(str(t["pointing"]), int(t["chip"])): (float(t["gamma1_true"]), float(t["gamma2_true"]))
+                  for t in truth}
+        values = np.array([lookup.get((str(r["pointing"]), int(r["chip"])), (np.nan, np.nan)) for r in table])
+        table["gamma1_true"] = values[:, 0] if len(table) else np.zeros(0)
+        table["gamma2_true"] = values[:, 1] if len(table) else np.zeros(0)
+        try:
+            table.meta["truth_fit"] = compare_to_truth(table)
+        except DataError as exc:
+            table.meta["truth_fit_error"] = str(exc)
+    table.meta["sample"] = f"{sample} galaxies, stage d,a,i, |e| < {e_max}"
+    return table
+
+
+# ksbcore.shear is this module, and calling it calls shear() (ksbcore._callable)
+make_callable(__name__)

@@ -34,11 +34,9 @@ from .correct import correct_stages
 from .diagnostics import comb_model
 from .moments import measure_moments
 from .psf import correct_psf_distortion, psf_moments
+from .vocabulary import Stage
 
-__all__ = ["what_if", "weighted_ellipticity", "STAGE_NAMES"]
-
-#: correct_stages keys -> the labels the paper's tab:stats uses.
-STAGE_NAMES = {"raw": "raw", "d": "d", "da": "d,a", "dai": "d,a,i"}
+__all__ = ["what_if", "weighted_ellipticity"]
 FLUX = 1.0e4  # counts of the rendered galaxy and star (noiseless)
 
 
@@ -155,9 +153,10 @@ def what_if(d, e_gal=(0.0, 0.0), g=0.9, e_psf=(0.05, 0.0), gamma=(0.05, 0.0), *,
             "da": comb_model(dprime, g_model, 0.0, 0.5 * e_lensed),
             "dai": e_lensed}
     rows = []
-    for key, label in STAGE_NAMES.items():
+    for stage in Stage:
+        key = stage.key
         tab = stages[key]
-        rows.append((label, float(tab["e1"][0]), float(tab["e2"][0]), *map(float, ideal[key]),
+        rows.append((stage.title, float(tab["e1"][0]), float(tab["e2"][0]), *map(float, ideal[key]),
                      *map(float, comb[key]), float(tab["omega_g"][0]), int(tab["flags"][0])))
     table = Table(rows=rows, names=("stage", "e1", "e2", "e1_ideal", "e2_ideal", "e1_comb", "e2_comb",
                                     "omega_g", "flags"))

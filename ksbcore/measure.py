@@ -1,0 +1,78 @@
+"""Moments of every catalogue object of a field, on its chip, after the sky.
+
+The field measurement shared by the star fields, the galaxy pointings
+(:mod:`ksbcore.pointing`) and ``ksbcore measure``: per chip, the sky level
+and the pixel noise are estimated robustly (:func:`sky_and_noise`), the sky is
+subtracted and :func:`ksbcore.moments.measure_moments` measures every object
+with errors from that noise.  Pixels: :mod:`ksbcore.conventions`.
+"""
+
+import numpy as np
+from astropy.table import vstack
+
+from .errors import DataError
+from .moments import measure_moments
+
+__all__ = ["measure_field", "sky_and_noise"]
+
+
+def _image_arrays(images):
+    return {int(c): np.asarray(getattr(im, "data", im), dtype=float) for c, im in images.items()}
+
+
+def sky_and_noise(image):
+    """Sky level and pixel-noise rms of a sparse image, image units.
+
+    The median and 1.4826 x the median absolute deviation of every 4th pixel
+    along x and y, recomputed twice without the pixels more than 3 sigma above the
+    sky (the objects).  For a sky-subtracted or noiseless image the sky is ~0
+    and subtracting it changes nothing.
+    """
+    sample = image[::4, ::4].ravel()  # 40,000 pixels of a WFPC2 chip: ample for a median
+    sample = sample[np.isfinite(sample)]
+    if sample.size == 0:
+        return 0.0, 0.0
+    sky, sigma = np.median(sample), 1.4826 * np.median(np.abs(sample - np.median(sample)))
+    for _ in range(2):
+        kept = sample[sample < sky + 3 * sigma] if sigma > 0 else sample
+        if kept.size == 0:
+            break
+        sky = np.median(kept)
+        sigma = 1.4826 * np.median(np.abs(kept - sky))
+    return float(sky), float(sigma)
+
+
+def _chip_rows(catalogue, images, name):
+    chips = np.asarray(catalogue["chip"], int)
+    unknown = sorted(set(np.unique(chips).tolist()) - set(images))
+    if unknown:
+        raise DataError(f"{name}: catalogue chip(s) {unknown} not in the image (has {sorted(images)})")
+    return {c: np.flatnonzero(chips == c) for c in images if np.any(chips == c)}
+
+
+def measure_field(images, catalogue, omega, name="catalogue"):
+    """Moments of every catalogue object on its chip, in catalogue order, after
+    subtracting each chip's sky, with pixel-noise errors from its robust noise
+    estimate (:func:`sky_and_noise`; columns ``sky``, ``noise``)."""
+    arrays = _image_arrays(images)
+    omega = np.broadcast_to(np.asarray(omega, float), (len(catalogue),))
+    pieces, order = [], []
+    for chip, rows in _chip_rows(catalogue, arrays, name).items():
+        sky, sigma = sky_and_noise(arrays[chip])
+        image = arrays[chip] - sky
+        table = measure_moments(image, np.asarray(catalogue["x"], float)[rows],
+                                np.asarray(catalogue["y"], float)[rows], omega[rows], variance=sigma**2)
+        table["chip"] = np.full(rows.size, chip)
+        table["sky"] = np.full(rows.size, sky)
+        table["noise"] = np.full(rows.size, sigma)
+        pieces.append(table)
+        order.append(rows)
+    if not pieces:
+        raise DataError(f"{name}: no objects on any chip")
+    out = vstack(pieces, metadata_conflicts="silent")
+    out = out[np.argsort(np.concatenate(order), kind="stable")]
+    for col in ("id", "mag", "area", "kind"):
+        if col in catalogue.colnames:
+            out[col] = catalogue[col]
+    return out
+
