@@ -29,7 +29,8 @@ import numpy as np
 from astropy.table import vstack
 
 from ksbcore.moments import measure_moments
-from ksbcore.pipeline import Params, select_stars
+from ksbcore.params import Params
+from ksbcore.selection import select_stars
 from ksbcore.psf import psf_moments
 from ksbcore.shapes import rotate_ellipticity
 from ksbcore.simulate.fields import DEFAULT_SEED, STAR_FIELDS, SimConfig, _KIND_STARS, _rng, star_field_chip

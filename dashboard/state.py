@@ -1,29 +1,52 @@
 """The dashboard's controls: one ``param.Parameterized`` whose parameters mirror
-:class:`ksbcore.pipeline.Params`, plus display-only settings.
+:class:`ksbcore.params.Params`, plus display-only settings.
 
 Every parameter has a ``label`` (the widget's name) and a ``doc`` (its
-tooltip).  :meth:`DashboardState.to_params` builds the ``Params`` the pipeline
-runs with; :data:`PIPELINE_PARAMETERS` and :data:`EXPENSIVE` say which changes
-re-run what.  :meth:`DashboardState.sync_url` keeps every parameter in the
+tooltip).  The pipeline's are generated from their declaration in
+:mod:`ksbcore.params` (label, unit, help, control range, choices) by
+:func:`pipeline_parameter`.  :meth:`DashboardState.to_params` builds the
+``Params`` the pipeline runs with; :data:`PIPELINE_PARAMETERS` and
+:data:`EXPENSIVE` (from the same declarations) say which changes re-run what.  :meth:`DashboardState.sync_url` keeps every parameter in the
 page's URL, so that a link reproduces the view.
 """
 
 import param
 
+from ksbcore import params as kp
 from ksbcore import wfpc2
+from ksbcore.vocabulary import Stage
 
 COMBINED = "combined"
-STAGES = ("raw", "d", "d,a", "d,a,i")
+STAGES = tuple(s.title for s in Stage)
 VIEWS = ("distortion", "psf", "psf_qa", "profiles", "galaxies", "corrections", "table", "validity", "shear",
          "teaching")
 
+#: Params fields with a control of the same name (``star_field`` chooses ``star_fields``).
+MIRRORED = ("omega_star", "weight_rule", "omega_min", "omega_fixed", "fit_order", "method", "distortion",
+            "small_range", "large_min", "e_max", "radial_bins", "chips")
 #: Parameters that change the pipeline's Params (the rest only change the display).
-PIPELINE_PARAMETERS = ("star_field", "omega_star", "weight_rule", "omega_min", "omega_fixed", "fit_order",
-                       "method", "distortion", "small_range", "large_min", "e_max", "radial_bins", "chips")
+PIPELINE_PARAMETERS = ("star_field", *MIRRORED)
 #: Pipeline parameters that re-measure or re-fit (seconds, not milliseconds):
 #: the page shows a loading indicator while they recompute.
-EXPENSIVE = ("star_field", "omega_star", "weight_rule", "omega_min", "omega_fixed", "fit_order", "method",
-             "distortion", "chips")
+EXPENSIVE = ("star_field", *(n for n in MIRRORED if kp.spec(n).expensive))
+
+
+def pipeline_parameter(name, **overrides):
+    """A ``param`` parameter for the pipeline parameter ``name``, from its
+    declaration (:func:`ksbcore.params.spec`): default, label with unit, help,
+    the control range (soft bounds) and step, or the choices."""
+    spec = kp.spec(name)
+    kwargs = {"default": getattr(kp.Params(), name), "doc": spec.help,
+              "label": f"{spec.label} ({spec.unit})" if spec.unit else spec.label}
+    allowed = spec.allowed()
+    if allowed:
+        return param.Selector(objects=list(allowed), **{**kwargs, **overrides})
+    kwargs["bounds"] = spec.soft_bounds
+    if spec.kind == "int":
+        return param.Integer(**{**kwargs, **overrides})
+    if spec.kind == "floats" and spec.length == 2:
+        return param.Range(**{**kwargs, **overrides})
+    return param.Number(step=spec.step, **{**kwargs, **overrides})
 
 
 class DashboardState(param.Parameterized):
@@ -37,37 +60,22 @@ class DashboardState(param.Parameterized):
     star_field = param.Selector(default=COMBINED, objects=[COMBINED, "M4", "NGC6572"], label="Star field",
                                 doc="Star field(s) whose stars build the PSF model; 'combined' uses every "
                                     "star field, as the paper combines M4 and NGC 6572.")
-    omega_star = param.Number(default=2.0, bounds=(1.0, 4.0), step=0.25, label="ω* star weight width (px)",
-                              doc="Width of the Gaussian weight for star moments, pixels (paper: 2).")
-    fit_order = param.Integer(default=5, bounds=(0, 7), label="PSF fit order",
-                              doc="Order of the polynomial in chip position fitted to each PSF moment, per "
-                                  "chip (paper: 5).")
-    method = param.Selector(default="improved", objects=["improved", "paper"], label="Method",
-                            doc="'paper': the paper's series for the weight and isotropic corrections; "
-                                "'improved': exact Gaussian inversions (see ksbcore.psf, ksbcore.correct).")
-    distortion = param.Selector(default=wfpc2.DEFAULT_SOLUTION, objects=[*wfpc2.SOLUTIONS, "none"],
-                                label="Camera distortion solution",
-                                doc="Published WFPC2 distortion polynomial used for the d correction "
-                                    "('none' for data without camera distortion).")
+    omega_star = pipeline_parameter("omega_star")
+    fit_order = pipeline_parameter("fit_order")
+    method = pipeline_parameter("method")
+    distortion = pipeline_parameter("distortion")
     # --- galaxies -------------------------------------------------------------
-    weight_rule = param.Selector(default="rrg", objects=["rrg", "fixed"], label="Galaxy weight rule",
-                                 doc="'rrg': omega = max(omega_min, sqrt(A / pi)) from the detection area A "
-                                     "(the paper's rule); 'fixed': omega = omega_fixed for every galaxy.")
-    omega_min = param.Number(default=2.0, bounds=(1.0, 4.0), step=0.25, label="ω min (px)",
-                             doc="Lower bound of the 'rrg' galaxy weight width, pixels (paper: 2, as ω*).")
-    omega_fixed = param.Number(default=2.0, bounds=(1.0, 6.0), step=0.25, label="ω fixed (px)",
-                               doc="Galaxy weight width of the 'fixed' rule, pixels.")
-    small_range = param.Range(default=(1.0, 1.5), bounds=(0.5, 4.0), label="Small galaxies d' (px)",
-                              doc="Observed radius d' bounds of the small-galaxy subsample, pixels "
-                                  "(paper: 1.0 < d' < 1.5).")
-    large_min = param.Number(default=1.5, bounds=(0.5, 4.0), step=0.05, label="Large galaxies d' > (px), table",
-                             doc="Lower d' bound of the large galaxies in tab:stats, pixels (paper: 1.5).")
+    weight_rule = pipeline_parameter("weight_rule")
+    omega_min = pipeline_parameter("omega_min")
+    omega_fixed = pipeline_parameter("omega_fixed")
+    small_range = pipeline_parameter("small_range")
+    large_min = pipeline_parameter("large_min", label="Large galaxies d' > (px), table",
+                                   doc="Lower d' bound of the large galaxies in tab:stats, pixels (paper: 1.5).")
     large_min_figures = param.Number(default=1.2, bounds=(0.5, 4.0), step=0.05,
                                      label="Large galaxies d' > (px), figures",
                                      doc="Lower d' bound of the large galaxies in fig:er_large and "
                                          "fig:correction_large, pixels (paper: 1.2).")
-    e_max = param.Number(default=1.0, bounds=(0.1, 2.0), step=0.05, label="e < cut",
-                         doc="Keep galaxies with |e| below this at the stage plotted (paper: 1).")
+    e_max = pipeline_parameter("e_max", doc="Keep galaxies with |e| below this at the stage plotted (paper: 1).")
     # --- display ----------------------------------------------------------------
     stages = param.ListSelector(default=list(STAGES), objects=list(STAGES), label="Correction stages shown",
                                 doc="Stages drawn in the before/after views: raw, d (camera distortion), "
@@ -77,9 +85,7 @@ class DashboardState(param.Parameterized):
                                    "(fig:er_small / fig:er_large, fig:correction_small / _large).")
     chips = param.ListSelector(default=list(wfpc2.WF_CHIPS), objects=list(wfpc2.WF_CHIPS), label="Chips",
                                doc="WF chips included in the profiles, statistics and whiskers.")
-    radial_bins = param.Integer(default=8, bounds=(2, 20), label="Radial bins",
-                                doc="Number of equal bins in radius from the chip centre (0 to the corner, "
-                                    "566 px) for the rotated-ellipticity profiles.")
+    radial_bins = pipeline_parameter("radial_bins")
     whisker_scale = param.Number(default=40.0, bounds=(10.0, 200.0), step=5.0, label="Whisker scale (px)",
                                  doc="Length on the plot, WF pixels, of the scale-key whisker (|e| = 0.1 "
                                      "for PSFs and their residuals, 0.01 for the camera distortion).")
@@ -137,16 +143,10 @@ class DashboardState(param.Parameterized):
         return (self.star_field,)
 
     def to_params(self):
-        """The :class:`ksbcore.pipeline.Params` of the current choices."""
-        from ksbcore.pipeline import Params
-
+        """The :class:`ksbcore.params.Params` of the current choices."""
         chips = self.chips or list(wfpc2.WF_CHIPS)  # no chip ticked: all of them, not an empty table
-        return Params(star_fields=self.star_fields(), omega_star=float(self.omega_star),
-                      weight_rule=self.weight_rule, omega_min=float(self.omega_min),
-                      omega_fixed=float(self.omega_fixed), fit_order=int(self.fit_order), method=self.method,
-                      distortion=self.distortion, small_range=tuple(float(v) for v in self.small_range),
-                      large_min=float(self.large_min), e_max=float(self.e_max),
-                      radial_bins=int(self.radial_bins), chips=tuple(sorted(int(c) for c in chips)))
+        values = {name: getattr(self, name) for name in MIRRORED}
+        return kp.Params(**{**values, "star_fields": self.star_fields(), "chips": sorted(int(c) for c in chips)})
 
     def url_parameters(self):
         """Parameter name -> URL query key for every synced parameter."""

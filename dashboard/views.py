@@ -19,8 +19,10 @@ from astropy.table import Table, vstack
 
 from ksbcore import diagnostics
 from ksbcore import flags as fl
+from ksbcore.vocabulary import Stage
 
-STAGE_SUFFIX = {"raw": "", "d": "_d", "d,a": "_da", "d,a,i": "_dai"}
+#: Stage title -> column suffix (:class:`ksbcore.vocabulary.Stage`).
+STAGE_SUFFIX = {s.title: s.suffix for s in Stage}
 
 
 def _piece(method):

@@ -52,7 +52,8 @@ class CorrectionStrategy:
         phi : (N, 2, 2) array or None
             Camera distortion at each object (None: no camera distortion).
         stages : str
-            Letters of the stages to apply, e.g. ``"dai"`` or ``"da"``.
+            Letters of the last stage to reach (:attr:`Stage.letters`):
+            ``"dai"`` for galaxies, ``"da"`` for stars corrected as galaxies.
 
         Returns
         -------
@@ -72,6 +73,7 @@ class MomentStrategy(CorrectionStrategy):
         return psf_moments(stars, omega_star, method=self.name)
 
     def correct(self, moments, psf, phi, stages):
+        Stage.parse(stages)  # the stages of the pipeline only (not e.g. "ai")
         tables = _correct.correct_stages(moments, psf, phi=phi, stages=stages, method=self.name)
         return {Stage.parse(key): table for key, table in tables.items() if key != Stage.RAW.key}
 

@@ -382,7 +382,7 @@ def measure_facts(directory, omega_star=2.0):
     """The numbers the README reports, measured on a written data set.
 
     Star fields: per field the raw star moments at ``omega_star`` of the
-    stars the pipeline's selection keeps (:func:`ksbcore.pipeline.select_stars`),
+    stars the pipeline's selection keeps (:func:`ksbcore.selection.select_stars`),
     mean ``e1r, e2r, e1, e2``, the median PSF radius ``g`` (eq:pij_decomp,
     with the paper's eq:pij_correction; ``g_improved`` with the exact
     Gaussian inversion of :func:`ksbcore.psf.psf_moments`) and the kept
@@ -599,7 +599,7 @@ images cannot be quantised (no noise) and are stored losslessly.
 
 ## Measured facts (computed on these files when they were written)
 
-Star fields, stars kept by `ksbcore.pipeline.select_stars` (default
+Star fields, stars kept by `ksbcore.selection.select_stars` (default
 parameters), raw moments at omega* = 2 px (rotated e about the chip centre;
 g: median PSF radius of eq:pij_decomp with the paper's eq:pij_correction,
 and with the exact Gaussian inversion of `ksbcore.psf.psf_moments`):
