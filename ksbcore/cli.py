@@ -5,8 +5,12 @@
     object on its chip; writes one row per input object, in input order.
 ``ksbcore run [--data DIR] --out DIR``
     The whole RRG chain on a data set (the shipped sample data by default).
-``ksbcore simulate [--out DIR]``
-    Regenerate the simulated WFPC2 sample data (needs the ``sim`` extra).
+``ksbcore simulate [--out DIR] [--archival]``
+    Regenerate the simulated WFPC2 sample data (needs the ``sim`` extra);
+    ``--archival`` writes the same scenes as archival-format exposures.
+``ksbcore prepare RAW... --out DIR``
+    Archival WFPC2 exposures (with their data-quality files) to a data set
+    (:mod:`ksbcore.archival`).
 
 Errors reach the user as one line on stderr and exit status 2 (1 for an
 internal error, whose traceback ``KSBCORE_DEBUG=1`` shows), never a traceback.
@@ -68,7 +72,34 @@ def _parser():
     simulate.add_argument("--pointings", type=int, default=None,
                           help="number of Survey-Strip-like pointings (default: as shipped; 28 is the full strip)")
     simulate.add_argument("--quiet", action="store_true", help="no progress bar")
+    simulate.add_argument("--archival", action="store_true",
+                          help="write the scenes as archival-format WFPC2 exposures (CR-split pairs with cosmic "
+                               "rays, hot pixels, saturated stars, data-quality files) for `ksbcore prepare`")
+    _add_prepare(sub)
     return parser
+
+
+def _add_prepare(sub):
+    prepare = sub.add_parser("prepare", help="archival WFPC2 exposures to a data set",
+                             description="Group WFPC2 exposures by target and filter, combine CR-split exposures "
+                                         "with cosmic-ray rejection, mask data-quality flags, detect with sep, "
+                                         "separate stars from galaxies, mask saturated stars, bleed columns, "
+                                         "spikes, edges and the vignetted strip, and write a data set "
+                                         "(dataset.toml, images, catalogues) for `ksbcore run`.")
+    prepare.add_argument("raw", nargs="+", help="science exposures (*_c0m.fits / *_c0f.fits, multi-extension); "
+                                                 "their *_c1m / *_c1f data-quality files are found beside them "
+                                                 "or may be listed too")
+    prepare.add_argument("--out", required=True, help="data set directory to write")
+    prepare.add_argument("--no-dq", action="store_true",
+                         help="go on when a data-quality file is missing (bad pixels unmasked; objects flagged)")
+    prepare.add_argument("--stars", action="append", default=[], metavar="FIELD",
+                         help="treat FIELD (its TARGNAME) as a star field for the PSF model (default: decided "
+                              "from its detections); repeatable")
+    prepare.add_argument("--galaxies", action="append", default=[], metavar="FIELD",
+                         help="treat FIELD as a galaxy field; repeatable")
+    prepare.add_argument("--truth", default=None, help="input-shear table of simulated exposures to record in "
+                                                       "the manifest (pointing, chip, gamma1_true, gamma2_true)")
+    prepare.add_argument("--overwrite", action="store_true", help="replace an existing data set in --out")
 
 
 def _measure(args):
@@ -142,13 +173,32 @@ def _simulate(args):
         from .simulate import make_sample_data
     except ImportError as exc:
         raise KsbcoreError(f"ksbcore simulate needs the sim extra (pip install 'ksbcore[sim]'): {exc}") from None
+    if args.archival:
+        from .simulate.archival import make_archival_exposures
+
+        if args.out is None:
+            raise KsbcoreError("--archival needs --out DIR (the shipped sample data are not archival exposures)")
+        kwargs = {key: value for key, value in (("seed", args.seed), ("n_pointings", args.pointings))
+                  if value is not None}
+        say = None if args.quiet else (lambda message: print(message, file=sys.stderr))
+        out = make_archival_exposures(args.out, progress=say, **kwargs)
+        print(f"wrote simulated archival-format WFPC2 exposures to {out}/raw (NOT HST data)")
+        return
     kwargs = {key: value for key, value in (("seed", args.seed), ("n_pointings", args.pointings))
               if value is not None}
     out = make_sample_data(args.out, progress=not args.quiet, **kwargs)
     print(f"wrote the simulated sample data to {out}")
 
 
-COMMANDS = {"measure": _measure, "run": _run, "simulate": _simulate}
+def _prepare(args):
+    from .archival import PrepareOptions, prepare
+
+    options = PrepareOptions(allow_missing_dq=args.no_dq, star_fields=tuple(args.stars),
+                             galaxy_fields=tuple(args.galaxies), truth=args.truth, overwrite=args.overwrite)
+    prepare(args.raw, args.out, options)
+
+
+COMMANDS = {"measure": _measure, "run": _run, "simulate": _simulate, "prepare": _prepare}
 
 
 def main(argv=None):

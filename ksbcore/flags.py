@@ -22,6 +22,19 @@ OFF_IMAGE = 1 << 7
 PSF_INVALID = 1 << 8
 CORRECTION_FAILED = 1 << 9
 STAR_REJECTED = 1 << 10
+# Reasons ``ksbcore prepare`` gives for masking or rejecting a detection
+# (ksbcore.archival); high bits, so the chain's own list can grow below them.
+DQ_BAD_PIXEL = 1 << 20
+NO_CR_REJECTION = 1 << 21
+SATURATED = 1 << 22
+NEAR_SATURATED_STAR = 1 << 23
+BLEED_COLUMN = 1 << 24
+DIFFRACTION_SPIKE = 1 << 25
+CHIP_EDGE = 1 << 26
+VIGNETTED = 1 << 27
+CLASSIFIED_STAR = 1 << 28
+ARTEFACT = 1 << 29
+NO_DQ_FILE = 1 << 30
 
 FLAG_BITS = {
     "EDGE": (EDGE, "stamp runs off or across the image edge"),
@@ -35,6 +48,17 @@ FLAG_BITS = {
     "PSF_INVALID": (PSF_INVALID, "PSF moments could not be computed or evaluated here"),
     "CORRECTION_FAILED": (CORRECTION_FAILED, "a correction stage gave a non-positive-definite tensor or non-finite value"),
     "STAR_REJECTED": (STAR_REJECTED, "star rejected by the selection (saturated, faint, close pair, clipped)"),
+    "DQ_BAD_PIXEL": (DQ_BAD_PIXEL, "a pixel near the object is bad in the data-quality file or in every exposure"),
+    "NO_CR_REJECTION": (NO_CR_REJECTION, "a single exposure: cosmic rays could not be rejected"),
+    "SATURATED": (SATURATED, "the object has saturated pixels"),
+    "NEAR_SATURATED_STAR": (NEAR_SATURATED_STAR, "inside the halo of a saturated star"),
+    "BLEED_COLUMN": (BLEED_COLUMN, "on or next to a saturated star's bleed column"),
+    "DIFFRACTION_SPIKE": (DIFFRACTION_SPIKE, "on a saturated star's diffraction spike"),
+    "CHIP_EDGE": (CHIP_EDGE, "its measurement stamp crosses the chip edge"),
+    "VIGNETTED": (VIGNETTED, "in the pyramid's vignetted strip along the x = 0 or y = 0 edge"),
+    "CLASSIFIED_STAR": (CLASSIFIED_STAR, "on the stellar locus of size against magnitude: a star, not a galaxy"),
+    "ARTEFACT": (ARTEFACT, "smaller than the stellar locus: a hot pixel or cosmic-ray residual"),
+    "NO_DQ_FILE": (NO_DQ_FILE, "no data-quality file: bad pixels are unknown"),
 }
 
 #: Bits that make a moment measurement unusable.

@@ -1,0 +1,141 @@
+"""Combining CR-split exposures with cosmic-ray rejection.
+
+The method of STSDAS ``crrej`` (which the WFPC2 pipeline applied to
+CR-split pairs), vectorised over whole chips:
+
+1. a first estimate of each pixel's count rate: the minimum over the
+   exposures for two, the median for more (a cosmic ray only adds charge);
+2. each exposure's pixel is a cosmic ray if it exceeds the estimate scaled to
+   its exposure time by more than ``sigmas[i]`` times the expected noise,
+   ``sigma^2 = (RN/g)^2 + model/g + (scale_noise * model)^2`` in DN (read
+   noise RN in e-, gain g in e-/DN from the header, the Poisson term of the
+   model itself, and a fraction for small misalignments of bright sources);
+   pixels next to a cosmic ray are rejected at ``grow_sigma``;
+3. the estimate is re-made as the exposure-time-weighted mean of the pixels
+   kept, and 2 repeats with the next threshold.
+
+Pixels that data-quality bits mark bad are never used.  A pixel with no
+usable sample left is NaN in the result and set in ``no_data``.
+"""
+
+import dataclasses
+import warnings
+
+import numpy as np
+
+from ..errors import DataError
+
+__all__ = ["CombineResult", "combine_exposures", "DEFAULT_SIGMAS"]
+
+#: Rejection thresholds of the iterations, noise sigmas (crrej's "sigmas").
+DEFAULT_SIGMAS = (6.0, 4.0)
+
+
+@dataclasses.dataclass(frozen=True)
+class CombineResult:
+    """A chip combined from its exposures.
+
+    Attributes
+    ----------
+    data : ndarray
+        DN in the total exposure time (sum of the exposures), NaN where no
+        sample was usable.
+    exptime_s : float
+        Total exposure time.
+    cosmic_rays : ndarray of bool, shape (n_exposures, ny, nx)
+        Samples rejected as cosmic rays.
+    no_data : ndarray of bool
+        Pixels with no usable sample.
+    n_used : ndarray of int
+        Samples used per pixel.
+    read_noise_dn : float
+        Read noise of the combined image, DN (the exposures' in quadrature,
+        scaled to the total exposure time).
+    """
+
+    data: np.ndarray
+    exptime_s: float
+    cosmic_rays: np.ndarray
+    no_data: np.ndarray
+    n_used: np.ndarray
+    read_noise_dn: float
+
+
+def _neighbours(mask):
+    """Pixels 8-adjacent to a True pixel (excluding it)."""
+    padded = np.pad(mask, 1)
+    ny, nx = mask.shape
+    grown = np.zeros_like(mask)
+    for j in range(3):
+        for i in range(3):
+            grown |= padded[j:j + ny, i:i + nx]
+    return grown & ~mask
+
+
+def combine_exposures(data, exptime_s, gain, read_noise_e, bad=None, sigmas=DEFAULT_SIGMAS, grow_sigma=2.5,
+                      scale_noise=0.05):
+    """Combine CR-split exposures of one chip, rejecting cosmic rays.
+
+    Parameters
+    ----------
+    data : sequence of 2-D arrays
+        Each exposure, DN (sky included), the same shape.
+    exptime_s : sequence of float
+        Exposure times, seconds.
+    gain : float
+        Electrons per DN (header ``ATODGAIN``).
+    read_noise_e : float
+        Read noise per exposure, electrons.
+    bad : sequence of 2-D bool arrays, optional
+        Samples not to use (data-quality bits).
+    sigmas : sequence of float
+        Rejection thresholds, one per iteration.
+    grow_sigma : float
+        Threshold for the neighbours of a rejected pixel.
+    scale_noise : float
+        Fraction of the model added to the noise in quadrature.
+
+    Returns
+    -------
+    CombineResult
+    """
+    stack = np.asarray(np.stack([np.asarray(d, float) for d in data]))
+    n = stack.shape[0]
+    t = np.asarray(exptime_s, float).reshape(n, 1, 1)
+    if np.any(t <= 0):
+        raise DataError(f"exposure times {list(np.ravel(t))} s: all must be positive")
+    if gain <= 0 or read_noise_e < 0:
+        raise DataError(f"gain {gain} e-/DN, read noise {read_noise_e} e-: gain must be positive")
+    usable = np.isfinite(stack)
+    if bad is not None:
+        usable &= ~np.asarray(np.stack(bad), bool)
+    rate = np.where(usable, stack / t, np.nan)
+    cosmic = np.zeros(stack.shape, bool)
+    if n == 1:
+        estimate = rate[0]
+    else:
+        with warnings.catch_warnings():  # all-NaN pixels (bad in every exposure) stay NaN
+            warnings.simplefilter("ignore", RuntimeWarning)
+            estimate = np.nanmin(rate, axis=0) if n == 2 else np.nanmedian(rate, axis=0)
+        rn_dn = read_noise_e / gain
+        for k in sigmas:
+            model = estimate[None] * t
+            sigma = np.sqrt(rn_dn ** 2 + np.clip(model, 0, None) / gain + (scale_noise * model) ** 2)
+            with np.errstate(invalid="ignore"):
+                excess = (stack - model) / sigma
+                hit = usable & (excess > k)
+                for e in range(n):
+                    hit[e] |= usable[e] & _neighbours(hit[e]) & (excess[e] > grow_sigma)
+            cosmic = hit
+            keep = usable & ~cosmic
+            total_t = np.sum(np.where(keep, t, 0.0), axis=0)
+            with np.errstate(invalid="ignore", divide="ignore"):
+                estimate = np.where(total_t > 0, np.sum(np.where(keep, stack, 0.0), axis=0) / total_t, np.nan)
+    keep = usable & ~cosmic
+    n_used = keep.sum(axis=0)
+    t_total = float(t.sum())
+    combined = estimate * t_total
+    no_data = n_used == 0
+    combined[no_data] = np.nan
+    read_noise_dn = float(np.sqrt(n) * read_noise_e / gain)
+    return CombineResult(combined, t_total, cosmic, no_data, n_used, read_noise_dn)

@@ -1,0 +1,122 @@
+"""Sky, noise and source detection on a combined chip, with ``sep``.
+
+``sep`` is SExtractor's detection and photometry as a library (Barbary
+2016); the paper's catalogue came from FOCAS with "two contiguous pixels
+more than 3 sigma above the sky" (section "Survey Strip").  Here, as in the
+simulated sample data's catalogues: sep's 3x3 matched filter, then pixels
+above ``thresh`` times the pixel noise, at least ``minarea`` of them,
+multi-threshold deblending (32 levels, contrast 0.005) and cleaning.  The
+detection area ``area`` (pixels above the threshold) is the ``A`` of the
+weight rule ``omega = max(2, sqrt(A / pi))`` (section "w_choice").
+"""
+
+import numpy as np
+from astropy.table import Table
+
+from ..errors import KsbcoreError
+
+try:
+    import sep
+except ImportError:  # pragma: no cover - sep is a dependency; say so plainly if it is missing
+    sep = None
+
+__all__ = ["sky_and_noise", "detect", "DETECT_THRESH", "DETECT_MINAREA"]
+
+DETECT_THRESH = 1.5
+DETECT_MINAREA = 5
+
+
+def _need_sep():
+    if sep is None:
+        raise KsbcoreError("ksbcore prepare needs sep (pip install sep)")
+
+
+def sky_and_noise(image, mask=None, iterations=3, clip=3.0):
+    """Sky level and pixel-noise rms of a chip, image units.
+
+    The median and 1.4826 x the median absolute deviation of the unmasked,
+    finite pixels, repeated ``iterations`` times without the pixels more than
+    ``clip`` sigma from the sky (the objects).
+
+    Returns
+    -------
+    sky, sigma : float
+        NaN when no pixel is usable.
+    """
+    values = np.asarray(image, float)
+    good = np.isfinite(values)
+    if mask is not None:
+        good &= ~np.asarray(mask, bool)
+    sample = values[good]
+    if sample.size < 10:
+        return float("nan"), float("nan")
+    sky = np.median(sample)
+    sigma = 1.4826 * np.median(np.abs(sample - sky))
+    for _ in range(iterations):
+        kept = sample[np.abs(sample - sky) < clip * sigma] if sigma > 0 else sample
+        if kept.size < 10:
+            break
+        sky = np.median(kept)
+        sigma = 1.4826 * np.median(np.abs(kept - sky))
+    return float(sky), float(sigma)
+
+
+def detect(image, noise, mask=None, exptime_s=1.0, zeropoint_mag=np.nan, thresh=DETECT_THRESH,
+           minarea=DETECT_MINAREA):
+    """Detect and measure sources on a sky-subtracted chip.
+
+    Parameters
+    ----------
+    image : ndarray
+        Sky-subtracted DN, ``image[y, x]``; masked pixels may hold anything.
+    noise : float
+        Pixel noise rms, DN.
+    mask : ndarray of bool, optional
+        Pixels not to detect on (bad, no data).
+    exptime_s, zeropoint_mag : float
+        For ``mag = zeropoint - 2.5 log10(flux / exptime)`` (NaN zero point:
+        instrumental magnitude with zero point 0).
+
+    Returns
+    -------
+    catalogue : Table
+        One row per detection: ``x, y`` (0-based pixels, centres on
+        integers), ``area`` (detection area, px^2), ``flux`` and ``flux_err``
+        (Kron, 2.5 Kron radii, DN), ``snr``, ``mag``, ``r50`` (half-light
+        radius, px), ``peak`` (DN), ``a, b, theta`` (isophotal shape),
+        ``sep_flag``.
+    segmentation : ndarray of int
+        sep's segmentation map (0 = sky; object ``k`` is row ``k - 1``).
+    """
+    _need_sep()
+    data = np.ascontiguousarray(np.where(np.isfinite(image), image, 0.0), dtype=np.float64)
+    m = None if mask is None else np.ascontiguousarray(mask, dtype=bool)
+    if not (noise > 0):
+        return _empty(), np.zeros(data.shape, np.int32)
+    objects, segmap = sep.extract(data, thresh, err=float(noise), mask=m, minarea=minarea,
+                                  deblend_nthresh=32, deblend_cont=0.005, clean=True, segmentation_map=True)
+    if len(objects) == 0:
+        return _empty(), segmap
+    x, y, theta = (objects[k].astype(float) for k in ("x", "y", "theta"))
+    a, b = np.maximum(objects["a"].astype(float), 0.5), np.maximum(objects["b"].astype(float), 0.5)
+    kron, kflag = sep.kron_radius(data, x, y, a, b, theta, 6.0, mask=m)
+    kron = np.where(np.isfinite(kron) & (kron > 0), kron, 2.5)
+    flux, flux_err, fflag = sep.sum_ellipse(data, x, y, a, b, theta, 2.5 * np.maximum(kron, 1.4), err=float(noise),
+                                            mask=m, subpix=1)
+    r50, rflag = sep.flux_radius(data, x, y, 6.0 * a, 0.5, normflux=np.where(flux > 0, flux, 1.0), mask=m, subpix=5)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        zp = zeropoint_mag if np.isfinite(zeropoint_mag) else 0.0
+        mag = np.where(flux > 0, zp - 2.5 * np.log10(flux / exptime_s), np.nan)
+        snr = np.where(flux_err > 0, flux / flux_err, np.nan)
+    catalogue = Table({"x": x, "y": y, "area": objects["npix"].astype(int), "flux": flux, "flux_err": flux_err,
+                       "snr": snr, "mag": mag, "r50": np.asarray(r50, float), "peak": objects["peak"].astype(float),
+                       "a": a, "b": b, "theta": theta,
+                       "sep_flag": (objects["flag"] | kflag | fflag | rflag).astype(int)})
+    catalogue["x"].unit = catalogue["y"].unit = catalogue["r50"].unit = "pix"
+    return catalogue, segmap
+
+
+def _empty():
+    return Table(names=("x", "y", "area", "flux", "flux_err", "snr", "mag", "r50", "peak", "a", "b", "theta",
+                        "sep_flag"),
+                 dtype=(float, float, int, float, float, float, float, float, float, float, float, float, int))

@@ -1,0 +1,156 @@
+"""Pixel masks of a combined WFPC2 chip and the objects they touch.
+
+A chip's mask is an integer image whose bits are the :mod:`ksbcore.flags`
+reasons themselves, so that an object's flags are the OR of the mask over
+its measurement stamp:
+
+- ``DQ_BAD_PIXEL``: bad in the data-quality file, or no usable exposure;
+- ``SATURATED``: saturated pixels;
+- ``NEAR_SATURATED_STAR``: a disc about each saturated star, radius
+  ``4 + 1.5 sqrt(N_sat)`` px (``N_sat`` its saturated pixels): the wings the
+  PSF model cannot subtract;
+- ``BLEED_COLUMN``: each column a saturated star bled along, from 5 px
+  before to 5 px after its saturated run, and the columns either side;
+- ``DIFFRACTION_SPIKE``: the four spikes of the OTA spider, along the chip
+  diagonals (the spider is at 45 deg to the WF chips' axes: Tiny Tim's
+  ``.pup`` files, chip rotation 45 deg relative to the OTA), length
+  ``10 + 8 sqrt(N_sat)`` px (at most 300), 5 px wide;
+- ``CHIP_EDGE``: the ``edge_px`` outermost rows and columns;
+- ``VIGNETTED``: the pyramid's shadow, the first
+  :data:`ksbcore.wfpc2.VIGNETTED_EDGE_PX` rows and columns (x or y < 50).
+"""
+
+import numpy as np
+
+from .. import flags as F
+from ..wfpc2 import VIGNETTED_EDGE_PX
+
+__all__ = ["chip_mask", "object_flags", "MASK_BITS", "masked_fraction"]
+
+MASK_BITS = (F.DQ_BAD_PIXEL, F.SATURATED, F.NEAR_SATURATED_STAR, F.BLEED_COLUMN, F.DIFFRACTION_SPIKE,
+             F.CHIP_EDGE, F.VIGNETTED)
+#: Mask bits that make an object unusable (all of them).
+REJECT_BITS = int(np.bitwise_or.reduce(MASK_BITS))
+
+
+def chip_mask(shape, bad=None, saturated=None, segmentation=None, edge_px=3, vignetted_px=VIGNETTED_EDGE_PX):
+    """The mask of one chip.
+
+    Parameters
+    ----------
+    shape : (int, int)
+    bad : ndarray of bool, optional
+        Bad or empty pixels.
+    saturated : ndarray of bool, optional
+        Saturated pixels of the combined image.
+    segmentation : ndarray of int, optional
+        sep's segmentation map: each saturated star is the object whose
+        pixels hold saturated ones (else each saturated pixel's 8-connected
+        neighbourhood is its own star).
+    edge_px, vignetted_px : int
+        Widths of the chip-edge and vignetted strips.
+
+    Returns
+    -------
+    mask : ndarray of int64
+    stars : list of (x, y, n_saturated)
+        The saturated stars found.
+    """
+    ny, nx = shape
+    mask = np.zeros(shape, np.int64)
+    if bad is not None:
+        mask[np.asarray(bad, bool)] |= F.DQ_BAD_PIXEL
+    mask[:edge_px, :] |= F.CHIP_EDGE
+    mask[-edge_px:, :] |= F.CHIP_EDGE
+    mask[:, :edge_px] |= F.CHIP_EDGE
+    mask[:, -edge_px:] |= F.CHIP_EDGE
+    mask[:vignetted_px, :] |= F.VIGNETTED
+    mask[:, :vignetted_px] |= F.VIGNETTED
+    stars = []
+    if saturated is None or not np.any(saturated):
+        return mask, stars
+    saturated = np.asarray(saturated, bool)
+    mask[saturated] |= F.SATURATED
+    if segmentation is not None:
+        labels = np.where(saturated, segmentation, 0)
+    else:
+        labels = np.where(saturated, 1, 0)
+    yy, xx = np.nonzero(saturated)
+    ids = labels[yy, xx]
+    for label in np.unique(ids):
+        sel = ids == label
+        xs, ys = xx[sel], yy[sel]
+        n = xs.size
+        x0, y0 = float(np.mean(xs)), float(np.mean(ys))
+        stars.append((x0, y0, n))
+        _disc(mask, x0, y0, 4.0 + 1.5 * np.sqrt(n), F.NEAR_SATURATED_STAR)
+        for column in np.unique(xs):
+            rows = ys[xs == column]
+            lo, hi = max(rows.min() - 5, 0), min(rows.max() + 6, ny)
+            mask[lo:hi, max(column - 1, 0):min(column + 2, nx)] |= F.BLEED_COLUMN
+        _spikes(mask, x0, y0, min(10.0 + 8.0 * np.sqrt(n), 300.0), 2.5, F.DIFFRACTION_SPIKE)
+    return mask, stars
+
+
+def _box(mask, x0, y0, half):
+    ny, nx = mask.shape
+    xa, xb = int(max(np.floor(x0 - half), 0)), int(min(np.ceil(x0 + half) + 1, nx))
+    ya, yb = int(max(np.floor(y0 - half), 0)), int(min(np.ceil(y0 + half) + 1, ny))
+    yy, xx = np.mgrid[ya:yb, xa:xb]
+    return (slice(ya, yb), slice(xa, xb)), xx - x0, yy - y0
+
+
+def _disc(mask, x0, y0, radius, bit):
+    window, dx, dy = _box(mask, x0, y0, radius)
+    mask[window] |= np.where(dx ** 2 + dy ** 2 <= radius ** 2, bit, 0)
+
+
+def _spikes(mask, x0, y0, length, half_width, bit):
+    window, dx, dy = _box(mask, x0, y0, length / np.sqrt(2.0))
+    u, v = (dx + dy) / np.sqrt(2.0), (dx - dy) / np.sqrt(2.0)
+    on = ((np.abs(v) <= half_width) & (np.abs(u) <= length)) | ((np.abs(u) <= half_width) & (np.abs(v) <= length))
+    mask[window] |= np.where(on, bit, 0)
+
+
+def object_flags(mask, x, y, half, bits=MASK_BITS):
+    """OR of the mask ``bits`` within ``half`` px (a box) of each object.
+
+    Vectorised with one summed-area table per bit: the count of each bit's
+    pixels in every object's box at once.
+
+    Parameters
+    ----------
+    mask : ndarray of int
+    x, y : array_like
+        0-based pixels.
+    half : array_like or float
+        Half-size of each object's box, px.
+    bits : sequence of int
+        The mask bits to look for.
+
+    Returns
+    -------
+    ndarray of int64
+    """
+    x, y = np.asarray(x, float), np.asarray(y, float)
+    half = np.broadcast_to(np.asarray(half, float), x.shape)
+    ny, nx = mask.shape
+    xa = np.clip(np.floor(x - half + 0.5).astype(int), 0, nx)
+    xb = np.clip(np.floor(x + half + 0.5).astype(int) + 1, 0, nx)
+    ya = np.clip(np.floor(y - half + 0.5).astype(int), 0, ny)
+    yb = np.clip(np.floor(y + half + 0.5).astype(int) + 1, 0, ny)
+    out = np.zeros(x.size, np.int64)
+    for bit in bits:
+        plane = (mask & bit) != 0
+        if not plane.any():
+            continue
+        table = np.zeros((ny + 1, nx + 1), np.int64)
+        table[1:, 1:] = np.cumsum(np.cumsum(plane, axis=0), axis=1)
+        count = table[yb, xb] - table[ya, xb] - table[yb, xa] + table[ya, xa]
+        out[count > 0] |= bit
+    return out
+
+
+def masked_fraction(mask, bits=REJECT_BITS):
+    """Fraction of the chip's pixels with any of ``bits`` set."""
+    return float(np.mean((np.asarray(mask) & bits) != 0)) if np.size(mask) else 0.0
