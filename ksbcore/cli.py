@@ -99,6 +99,9 @@ def _add_prepare(sub):
                          help="treat FIELD as a galaxy field; repeatable")
     prepare.add_argument("--truth", default=None, help="input-shear table of simulated exposures to record in "
                                                        "the manifest (pointing, chip, gamma1_true, gamma2_true)")
+    prepare.add_argument("--mag-limit", type=float, default=26.0,
+                         help="galaxies fainter than this (header zero point) are flagged FAINT and left out "
+                              "(default 26, the paper's I < 26)")
     prepare.add_argument("--overwrite", action="store_true", help="replace an existing data set in --out")
 
 
@@ -194,7 +197,8 @@ def _prepare(args):
     from .archival import PrepareOptions, prepare
 
     options = PrepareOptions(allow_missing_dq=args.no_dq, star_fields=tuple(args.stars),
-                             galaxy_fields=tuple(args.galaxies), truth=args.truth, overwrite=args.overwrite)
+                             galaxy_fields=tuple(args.galaxies), truth=args.truth, overwrite=args.overwrite,
+                             mag_limit=args.mag_limit)
     prepare(args.raw, args.out, options)
 
 

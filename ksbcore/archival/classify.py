@@ -16,8 +16,9 @@ sources sharper than the PSF: hot pixels and cosmic-ray residuals.
    saturated.  Fainter sources are not called stars: their size is too
    noisy to tell them from small galaxies (section "Survey Strip" keeps
    every detection as a galaxy; d' cuts remove most faint stars later).
-3. Artefacts: ``r50 < locus - n_sigma * width_at_snr`` where the width grows
-   as ``1 / snr`` below ``locus_snr``.
+3. Artefacts: sharper than any star, ``r50 <`` :data:`MIN_STAR_R50`, or
+   ``r50 < locus - n_sigma * width_at_snr`` where the width grows as
+   ``1 / snr`` below ``locus_snr``.
 4. Galaxies: the rest.
 """
 
@@ -102,9 +103,11 @@ def classify(r50, snr, saturated, locus=None, star_snr=30.0, n_sigma=3.0, locus_
         with np.errstate(invalid="ignore", divide="ignore"):
             width = locus.width * np.maximum(1.0, locus_snr / np.where(snr > 0, snr, 1e-3))
             star = (snr >= star_snr) & (np.abs(r50 - locus.r50) <= n_sigma * locus.width)
-            artefact = ~star & (r50 < locus.r50 - n_sigma * width)
+            artefact = ~star & ((r50 < locus.r50 - n_sigma * width) | (r50 < MIN_STAR_R50))
         kind[artefact] = "artefact"
         kind[star] = "star"
+    else:
+        kind[r50 < MIN_STAR_R50] = "artefact"
     kind[saturated] = "star"
     flags[kind == "star"] |= F.CLASSIFIED_STAR
     flags[kind == "artefact"] |= F.ARTEFACT

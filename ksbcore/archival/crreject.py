@@ -10,12 +10,16 @@ CR-split pairs), vectorised over whole chips:
    ``sigma^2 = (RN/g)^2 + model/g + (scale_noise * model)^2`` in DN (read
    noise RN in e-, gain g in e-/DN from the header, the Poisson term of the
    model itself, and a fraction for small misalignments of bright sources);
-   pixels next to a cosmic ray are rejected at ``grow_sigma``;
+   the 8 pixels next to a cosmic ray are rejected too, whatever their value
+   (crrej's ``radius``): charge diffusion spreads a hit's wings below any
+   threshold, and a threshold on them would keep the low ones and reject the
+   high ones, biasing the combination low;
 3. the estimate is re-made as the exposure-time-weighted mean of the pixels
    kept, and 2 repeats with the next threshold.
 
-Pixels that data-quality bits mark bad are never used.  A pixel with no
-usable sample left is NaN in the result and set in ``no_data``.
+Pixels that data-quality bits mark bad are never used.  A pixel whose
+samples are all rejected, some only as a hit's neighbour, takes the lowest
+of those; one with no usable sample left is NaN and set in ``no_data``.
 """
 
 import dataclasses
@@ -72,7 +76,7 @@ def _neighbours(mask):
     return grown & ~mask
 
 
-def combine_exposures(data, exptime_s, gain, read_noise_e, bad=None, sigmas=DEFAULT_SIGMAS, grow_sigma=2.5,
+def combine_exposures(data, exptime_s, gain, read_noise_e, bad=None, sigmas=DEFAULT_SIGMAS, grow=True,
                       scale_noise=0.05):
     """Combine CR-split exposures of one chip, rejecting cosmic rays.
 
@@ -90,8 +94,8 @@ def combine_exposures(data, exptime_s, gain, read_noise_e, bad=None, sigmas=DEFA
         Samples not to use (data-quality bits).
     sigmas : sequence of float
         Rejection thresholds, one per iteration.
-    grow_sigma : float
-        Threshold for the neighbours of a rejected pixel.
+    grow : bool
+        Also reject the 8 neighbours of each cosmic-ray pixel.
     scale_noise : float
         Fraction of the model added to the noise in quadrature.
 
@@ -111,6 +115,7 @@ def combine_exposures(data, exptime_s, gain, read_noise_e, bad=None, sigmas=DEFA
         usable &= ~np.asarray(np.stack(bad), bool)
     rate = np.where(usable, stack / t, np.nan)
     cosmic = np.zeros(stack.shape, bool)
+    hard = np.zeros(stack.shape, bool)
     if n == 1:
         estimate = rate[0]
     else:
@@ -124,8 +129,10 @@ def combine_exposures(data, exptime_s, gain, read_noise_e, bad=None, sigmas=DEFA
             with np.errstate(invalid="ignore"):
                 excess = (stack - model) / sigma
                 hit = usable & (excess > k)
+            hard = hit.copy()
+            if grow:
                 for e in range(n):
-                    hit[e] |= usable[e] & _neighbours(hit[e]) & (excess[e] > grow_sigma)
+                    hit[e] |= usable[e] & _neighbours(hit[e])
             cosmic = hit
             keep = usable & ~cosmic
             total_t = np.sum(np.where(keep, t, 0.0), axis=0)
@@ -134,6 +141,16 @@ def combine_exposures(data, exptime_s, gain, read_noise_e, bad=None, sigmas=DEFA
     keep = usable & ~cosmic
     n_used = keep.sum(axis=0)
     t_total = float(t.sum())
+    # Every sample rejected, some only as a hit's neighbour: the lowest rate of
+    # those (crrej's fallback), rather than no data.
+    soft = usable & cosmic & ~hard if n > 1 else np.zeros_like(usable)
+    fallback = (n_used == 0) & soft.any(axis=0)
+    if fallback.any():
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            lowest = np.nanmin(np.where(soft, stack / t, np.nan), axis=0)
+        estimate = np.where(fallback, lowest, estimate)
+        n_used = n_used + fallback
     combined = estimate * t_total
     no_data = n_used == 0
     combined[no_data] = np.nan

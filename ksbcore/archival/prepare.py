@@ -40,7 +40,10 @@ from .masks import MASK_BITS, chip_mask, masked_fraction, object_flags
 __all__ = ["PrepareOptions", "prepare", "find_dq_file", "group_exposures", "REJECT_BITS", "SCIENCE_MIN_PX"]
 
 #: Flags that keep a detection out of a run catalogue's galaxies (and make a star rejected).
-REJECT_BITS = int(np.bitwise_or.reduce(MASK_BITS)) | F.CLASSIFIED_STAR | F.ARTEFACT | F.SATURATED
+REJECT_BITS = int(np.bitwise_or.reduce(MASK_BITS)) | F.CLASSIFIED_STAR | F.ARTEFACT | F.SATURATED | F.FAINT
+#: Galaxy catalogue magnitude limit (section "Survey Strip": I < 26), in the
+#: zero point of the header (no cut without one).
+MAG_LIMIT = 26.0
 #: Smallest chip side for science: the PSF model needs stars over the chip and
 #: the paper's statistics ~100 galaxies per chip (an 800 x 800 chip has ~110).
 SCIENCE_MIN_PX = 400
@@ -60,6 +63,7 @@ class PrepareOptions:
     overwrite: bool = False
     detect_thresh: float = DETECT_THRESH
     detect_minarea: int = DETECT_MINAREA
+    mag_limit: float = MAG_LIMIT
     pointing_tolerance_arcsec: float = POINTING_TOLERANCE_ARCSEC
 
 
@@ -224,6 +228,9 @@ def _process_chip(members, chip, options):
     edge = object_flags(mask, x, y, np.ceil(5 * omega), bits=(F.CHIP_EDGE,))
     centre = object_flags(mask, x, y, 0.0, bits=(F.VIGNETTED,))
     flags = near | edge | centre
+    if np.isfinite(first.zeropoint_mag):
+        with np.errstate(invalid="ignore"):
+            flags |= np.where(~(np.asarray(detections["mag"], float) < options.mag_limit), F.FAINT, 0)
     if len(members) == 1:
         flags |= F.NO_CR_REJECTION
     if first.chips[chip].dq is None:
