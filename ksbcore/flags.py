@@ -36,6 +36,7 @@ CLASSIFIED_STAR = 1 << 28
 ARTEFACT = 1 << 29
 NO_DQ_FILE = 1 << 30
 FAINT = 1 << 31
+COSMIC_RAY = 1 << 32
 
 FLAG_BITS = {
     "EDGE": (EDGE, "stamp runs off or across the image edge"),
@@ -60,6 +61,7 @@ FLAG_BITS = {
     "CLASSIFIED_STAR": (CLASSIFIED_STAR, "on the stellar locus of size against magnitude: a star, not a galaxy"),
     "ARTEFACT": (ARTEFACT, "smaller than the stellar locus: a hot pixel or cosmic-ray residual"),
     "NO_DQ_FILE": (NO_DQ_FILE, "no data-quality file: bad pixels are unknown"),
+    "COSMIC_RAY": (COSMIC_RAY, "cosmic rays in two exposures at its centre: likely a residual, not a source"),
     "FAINT": (FAINT, "fainter than the catalogue's magnitude limit (the paper's I < 26)"),
 }
 

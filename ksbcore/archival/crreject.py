@@ -52,6 +52,13 @@ class CombineResult:
         Pixels with no usable sample.
     n_used : ndarray of int
         Samples used per pixel.
+    fallback : ndarray of bool
+        Pixels whose every sample was rejected, filled from a neighbour-only
+        rejection.
+    coincident : ndarray of bool
+        Pixels hit by a cosmic ray in one exposure and next to one in another:
+        no exposure gives them cleanly (two hits side by side, ~0.3% of the
+        pixels of a pair of 1400 s WFPC2 exposures).
     read_noise_dn : float
         Read noise of the combined image, DN (the exposures' in quadrature,
         scaled to the total exposure time).
@@ -63,6 +70,8 @@ class CombineResult:
     no_data: np.ndarray
     n_used: np.ndarray
     read_noise_dn: float
+    fallback: np.ndarray
+    coincident: np.ndarray
 
 
 def _neighbours(mask):
@@ -122,6 +131,7 @@ def combine_exposures(data, exptime_s, gain, read_noise_e, bad=None, sigmas=DEFA
         with warnings.catch_warnings():  # all-NaN pixels (bad in every exposure) stay NaN
             warnings.simplefilter("ignore", RuntimeWarning)
             estimate = np.nanmin(rate, axis=0) if n == 2 else np.nanmedian(rate, axis=0)
+        first = estimate
         rn_dn = read_noise_e / gain
         for k in sigmas:
             model = estimate[None] * t
@@ -137,13 +147,14 @@ def combine_exposures(data, exptime_s, gain, read_noise_e, bad=None, sigmas=DEFA
             keep = usable & ~cosmic
             total_t = np.sum(np.where(keep, t, 0.0), axis=0)
             with np.errstate(invalid="ignore", divide="ignore"):
-                estimate = np.where(total_t > 0, np.sum(np.where(keep, stack, 0.0), axis=0) / total_t, np.nan)
+                # every sample rejected: the first estimate (the lowest) stays the model
+                estimate = np.where(total_t > 0, np.sum(np.where(keep, stack, 0.0), axis=0) / total_t, first)
     keep = usable & ~cosmic
     n_used = keep.sum(axis=0)
     t_total = float(t.sum())
     # Every sample rejected, some only as a hit's neighbour: the lowest rate of
     # those (crrej's fallback), rather than no data.
-    soft = usable & cosmic & ~hard if n > 1 else np.zeros_like(usable)
+    soft = usable & cosmic & ~hard
     fallback = (n_used == 0) & soft.any(axis=0)
     if fallback.any():
         with warnings.catch_warnings():
@@ -155,4 +166,7 @@ def combine_exposures(data, exptime_s, gain, read_noise_e, bad=None, sigmas=DEFA
     no_data = n_used == 0
     combined[no_data] = np.nan
     read_noise_dn = float(np.sqrt(n) * read_noise_e / gain)
-    return CombineResult(combined, t_total, cosmic, no_data, n_used, read_noise_dn)
+    near_hit = np.stack([hard[e] | _neighbours(hard[e]) for e in range(n)])
+    others = near_hit.sum(axis=0)[None] - near_hit  # exposures other than e with a hit at or next to p
+    coincident = np.any(hard & (others > 0), axis=0)
+    return CombineResult(combined, t_total, cosmic, no_data, n_used, read_noise_dn, fallback, coincident)

@@ -40,7 +40,8 @@ from .masks import MASK_BITS, chip_mask, masked_fraction, object_flags
 __all__ = ["PrepareOptions", "prepare", "find_dq_file", "group_exposures", "REJECT_BITS", "SCIENCE_MIN_PX"]
 
 #: Flags that keep a detection out of a run catalogue's galaxies (and make a star rejected).
-REJECT_BITS = int(np.bitwise_or.reduce(MASK_BITS)) | F.CLASSIFIED_STAR | F.ARTEFACT | F.SATURATED | F.FAINT
+REJECT_BITS = (int(np.bitwise_or.reduce(MASK_BITS)) | F.CLASSIFIED_STAR | F.ARTEFACT | F.SATURATED | F.FAINT
+               | F.COSMIC_RAY)
 #: Galaxy catalogue magnitude limit (section "Survey Strip": I < 26), in the
 #: zero point of the header (no cut without one).
 MAG_LIMIT = 26.0
@@ -210,7 +211,7 @@ def _process_chip(members, chip, options):
     sky, noise = sky_and_noise(result.data, mask=result.no_data | saturated)
     if not np.isfinite(sky):
         raise DataError(f"{first.path}: chip {chip} has no usable pixels")
-    image = np.where(result.no_data, 0.0, result.data - sky)
+    image = _fill_bad(result.data - sky, result.no_data)
     detections, segmentation = detect(image, noise, mask=result.no_data, exptime_s=result.exptime_s,
                                       zeropoint_mag=first.zeropoint_mag, thresh=options.detect_thresh,
                                       minarea=options.detect_minarea)
@@ -223,11 +224,16 @@ def _process_chip(members, chip, options):
     detections["chip"] = np.full(n, chip)
     x, y = np.asarray(detections["x"], float), np.asarray(detections["y"], float)
     omega = np.maximum(2.0, np.sqrt(np.asarray(detections["area"], float) / np.pi))
-    near = object_flags(mask, x, y, np.ceil(2 * omega),
-                        bits=(F.DQ_BAD_PIXEL, F.NEAR_SATURATED_STAR, F.BLEED_COLUMN, F.DIFFRACTION_SPIKE))
+    near = object_flags(mask, x, y, np.ceil(2 * omega), bits=(F.NEAR_SATURATED_STAR, F.BLEED_COLUMN,
+                                                               F.DIFFRACTION_SPIKE))
+    near |= object_flags(mask, x, y, np.ceil(omega), bits=(F.DQ_BAD_PIXEL,))
     edge = object_flags(mask, x, y, np.ceil(5 * omega), bits=(F.CHIP_EDGE,))
     centre = object_flags(mask, x, y, 0.0, bits=(F.VIGNETTED,))
     flags = near | edge | centre
+    # cosmic rays side by side in two exposures at the centre: likely a residual, not a source
+    coincident = np.where(result.coincident, F.COSMIC_RAY, 0).astype(np.int64)
+    flags |= object_flags(coincident, x, y, 1.0, bits=(F.COSMIC_RAY,))
+    detections["cr_core"] = _rejected_core_pixels(result, x, y)
     if np.isfinite(first.zeropoint_mag):
         with np.errstate(invalid="ignore"):
             flags |= np.where(~(np.asarray(detections["mag"], float) < options.mag_limit), F.FAINT, 0)
@@ -239,6 +245,46 @@ def _process_chip(members, chip, options):
     header = _output_header(members, chip, sky, noise, result)
     return ChipProduct(chip, image.astype(np.float32), header, sky, noise, detections, mask,
                        int(result.cosmic_rays.sum()), stars)
+
+
+def _fill_bad(image, bad, passes=4):
+    """Bad pixels replaced by the mean of their good 8-neighbours (IRAF
+    ``fixpix``-like), repeated so short runs fill from their edges; any left
+    (large holes) are 0, the sky.  Objects within omega of a bad pixel are
+    flagged DQ_BAD_PIXEL all the same."""
+    image = np.where(bad, 0.0, image)
+    todo = np.asarray(bad, bool).copy()
+    ny, nx = image.shape
+    for _ in range(passes):
+        if not todo.any():
+            break
+        good = (~todo).astype(float)
+        pv, pg = np.pad(image * good, 1), np.pad(good, 1)
+        total = sum(pv[j:j + ny, i:i + nx] for j in range(3) for i in range(3))
+        count = sum(pg[j:j + ny, i:i + nx] for j in range(3) for i in range(3))
+        fill = todo & (count > 0)
+        image[fill] = total[fill] / count[fill]
+        todo &= ~fill
+    return image
+
+
+def _rejected_core_pixels(result, x, y):
+    """Pixels of the 3 x 3 core of each object where some exposure was
+    rejected as a cosmic ray (0-9)."""
+    partial = (result.n_used < result.cosmic_rays.shape[0]).astype(np.int64)
+    ny, nx = partial.shape
+    ix = np.clip(np.rint(np.nan_to_num(x)).astype(int), 0, nx - 1)
+    iy = np.clip(np.rint(np.nan_to_num(y)).astype(int), 0, ny - 1)
+    padded = np.pad(partial, 1)
+    return sum(padded[iy + 1 + dy, ix + 1 + dx] for dy in (-1, 0, 1) for dx in (-1, 0, 1))
+
+
+#: A compact detection (r50 within this of the stellar locus, px) whose core
+#: comes mostly from one exposure (at least 5 of 9 core pixels rejected in
+#: another) is taken for the residual of cosmic rays that hit both exposures
+#: at the same place: with two exposures nothing else can tell them apart.
+CR_RESIDUAL_R50_PX = 0.4
+CR_RESIDUAL_CORE_PIXELS = 5
 
 
 _WCS_KEYS = ("CRVAL1", "CRVAL2", "CRPIX1", "CRPIX2", "CD1_1", "CD1_2", "CD2_1", "CD2_2", "ORIENTAT")
@@ -279,6 +325,11 @@ def _classify_field(chips):
     for c in chips:
         kind, flags, _ = classify(c.detections["r50"], c.detections["snr"], c.detections["saturated"], locus)
         c.detections["kind"] = kind
+        if locus.n > 0 and "cr_core" in c.detections.colnames:
+            with np.errstate(invalid="ignore"):
+                residual = (np.asarray(c.detections["cr_core"]) >= CR_RESIDUAL_CORE_PIXELS) \
+                    & (np.asarray(c.detections["r50"], float) < locus.r50 + CR_RESIDUAL_R50_PX) & (kind != "star")
+            flags = flags | np.where(residual, F.COSMIC_RAY, 0)
         c.detections["flags"] = np.asarray(c.detections["flags"], np.int64) | flags
     return locus
 

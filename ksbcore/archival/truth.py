@@ -1,0 +1,116 @@
+"""Scoring a prepared data set against a simulation's truth.
+
+For :func:`ksbcore.simulate.archival.make_archival_exposures` output: every
+input object is in ``truth/objects.ecsv``.  Detections are matched to the
+input that dominates their light (the brightest within ``radius`` px), as
+the sample data's catalogues are (:func:`ksbcore.simulate.fields.match_detections`
+does the same).  Used by the tests and ``benchmarks/archival.py``.
+"""
+
+import numpy as np
+from astropy.table import Table
+
+from .. import flags as F
+from ..io import load_dataset, read_catalogue
+from .prepare import REJECT_BITS
+
+__all__ = ["match_to_truth", "selection_scores"]
+
+#: Bits that mean "not used" for a galaxy, apart from being a star.
+_GALAXY_REJECT = REJECT_BITS & ~F.CLASSIFIED_STAR
+
+
+def match_to_truth(x, y, truth, radius=2.0):
+    """Row of ``truth`` (columns ``x, y, mag``) matched to each position, -1 if none.
+
+    The brightest input within ``radius`` px of the position.
+    """
+    x, y = np.asarray(x, float), np.asarray(y, float)
+    if x.size == 0 or len(truth) == 0:
+        return np.full(x.size, -1)
+    d = np.hypot(x[:, None] - np.asarray(truth["x"], float)[None, :], y[:, None] - np.asarray(truth["y"], float)[None, :])
+    near = d < radius
+    mag = np.where(near, np.asarray(truth["mag"], float)[None, :], np.inf)
+    return np.where(near.any(axis=1), np.argmin(mag, axis=1), -1)
+
+
+def selection_scores(simulation, prepared, stars_table=None, dprime_min=1.0, mag_max=25.0, margin_px=20):
+    """Completeness and purity of the star and galaxy selection.
+
+    Parameters
+    ----------
+    simulation : path
+        Directory written by ``ksbcore simulate --archival``.
+    prepared : path
+        The data set ``ksbcore prepare`` made from it.
+    stars_table : Table, optional
+        The run's ``stars.fits`` (``field, chip, x, y, selected``): the purity
+        of the stars the PSF model used.  Without it, of every star in the
+        star fields' catalogues without a rejection flag.
+    dprime_min, mag_max : float
+        The galaxies scored for completeness: true ``d'`` above ``dprime_min``
+        (noiseless, omega = 2 px) and input magnitude brighter than ``mag_max``.
+    margin_px : int
+        Of those, only galaxies at least this far from the chip edge and
+        outside the vignetted strip (``completeness_unmasked``), as well as all
+        of them (``completeness_all``).
+
+    Returns
+    -------
+    dict
+        ``psf_star_purity`` (fraction of PSF stars that are true stars),
+        ``n_psf_stars``; ``completeness_unmasked``, ``completeness_all``,
+        ``n_galaxies_scored``; ``galaxy_purity`` (kept galaxies that are true
+        galaxies), ``n_galaxies_kept``.
+    """
+    from ..wfpc2 import VIGNETTED_EDGE_PX
+
+    truth = read_catalogue(f"{simulation}/truth/objects.ecsv", required=("x", "y", "chip", "target", "kind"))
+    ds = load_dataset(prepared)
+    out = {"n_psf_stars": 0, "psf_true": 0, "scored": 0, "found": 0, "scored_unmasked": 0, "found_unmasked": 0,
+           "kept": 0, "kept_true": 0}
+    for spec in ds.fields:
+        det = read_catalogue(ds.path / spec.meta["detections"], required=("x", "y", "chip", "kind", "flags"))
+        tf = truth[np.asarray(truth["target"]).astype(str) == spec.name]
+        for chip in sorted(set(np.asarray(det["chip"]).tolist())):
+            dc, tc = det[np.asarray(det["chip"]) == chip], tf[np.asarray(tf["chip"]) == chip]
+            kind_true = np.asarray(tc["kind"]).astype(str)
+            if spec.kind == "stars":
+                if stars_table is not None:
+                    s = stars_table[(np.asarray(stars_table["field"]).astype(str) == spec.name)
+                                    & (np.asarray(stars_table["chip"]) == chip) & np.asarray(stars_table["selected"], bool)]
+                    sx, sy = np.asarray(s["x_input"] if "x_input" in s.colnames else s["x"]), \
+                        np.asarray(s["y_input"] if "y_input" in s.colnames else s["y"])
+                else:
+                    s = dc[(np.asarray(dc["kind"]).astype(str) == "star")
+                           & ((np.asarray(dc["flags"]) & _GALAXY_REJECT) == 0)]
+                    sx, sy = np.asarray(s["x"]), np.asarray(s["y"])
+                idx = match_to_truth(sx, sy, tc)
+                out["n_psf_stars"] += idx.size
+                out["psf_true"] += int(np.sum((idx >= 0) & (kind_true[np.maximum(idx, 0)] == "star")))
+                continue
+            kept = dc[(np.asarray(dc["kind"]).astype(str) == "galaxy") & ((np.asarray(dc["flags"]) & _GALAXY_REJECT) == 0)]
+            idx = match_to_truth(kept["x"], kept["y"], tc)
+            out["kept"] += idx.size
+            out["kept_true"] += int(np.sum((idx >= 0) & (kind_true[np.maximum(idx, 0)] == "galaxy")))
+            found = np.zeros(len(tc), bool)
+            found[idx[idx >= 0]] = True
+            with np.errstate(invalid="ignore"):
+                scored = (kind_true == "galaxy") & (np.asarray(tc["dprime_true"], float) > dprime_min) \
+                    & (np.asarray(tc["mag"], float) < mag_max)
+            x, y = np.asarray(tc["x"], float), np.asarray(tc["y"], float)
+            ny = nx = 800
+            images = spec.read_images()
+            if chip in images:
+                ny, nx = images[chip].data.shape
+            inner = (x >= max(VIGNETTED_EDGE_PX, margin_px)) & (y >= max(VIGNETTED_EDGE_PX, margin_px)) \
+                & (x < nx - margin_px) & (y < ny - margin_px)
+            out["scored"] += int(scored.sum())
+            out["found"] += int((scored & found).sum())
+            out["scored_unmasked"] += int((scored & inner).sum())
+            out["found_unmasked"] += int((scored & inner & found).sum())
+    ratio = lambda a, b: a / b if b else float("nan")  # noqa: E731
+    return {"psf_star_purity": ratio(out["psf_true"], out["n_psf_stars"]), "n_psf_stars": out["n_psf_stars"],
+            "completeness_unmasked": ratio(out["found_unmasked"], out["scored_unmasked"]),
+            "completeness_all": ratio(out["found"], out["scored"]), "n_galaxies_scored": out["scored_unmasked"],
+            "galaxy_purity": ratio(out["kept_true"], out["kept"]), "n_galaxies_kept": out["kept"]}
