@@ -9,7 +9,11 @@ CR-split pairs), vectorised over whole chips:
    its exposure time by more than ``sigmas[i]`` times the expected noise,
    ``sigma^2 = (RN/g)^2 + model/g + (scale_noise * model)^2`` in DN (read
    noise RN in e-, gain g in e-/DN from the header, the Poisson term of the
-   model itself, and a fraction for small misalignments of bright sources);
+   model itself, and a fraction for small misalignments of bright sources),
+   plus the variance of the estimate scaled to the exposure (that of the
+   noisiest single-exposure rate: the estimate may rest on one exposure, and
+   a short exposure's noise scaled up to a long one's would otherwise pass
+   for cosmic rays);
    the 8 pixels next to a cosmic ray are rejected too, whatever their value
    (crrej's ``radius``): charge diffusion spreads a hit's wings below any
    threshold, and a threshold on them would keep the low ones and reject the
@@ -135,7 +139,10 @@ def combine_exposures(data, exptime_s, gain, read_noise_e, bad=None, sigmas=DEFA
         rn_dn = read_noise_e / gain
         for k in sigmas:
             model = estimate[None] * t
-            sigma = np.sqrt(rn_dn ** 2 + np.clip(model, 0, None) / gain + (scale_noise * model) ** 2)
+            variance = rn_dn ** 2 + np.clip(model, 0, None) / gain + (scale_noise * model) ** 2
+            # the estimate is itself noisy (one exposure at worst): its variance scaled to each exposure
+            rate_variance = np.max(variance / t ** 2, axis=0)
+            sigma = np.sqrt(variance + t ** 2 * rate_variance[None])
             with np.errstate(invalid="ignore"):
                 excess = (stack - model) / sigma
                 hit = usable & (excess > k)

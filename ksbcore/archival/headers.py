@@ -36,6 +36,7 @@ KEYWORDS = {
     "INSTRUME": ("primary", "identifier for instrument used to acquire data ('WFPC2')"),
     "ROOTNAME": ("primary", "rootname of the observation set (one exposure, e.g. U2EQ0201T)"),
     "FILETYPE": ("primary", "shp, ext, edq, sdq, sci: 'SCI' science data, 'SDQ' its data-quality file"),
+    "MODE": ("primary", "instr. mode: FULL (full resolution), AREA (area integration: 2 x 2 binned pixels)"),
     "FILTNAM1": ("primary", "first filter name (e.g. F814W)"),
     "FILTNAM2": ("primary", "second filter name (blank when one filter)"),
     "ATODGAIN": ("primary", "analog to digital gain, electrons per DN (7 or 15)"),
@@ -120,6 +121,7 @@ class Exposure:
     gain_e_per_dn: float
     saturation_dn: float
     zeropoint_mag: float
+    mode: str
     simulated: bool
     chips: dict
 
@@ -260,7 +262,7 @@ def read_exposure(path, dq_path=None):
         filter="+".join(f for f in filters if f) or "CLEAR",
         exptime_s=_number(head, "EXPTIME", path), expstart_mjd=_number(head, "EXPSTART", path, default=np.nan),
         gain_e_per_dn=_number(head, "ATODGAIN", path), saturation_dn=_number(head, "SATURATE", path, default=4095.0),
-        zeropoint_mag=float(zeropoint), simulated=bool(head.get("SIMULATE", False)),
+        zeropoint_mag=float(zeropoint), mode=str(head.get("MODE", "FULL")).strip().upper(), simulated=bool(head.get("SIMULATE", False)),
         chips={c: ChipHeader(c, data, dq.get(c), header) for c, (data, header) in chips.items()})
 
 

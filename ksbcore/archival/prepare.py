@@ -520,6 +520,9 @@ def summary_lines(exposures, fields, kept, out):
                          "possible; objects flagged NO_CR_REJECTION")
         if not all(m.dq_path for m in field.members):
             lines.append("    warning: no data-quality file: bad pixels unmasked; objects flagged NO_DQ_FILE")
+        if field.members[0].mode == "AREA":
+            lines.append("    warning: MODE = AREA (2 x 2 binned pixels): the camera distortion and PSF of "
+                         "ksbcore are for full-resolution pixels")
         if not np.isfinite(field.members[0].zeropoint_mag):
             lines.append("    warning: PHOTFLAM is 0: no photometric zero point, magnitudes are instrumental")
         if min(shape) < SCIENCE_MIN_PX:
