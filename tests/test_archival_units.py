@@ -108,7 +108,7 @@ def test_saturated_star_masks_halo_bleed_and_diagonal_spikes():
     assert mask[175, 150] & F.BLEED_COLUMN and mask[135, 151] & F.BLEED_COLUMN  # 5 px beyond the run, +-1 column
     assert not mask[180, 150] & F.BLEED_COLUMN and not mask[155, 155] & F.BLEED_COLUMN
     assert mask[int(y0), int(x0) + 8] & F.NEAR_SATURATED_STAR  # radius 4 + 1.5 sqrt(n) ~ 12 px
-    d = 40  # along the diagonals, far beyond the halo
+    d = 20  # along the diagonals (28 px out), beyond the halo (~15 px)
     for sx, sy in ((1, 1), (1, -1), (-1, 1), (-1, -1)):
         assert mask[int(round(y0 + sy * d)), int(round(x0 + sx * d))] & F.DIFFRACTION_SPIKE
     assert not mask[int(y0), int(x0) + d] & F.DIFFRACTION_SPIKE  # not along the rows

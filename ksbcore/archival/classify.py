@@ -16,7 +16,8 @@ sources sharper than the PSF: hot pixels and cosmic-ray residuals.
    saturated.  Fainter sources are not called stars: their size is too
    noisy to tell them from small galaxies (section "Survey Strip" keeps
    every detection as a galaxy; d' cuts remove most faint stars later).
-3. Artefacts: sharper than any star, ``r50 <`` :data:`MIN_STAR_R50`, or
+3. Artefacts: sharper than any star, ``r50 <`` :data:`MIN_STAR_R50` or
+   ``sharp >`` :data:`MAX_SHARPNESS` (:func:`ksbcore.archival.detect.detect`), or
    ``r50 < locus - n_sigma * width_at_snr`` where the width grows as
    ``1 / snr`` below ``locus_snr``.
 4. Galaxies: the rest.
@@ -28,7 +29,7 @@ import numpy as np
 
 from .. import flags as F
 
-__all__ = ["Locus", "stellar_locus", "classify", "MIN_STAR_R50"]
+__all__ = ["Locus", "stellar_locus", "classify", "MIN_STAR_R50", "MAX_SHARPNESS"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -45,6 +46,10 @@ class Locus:
 #: charge diffusion has r50 ~ 0.9-1.1 WF px (PC ~1.5 px); a hot pixel or a
 #: cosmic ray's single pixel ~0.4-0.5 px.
 MIN_STAR_R50 = 0.6
+#: Largest fraction of its 3 x 3 core a star's brightest pixel holds: 99% of
+#: the simulated WFPC2 stars are below 0.5, hot pixels and cosmic-ray
+#: residuals mostly near 1 (tests/test_archival_prepare.py measures both).
+MAX_SHARPNESS = 0.6
 
 
 def stellar_locus(r50, snr, saturated, locus_snr=50.0, min_width=0.03):
@@ -74,7 +79,7 @@ def stellar_locus(r50, snr, saturated, locus_snr=50.0, min_width=0.03):
     return Locus(centre, width, int(near.size))
 
 
-def classify(r50, snr, saturated, locus=None, star_snr=30.0, n_sigma=3.0, locus_snr=50.0):
+def classify(r50, snr, saturated, locus=None, star_snr=30.0, n_sigma=3.0, locus_snr=50.0, sharp=None):
     """Class of each detection: 'star', 'galaxy' or 'artefact', and its flag bits.
 
     Parameters
@@ -86,6 +91,8 @@ def classify(r50, snr, saturated, locus=None, star_snr=30.0, n_sigma=3.0, locus_
         and compact in these exposures; their masks come from :mod:`.masks`).
     locus : Locus, optional
         Found from these detections when not given.
+    sharp : array_like, optional
+        Brightest pixel / 3 x 3 sum; above :data:`MAX_SHARPNESS` is an artefact.
 
     Returns
     -------
@@ -108,6 +115,9 @@ def classify(r50, snr, saturated, locus=None, star_snr=30.0, n_sigma=3.0, locus_
         kind[star] = "star"
     else:
         kind[r50 < MIN_STAR_R50] = "artefact"
+    if sharp is not None:
+        with np.errstate(invalid="ignore"):
+            kind[np.asarray(sharp, float) > MAX_SHARPNESS] = "artefact"
     kind[saturated] = "star"
     flags[kind == "star"] |= F.CLASSIFIED_STAR
     flags[kind == "artefact"] |= F.ARTEFACT

@@ -83,7 +83,8 @@ def detect(image, noise, mask=None, exptime_s=1.0, zeropoint_mag=np.nan, thresh=
         One row per detection: ``x, y`` (0-based pixels, centres on
         integers), ``area`` (detection area, px^2), ``flux`` and ``flux_err``
         (Kron, 2.5 Kron radii, DN), ``snr``, ``mag``, ``r50`` (half-light
-        radius, px), ``peak`` (DN), ``a, b, theta`` (isophotal shape),
+        radius, px), ``peak`` (DN), ``sharp`` (:func:`_sharpness`),
+        ``a, b, theta`` (isophotal shape),
         ``sep_flag``.
     segmentation : ndarray of int
         sep's segmentation map (0 = sky; object ``k`` is row ``k - 1``).
@@ -104,19 +105,35 @@ def detect(image, noise, mask=None, exptime_s=1.0, zeropoint_mag=np.nan, thresh=
     flux, flux_err, fflag = sep.sum_ellipse(data, x, y, a, b, theta, 2.5 * np.maximum(kron, 1.4), err=float(noise),
                                             mask=m, subpix=1)
     r50, rflag = sep.flux_radius(data, x, y, 6.0 * a, 0.5, normflux=np.where(flux > 0, flux, 1.0), mask=m, subpix=5)
+    sharp = _sharpness(data, objects["xpeak"], objects["ypeak"])
     with np.errstate(invalid="ignore", divide="ignore"):
         zp = zeropoint_mag if np.isfinite(zeropoint_mag) else 0.0
         mag = np.where(flux > 0, zp - 2.5 * np.log10(flux / exptime_s), np.nan)
         snr = np.where(flux_err > 0, flux / flux_err, np.nan)
     catalogue = Table({"x": x, "y": y, "area": objects["npix"].astype(int), "flux": flux, "flux_err": flux_err,
                        "snr": snr, "mag": mag, "r50": np.asarray(r50, float), "peak": objects["peak"].astype(float),
-                       "a": a, "b": b, "theta": theta,
+                       "sharp": sharp, "a": a, "b": b, "theta": theta,
                        "sep_flag": (objects["flag"] | kflag | fflag | rflag).astype(int)})
     catalogue["x"].unit = catalogue["y"].unit = catalogue["r50"].unit = "pix"
     return catalogue, segmap
 
 
+def _sharpness(data, xpeak, ypeak):
+    """Brightest pixel over the sum of the 3 x 3 pixels about it: ~1 for a
+    single hot pixel or cosmic-ray residual, at most ~0.5 for the WFPC2 PSF
+    (charge diffusion alone keeps 0.75 in the central pixel of a point
+    source, and the optics spread the rest), less for galaxies.  Unlike a
+    half-light radius it does not depend on the flux of neighbours, so it
+    also catches a hot pixel deblended from a star beside it."""
+    ny, nx = data.shape
+    ix, iy = np.clip(np.asarray(xpeak, int), 1, nx - 2), np.clip(np.asarray(ypeak, int), 1, ny - 2)
+    box = sum(data[iy + dy, ix + dx] for dy in (-1, 0, 1) for dx in (-1, 0, 1))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(box > 0, data[iy, ix] / box, np.nan)
+
+
 def _empty():
-    return Table(names=("x", "y", "area", "flux", "flux_err", "snr", "mag", "r50", "peak", "a", "b", "theta",
-                        "sep_flag"),
-                 dtype=(float, float, int, float, float, float, float, float, float, float, float, float, int))
+    return Table(names=("x", "y", "area", "flux", "flux_err", "snr", "mag", "r50", "peak", "sharp", "a", "b",
+                        "theta", "sep_flag"),
+                 dtype=(float, float, int, float, float, float, float, float, float, float, float, float, float,
+                        int))

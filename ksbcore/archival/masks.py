@@ -14,7 +14,7 @@ its measurement stamp:
 - ``DIFFRACTION_SPIKE``: the four spikes of the OTA spider, along the chip
   diagonals (the spider is at 45 deg to the WF chips' axes: Tiny Tim's
   ``.pup`` files, chip rotation 45 deg relative to the OTA), length
-  ``10 + 8 sqrt(N_sat)`` px (at most 300), 5 px wide;
+  ``10 + 4 sqrt(N_sat)`` px (at most 200), 5 px wide;
 - ``CHIP_EDGE``: the ``edge_px`` outermost rows and columns;
 - ``VIGNETTED``: the pyramid's shadow, the first
   :data:`ksbcore.wfpc2.VIGNETTED_EDGE_PX` rows and columns (x or y < 50).
@@ -88,7 +88,7 @@ def chip_mask(shape, bad=None, saturated=None, segmentation=None, edge_px=3, vig
             rows = ys[xs == column]
             lo, hi = max(rows.min() - 5, 0), min(rows.max() + 6, ny)
             mask[lo:hi, max(column - 1, 0):min(column + 2, nx)] |= F.BLEED_COLUMN
-        _spikes(mask, x0, y0, min(10.0 + 8.0 * np.sqrt(n), 300.0), 2.5, F.DIFFRACTION_SPIKE)
+        _spikes(mask, x0, y0, min(10.0 + 4.0 * np.sqrt(n), 200.0), 2.5, F.DIFFRACTION_SPIKE)
     return mask, stars
 
 

@@ -226,7 +226,8 @@ def _process_chip(members, chip, options):
     omega = np.maximum(2.0, np.sqrt(np.asarray(detections["area"], float) / np.pi))
     near = object_flags(mask, x, y, np.ceil(2 * omega), bits=(F.NEAR_SATURATED_STAR, F.BLEED_COLUMN,
                                                                F.DIFFRACTION_SPIKE))
-    near |= object_flags(mask, x, y, np.ceil(omega), bits=(F.DQ_BAD_PIXEL,))
+    # bad pixels are filled from their neighbours: only one in the core (3 x 3) spoils the moments
+    near |= object_flags(mask, x, y, 1.0, bits=(F.DQ_BAD_PIXEL,))
     edge = object_flags(mask, x, y, np.ceil(5 * omega), bits=(F.CHIP_EDGE,))
     centre = object_flags(mask, x, y, 0.0, bits=(F.VIGNETTED,))
     flags = near | edge | centre
@@ -250,8 +251,8 @@ def _process_chip(members, chip, options):
 def _fill_bad(image, bad, passes=4):
     """Bad pixels replaced by the mean of their good 8-neighbours (IRAF
     ``fixpix``-like), repeated so short runs fill from their edges; any left
-    (large holes) are 0, the sky.  Objects within omega of a bad pixel are
-    flagged DQ_BAD_PIXEL all the same."""
+    (large holes) are 0, the sky.  Objects with a bad pixel in their 3 x 3
+    core are flagged DQ_BAD_PIXEL all the same."""
     image = np.where(bad, 0.0, image)
     todo = np.asarray(bad, bool).copy()
     ny, nx = image.shape
@@ -323,7 +324,8 @@ def _classify_field(chips):
         return None
     locus = stellar_locus(table["r50"], table["snr"], table["saturated"])
     for c in chips:
-        kind, flags, _ = classify(c.detections["r50"], c.detections["snr"], c.detections["saturated"], locus)
+        kind, flags, _ = classify(c.detections["r50"], c.detections["snr"], c.detections["saturated"], locus,
+                                  sharp=c.detections["sharp"] if "sharp" in c.detections.colnames else None)
         c.detections["kind"] = kind
         if locus.n > 0 and "cr_core" in c.detections.colnames:
             with np.errstate(invalid="ignore"):

@@ -34,7 +34,8 @@ def match_to_truth(x, y, truth, radius=2.0):
     return np.where(near.any(axis=1), np.argmin(mag, axis=1), -1)
 
 
-def selection_scores(simulation, prepared, stars_table=None, dprime_min=1.0, mag_max=25.0, margin_px=20):
+def selection_scores(simulation, prepared, stars_table=None, dprime_min=1.0, mag_max=25.0, margin_px=20,
+                     curated=None):
     """Completeness and purity of the star and galaxy selection.
 
     Parameters
@@ -54,6 +55,11 @@ def selection_scores(simulation, prepared, stars_table=None, dprime_min=1.0, mag
         Of those, only galaxies at least this far from the chip edge and
         outside the vignetted strip (``completeness_unmasked``), as well as all
         of them (``completeness_all``).
+    curated : Table, optional
+        The sample data's ``truth/galaxies.ecsv`` (same scenes: ``pointing,
+        chip, x, y, in_catalogue``): ``completeness_vs_curated`` is then the
+        fraction kept of the scored, unmasked galaxies that the curated
+        catalogue (one 2800 s image, sep) has.
 
     Returns
     -------
@@ -109,8 +115,19 @@ def selection_scores(simulation, prepared, stars_table=None, dprime_min=1.0, mag
             out["found"] += int((scored & found).sum())
             out["scored_unmasked"] += int((scored & inner).sum())
             out["found_unmasked"] += int((scored & inner & found).sum())
+            if curated is not None:
+                pointing = spec.name.split("-")[-1]
+                cur = curated[(np.asarray(curated["pointing"]).astype(str) == pointing)
+                              & (np.asarray(curated["chip"]) == chip) & np.asarray(curated["in_catalogue"], bool)]
+                d = np.hypot(x[:, None] - np.asarray(cur["x"], float)[None, :],
+                             y[:, None] - np.asarray(cur["y"], float)[None, :]) if len(cur) else np.full((x.size, 1), 9.0)
+                in_curated = d.min(axis=1) < 1e-3
+                out["curated"] = out.get("curated", 0) + int((scored & inner & in_curated).sum())
+                out["curated_found"] = out.get("curated_found", 0) + int((scored & inner & in_curated & found).sum())
     ratio = lambda a, b: a / b if b else float("nan")  # noqa: E731
     return {"psf_star_purity": ratio(out["psf_true"], out["n_psf_stars"]), "n_psf_stars": out["n_psf_stars"],
             "completeness_unmasked": ratio(out["found_unmasked"], out["scored_unmasked"]),
             "completeness_all": ratio(out["found"], out["scored"]), "n_galaxies_scored": out["scored_unmasked"],
-            "galaxy_purity": ratio(out["kept_true"], out["kept"]), "n_galaxies_kept": out["kept"]}
+            "galaxy_purity": ratio(out["kept_true"], out["kept"]), "n_galaxies_kept": out["kept"],
+            "completeness_vs_curated": ratio(out.get("curated_found", 0), out.get("curated", 0)),
+            "n_curated_scored": out.get("curated", 0)}
