@@ -3,10 +3,16 @@
 ``ksbcore measure IMAGE CATALOGUE -o OUT``
     Weighted moments (eq:centroid, eq:iij_def, eq:jij_def) of every catalogue
     object on its chip; writes one row per input object, in input order.
-``ksbcore run [--data DIR] --out DIR``
-    The whole RRG chain on a data set (the shipped sample data by default).
-``ksbcore simulate [--out DIR]``
-    Regenerate the simulated WFPC2 sample data (needs the ``sim`` extra).
+``ksbcore run [--data DIR] --out DIR [--params FILE.toml] [--param NAME=VALUE ...] [--NAME VALUE ...]``
+    The whole RRG chain on a data set (the shipped sample data by default),
+    with any parameter of :class:`ksbcore.params.Params` (later sources win:
+    the file, then ``--param``, then ``--NAME``).
+``ksbcore simulate [--out DIR] [--archival]``
+    Regenerate the simulated WFPC2 sample data (needs the ``sim`` extra);
+    ``--archival`` writes the same scenes as archival-format exposures.
+``ksbcore prepare RAW... --out DIR``
+    Archival WFPC2 exposures (with their data-quality files) to a data set
+    (:mod:`ksbcore.archival`).
 
 Errors reach the user as one line on stderr and exit status 2 (1 for an
 internal error, whose traceback ``KSBCORE_DEBUG=1`` shows), never a traceback.
@@ -21,6 +27,7 @@ import threading
 import numpy as np
 
 from . import __version__
+from . import params as P
 from .errors import DataError, KsbcoreError
 
 EXIT_USAGE = 2
@@ -57,13 +64,10 @@ def _parser():
     run.add_argument("--data", default=None, help="data set directory with dataset.toml "
                                                   "(default: the shipped simulated sample data)")
     run.add_argument("--out", required=True, help="output directory")
-    run.add_argument("--method", choices=("improved", "paper"), default="improved",
-                     help="4th-order and star-weight corrections (default improved)")
-    run.add_argument("--omega-star", type=float, default=2.0, help="star weight width, px (default 2.0)")
-    run.add_argument("--fit-order", type=int, default=5, help="PSF polynomial order per chip (default 5)")
     run.add_argument("--overwrite", action="store_true",
                      help="replace a previous ksbcore run result in --out (never other files)")
     run.add_argument("--quiet", action="store_true", help="no progress messages")
+    _add_parameter_options(run)
 
     simulate = sub.add_parser("simulate", help="regenerate the simulated WFPC2 sample data",
                               description="Simulate the WFPC2 sample data set with GalSim from published "
@@ -77,7 +81,37 @@ def _parser():
     simulate.add_argument("--pointings", type=int, default=None,
                           help="number of Survey-Strip-like pointings (default: as shipped; 28 is the full strip)")
     simulate.add_argument("--quiet", action="store_true", help="no progress bar")
+    simulate.add_argument("--archival", action="store_true",
+                          help="write the scenes as archival-format WFPC2 exposures (CR-split pairs with cosmic "
+                               "rays, hot pixels, saturated stars, data-quality files) for `ksbcore prepare`")
+    _add_prepare(sub)
     return parser
+
+
+def _add_prepare(sub):
+    prepare = sub.add_parser("prepare", help="archival WFPC2 exposures to a data set",
+                             description="Group WFPC2 exposures by target and filter, combine CR-split exposures "
+                                         "with cosmic-ray rejection, mask data-quality flags, detect with sep, "
+                                         "separate stars from galaxies, mask saturated stars, bleed columns, "
+                                         "spikes, edges and the vignetted strip, and write a data set "
+                                         "(dataset.toml, images, catalogues) for `ksbcore run`.")
+    prepare.add_argument("raw", nargs="+", help="science exposures (*_c0m.fits / *_c0f.fits, multi-extension); "
+                                                 "their *_c1m / *_c1f data-quality files are found beside them "
+                                                 "or may be listed too")
+    prepare.add_argument("--out", required=True, help="data set directory to write")
+    prepare.add_argument("--no-dq", action="store_true",
+                         help="go on when a data-quality file is missing (bad pixels unmasked; objects flagged)")
+    prepare.add_argument("--stars", action="append", default=[], metavar="FIELD",
+                         help="treat FIELD (its TARGNAME) as a star field for the PSF model (default: decided "
+                              "from its detections); repeatable")
+    prepare.add_argument("--galaxies", action="append", default=[], metavar="FIELD",
+                         help="treat FIELD as a galaxy field; repeatable")
+    prepare.add_argument("--truth", default=None, help="input-shear table of simulated exposures to record in "
+                                                       "the manifest (pointing, chip, gamma1_true, gamma2_true)")
+    prepare.add_argument("--mag-limit", type=float, default=26.0,
+                         help="galaxies fainter than this (header zero point) are flagged FAINT and left out "
+                              "(default 26, the paper's I < 26)")
+    prepare.add_argument("--overwrite", action="store_true", help="replace an existing data set in --out")
 
 
 def _measure(args):
@@ -120,11 +154,52 @@ def _measure(args):
     print(f"measured {len(result)} objects, {int(np.sum(result['flags'] != 0))} flagged -> {args.out}")
 
 
+def _add_parameter_options(command):
+    """``--params FILE``, ``--param NAME=VALUE`` and one ``--NAME VALUE`` per
+    parameter, generated from the parameters' metadata (:func:`ksbcore.params.specs`)."""
+    command.add_argument("--params", metavar="FILE", default=None,
+                         help="TOML file of parameters: NAME = VALUE, flat or in [group] tables "
+                              f"({', '.join(P.GROUPS)})")
+    command.add_argument("--param", metavar="NAME=VALUE", action="append", default=[],
+                         help="set one parameter (repeatable); tuples comma-separated, e.g. chips=2,3")
+    defaults = P.Params()
+    for title_key, title in P.GROUPS.items():
+        group = command.add_argument_group(f"parameters: {title.lower()}")
+        for name, spec in P.specs().items():
+            if spec.group != title_key:
+                continue
+            default = getattr(defaults, name)
+            shown = ",".join(map(str, default)) if isinstance(default, tuple) else default
+            allowed = spec.allowed()
+            choices = f" ({', '.join(map(str, allowed))})" if allowed else ""
+            unit = f", {spec.unit}" if spec.unit else ""
+            help_text = f"{spec.help}{choices} [{spec.label}{unit}; default {shown}]".replace("%", "%%")
+            group.add_argument("--" + name.replace("_", "-"), dest=f"param_{name}", metavar="VALUE", default=None,
+                               help=help_text)
+
+
+def _params_from_args(args):
+    """The :class:`ksbcore.params.Params` of ``--params``, ``--param`` and ``--NAME`` (in that order)."""
+    values = P.read_params_file(args.params) if args.params else {}
+    params = P.from_mapping(values)
+    changes = {}
+    for item in args.param:
+        name, sep, text = item.partition("=")
+        if not sep:
+            raise DataError(f"--param {item!r}: expected NAME=VALUE")
+        changes[name.strip()] = P.parse_value(name.strip(), text.strip())
+    for name in P.specs():
+        text = getattr(args, f"param_{name}")
+        if text is not None:
+            changes[name] = P.parse_value(name, text)
+    return P.from_mapping(changes, base=params)
+
+
 def _run(args):
     from .manifest import dataset_warnings
-    from .pipeline import Params, Pipeline, run_to_directory
+    from .pipeline import Pipeline, run_to_directory
 
-    params = Params(method=args.method, omega_star=args.omega_star, fit_order=args.fit_order)
+    params = _params_from_args(args)
     progress = None if args.quiet else (lambda message: print(message, file=sys.stderr))
     dataset = Pipeline(args.data).dataset  # reads the manifest only
     for line in dataset_warnings(dataset):
@@ -163,6 +238,17 @@ def _simulate(args):
         from .simulate.dataset import default_output_dir
     except ImportError as exc:
         raise KsbcoreError(f"ksbcore simulate needs the sim extra (pip install 'ksbcore[sim]'): {exc}") from None
+    if args.archival:
+        from .simulate.archival import make_archival_exposures
+
+        if args.out is None:
+            raise KsbcoreError("--archival needs --out DIR (the shipped sample data are not archival exposures)")
+        kwargs = {key: value for key, value in (("seed", args.seed), ("n_pointings", args.pointings))
+                  if value is not None}
+        say = None if args.quiet else (lambda message: print(message, file=sys.stderr))
+        out = make_archival_exposures(args.out, progress=say, **kwargs)
+        print(f"wrote simulated archival-format WFPC2 exposures to {out}/raw (NOT HST data)")
+        return
     kwargs = {key: value for key, value in (("seed", args.seed), ("n_pointings", args.pointings))
               if value is not None}
     out = args.out if args.out is not None else default_output_dir()
@@ -170,7 +256,16 @@ def _simulate(args):
     print(f"wrote the simulated sample data to {out}")
 
 
-COMMANDS = {"measure": _measure, "run": _run, "simulate": _simulate}
+def _prepare(args):
+    from .archival import PrepareOptions, prepare
+
+    options = PrepareOptions(allow_missing_dq=args.no_dq, star_fields=tuple(args.stars),
+                             galaxy_fields=tuple(args.galaxies), truth=args.truth, overwrite=args.overwrite,
+                             mag_limit=args.mag_limit)
+    prepare(args.raw, args.out, options)
+
+
+COMMANDS = {"measure": _measure, "run": _run, "simulate": _simulate, "prepare": _prepare}
 
 
 class _Terminated(KeyboardInterrupt):
