@@ -246,7 +246,7 @@ def _simulate(args):
         kwargs = {key: value for key, value in (("seed", args.seed), ("n_pointings", args.pointings))
                   if value is not None}
         say = None if args.quiet else (lambda message: print(message, file=sys.stderr))
-        out = make_archival_exposures(args.out, progress=say, **kwargs)
+        out = make_archival_exposures(args.out, progress=say, overwrite=args.overwrite, **kwargs)
         print(f"wrote simulated archival-format WFPC2 exposures to {out}/raw (NOT HST data)")
         return
     kwargs = {key: value for key, value in (("seed", args.seed), ("n_pointings", args.pointings))

@@ -398,6 +398,8 @@ def load_dataset(directory):
         names or pointing labels, missing image, catalogue or truth files; one
         line naming the manifest, the field and the key.
     """
+    if not isinstance(directory, (str, os.PathLike)):
+        raise DataError(f"data set: expected a directory path, got {type(directory).__name__} {directory!r}")
     directory = Path(directory)
     manifest = directory / MANIFEST_NAME
     if not directory.is_dir():

@@ -30,6 +30,7 @@ import ksbcore  # noqa: E402
 from ksbcore import cli, io, wfpc2  # noqa: E402
 from ksbcore import flags as F  # noqa: E402
 from ksbcore.errors import KsbcoreError  # noqa: E402
+from ksbcore.pipeline import Params, Pipeline  # noqa: E402
 from test_manifest import BAD_MANIFESTS  # noqa: E402
 
 YY, XX = np.mgrid[:64, :64]
@@ -171,6 +172,13 @@ API_CASES = [
     Case("read_chip_images a table", "error", lambda ws: io.read_chip_images(ws["table_fits"])),
     Case("read_chip_images empty file", "error", lambda ws: io.read_chip_images(ws["empty_file"])),
     Case("load_dataset a file", "error", lambda ws: io.load_dataset(ws["image"])),
+    Case("Pipeline a number", "error", lambda ws: Pipeline(42)),
+    Case("Pipeline a missing directory", "error", lambda ws: Pipeline(ws["root"] / "nope")),
+    Case("Params omega_star a string", "error", lambda ws: Params(omega_star="2")),
+    Case("Params fit_order 2.5", "error", lambda ws: Params(fit_order=2.5)),
+    Case("Params method a number", "error", lambda ws: Params(method=3)),
+    Case("Params chips strings", "error", lambda ws: Params(chips=["a"])),
+    Case("Params omega_min NaN", "error", lambda ws: Params(omega_min=float("nan"))),
 ]
 
 

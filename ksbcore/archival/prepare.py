@@ -21,7 +21,6 @@ import dataclasses
 import os
 import re
 import shutil
-import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -30,7 +29,8 @@ from astropy.table import Table, vstack
 
 from .. import flags as F
 from ..errors import DataError
-from ..io import MANIFEST_NAME, write_manifest, write_table
+from ..io import load_dataset, write_manifest, write_table
+from ..outputs import ResultSet
 from .classify import classify, stellar_locus
 from .crreject import combine_exposures
 from .detect import DETECT_MINAREA, DETECT_THRESH, detect, sky_and_noise
@@ -448,21 +448,15 @@ def prepare(paths, out, options=PrepareOptions(), say=print):
     list of FieldProduct
     """
     out = Path(out)
-    inputs = {Path(p).resolve() for p in paths}
-    if out.exists() and not out.is_dir():
-        raise DataError(f"{out}: exists and is not a directory")
-    if (out / MANIFEST_NAME).exists() and not options.overwrite:
-        raise DataError(f"{out}: already holds a data set ({MANIFEST_NAME}); pass --overwrite to replace it")
-    if out.resolve() in inputs or any(out.resolve() in p.parents for p in inputs):
-        raise DataError(f"{out}: would write over the inputs; choose another --out")
     if options.truth is not None and not Path(options.truth).is_file():
         raise DataError(f"{options.truth}: truth table not found")
-    exposures = read_inputs(paths, options.allow_missing_dq)
-    groups = group_exposures(exposures, options.pointing_tolerance_arcsec)
-    fields = [process_field(name, flt, members, options) for (name, flt), members in groups.items()]
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
-    try:
+    # checked and locked before any work; written as one unit (ksbcore.outputs.ResultSet)
+    with ResultSet(out, kind="ksbcore prepare", overwrite=options.overwrite, inputs=paths,
+                   recognise=_is_prepared_dataset, record=False) as result_set:
+        exposures = read_inputs(paths, options.allow_missing_dq)
+        groups = group_exposures(exposures, options.pointing_tolerance_arcsec)
+        fields = [process_field(name, flt, members, options) for (name, flt), members in groups.items()]
+        tmp = result_set.directory
         entries, kept = [], []
         for index, field in enumerate(fields, start=1):
             entry, n = _write_field(tmp, field, index)
@@ -470,32 +464,28 @@ def prepare(paths, out, options=PrepareOptions(), say=print):
             kept.append(n)
         simulated = any(e.simulated for e in exposures)
         manifest = {"name": f"prepared from {len(exposures)} WFPC2 exposure(s)", "simulated": simulated,
-                    "description": ("prepared by ksbcore prepare from "
-                                    + ("SIMULATED exposures (not HST data)" if simulated else "WFPC2 exposures"))}
+                    "description": (_PREPARED + ("SIMULATED exposures (not HST data)" if simulated
+                                                 else "WFPC2 exposures"))}
         if options.truth is not None:
             (tmp / "truth").mkdir(exist_ok=True)
             shutil.copyfile(options.truth, tmp / "truth" / "shear_truth.ecsv")
             manifest["truth"] = "truth/shear_truth.ecsv"
         manifest["fields"] = entries
         write_manifest(tmp, manifest)
-        _move_into(tmp, out)
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
     for line in summary_lines(exposures, fields, kept, out):
         say(line)
     return fields
 
 
-def _move_into(tmp, out):
-    """Move the written tree into ``out`` file by file (each an atomic rename)."""
-    out.mkdir(parents=True, exist_ok=True)
-    for path in sorted(tmp.rglob("*")):
-        if path.is_file():
-            target = out / path.relative_to(tmp)
-            if target.exists() and not target.is_file():
-                raise DataError(f"{target}: exists and is not a regular file")
-            target.parent.mkdir(parents=True, exist_ok=True)
-            os.replace(path, target)
+_PREPARED = "prepared by ksbcore prepare from "
+
+
+def _is_prepared_dataset(directory):
+    """True for a data set this command wrote (``--overwrite`` may replace it; nothing else)."""
+    try:
+        return load_dataset(directory).description.startswith(_PREPARED)
+    except DataError:
+        return False
 
 
 def summary_lines(exposures, fields, kept, out):

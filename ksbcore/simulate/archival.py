@@ -41,10 +41,11 @@ from astropy.table import Table, vstack
 
 from .. import wfpc2
 from ..io import write_table
+from ..outputs import ResultSet, write_text
 from ..moments import measure_moments
 from .fields import (DEFAULT_SEED, STAR_FIELDS, STRIP_DETECTOR, STRIP_STATE, SimConfig, _KIND_GALAXIES,
                      _KIND_STARS, _rng, _star_truth, galaxy_profile, galaxy_truth)
-from .dataset import shear_truth
+from .dataset import _check_arguments, shear_truth
 from .render import PSFGrid, render_chip
 
 __all__ = ["ArchivalConfig", "make_archival_exposures", "render_exposures", "GROTH_RA_DEG", "GROTH_DEC_DEG"]
@@ -359,7 +360,7 @@ def _fields(n_pointings):
 
 
 def make_archival_exposures(out_dir, seed=DEFAULT_SEED, n_pointings=1, config=ArchivalConfig(), star_fields=True,
-                            psf_grids=None, progress=None):
+                            psf_grids=None, progress=None, overwrite=False):
     """Write the simulated scenes as archival-format WFPC2 exposures.
 
     Parameters
@@ -377,13 +378,23 @@ def make_archival_exposures(out_dir, seed=DEFAULT_SEED, n_pointings=1, config=Ar
         ``(state name, chip) -> PSFGrid`` to reuse (tests); built otherwise.
     progress : callable, optional
         Called with a line per field.
+    overwrite : bool
+        Replace a previous output of this function at ``out_dir`` (never
+        other files).  The directory is written as one
+        :class:`ksbcore.outputs.ResultSet`, checked and locked before any work.
 
     Returns
     -------
     Path
         ``out_dir``.
     """
-    out = Path(out_dir)
+    seed, n_pointings = _check_arguments(seed, n_pointings, None)
+    with ResultSet(out_dir, kind="ksbcore simulate --archival", overwrite=overwrite) as result_set:
+        _write_archival(result_set.directory, seed, n_pointings, config, star_fields, psf_grids, progress)
+    return Path(out_dir)
+
+
+def _write_archival(out, seed, n_pointings, config, star_fields, psf_grids, progress):
     sim = config.sim
     chips = tuple(sim.chips)
     truth_shear = shear_truth(seed, n_pointings, chips, sim.shear_rms)
@@ -433,8 +444,7 @@ def make_archival_exposures(out_dir, seed=DEFAULT_SEED, n_pointings=1, config=Ar
     truth_shear["pointing"] = [f"STRIP-{p}" for p in truth_shear["pointing"]]
     write_table(truth_shear, out / "truth" / "shear_truth.ecsv")
     write_table(vstack(objects), out / "truth" / "objects.ecsv")
-    (out / "README.md").write_text(README.format(seed=seed, n=n_pointings, nexp=config.n_exposures))
-    return out
+    write_text(out / "README.md", README.format(seed=seed, n=n_pointings, nexp=config.n_exposures))
 
 
 def _truth_rows(target, kind, chip, gal, stars, gx, gy, sx, sy, image_e, wcs_cards, detector, n_exposures):
