@@ -112,3 +112,19 @@ def test_run_writes_the_products_and_a_summary(tiny_dataset, tmp_path, capsys):
         assert f"stars {field}: {int(np.sum(mine['selected']))} of {len(mine)} selected" in printed, printed
     fit = compare_to_truth(Table.read(out / "shear.ecsv"))
     assert f"chi2 {fit['chi2']:.1f} for {fit['dof']} dof, m = {fit['m']:+.3f}" in printed, printed
+
+
+def test_warnings_reach_the_user_as_one_line_each(exposure, capsys):
+    from astropy.io import fits
+
+    path, _ = exposure
+    # a FITS catalogue whose column unit astropy does not know: astropy warns (UnitsWarning)
+    cols = [fits.Column(name="x", format="D", array=np.array([32.0]), unit="furlongs per px"),
+            fits.Column(name="y", format="D", array=np.array([32.0]))]
+    fits.BinTableHDU.from_columns(cols).writeto(path / "odd.fits")
+    status = main(["measure", str(path / "exp.fits"), str(path / "odd.fits"), "-o", str(path / "w.ecsv")])
+    err = capsys.readouterr().err
+    lines = err.splitlines()
+    assert any(line.startswith("ksbcore measure: warning: UnitsWarning: ") for line in lines), err
+    assert all(line.startswith("ksbcore measure: ") for line in lines), err
+    assert status in (0, 2)
