@@ -81,8 +81,8 @@ def check_output_path(path, *, inputs=(), overwrite=False):
     path : str or Path
         The file to be written.
     inputs : iterable of str or Path
-        Files (or directories) read by the same command: the output may be
-        none of them, nor lie inside an input directory.
+        Files read by the same command: the output may be none of them (same
+        resolved path, or another name of the same inode).
     overwrite : bool
         Allow replacing an existing regular file.
 
@@ -97,7 +97,7 @@ def check_output_path(path, *, inputs=(), overwrite=False):
     for source in inputs:
         if source is None:
             continue
-        if _same_file(path, source) or (Path(source).is_dir() and _inside(path, source)):
+        if _same_file(path, source):
             raise OutputError(f"{path}: is an input of this command ({source}); refusing to write over it")
     for parent in path.parents:
         if parent.exists():
