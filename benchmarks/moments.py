@@ -6,11 +6,14 @@ Run standalone: ``python benchmarks/moments.py [--n 4096] [--quick]``.
    0.8-2.5 px, |e| <= 0.4, convolved with a Gaussian PSF of FWHM 1.6 px,
    S/N 15-100, unit Gaussian noise), one per 32 x 32 cell, measured at input
    positions scattered by 0.3 px, omega = max(2, 1.5 sigma_obs) per object.
-   Prints microseconds per object for ``measure_moments`` and, on 32 x 32
-   stamps of the same objects, for ``galsim.hsm.FindAdaptiveMom`` and
-   ``galsim.hsm.EstimateShear(gal, psf, shear_est="KSB")``, the ratios, the
-   time spent in each part of ``measure_moments`` and its peak memory
-   (tracemalloc) relative to the size of all the stamps.
+   Prints microseconds per object for ``measure_moments``, for the whole
+   chain ``measure_moments`` + ``correct(stages="dai")`` (the WFPC2 camera
+   distortion at the scaled positions, the Gaussian PSF) + ``shear`` and, on
+   32 x 32 stamps of the same objects, for ``galsim.hsm.FindAdaptiveMom`` and
+   ``galsim.hsm.EstimateShear(gal, psf, shear_est="KSB")``, the ratios (goals:
+   chain >= 30 x and ``measure_moments`` >= 50 x faster than GalSim's KSB),
+   the time spent in each part of ``measure_moments`` and its peak memory
+   (tracemalloc) relative to the size of all the stamps (goal < 2 x).
 2. The bias on e of the stamp truncation at the default ``h = ceil(5 omega)``:
    analytic elliptical Gaussians (sigma 0.5-20 px, |e| <= 0.8, omega 1.5-4
    px, random sub-pixel centres) measured with the default stamp and with a
@@ -23,9 +26,12 @@ import time
 import tracemalloc
 
 import numpy as np
+from astropy.table import Table
 
+import ksbcore.moment_kernels as mk
 import ksbcore.moments as km
-from ksbcore import measure_moments
+from ksbcore import correct, measure_moments, shear
+from ksbcore.wfpc2 import distortion_matrix
 
 PSF_FWHM = 1.6  # pixels
 CELL = 32  # pixels
@@ -90,11 +96,11 @@ def profile_parts(image, x, y, omega, repeat=3):
             return out
         setattr(owner, name, timed)
 
-    wrap(km._Stamps, "cut", "cut stamps (gather)")
-    wrap(km, "_weight_powers", "weights w d^p")
-    wrap(km, "_sums", "sums (batched matmul)")
-    wrap(km, "_newton_step", "Newton steps")
-    wrap(km, "_variance_sums", "error sums")
+    wrap(mk._Stamps, "cut", "cut stamps (gather)")
+    wrap(mk, "_weight_powers", "weights w d^p")
+    wrap(mk, "_sums", "sums (batched matmul)")
+    wrap(mk, "_newton_step", "Newton steps")
+    wrap(mk, "_variance_sums", "error sums")
     wrap(km, "_table", "output table")
     t0 = time.perf_counter()
     for _ in range(repeat):
@@ -105,6 +111,18 @@ def profile_parts(image, x, y, omega, repeat=3):
     parts = {k: v / repeat for k, v in spent.items()}
     parts["other (bookkeeping)"] = total - sum(parts.values())
     return total, parts
+
+
+def chain_inputs(image, x, y):
+    """The PSF rows (the mosaic's round Gaussian PSF, unweighted moments
+    ``sigma^2 I``) and the WFPC2 chip-2 camera distortion at the positions
+    scaled onto an 800 x 800 chip, for ``correct(stages="dai")``."""
+    n = x.size
+    s2 = (PSF_FWHM / (2 * np.sqrt(2 * np.log(2)))) ** 2
+    psf = Table({"p11": np.full(n, s2), "p12": np.zeros(n), "p22": np.full(n, s2), "flags": np.zeros(n, int)})
+    scale = 800.0 / image.shape[1]
+    phi = distortion_matrix(np.full(n, 2), x * scale, y * scale)
+    return psf, phi
 
 
 def truncation_bias(rng, n=400):
@@ -196,9 +214,15 @@ def main(argv=None):
         timings[label].append(((time.process_time() - c0) / count * 1e6, (time.perf_counter() - w0) / count * 1e6))
         return out
 
+    psf, phi = chain_inputs(image, x, y)
+    chain = shear(correct(measure_moments(image, x, y, omega, variance=NOISE**2), psf, phi=phi, stages="dai"))
+    print(f"chain on the mosaic: G = {chain['G']:.3f}, n = {chain['n']}, "
+          f"gamma = ({chain['gamma1']:+.4f}, {chain['gamma2']:+.4f}) (no input shear)")
     fails = collections.Counter()
     for r in range(repeat):
         timed("ksbcore", lambda: measure_moments(image, x, y, omega, variance=NOISE**2), args.n)
+        timed("chain", lambda: shear(correct(measure_moments(image, x, y, omega, variance=NOISE**2), psf,
+                                             phi=phi, stages="dai")), args.n)
         part = stamps[(r * block) % n_gs:][:block]
         res = timed("fam", lambda: [galsim.hsm.FindAdaptiveMom(s, strict=False) for s in part], len(part))
         fails["fam"] += sum(bool(v.error_message) for v in res)
@@ -207,27 +231,39 @@ def main(argv=None):
         fails["gksb"] += sum(bool(v.error_message) for v in res)
     best = {k: min(v) for k, v in timings.items()}
     us_ksb = best["ksbcore"][0]
+    us_chain = best["chain"][0]
     print(f"\nksbcore.measure_moments:                  {us_ksb:8.2f} us/object CPU "
           f"({best['ksbcore'][1]:.2f} wall), best of {repeat} runs over all {args.n}")
+    print(f"measure_moments + correct('dai') + shear: {us_chain:8.2f} us/object CPU "
+          f"({best['chain'][1]:.2f} wall), best of {repeat} runs over all {args.n}")
     total, parts = profile_parts(image, x, y, omega, repeat=max(1, repeat // 2))
     for name, value in sorted(parts.items(), key=lambda kv: -kv[1]):
         print(f"    {name:24s} {value / args.n * 1e6:6.2f} us/object ({100 * value / total:4.1f} %, wall)")
 
     h = np.ceil(km.TRUNCATION_K * omega).astype(int)
     stamp_bytes = int(np.sum((2 * h + 1) ** 2) * 8)
-    tracemalloc.start()
-    tracemalloc.reset_peak()
-    measure_moments(image, x, y, omega, variance=NOISE**2)
-    _, peak = tracemalloc.get_traced_memory()
-    tracemalloc.stop()
-    print(f"    peak memory (tracemalloc) {peak / 2**20:.1f} MiB = {peak / stamp_bytes:.2f} x the "
-          f"{stamp_bytes / 2**20:.1f} MiB of all stamps (chunks of {km.CHUNK_PIXELS} stamp pixels)")
+    peaks = {}
+    for label, func in (("measure_moments", lambda: measure_moments(image, x, y, omega, variance=NOISE**2)),
+                        ("the chain", lambda: shear(correct(measure_moments(image, x, y, omega, variance=NOISE**2),
+                                                            psf, phi=phi, stages="dai")))):
+        tracemalloc.start()
+        tracemalloc.reset_peak()
+        func()
+        peaks[label] = tracemalloc.get_traced_memory()[1]
+        tracemalloc.stop()
+    for label, peak in peaks.items():
+        print(f"    peak memory of {label} (tracemalloc) {peak / 2**20:.1f} MiB = {peak / stamp_bytes:.2f} x "
+              f"(goal < 2 x) the {stamp_bytes / 2**20:.1f} MiB of all stamps (chunks of {km.CHUNK_PIXELS} "
+              f"stamp pixels)")
 
     for label, name in (("fam", "galsim.hsm.FindAdaptiveMom"), ("gksb", "galsim.hsm.EstimateShear KSB")):
         cpu, wall = best[label]
-        goal = " (goal >= 30 x)" if label == "gksb" else ""
         print(f"{name + ' (32x32)':41s} {cpu:8.1f} us/object CPU ({wall:.1f} wall), best of {repeat} blocks "
-              f"of {block}, {fails[label]} failures -> ksbcore is {cpu / us_ksb:5.1f} x faster{goal}")
+              f"of {block}, {fails[label]} failures")
+    gksb = best["gksb"][0]
+    print(f"    against GalSim's KSB: measure_moments {gksb / us_ksb:5.1f} x faster (goal >= 50 x), "
+          f"measure_moments + correct + shear {gksb / us_chain:5.1f} x faster (goal >= 30 x); "
+          f"against FindAdaptiveMom: measure_moments {best['fam'][0] / us_ksb:5.1f} x")
 
     print(f"\ntruncation bias of the stamp proper (no margin), h = ceil(k omega), against a 12 omega stamp "
           f"(analytic Gaussians sigma 0.5-20 px, |e| <= 0.8, omega 1.5-4 px):")

@@ -379,7 +379,8 @@ def _stage_columns(galaxies, psf, phi, stages, method):
     nan = np.full(n, np.nan)
     psf_info = (nan, nan, nan)
     if psf is not None and ("a" in stages or "i" in stages):
-        P, P4 = table_components(psf, "p") if method == "paper" else (table_components(psf, "p")[0], None)
+        P = np.stack([np.asarray(psf["p" + s], dtype=float) for s in QUAD_SUFFIXES])
+        P4 = table_components(psf, "p")[1] if method == "paper" else None
         g2 = 0.5 * (P[0] + P[2])
         with np.errstate(invalid="ignore"):
             det = P[0] * P[2] - P[1] * P[1]

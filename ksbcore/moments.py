@@ -17,9 +17,10 @@ gather (a strided window view indexed by integer arrays).  The Gaussian weight i
 all 25 sums ``sum_xy dx^p dy^q w I`` (``p, q <= 4``) of a stamp are two small
 matrix products, ``W_y^T S W_x`` with ``W_x[:, p] = w_x dx^p``: batched
 ``matmul`` over ``(N, ny, nx)`` stamps.  Objects are processed in chunks of
-:data:`CHUNK_PIXELS` stamp pixels, so that a chunk's stamps stay in cache
-across the centroid iterations and the peak memory is about one chunk, not
-the whole stamp array.
+about :data:`CHUNK_PIXELS` stamp pixels, whatever their stamp sizes, so that
+the peak memory is about one chunk; the objects of a chunk take their Newton
+steps together (:mod:`ksbcore.moment_kernels`), so the Python work per pass
+does not grow with the number of objects or stamp sizes.
 The centroid is found by Newton's method on eq:centroid (one step is exact for
 a Gaussian), so two or three passes over the stamps suffice.
 
@@ -40,12 +41,12 @@ import math
 import numpy as np
 from astropy import units as u
 from astropy.table import Table
-from numpy.lib.stride_tricks import sliding_window_view
 
 from . import flags as F
 from .errors import DataError
-from .shapes import is_positive_definite, shape_columns
-from .tensors import QUAD_SUFFIXES, QUARTIC_SUFFIXES, quartic_tensor
+from .moment_kernels import ORDER, measure_all
+from .shapes import component_shape_columns
+from .tensors import QUAD_SUFFIXES, QUARTIC_SUFFIXES
 
 __all__ = ["measure_moments", "TRUNCATION_K", "DEFAULT_MAX_ITER", "DEFAULT_CENTROID_TOL", "CHUNK_PIXELS"]
 
@@ -60,27 +61,12 @@ DEFAULT_CENTROID_TOL = 1e-3  # pixels
 #: Extra stamp half-width, pixels, when recentering: a centroid may move this
 #: far from the stamp's centre pixel before its stamp is cut again.
 STAMP_MARGIN = 1
-#: Stamp pixels per chunk (4 MiB of float64): objects are measured in chunks
-#: of ``CHUNK_PIXELS // (2h + 1)^2`` (at least 16), which bounds the memory
-#: and keeps a chunk's stamps in cache across the centroid iterations.
-CHUNK_PIXELS = 1 << 19
-#: The Newton Jacobian ``1 - C / omega^2`` is damped (a multiple of the unit
-#: matrix added) so that its smallest eigenvalue is at least this, which bounds
-#: how much noise in the weighted mean offset a step can amplify (x 50).
-_NEWTON_MIN_EIGEN = 0.02
-#: Order of the sums of the first centroid pass (3: second-order steps).
-FIRST_ORDER = 3
-#: A centroid that wanders further than this many omega from its input is
-#: stopped (and flagged CENTROID_SHIFT and CENTROID_NOT_CONVERGED).
-_RUNAWAY = 2.0
-
-#: Above this omega (pixels) the pixel sums of w^2 d^p for a uniform variance
-#: are taken as integrals (aliasing < 5e-10 relative).
-_ALIAS_FREE_OMEGA = 1.5
+#: Stamp pixels held at once (16 MiB of float64): objects are measured in
+#: chunks of about this many stamp pixels, which bounds the memory; all
+#: objects of a chunk, whatever their stamp size, iterate together.
+CHUNK_PIXELS = 1 << 21
 
 _PIX = u.pix
-_PIXEL_FLAGS = F.EDGE | F.MASKED | F.NONFINITE
-_ORDER = 4  # moments up to 4th order: p, q = 0..4
 
 
 # --------------------------------------------------------------------------
@@ -182,329 +168,6 @@ def _as_mask(mask, shape):
             raise DataError(msg)
         m = m != 0
     return m
-
-
-# --------------------------------------------------------------------------
-# Stamps
-# --------------------------------------------------------------------------
-
-class _Stamps:
-    """Cuts ``(2h+1)^2`` stamps of one image (and its mask and variance map)
-    about integer centres; the strided window views are built once per
-    half-width."""
-
-    def __init__(self, image, mask, variance, h):
-        self.image, self.mask, self.h, self.m = image, mask, h, 2 * h + 1
-        fits = image.shape[0] >= self.m and image.shape[1] >= self.m
-
-        def window(arr):
-            return sliding_window_view(arr, (self.m, self.m)) if fits and np.ndim(arr) == 2 else None
-
-        self._win, self._mwin, self._vwin = window(image), window(mask), window(variance)
-
-    def gather(self, arr, win, cx, cy, fill):
-        """``arr[cy-h : cy+h+1, cx-h : cx+h+1]`` for every object,
-        ``(n, m, m)``, ``fill`` off the array; and which stamps are inside."""
-        m, h = self.m, self.h
-        rows, cols = arr.shape
-        x0, y0 = cx - h, cy - h
-        inside = (x0 >= 0) & (y0 >= 0) & (x0 <= cols - m) & (y0 <= rows - m)
-        if win is not None:
-            # One strided gather for all (edge stamps clipped onto the image),
-            # then the few edge stamps redone.
-            out = win[np.clip(y0, 0, rows - m), np.clip(x0, 0, cols - m)]
-            if inside.all():
-                return out, inside
-        else:
-            out = np.empty((cx.size, m, m), dtype=arr.dtype)
-        e = np.flatnonzero(~inside)
-        r = y0[e, None] + np.arange(m)
-        c = x0[e, None] + np.arange(m)
-        valid = ((r >= 0) & (r < rows))[:, :, None] & ((c >= 0) & (c < cols))[:, None, :]
-        vals = arr[np.clip(r, 0, rows - 1)[:, :, None], np.clip(c, 0, cols - 1)[:, None, :]]
-        out[e] = np.where(valid, vals, fill)
-        return out, inside
-
-    def cut(self, cx, cy):
-        """Float64 stamps with off-image and masked pixels set to zero, and
-        their EDGE / MASKED flags.  Non-finite pixels are left in: they make
-        the stamp's sums non-finite, and :meth:`repair` then deals with the
-        few stamps that have them."""
-        stamps, inside = self.gather(self.image, self._win, cx, cy, 0.0)
-        stamps = stamps.astype(np.float64, copy=False)
-        flags = np.where(inside, 0, F.EDGE)
-        if self.mask is not None:
-            bad, _ = self.gather(self.mask, self._mwin, cx, cy, False)
-            k = np.flatnonzero(bad.any(axis=(1, 2)))
-            if k.size:
-                flags[k] |= F.MASKED
-                stamps[k] = np.where(bad[k], 0.0, stamps[k])
-        return stamps, flags
-
-    @staticmethod
-    def repair(stamps):
-        """Zero the non-finite pixels of some stamps (flag NONFINITE)."""
-        finite = np.isfinite(stamps)
-        flags = np.where(finite.all(axis=(1, 2)), 0, F.NONFINITE)
-        return np.where(finite, stamps, 0.0), flags
-
-    def usable(self, cx, cy):
-        """``(k, m, m)`` True where a stamp pixel is on the image, finite and
-        not masked."""
-        stamps, _ = self.gather(self.image, self._win, cx, cy, np.nan)
-        good = np.isfinite(stamps)
-        if self.mask is not None:
-            good &= ~self.gather(self.mask, self._mwin, cx, cy, True)[0]
-        return good
-
-
-# --------------------------------------------------------------------------
-# Kernels (no checks: arrays are valid and consistent)
-# --------------------------------------------------------------------------
-
-def _profile(omega, h, square=False):
-    """``(c, G)``: ``c = -1/(2 omega^2)`` (doubled for ``w^2``) and the
-    object-independent factor ``G_j = exp(c j^2)``, ``j = -h..h``, of the
-    weights, computed once per chunk."""
-    c = (-1.0 if square else -0.5) / omega**2
-    j = np.arange(-h, h + 1, dtype=np.float64)
-    return c, np.exp(c[:, None] * (j * j))
-
-
-def _weight_powers(o, c, G, h, order):
-    """Weights times powers of the offset from the centroid, along x and y.
-
-    ``o`` (2, n) is (stamp centre - centroid) in x and y per object,
-    ``|o| <= STAMP_MARGIN + 1/2``, so the pixel at stamp index ``j`` sits at
-    ``d = o + j`` (``j = -h..h``) from the centroid.  Returns ``wx, wy`` of shape ``(n, m, order+1)``, ``w(d)
-    d^p``, with the unnormalised ``w(d) = exp(c d^2)`` and ``c, G`` from
-    :func:`_profile` (``w^2`` when they were made with ``square=True``);
-    eq:w_Gaussian's ``1 / (2 pi omega^2)`` is applied to the flux only (it
-    cancels in J).
-
-    ``np.exp`` costs ~10 ns a value on CPUs without AVX-512, so the weights
-    use ``exp(c (o + j)^2) = exp(c o^2) E^j G_j`` with ``E = exp(2 c o)``: two
-    exponentials per object and axis, the powers ``E^(j+h)`` by repeated
-    doubling (relative error ~ log2(2h) ulp).
-    """
-    m = 2 * h + 1
-    t = 2 * c * o
-    d = o[:, :, None] + np.arange(-h, h + 1, dtype=np.float64)
-    out = np.empty((order + 1,) + d.shape)
-    if np.max(np.abs(t)) * m > 300:  # E^(2h) could overflow: direct
-        np.exp(c[:, None] * (d * d), out=out[0])
-    else:
-        power = np.empty((m,) + o.shape)  # E^k, k = 0..2h, built in contiguous blocks
-        power[0] = 1.0
-        E = np.exp(t)
-        k = 1
-        while k < m:
-            span = min(k, m - k)
-            np.multiply(power[:span], E, out=power[k:k + span])
-            E = E * E
-            k += span
-        # exp(c o^2) E^-h, in one exponential
-        np.multiply(power.transpose(1, 2, 0), np.exp(c * o * (o - 2 * h))[..., None] * G, out=out[0])
-    for p in range(1, order + 1):
-        np.multiply(out[p - 1], d, out=out[p])
-    out = out.transpose(1, 2, 3, 0)  # (2, n, m, P) view, m contiguous: BLAS takes it
-    return out[0], out[1]
-
-
-def _sums(stamps, wx, wy):
-    """``M[n, q, p] = sum_xy dy^q dx^p w I`` (eq:iij_def, unnormalised weight)
-    as two batched matrix products over the separable weight."""
-    # (W_y^T S) W_x: ~15 % faster than W_y^T (S W_x) with OpenBLAS here.
-    return np.matmul(np.matmul(np.swapaxes(wy, 1, 2), stamps), wx)
-
-
-def _newton_step(M, omega):
-    """Centroid update solving eq:centroid, to second order in the step.
-
-    Moving the weight's centre by ``delta`` multiplies the weighted profile
-    ``w I`` by ``exp(u . delta / omega^2)`` (``u`` the offset from the
-    current centre), so its mean offset becomes, through the cumulants
-    ``m, C, K`` (mean, covariance, third cumulant) of ``w I`` about the
-    current centre, ``m + C t + K[t, t] / 2 + ... - delta`` with ``t = delta
-    / omega^2``.  Setting it to zero: ``(1 - C / omega^2) delta = m + K[t,
-    t] / 2 + O(delta^3)``, solved with ``t`` from the first-order step
-    ``(1 - C / omega^2)^-1 m``.  A Gaussian source has ``K = 0``: one step is
-    exact.  Other sources converge cubically.  Where the Jacobian ``1 - C /
-    omega^2`` is close to singular (a source much larger than omega, or
-    noise) it is damped to a smallest eigenvalue of
-    :data:`_NEWTON_MIN_EIGEN`; the second-order term is dropped where it is
-    not small against the first; steps are at most ``omega`` long.
-
-    ``M`` holds the sums up to 2nd order at least (then the step is first
-    order), 3rd order for the second-order step.  Returns ``(sx, sy,
-    length, ok)``: the step (pixels), its length before clipping, and ``ok``
-    False where ``I <= 0`` or the step is not finite.
-    """
-    flux = M[:, 0, 0]
-    with np.errstate(invalid="ignore", divide="ignore"):
-        ok = flux > 0
-        inv = 1.0 / flux
-        mx, my = M[:, 0, 1] * inv, M[:, 1, 0] * inv
-        exx, exy, eyy = M[:, 0, 2] * inv, M[:, 1, 1] * inv, M[:, 2, 0] * inv
-        w2 = omega**-2
-        a = 1.0 - (exx - mx * mx) * w2
-        b = -(exy - mx * my) * w2
-        d = 1.0 - (eyy - my * my) * w2
-        min_eigen = 0.5 * (a + d) - np.sqrt(0.25 * (a - d) ** 2 + b * b)
-        damp = np.maximum(_NEWTON_MIN_EIGEN - min_eigen, 0.0)
-        a += damp
-        d += damp
-        det = a * d - b * b
-        sx = (d * mx - b * my) / det
-        sy = (a * my - b * mx) / det
-        if M.shape[1] > 3:
-            # third cumulants of w I about the current centre
-            kxxx = M[:, 0, 3] * inv - 3 * exx * mx + 2 * mx**3
-            kxxy = M[:, 1, 2] * inv - exx * my - 2 * exy * mx + 2 * mx * mx * my
-            kxyy = M[:, 2, 1] * inv - eyy * mx - 2 * exy * my + 2 * mx * my * my
-            kyyy = M[:, 3, 0] * inv - 3 * eyy * my + 2 * my**3
-            tx, ty = sx * w2, sy * w2
-            cx = 0.5 * (kxxx * tx * tx + 2 * kxxy * tx * ty + kxyy * ty * ty)
-            cy = 0.5 * (kxxy * tx * tx + 2 * kxyy * tx * ty + kyyy * ty * ty)
-            qx = (d * cx - b * cy) / det
-            qy = (a * cy - b * cx) / det
-            use = qx * qx + qy * qy < 0.25 * (sx * sx + sy * sy)
-            sx = np.where(use, sx + qx, sx)
-            sy = np.where(use, sy + qy, sy)
-        length = np.hypot(sx, sy)
-        shrink = np.minimum(1.0, omega / length)
-        sx, sy = sx * shrink, sy * shrink
-        ok &= np.isfinite(sx) & np.isfinite(sy)
-    return sx, sy, length, ok
-
-
-def _round(v):
-    return np.floor(v + 0.5).astype(np.intp)
-
-
-def _measure_chunk(cutter, variance, x, y, omega, max_iter, tol, recenter, margin):
-    """Centroid and moments of one chunk of objects sharing the half-width h.
-
-    Returns centroid ``x0, y0``, the sums ``M`` (n, 5, 5) about it (unnormalised
-    weight), the variance sums ``V`` (n, 5, 5) or None, flags and ``n_iter``.
-    """
-    h = cutter.h
-    n = x.size
-    x0, y0 = x.copy(), y.copy()
-    cx, cy = _round(x0), _round(y0)
-    stamps, flags = cutter.cut(cx, cy)
-    M = np.full((n, _ORDER + 1, _ORDER + 1), np.nan)
-    n_iter = np.zeros(n, dtype=np.int64)
-    c, G = _profile(omega, h)
-
-    def evaluate(idx, order):
-        """Sums up to ``order`` about the current centres of objects ``idx``."""
-        # Most objects still active: summing every stamp is cheaper than
-        # copying most of them out.
-        every = idx.size > 0.6 * n
-        rows = slice(None) if every else idx
-        o = np.stack([cx[rows] - x0[rows], cy[rows] - y0[rows]])
-        wx, wy = _weight_powers(o, c[rows], G[rows], h, order)
-        out = _sums(stamps[rows], wx, wy)
-        bad = np.flatnonzero(~np.isfinite(out[:, 0, 0]))
-        if bad.size:  # non-finite pixels: leave them out and flag
-            k = np.arange(n)[rows][bad]
-            stamps[k], fl = cutter.repair(stamps[k])
-            flags[k] |= fl
-            out[bad] = _sums(stamps[k], wx[bad], wy[bad])
-        if every and idx.size < n:
-            out = out[idx]
-        M[idx, : order + 1, : order + 1] = out
-        return out
-
-    active = np.arange(n)
-    # Input positions are rarely at the centroid: the first pass needs only
-    # the 3rd-order sums of the Newton step.
-    order = FIRST_ORDER if recenter else _ORDER
-    iteration = 0
-    while active.size:
-        Ma = evaluate(active, order)
-        if not recenter:
-            break
-        sx, sy, length, ok = _newton_step(Ma, omega[active])
-        flags[active[~ok]] |= F.NONPOSITIVE_FLUX
-        moving = ok & (length >= tol)
-        if iteration == max_iter:
-            flags[active[moving]] |= F.CENTROID_NOT_CONVERGED
-            moving[:] = False
-        a = active[moving]
-        nx, ny = x0[a] + sx[moving], y0[a] + sy[moving]
-        far = np.hypot(nx - x[a], ny - y[a]) > _RUNAWAY * omega[a]
-        if far.any():
-            flags[a[far]] |= F.CENTROID_SHIFT | F.CENTROID_NOT_CONVERGED
-            moving[np.flatnonzero(moving)[far]] = False
-            a, nx, ny = a[~far], nx[~far], ny[~far]
-        if order < _ORDER:
-            # Objects that stop here need their 4th-order sums at this centroid.
-            redo = active[ok & ~moving]
-            if redo.size:
-                evaluate(redo, _ORDER)
-        x0[a], y0[a] = nx, ny
-        n_iter[a] += 1
-        # The stamps have a margin: recut only centroids that left it.
-        out_ = (np.abs(nx - cx[a]) > margin + 0.5) | (np.abs(ny - cy[a]) > margin + 0.5)
-        recut = a[out_]
-        if recut.size:
-            cx[recut], cy[recut] = _round(x0[recut]), _round(y0[recut])
-            stamps[recut], fl = cutter.cut(cx[recut], cy[recut])
-            flags[recut] = (flags[recut] & ~_PIXEL_FLAGS) | fl
-        active = a
-        order = _ORDER
-        iteration += 1
-
-    if margin:
-        # EDGE means the stamp proper (half-width h - margin about the pixel
-        # nearest the centroid) crosses the edge; the margin may, its
-        # off-image pixels holding zero, beyond the truncation radius anyway.
-        inner = h - margin
-        rows, cols = cutter.image.shape
-        fx, fy = _round(x0), _round(y0)
-        edge = (fx < inner) | (fy < inner) | (fx >= cols - inner) | (fy >= rows - inner)
-        flags = np.where(edge, flags | F.EDGE, flags & ~F.EDGE)
-
-    V = None
-    if variance is not None:
-        V = _variance_sums(cutter, variance, x0, y0, cx, cy, omega, flags)
-    return x0, y0, M, V, flags, n_iter
-
-
-def _variance_sums(cutter, variance, x0, y0, cx, cy, omega, flags):
-    """``V[n, q, p] = sum_xy dy^q dx^p w^2 var`` over the usable pixels, for
-    linear error propagation (centroid held fixed), unnormalised weight."""
-    h = cutter.h
-    V = np.empty((x0.size, _ORDER + 1, _ORDER + 1))
-    if np.ndim(variance) == 0:
-        # Uniform noise over a full stamp: the sums factorise into 1-D sums of
-        # w^2 d^p = exp(-d^2 / omega^2) d^p, which by Poisson summation equal
-        # the integrals sqrt(pi) omega (1, 0, omega^2/2, 0, 3 omega^4/4) to a
-        # relative 2 exp(-pi^2 omega^2) (5e-10 at omega = 1.5).
-        exact = np.flatnonzero((flags & _PIXEL_FLAGS) | (omega < _ALIAS_FREE_OMEGA))
-        w2 = omega**2
-        a = np.sqrt(np.pi) * omega[:, None] * np.stack(
-            [np.ones_like(w2), np.zeros_like(w2), w2 / 2, np.zeros_like(w2), 0.75 * w2**2], -1)
-        V[:] = variance * (a[:, :, None] * a[:, None, :])
-        if exact.size:
-            o = np.stack([cx[exact] - x0[exact], cy[exact] - y0[exact]])
-            wx, wy = _weight_powers(o, *_profile(omega[exact], h, square=True), h, _ORDER)
-            good = cutter.usable(cx[exact], cy[exact])
-            V[exact] = _sums(variance * good.astype(np.float64), wx, wy)
-        return V
-    wx, wy = _weight_powers(np.stack([cx - x0, cy - y0]), *_profile(omega, h, square=True), h, _ORDER)
-    vs, _ = cutter.gather(variance, cutter._vwin, cx, cy, 0.0)
-    vs = vs.astype(np.float64, copy=False)
-    partial = np.flatnonzero(flags & _PIXEL_FLAGS)
-    if partial.size:
-        good = cutter.usable(cx[partial], cy[partial])
-        vs[partial] = np.where(good, vs[partial], 0.0)
-    V[:] = _sums(vs, wx, wy)
-    # A non-finite variance at a usable pixel: the error cannot be computed.
-    flags[~np.isfinite(V[:, 0, 0])] |= F.NONFINITE
-    return V
 
 
 # --------------------------------------------------------------------------
@@ -678,27 +341,19 @@ def measure_moments(image, x, y, omega, *, variance=None, mask=None, stamp_radiu
 
     x0 = np.full(n, np.nan)
     y0 = np.full(n, np.nan)
-    M = np.full((n, _ORDER + 1, _ORDER + 1), np.nan)
-    V = None if variance is None else np.full((n, _ORDER + 1, _ORDER + 1), np.nan)
+    M = np.full((n, ORDER + 1, ORDER + 1), np.nan)
+    V = None if variance is None else np.full((n, ORDER + 1, ORDER + 1), np.nan)
     flags = np.where(off, F.OFF_IMAGE, 0).astype(np.int64)
     n_iter = np.zeros(n, dtype=np.int64)
-
     good = np.flatnonzero(~off)
-    for h in np.unique(h_all[good]):
-        group = good[h_all[good] == h]
-        # Bands of rows, then columns: a chunk's gathers stay close together
-        # in memory whatever the catalogue order.
-        group = group[np.lexsort((x[group], np.floor(y[group] / (2 * h + 1))))]
-        margin = STAMP_MARGIN if recenter else 0
-        cutter = _Stamps(image, mask, variance, int(h) + margin)
-        step = max(16, CHUNK_PIXELS // cutter.m**2)
-        for start in range(0, group.size, step):
-            idx = group[start:start + step]
-            cx0, cy0, cM, cV, cflags, cn = _measure_chunk(
-                cutter, variance, x[idx], y[idx], omega[idx], max_iter, centroid_tol, recenter, margin)
-            x0[idx], y0[idx], M[idx], flags[idx], n_iter[idx] = cx0, cy0, cM, cflags, cn
-            if V is not None:
-                V[idx] = cV
+    if good.size:
+        gx0, gy0, gM, gV, gflags, gn = measure_all(
+            image, mask, variance, x[good], y[good], omega[good], h_all[good],
+            margin=STAMP_MARGIN if recenter else 0, max_iter=max_iter, tol=centroid_tol, recenter=recenter,
+            chunk_pixels=CHUNK_PIXELS)
+        x0[good], y0[good], M[good], flags[good], n_iter[good] = gx0, gy0, gM, gflags, gn
+        if V is not None:
+            V[good] = gV
 
     return _table(x, y, omega, x0, y0, M, V, flags, n_iter, recenter)
 
@@ -728,25 +383,23 @@ def _table(x, y, omega, x0, y0, M, V, flags, n_iter, recenter):
         positive = flux_raw > 0
         flags = flags | np.where(np.isfinite(flux_raw) & ~positive, F.NONPOSITIVE_FLUX, 0)
         inv = np.where(positive, 1.0 / np.where(positive, flux_raw, 1.0), np.nan)
-        J = np.empty((x.size, 2, 2))
-        J[:, 0, 0] = M[:, 0, 2] * inv
-        J[:, 0, 1] = J[:, 1, 0] = M[:, 1, 1] * inv
-        J[:, 1, 1] = M[:, 2, 0] * inv
+        j2 = np.stack([M[:, 0, 2] * inv, M[:, 1, 1] * inv, M[:, 2, 0] * inv])
         J4cols = {f"j{s}": M[:, s.count("2"), s.count("1")] * inv for s in QUARTIC_SUFFIXES}
-    measured = np.isfinite(J[:, 0, 0])
-    flags |= np.where(measured & ~is_positive_definite(J), F.NOT_POSITIVE_DEFINITE, 0)
+        det = j2[0] * j2[2] - j2[1] * j2[1]
+        positive_definite = np.isfinite(det) & (j2[0] > 0) & (det > 0)
+    measured = np.isfinite(j2[0])
+    flags |= np.where(measured & ~positive_definite, F.NOT_POSITIVE_DEFINITE, 0)
     if recenter:
         shift = np.hypot(x0 - x, y0 - y) > omega
         flags |= np.where(shift, F.CENTROID_SHIFT, 0)
         x0 = np.where(positive, x0, np.nan)
         y0 = np.where(positive, y0, np.nan)
-    J4 = quartic_tensor(J4cols, "j")
-    shape = shape_columns(J, J4, omega)
+    shape = component_shape_columns(j2, np.stack(list(J4cols.values())), omega)
 
     cols = {
         "x": x0, "y": y0, "x_input": x, "y_input": y, "omega": omega,
         "flux": flux_raw / (2 * np.pi * omega**2),
-        "j11": J[:, 0, 0], "j12": J[:, 0, 1], "j22": J[:, 1, 1],
+        "j11": j2[0], "j12": j2[1], "j22": j2[2],
         **J4cols,
         **shape,
     }

@@ -241,3 +241,21 @@ def test_bad_arguments():
     del gal["omega"]
     with pytest.raises(DataError, match="omega"):
         correct(gal, psf)
+
+
+def test_improved_method_needs_only_the_psf_quadrupole(rng):
+    """The improved chain reads p11, p12, p22 and flags only (a PSF model may
+    carry no fourth-order moments); the paper's reads p1111 ... p2222 too."""
+    n = 6
+    Sigma = covariance(rng.uniform(1, 3, n), rng.uniform(0, 0.5, n), rng.uniform(0, np.pi, n))
+    omega = np.full(n, 2.0)
+    P = np.broadcast_to(_psf(0.05, -0.02), (n, 2, 2))
+    J, J4 = moments(Sigma + P, omega)
+    full = psf_table(P)
+    quad_only = full[["p11", "p12", "p22", "flags"]]
+    a = correct(moments_table(J, J4, omega), full, stages="ai")
+    b = correct(moments_table(J, J4, omega), quad_only, stages="ai")
+    for col in ("j11", "j12", "j22", "j1111", "j2222", "e1", "e2", "lam"):
+        assert_allclose(b[col], a[col], rtol=0, atol=0)
+    with pytest.raises(DataError, match="p1111"):
+        correct(moments_table(J, J4, omega), quad_only, stages="ai", method="paper")
