@@ -1,0 +1,175 @@
+"""Many pointings on a dask.distributed cluster (``ksbcore run --scheduler
+ADDRESS`` or ``--workers N``).
+
+The work of one pointing, :func:`ksbcore.pipeline.process_pointing` (measure
+its galaxies, correct them), is a pure function of that pointing's images
+and catalogue, the fitted PSF model and the parameters.  So:
+
+* the client fits the PSF model once (from the star fields, as the serial
+  run does) and scatters it to every worker;
+* each pointing is one task, :func:`pointing_task`, which reads that
+  pointing's images and catalogue on the worker (the data set must be
+  readable at the same path there: one machine, or a shared file system)
+  and returns its corrected catalogue; a worker holds one pointing at a
+  time, so its memory does not grow with the number of pointings;
+* the client gathers the tables as they finish (releasing each one on the
+  cluster at once) and stacks them in the data set's pointing order: every
+  value is computed row by row, so the stacked table is identical, bit for
+  bit, to the serial run's.
+
+A worker that dies mid-task (killed, out of memory) is dropped by the
+scheduler and its tasks are run again on the others (up to Dask's
+``distributed.scheduler.allowed-failures`` times); the run still completes
+with the same results.  Progress: a bar on the terminal (stderr) and the
+Dask dashboard's address.
+
+``dask[distributed]`` is an optional dependency (``pip install
+"ksbcore[distributed]"``); without it the serial run is unaffected.
+"""
+
+import contextlib
+import sys
+
+import numpy as np
+from astropy.table import vstack
+
+from .errors import DataError
+from .pipeline import process_pointing
+
+try:  # optional dependency: the serial run never needs it
+    from dask.distributed import Client, LocalCluster, as_completed
+except ImportError:  # pragma: no cover - exercised only without the extra
+    Client = LocalCluster = as_completed = None
+
+__all__ = ["pointing_task", "PointingMapper", "connect", "ProgressBar"]
+
+_NEEDS_DASK = 'the distributed run needs dask.distributed: pip install "ksbcore[distributed]"'
+
+
+def pointing_task(spec, psf_model, params):
+    """One pointing's corrected catalogue, run on a worker (pure).
+
+    Parameters
+    ----------
+    spec : ksbcore.io.FieldSpec
+        The galaxy field (its image and catalogue paths, its manifest meta).
+    psf_model : ksbcore.psffield.PSFFieldModel
+        The fitted PSF model (scattered once to every worker).
+    params : ksbcore.pipeline.Params
+
+    Returns
+    -------
+    astropy.table.Table
+        :func:`ksbcore.pipeline.process_pointing` output with ``pointing``
+        and ``field`` first, as the serial pipeline's corrected catalogue.
+    """
+    table = process_pointing(spec.read_images(), spec.read_catalogue(), psf_model, params)
+    table.add_column(np.full(len(table), str(spec.meta.get("pointing", spec.name))), name="pointing", index=0)
+    table.add_column(np.full(len(table), spec.name), name="field", index=1)
+    return table
+
+
+class ProgressBar:
+    """A one-line text progress bar (``pointings 12/28 [#####     ] 43%``),
+    redrawn in place on a terminal, one line per 10 % otherwise."""
+
+    def __init__(self, total, stream=None, label="pointings", width=30):
+        self.total, self.label, self.width = total, label, width
+        self.stream = sys.stderr if stream is None else stream
+        self.tty = getattr(self.stream, "isatty", lambda: False)()
+        self.done = 0
+        self._last_decile = -1
+
+    def update(self, done):
+        self.done = done
+        fraction = done / self.total if self.total else 1.0
+        filled = int(round(self.width * fraction))
+        line = f"{self.label} {done}/{self.total} [{'#' * filled}{' ' * (self.width - filled)}] {100 * fraction:3.0f}%"
+        if self.tty:
+            self.stream.write("\r" + line + ("\n" if done == self.total else ""))
+        elif int(10 * fraction) != self._last_decile:
+            self._last_decile = int(10 * fraction)
+            self.stream.write(line + "\n")
+        self.stream.flush()
+
+
+class PointingMapper:
+    """Maps :func:`pointing_task` over a data set's galaxy fields on a cluster.
+
+    Called as the pipeline's pointing mapper: ``mapper(dataset, psf_model,
+    params)`` returns the corrected catalogue of every pointing, stacked in
+    manifest order (what :meth:`ksbcore.pipeline.Pipeline.galaxies` corrects
+    serially).
+
+    Parameters
+    ----------
+    client : dask.distributed.Client
+    progress : file-like, False or None
+        Where the progress bar goes (default stderr; False: none).
+    task : callable, optional
+        The per-pointing function (default :func:`pointing_task`), same
+        signature; tests wrap it.
+    """
+
+    def __init__(self, client, *, progress=None, task=pointing_task):
+        if Client is None:
+            raise DataError(_NEEDS_DASK)
+        self.client, self.progress, self.task = client, progress, task
+
+    def __call__(self, dataset, psf_model, params):
+        specs = dataset.of_kind("galaxies")
+        if not specs:
+            raise DataError(f"{dataset.path}: no galaxy fields in the data set")
+        psf = self.client.scatter(psf_model, broadcast=True, hash=False)
+        futures = [self.client.submit(self.task, spec, psf, params, pure=False, key=f"pointing-{spec.name}-{k}")
+                   for k, spec in enumerate(specs)]
+        slot = {f.key: k for k, f in enumerate(futures)}
+        bar = None if self.progress is False else ProgressBar(len(futures), self.progress)
+        tables = [None] * len(futures)
+        done = 0
+        # Only the iterator holds the futures: each result is forgotten on the
+        # cluster once gathered, so no worker accumulates pointings.
+        finished = as_completed(futures)
+        del futures
+        for future in finished:
+            k = slot[future.key]
+            if tables[k] is None:
+                tables[k] = future.result()
+                done += 1
+                if bar is not None:
+                    bar.update(done)
+            del future
+        del psf
+        return vstack(tables, metadata_conflicts="silent")
+
+
+@contextlib.contextmanager
+def connect(scheduler=None, workers=None, *, say=print):
+    """A client of a running scheduler (``scheduler`` address) or of a
+    :class:`~dask.distributed.LocalCluster` of ``workers`` processes (one
+    thread each, bound to the loopback interface), closed on exit.
+
+    Prints (``say``) the dashboard's address when the cluster has one.
+    """
+    if Client is None:
+        raise DataError(_NEEDS_DASK)
+    if (scheduler is None) == (workers is None):
+        raise DataError("give either a scheduler address or a number of workers")
+    with contextlib.ExitStack() as stack:
+        if scheduler is not None:
+            try:
+                client = stack.enter_context(Client(scheduler, timeout="20s"))
+            except (OSError, TimeoutError) as exc:
+                raise DataError(f"cannot reach the dask scheduler at {scheduler}: {exc}") from None
+            say(f"dask scheduler {scheduler}: {len(client.scheduler_info()['workers'])} worker(s)")
+        else:
+            if int(workers) < 1:
+                raise DataError(f"--workers must be at least 1, got {workers}")
+            cluster = stack.enter_context(LocalCluster(
+                n_workers=int(workers), threads_per_worker=1, processes=True, host="127.0.0.1",
+                dashboard_address="127.0.0.1:0"))
+            client = stack.enter_context(Client(cluster))
+            say(f"dask local cluster: {int(workers)} worker process(es)")
+        if client.dashboard_link:
+            say(f"dask dashboard: {client.dashboard_link}")
+        yield client
