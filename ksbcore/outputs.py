@@ -15,9 +15,11 @@ Result sets (:class:`ResultSet`, used by ``ksbcore run --out DIR`` and
 ``ksbcore simulate --out DIR``)
     are written as a unit: into a temporary sibling directory
     ``.DIR.partial-XXXX``, with a manifest :data:`RESULT_MANIFEST` written
-    last that names every file of the set, then renamed to ``DIR``.  A reader
-    sees the old set, the new set or (for the instant between two renames
-    when an old set is replaced) no ``DIR``; never a mixture.  An exclusive
+    last that names every file of the set, then renamed to ``DIR`` (an old
+    set is swapped out in one atomic ``renameat2(RENAME_EXCHANGE)`` on Linux;
+    elsewhere two renames, between which there is no ``DIR`` for an instant,
+    and a run killed there has the old set put back by the next run).  A
+    reader sees the old set or the new set, never a mixture.  An exclusive
     lock on the sibling file ``.DIR.lock`` (``flock``, released by the kernel
     when the process dies, even by SIGKILL) is taken before any work, so a
     second run into the same ``DIR`` fails at once with a one-line error;
@@ -32,6 +34,7 @@ the path.
 """
 
 import contextlib
+import ctypes
 import dataclasses
 import fcntl
 import json
@@ -54,6 +57,17 @@ __all__ = ["check_output_path", "write_file", "write_table", "write_text", "Resu
 #: File written last into a result set, naming every file of it (JSON).
 RESULT_MANIFEST = "ksbcore_result.json"
 _PARTIAL = ".partial-"
+_OLD_SET = "set"
+_AT_FDCWD, _RENAME_EXCHANGE = -100, 2
+_RENAMEAT2 = getattr(ctypes.CDLL(None, use_errno=True), "renameat2", None)
+
+
+def _exchange(a, b):
+    """Swap two directories atomically (Linux renameat2 RENAME_EXCHANGE); False
+    where the system or file system cannot, and the caller renames twice."""
+    if _RENAMEAT2 is None:
+        return False
+    return _RENAMEAT2(_AT_FDCWD, os.fsencode(a), _AT_FDCWD, os.fsencode(b), _RENAME_EXCHANGE) == 0
 
 
 def _same_file(a, b):
@@ -282,7 +296,10 @@ class ResultSet:
                               f".{self.out.name}.lock held); wait for it or choose another directory") from None
         self._lock = handle
         # We hold the lock: any partial directory of this output is a killed run's.
-        for stale in parent.glob(f".{self.out.name}{_PARTIAL}*"):
+        # A run killed between its two renames left the old set aside: put it back.
+        for stale in sorted(parent.glob(f".{self.out.name}{_PARTIAL}*")):
+            if (stale / _OLD_SET).is_dir() and not self.out.exists():
+                os.replace(stale / _OLD_SET, self.out)
             shutil.rmtree(stale, ignore_errors=True)
 
     def __enter__(self):
@@ -334,19 +351,25 @@ class ResultSet:
                        json.dumps(manifest, indent=1, sort_keys=True, default=str) + "\n")
         _fsync_directory(directory)
         out = self.out
-        old = None
         if out.exists():
             self._check()
             if any(out.iterdir()):
+                if _exchange(directory, out):  # one atomic swap: DIR is never absent
+                    shutil.rmtree(directory, ignore_errors=True)  # now the old set
+                    self.partial = None
+                    _fsync_directory(out.parent)
+                    return
                 old = Path(tempfile.mkdtemp(dir=out.parent, prefix=f".{out.name}{_PARTIAL}old-"))
-                os.replace(out, old / "set")  # from here until the next rename, no out
-            else:
-                out.rmdir()
+                os.replace(out, old / _OLD_SET)  # until the next rename no DIR (restored if killed here)
+                os.replace(directory, out)
+                self.partial = None
+                _fsync_directory(out.parent)
+                shutil.rmtree(old, ignore_errors=True)
+                return
+            out.rmdir()
         os.replace(directory, out)
         self.partial = None
         _fsync_directory(out.parent)
-        if old is not None:
-            shutil.rmtree(old, ignore_errors=True)
 
     def __exit__(self, exc_type, exc, tb):
         try:

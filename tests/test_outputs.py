@@ -157,6 +157,19 @@ def test_result_set_exception_leaves_the_previous_set(tmp_path):
     assert sorted(p.name for p in out.iterdir()) == sorted([RESULT_MANIFEST, "c.txt"])  # no stale a.txt
 
 
+def test_a_set_left_aside_by_a_run_killed_between_two_renames_is_put_back(tmp_path):
+    out = tmp_path / "res"
+    aside = tmp_path / ".res.partial-old-abc" / "set"
+    aside.mkdir(parents=True)
+    (aside / "a.txt").write_text("old")
+    (aside / RESULT_MANIFEST).write_text(json.dumps({"kind": "test", "files": ["a.txt"]}))
+    with pytest.raises(OutputError, match="previous test result"):
+        with ResultSet(out, kind="test"):
+            pass
+    assert (out / "a.txt").read_text() == "old"
+    assert not list(tmp_path.glob(".res.partial-*"))
+
+
 def test_result_set_never_replaces_other_files(tmp_path):
     out = tmp_path / "mine"
     out.mkdir()
@@ -253,13 +266,13 @@ def test_killed_overwrite_keeps_the_old_set_and_readers_never_see_a_torn_one(tin
         seen.add(_assert_complete_or_absent(out))
     proc.kill()
     proc.communicate(timeout=60)
-    state = _assert_complete_or_absent(out)
-    if reached and state == "complete" and proc.returncode == -signal.SIGKILL:
-        manifest = json.loads((out / RESULT_MANIFEST).read_text())
-        if (out / RESULT_MANIFEST).read_bytes() == before[RESULT_MANIFEST]:
-            assert {p.name: p.read_bytes() for p in out.iterdir()} == before
-        assert manifest["kind"] == "ksbcore run"
-    assert seen <= {"absent", "complete"}
+    # the old set is swapped for the new in one atomic exchange: DIR is never absent
+    assert _assert_complete_or_absent(out) == "complete"
+    assert seen <= {"complete"}, seen
+    if reached and proc.returncode == -signal.SIGKILL:
+        after = {p.name: p.read_bytes() for p in out.iterdir()}
+        if after[RESULT_MANIFEST] == before[RESULT_MANIFEST]:  # killed before the swap: the old set, intact
+            assert after == before
 
 
 def test_two_runs_into_one_directory(tiny_dataset, tmp_path, capsys):

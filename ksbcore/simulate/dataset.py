@@ -570,7 +570,8 @@ known truth.
 
 (the seed {seed} and {n_pointings} pointings are the defaults; the CLI calls
 `ksbcore.simulate.make_sample_data(out_dir, seed={seed}, n_pointings={n_pointings})`).
-The same command rewrites byte-identical files.  `ksbcore simulate
+The same command with `--overwrite` rewrites byte-identical files (without
+it the shipped data are never replaced).  `ksbcore simulate
 --pointings 28 --out DIR` makes the full 28-pointing strip (8 minutes on 2
 cores, 78 MB, 9459 catalogued galaxies; `benchmarks/simulate_strip.py`
 times it); its first six pointings are byte-identical to these.
