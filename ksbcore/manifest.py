@@ -265,7 +265,8 @@ def dataset_warnings(dataset):
     saturation keyword (:data:`SATURATION_KEYWORDS`) in its image's headers
     keeps its saturated stars in the PSF model (on the sample data, 627
     instead of 477 M4 stars).  Reads image headers only.  For the CLI (which
-    prints them) and the dashboard.
+    prints them) and the dashboard.  Also a galaxy field whose pointing the
+    truth table lacks (reads the truth table).
     """
     lines = list(getattr(dataset, "warnings", ()))
     for spec in dataset.fields:
@@ -280,6 +281,28 @@ def dataset_warnings(dataset):
             lines.append(f"{dataset.path / 'dataset.toml'}: field {spec.name} has no saturation_dn and its image "
                          f"no {'/'.join(SATURATION_KEYWORDS)} keyword: saturated stars are not rejected "
                          "from the PSF model")
+    lines += _truth_warnings(dataset)
+    return lines
+
+
+def _truth_warnings(dataset):
+    """Galaxy fields whose pointing label the truth table lacks (their input
+    shear would silently be NaN, e.g. pointing "1" against a truth's "01")."""
+    if dataset.truth is None:
+        return []
+    try:
+        truth = dataset.read_truth()
+    except DataError:
+        return []  # reported as an error when the shear is compared
+    known = sorted({str(p) for p in truth["pointing"]})
+    lines = []
+    for spec in dataset.fields:
+        if spec.kind == "galaxies":
+            label = spec.meta.get("pointing", spec.name)
+            if label not in known:
+                shown = ", ".join(repr(k) for k in known[:6]) + (", ..." if len(known) > 6 else "")
+                lines.append(f"{dataset.path / 'dataset.toml'}: field {spec.name}: key pointing {label!r} is not in "
+                             f"the truth table {dataset.truth.name} (has {shown}): no input shear for it")
     return lines
 
 

@@ -127,6 +127,16 @@ def test_missing_saturation_warns_unless_the_header_has_it(tmp_path, files):
     assert dataset_warnings(io.load_dataset(tmp_path)) == []
 
 
+def test_a_pointing_missing_from_the_truth_is_reported(tmp_path, files):
+    io.write_table(Table({"pointing": ["01"], "chip": [2], "gamma1_true": [0.01], "gamma2_true": [0.0]}),
+                   tmp_path / "truth.ecsv")
+    text = "truth = 'truth.ecsv'\n" + GOOD_FIELD + GALAXY.replace("'01'", "'1'")
+    lines = dataset_warnings(io.load_dataset(_dataset(tmp_path, files, text)))
+    assert any("pointing '1' is not in the truth table" in line and "'01'" in line for line in lines), lines
+    (tmp_path / "dataset.toml").write_text("truth = 'truth.ecsv'\n" + GOOD_FIELD + GALAXY)
+    assert dataset_warnings(io.load_dataset(tmp_path)) == []
+
+
 def test_cli_run_prints_the_warning(tmp_path, files, capsys):
     from ksbcore import cli
 
