@@ -39,6 +39,7 @@ Data sets
 """
 
 import dataclasses
+import json
 import os
 import tomllib
 import warnings
@@ -429,13 +430,16 @@ def load_dataset(directory):
 
 
 def _toml_value(value):
-    if isinstance(value, bool):
+    if isinstance(value, (bool, np.bool_)):
         return "true" if value else "false"
-    if isinstance(value, (int, float)):
-        return repr(value)
+    if isinstance(value, (int, np.integer)) and not isinstance(value, (bool, np.bool_)):
+        return str(int(value))
+    if isinstance(value, (float, np.floating)):
+        return repr(float(value))  # nan, inf, -inf and 1e+20 are TOML too
     if isinstance(value, str):
-        return '"' + value.replace("\\", "\\\\").replace('"', '\\"').replace("\n", "\\n") + '"'
-    raise TypeError(f"manifest value {value!r} is not a string, number or boolean")
+        # JSON's escapes are TOML basic-string escapes; TOML also forbids a raw DEL
+        return json.dumps(value, ensure_ascii=False).replace("\x7f", "\\u007f")
+    raise DataError(f"manifest value {value!r} is not a string, number or boolean")
 
 
 def write_manifest(directory, manifest, *, overwrite=False):

@@ -202,3 +202,31 @@ def test_parser_never_coerces(tmp_path, top, field, n):
             assert math.isfinite(parsed)
     names = [f["name"] for f in parsed_fields]
     assert len(set(names)) == len(names)
+
+
+_TEXT = st.text(st.characters(blacklist_categories=("Cs",)), max_size=20)
+
+
+@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(name=_TEXT.filter(str.strip), description=_TEXT, simulated=st.booleans(),
+       extra=st.one_of(st.floats(allow_nan=False), st.integers(-2**62, 2**62), _TEXT, st.booleans(),
+                       st.floats(allow_nan=False).map(np.float64), st.integers(-2**62, 2**62).map(np.int64)),
+       saturation=st.floats(1e-3, 1e9))
+def test_write_manifest_then_load_dataset_round_trips(tmp_path, files, name, description, simulated, extra,
+                                                       saturation):
+    directory = tmp_path / "rt"
+    directory.mkdir(exist_ok=True)
+    for f in ("s.fits", "s.ecsv"):
+        if not (directory / f).exists():
+            shutil.copy(files / f, directory / f)
+    io.write_manifest(directory, {"name": name, "description": description, "simulated": simulated, "fields": [
+        {"name": name, "kind": "stars", "image": "s.fits", "catalogue": "s.ecsv", "saturation_dn": saturation,
+         "note": extra}]}, overwrite=True)
+    ds = io.load_dataset(directory)
+    assert (ds.name, ds.description, ds.simulated) == (name, description, simulated)
+    (field,) = ds.fields
+    assert field.name == name and field.meta["saturation_dn"] == saturation
+    assert field.meta["note"] == extra
+    assert isinstance(field.meta["note"], (bool if isinstance(extra, (bool, np.bool_)) else
+                                            str if isinstance(extra, str) else
+                                            int if isinstance(extra, (int, np.integer)) else float))
