@@ -25,6 +25,7 @@ import os
 from pathlib import Path, PurePath
 
 from astropy.io import fits
+from astropy.table import Table
 
 from .errors import DataError
 
@@ -266,7 +267,8 @@ def dataset_warnings(dataset):
     keeps its saturated stars in the PSF model (on the sample data, 627
     instead of 477 M4 stars).  Reads image headers only.  For the CLI (which
     prints them) and the dashboard.  Also a galaxy field whose pointing the
-    truth table lacks (reads the truth table).
+    truth table lacks, or whose catalogue has no ``area`` column for the
+    weight rule (reads the truth table and the galaxy catalogues).
     """
     lines = list(getattr(dataset, "warnings", ()))
     for spec in dataset.fields:
@@ -282,6 +284,25 @@ def dataset_warnings(dataset):
                          f"no {'/'.join(SATURATION_KEYWORDS)} keyword: saturated stars are not rejected "
                          "from the PSF model")
     lines += _truth_warnings(dataset)
+    lines += _area_warnings(dataset)
+    return lines
+
+
+def _area_warnings(dataset):
+    """Galaxy catalogues without the detection area the paper's weight rule
+    needs: every galaxy would get the weight omega_min."""
+    lines = []
+    for spec in dataset.fields:
+        if spec.kind != "galaxies":
+            continue
+        try:
+            fmt = "ascii.ecsv" if str(spec.catalogue).lower().endswith(".ecsv") else "fits"
+            columns = Table.read(spec.catalogue, format=fmt).colnames
+        except Exception:  # noqa: BLE001 - an unreadable catalogue is reported when it is read
+            continue
+        if "area" not in columns:
+            lines.append(f"{dataset.path / 'dataset.toml'}: field {spec.name}: catalogue {spec.catalogue.name} has "
+                         "no area column: with the rrg weight rule every galaxy gets omega_min")
     return lines
 
 

@@ -6,7 +6,9 @@ Outcomes
                 one line on stderr);
     ``flag``    a result in which the bad objects carry a flag (and NaN where
                 nothing could be computed);
-    ``correct`` a result that is right (checked against the expected value).
+    ``correct`` a result that is right (checked against the expected value);
+    ``warning`` a result the CLI warns about in one line (a missing key or
+                column that changes results).
 An ``internal`` outcome (any other exception, CLI exit 1) and a silent wrong
 result are failures.  ``python tests/test_bad_inputs.py`` prints the counts by
 outcome for the notes.
@@ -276,8 +278,78 @@ def _manifest_cases():
     return cases
 
 
+def _corrupted(label, change):
+    """A CLI case: ``ksbcore run`` on a hard-linked copy of the tiny data set with one file changed."""
+    def run(ws):
+        import shutil
+
+        copy = ws["root"] / f"corrupt_{label}"
+        if not copy.exists():
+            shutil.copytree(ws["tiny"], copy, copy_function=os.link)
+            change(copy)
+        return ("run", "--data", str(copy), "--out", str(ws["root"] / f"cout_{label}"), "--quiet", "--fit-order", "3")
+    return run
+
+
+def _replace_table(relative, edit):
+    def change(copy):
+        table = Table.read(copy / relative)
+        io.write_table(edit(table), copy / relative, overwrite=True)  # a new inode: the link is not touched
+    return change
+
+
+def _truncate(relative, keep):
+    def change(copy):
+        data = (copy / relative).read_bytes()
+        (copy / relative).unlink()
+        (copy / relative).write_bytes(data[:keep])
+    return change
+
+
+def _drop_chip(relative, chip):
+    def change(copy):
+        images = {c: im.data for c, im in io.read_chip_images(copy / relative).items() if c != chip}
+        (copy / relative).unlink()
+        io.write_chip_images(copy / relative, images)
+    return change
+
+
+def _nan_image(relative):
+    def change(copy):
+        images = {c: np.full_like(im.data, np.nan) for c, im in io.read_chip_images(copy / relative).items()}
+        (copy / relative).unlink()
+        io.write_chip_images(copy / relative, images)
+    return change
+
+
+DATASET_CASES = [
+    Case("data set: galaxy catalogue without area", "warning",
+         _corrupted("noarea", _replace_table("p01/catalogue.ecsv", lambda t: t[[c for c in t.colnames if c != "area"]]))),
+    Case("data set: galaxy catalogue with 0 rows", "error",
+         _corrupted("norows", _replace_table("p01/catalogue.ecsv", lambda t: t[:0]))),
+    Case("data set: galaxy catalogue names chip 9", "error",
+         _corrupted("chip9", _replace_table("p01/catalogue.ecsv", lambda t: _set(t, "chip", 9)))),
+    Case("data set: star catalogue NaN positions", "error",
+         _corrupted("nanstars", _replace_table("m4/catalogue.ecsv", lambda t: _set(t, "x", np.nan)))),
+    Case("data set: truth without gamma2_true", "error",
+         _corrupted("truthcols", _replace_table("truth/shear_truth.ecsv",
+                                                lambda t: t[[c for c in t.colnames if c != "gamma2_true"]]))),
+    Case("data set: star image truncated", "error", _corrupted("trunc_star", _truncate("m4/image.fits", 100000))),
+    Case("data set: galaxy image truncated", "error", _corrupted("trunc_gal", _truncate("p01/image.fits", 5000))),
+    Case("data set: galaxy image lacks a chip", "error", _corrupted("nochip", _drop_chip("p01/image.fits", 4))),
+    Case("data set: every star pixel NaN", "error",
+         _corrupted("nanpix", lambda copy: [_nan_image(f"{d}/image.fits")(copy) for d in ("m4", "ngc6572")])),
+]
+
+
+def _set(table, column, value):
+    table[column] = np.full(len(table), value, dtype=np.asarray(table[column]).dtype
+                            if not isinstance(value, float) else float)
+    return table
+
+
 TWO_CHIPS = {2: np.arange(64 * 64, dtype=np.float32).reshape(64, 64), 3: np.ones((64, 64), np.float32)}
-CASES = API_CASES + _truncated_cases() + CLI_CASES + _manifest_cases()
+CASES = API_CASES + _truncated_cases() + CLI_CASES + DATASET_CASES + _manifest_cases()
 
 
 def _workspace(root, tiny):
@@ -341,11 +413,18 @@ def evaluate(case, ws):
         lines = [line for line in err.getvalue().splitlines() if line.strip()]
         if status == 2:
             # one error line; argparse's own rejections put its usage lines before it
+            # one error line; argparse's own rejections put its usage lines before it, and
+            # warnings come one line each before it
             errors = [line for line in lines if line.startswith(f"ksbcore {result[0]}: error:")]
-            ok = len(errors) == 1 and (len(lines) == 1 or (lines[0].startswith("usage:") and lines[-1] == errors[0]))
+            others = [line for line in lines if line not in errors
+                      and not line.startswith(f"ksbcore {result[0]}: warning:")]
+            ok = len(errors) == 1 and lines[-1] == errors[0] and (not others or others[0].startswith("usage:"))
             return ("error" if ok else "internal"), errors[0] if errors else err.getvalue().strip()
         if status != 0:
             return "internal", err.getvalue().strip()
+        if case.expect == "warning":
+            warned = [line for line in lines if line.startswith(f"ksbcore {result[0]}: warning:")]
+            return ("warning" if warned else "wrong"), (warned or [""])[0]
         if case.expect == "flag":
             table = Table.read(ws["out"])
             ws["out"].unlink()
@@ -401,7 +480,7 @@ def main():
             outcome, detail = evaluate(case, ws)
             counts[outcome] += 1
             kind = ("FITS" if case.name.startswith("FITS") else "manifest" if case.name.startswith("manifest")
-                    else "CLI" if case in CLI_CASES else "API")
+                    else "CLI" if case in CLI_CASES else "data set" if case in DATASET_CASES else "API")
             by_kind[kind][outcome] += 1
             print(f"{outcome:8s} {case.name}: {detail[:110]}")
     print()

@@ -134,7 +134,8 @@ def test_a_pointing_missing_from_the_truth_is_reported(tmp_path, files):
     lines = dataset_warnings(io.load_dataset(_dataset(tmp_path, files, text)))
     assert any("pointing '1' is not in the truth table" in line and "'01'" in line for line in lines), lines
     (tmp_path / "dataset.toml").write_text("truth = 'truth.ecsv'\n" + GOOD_FIELD + GALAXY)
-    assert dataset_warnings(io.load_dataset(tmp_path)) == []
+    lines = dataset_warnings(io.load_dataset(tmp_path))
+    assert len(lines) == 1 and "no area column" in lines[0], lines  # s.ecsv has no area; the pointing matches
 
 
 def test_cli_run_prints_the_warning(tmp_path, files, capsys):
