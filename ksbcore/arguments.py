@@ -20,10 +20,11 @@ a user hands the public functions into them, or raise a one-line
 
 import numpy as np
 from astropy import units as u
+from astropy.table import Table
 
 from .errors import DataError
 
-__all__ = ["pixels", "numbers", "image_inputs", "matching_lengths"]
+__all__ = ["pixels", "numbers", "image_inputs", "matching_lengths", "table"]
 
 _ALLOWED = {"pix": (u.pix, u.dimensionless_unscaled), "pix2": (u.pix**2, u.dimensionless_unscaled)}
 
@@ -143,3 +144,25 @@ def image_inputs(image, mask=None, variance=None, name="image"):
             merged = merged | (given != 0)
         mask = merged
     return image, mask, variance
+
+
+def table(value, name, *, optional=False):
+    """An astropy Table from a Table or a mapping of equal-length columns.
+
+    ``None`` is allowed only with ``optional``; anything else (a list, an
+    array, a number) is a one-line DataError.
+    """
+    if value is None and optional:
+        return None
+    if isinstance(value, Table):
+        return value
+    if isinstance(value, dict):
+        lengths = {k: len(np.atleast_1d(v)) for k, v in value.items()}
+        if len(set(lengths.values())) > 1:
+            raise DataError(f"{name}: columns of different lengths ({lengths}); nothing is broadcast")
+        try:
+            return Table({k: np.atleast_1d(v) for k, v in value.items()})
+        except (TypeError, ValueError) as exc:
+            raise DataError(f"{name}: cannot be read as a table ({exc})") from None
+    raise DataError(f"{name}: must be an astropy Table (e.g. from measure_moments) or a dict of columns, "
+                    f"got {type(value).__name__}")

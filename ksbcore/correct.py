@@ -347,6 +347,7 @@ def correct_stages(galaxies, psf=None, *, phi=None, stages="dai", method="improv
         fail hold NaN from that stage on.  Input order is kept.
     """
     stages = _parse_stages(stages)
+    galaxies, psf = arguments.table(galaxies, "galaxies"), arguments.table(psf, "psf", optional=True)
     phi = _validate(galaxies, psf, phi, stages, method)
     columns = _stage_columns(galaxies, psf, phi, stages, method)
     return {name: _stage_table(galaxies, cols) for name, cols in columns.items()}
@@ -457,6 +458,7 @@ def correct(galaxies, psf=None, *, phi=None, stages="dai", method="improved"):
     omega_g, d2, e1, e2, lam, mu1, mu2, nu1, nu2, flags``).
     """
     stages = _parse_stages(stages)
+    galaxies, psf = arguments.table(galaxies, "galaxies"), arguments.table(psf, "psf", optional=True)
     phi = _validate(galaxies, psf, phi, stages, method)
     columns = _stage_columns(galaxies, psf, phi, stages, method)
     return _stage_table(galaxies, list(columns.values())[-1])

@@ -224,6 +224,7 @@ def psf_moments(stars, omega_star=None, *, method="improved", kurtosis=False):
     >>> print(round(float(psf_moments(star, 2.0, method="paper")["g"][0]), 4))
     0.8778
     """
+    stars = arguments.table(stars, "stars")
     _require(stars, ["j" + s for s in QUAD_SUFFIXES + QUARTIC_SUFFIXES] + ["flags"], "star")
     if omega_star is None:
         _require(stars, ["omega"], "star")

@@ -84,6 +84,9 @@ def shear(corrected, *, weights=None):
     >>> print(round(r["G"], 4), round(r["gamma1"], 6), r["n"], r["n_rejected"])
     1.999 0.015008 2 0
     """
+    if not hasattr(corrected, "colnames") and not isinstance(corrected, dict):
+        msg = f"corrected: must be a Table or a dict of columns, got {type(corrected).__name__}"
+        raise DataError(msg)
     names = corrected.colnames if hasattr(corrected, "colnames") else list(corrected)
     missing = [c for c in _NEEDED if c not in names]
     if missing:
