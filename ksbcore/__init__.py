@@ -20,6 +20,8 @@ from . import correct, shear
 from .moments import measure_moments
 from .psf import psf_moments
 from .shapes import rotate_ellipticity
+# the built-in PSF-field model and instrument register themselves (ksbcore.psfmodel, ksbcore.instrument)
+from . import psffield, wfpc2  # noqa: F401
 from .io import sample_data_path
 
 __version__ = "0.1.0"

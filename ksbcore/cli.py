@@ -2,7 +2,9 @@
 
 ``ksbcore measure IMAGE CATALOGUE -o OUT``
     Weighted moments (eq:centroid, eq:iij_def, eq:jij_def) of every catalogue
-    object on its chip; writes one row per input object, in input order.
+    object on its chip, measured as ``ksbcore run`` measures a field (sky
+    subtracted, pixel noise estimated: :func:`ksbcore.measure.measure_field`);
+    writes one row per input object, in input order.
 ``ksbcore run [--data DIR] --out DIR [--params FILE.toml] [--param NAME=VALUE ...] [--NAME VALUE ...]``
     The whole RRG chain on a data set (the shipped sample data by default),
     with any parameter of :class:`ksbcore.params.Params` (later sources win:
@@ -23,8 +25,15 @@ import threading
 import numpy as np
 
 from . import __version__
+from . import instrument
 from . import params as P
+from .diagnostics import weight_rule_rrg
 from .errors import DataError, KsbcoreError
+from .io import check_on_image, read_catalogue, read_chip_images, write_table
+from .manifest import dataset_warnings
+from .measure import measure_field
+from .outputs import check_output_path
+from .pipeline import Pipeline, run_to_directory
 
 EXIT_USAGE = 2
 
@@ -49,7 +58,8 @@ def _parser():
                          help="use the paper's rule omega = max(OMEGA, sqrt(area/pi)) from the "
                               "catalogue's area column")
     measure.add_argument("--noise", type=float, default=None,
-                         help="pixel noise sigma (image units) for e1_err, e2_err")
+                         help="pixel noise sigma (image units) for e1_err, e2_err (default: each chip's "
+                              "robust estimate, as ksbcore run)")
     measure.add_argument("--one-based", action="store_true",
                          help="catalogue positions are 1-based (SExtractor, IRAF, FOCAS): subtract 1")
     measure.add_argument("--overwrite", action="store_true", help="replace an existing output file")
@@ -81,37 +91,23 @@ def _parser():
 
 
 def _measure(args):
-    from .io import check_on_image, read_catalogue, read_chip_images, write_table
-    from .moments import measure_moments
-    from .outputs import check_output_path
-    from astropy.table import vstack
-
+    """The field measurement of ``ksbcore run`` (:func:`ksbcore.measure.measure_field`:
+    sky subtracted, noise estimated) with the pipeline's weight rule."""
     inputs = (args.image, args.catalogue)
     check_output_path(args.out, inputs=inputs, overwrite=args.overwrite)  # before any work
     images = read_chip_images(args.image)
     catalogue = read_catalogue(args.catalogue, one_based=args.one_based)
     check_on_image(catalogue, images, args.catalogue)
-    chips = (np.asarray(catalogue["chip"]) if "chip" in catalogue.colnames
-             else np.full(len(catalogue), next(iter(images))))
+    if "chip" not in catalogue.colnames:
+        catalogue["chip"] = np.full(len(catalogue), next(iter(images)))
     if args.omega_from_area:
         if "area" not in catalogue.colnames:
             raise DataError(f"{args.catalogue}: --omega-from-area needs an area column")
-        omega = np.maximum(args.omega, np.sqrt(np.asarray(catalogue["area"], float) / np.pi))
+        omega = weight_rule_rrg(catalogue["area"], args.omega)  # a missing area gets --omega
     else:
         omega = np.full(len(catalogue), args.omega)
-    pieces, order = [], []
-    for number, image in images.items():
-        rows = np.flatnonzero(chips == number)
-        if rows.size == 0:
-            continue
-        variance = None if args.noise is None else args.noise ** 2
-        table = measure_moments(image.data, catalogue["x"][rows], catalogue["y"][rows], omega[rows],
-                                variance=variance)
-        table.add_column(np.full(rows.size, number), name="chip", index=0)
-        pieces.append(table)
-        order.append(rows)
-    result = vstack(pieces)
-    result = result[np.argsort(np.concatenate(order), kind="stable")]
+    result = measure_field(images, catalogue, omega, args.catalogue, noise=args.noise)
+    result = result[["chip", *(c for c in result.colnames if c != "chip")]]
     write_table(result, args.out, inputs=inputs, overwrite=args.overwrite)
     print(f"measured {len(result)} objects, {int(np.sum(result['flags'] != 0))} flagged -> {args.out}")
 
@@ -158,9 +154,6 @@ def _params_from_args(args):
 
 
 def _run(args):
-    from .manifest import dataset_warnings
-    from .pipeline import Pipeline, run_to_directory
-
     params = _params_from_args(args)
     progress = None if args.quiet else (lambda message: print(message, file=sys.stderr))
     dataset = Pipeline(args.data).dataset  # reads the manifest only
@@ -176,13 +169,13 @@ def _run(args):
 def _summary(result):
     """A few lines a user checks first: the stars behind the PSF model and,
     with a truth table, the recovered shear against the input."""
-    import numpy as np
-
     lines = []
     for field, stars in result.stars.items():
         chips = np.asarray(stars["chip"])
         selected = np.asarray(stars["selected"], bool)
-        per_chip = ", ".join(f"WF{c}: {int(np.sum(selected & (chips == c)))}" for c in result.params.chips)
+        camera = instrument.get(result.meta.get("instrument", "WFPC2"))
+        per_chip = ", ".join(f"{camera.chip_name(c)}: {int(np.sum(selected & (chips == c)))}"
+                             for c in result.params.chips)
         lines.append(f"  stars {field}: {int(selected.sum())} of {len(stars)} selected ({per_chip})")
     fit, problem = result.shear.meta.get("truth_fit"), result.shear.meta.get("truth_fit_error")
     if fit is not None:

@@ -36,7 +36,10 @@ Rotated ellipticity (section "Application to HST images")
     ``e1r = e1 cos 2p + e2 sin 2p``, ``e2r = -e1 sin 2p + e2 cos 2p``, with
     ``p`` the polar angle of the object about the chip centre, counter-clockwise
     from +x.  ``e1r > 0`` radial, ``< 0`` tangential; ``e2r > 0`` an
-    anti-clockwise swirl.  The default centre is :data:`CHIP_CENTER`.
+    anti-clockwise swirl.  The centre is that of the object's chip
+    (:meth:`ksbcore.instrument.Instrument.chip_center`, ``((nx - 1) / 2, (ny -
+    1) / 2)``); functions that take one default to :data:`CHIP_CENTER`, the
+    WFPC2 chip's ``(399.5, 399.5)``.
 
 Distortion
     ``x' = x + dx(x)``, observed ``x'``, true ``x``;
@@ -51,5 +54,5 @@ Spinors
     isotropic PSF correction that omega is ``omega_g`` (eq:omega_g).
 """
 
-#: Centre of an 800 x 800 WFPC2 chip in 0-based pixels, (x, y).
-CHIP_CENTER = (399.5, 399.5)
+#: Default chip centre in 0-based pixels, (x, y): the WFPC2 chip's (the instrument's number).
+from .wfpc2_geometry import CHIP_CENTER  # noqa: E402  (this module is documentation first)

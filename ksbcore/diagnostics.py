@@ -19,16 +19,19 @@ Errors
 """
 
 import numpy as np
-from astropy.table import Table
+from astropy.table import Table, vstack
 
-from .conventions import CHIP_CENTER
+from . import flags
+from .correct import correct
+from .moments import measure_moments
+from .psf import psf_moments
+
 from .shapes import rotate_ellipticity
 from .vocabulary import Stage
+from .wfpc2_geometry import CHIP_CENTER, CHIP_CORNER_RADIUS, WF_CHIPS
 
-#: The three Wide Field chips the paper averages over.
-WF_CHIPS = (2, 3, 4)
-#: Distance from the centre to a corner of an 800 x 800 chip, pixels.
-CHIP_CORNER_RADIUS = float(np.hypot(400.0, 400.0))
+# Defaults (WF_CHIPS, CHIP_CENTER, CHIP_CORNER_RADIUS) are WFPC2's, the paper's
+# instrument; the pipeline passes its data set's instrument's values.
 #: The paper's subsample bounds (section "Strip", tab:stats note d), pixels.
 SMALL_RANGE = (1.0, 1.5)
 LARGE_MIN = 1.5
@@ -70,8 +73,9 @@ def chip_statistics(e1, e2, x, y, chip=None, *, chips=WF_CHIPS, mask=None, cente
         Chips to average over (default the WF chips 2, 3, 4).
     mask : array_like of bool, optional
         Objects to use (before the chip and finiteness cuts).
-    center : (float, float)
-        Chip centre for the rotated ellipticities, pixels.
+    center : (float, float) or (array, array)
+        Chip centre for the rotated ellipticities, pixels: one for every
+        object, or one per object (arrays of the length of ``e1``).
 
     Returns
     -------
@@ -89,7 +93,8 @@ def chip_statistics(e1, e2, x, y, chip=None, *, chips=WF_CHIPS, mask=None, cente
         use &= np.asarray(mask, bool)
     if chip is not None:
         use &= np.isin(np.asarray(chip), np.asarray(chips))
-    e1r, e2r = rotate_ellipticity(e1[use], e2[use], x[use], y[use], center)
+    xc, yc = (np.broadcast_to(np.asarray(c, float), e1.shape)[use] for c in center)
+    e1r, e2r = rotate_ellipticity(e1[use], e2[use], x[use], y[use], (xc, yc))
     stack = np.stack([e1r, e2r, e1[use], e2[use]], axis=-1)
     mean, err = _mean_and_error(stack)
     n = int(use.sum())
@@ -171,9 +176,9 @@ def radial_profile(x, y, e1, e2, bins=8, rmax=CHIP_CORNER_RADIUS, center=CHIP_CE
 
 # --- tab:stats ------------------------------------------------------------------
 
-def stats_row(sample, corrections, e1, e2, x, y, chip=None, *, chips=WF_CHIPS, mask=None):
+def stats_row(sample, corrections, e1, e2, x, y, chip=None, *, chips=WF_CHIPS, mask=None, center=CHIP_CENTER):
     """One row of tab:stats as a dict with the :data:`STATS_COLUMNS` keys."""
-    stats = chip_statistics(e1, e2, x, y, chip, chips=chips, mask=mask)
+    stats = chip_statistics(e1, e2, x, y, chip, chips=chips, mask=mask, center=center)
     return {"sample": sample, "corrections": corrections, **stats}
 
 
@@ -188,7 +193,7 @@ def _stage_columns(table, stage):
 
 
 def stats_table(distortion=None, stars=None, model_psf=None, galaxies=None, *,
-                star_fields=None, chips=WF_CHIPS, e_max=E_MAX, bad_bits=None):
+                star_fields=None, chips=WF_CHIPS, e_max=E_MAX, bad_bits=None, centers=None):
     """The paper's tab:stats: chip-averaged ellipticities per sample and stage.
 
     Parameters
@@ -224,24 +229,31 @@ def stats_table(distortion=None, stars=None, model_psf=None, galaxies=None, *,
         Galaxy flag bits that exclude a galaxy from every stage (default
         :data:`ksbcore.flags.BAD_MOMENTS`, a bad raw measurement).
 
+    centers : callable, optional
+        ``centers(chip) -> (xc, yc)``, the chip centres of an array of chips
+        (e.g. :meth:`ksbcore.instrument.Instrument.centers`); default
+        :data:`CHIP_CENTER` for every chip.
+
     Returns
     -------
     astropy.table.Table
         Columns :data:`STATS_COLUMNS`; ``sigma_e^2 = <e^2>/2``; errors are
         standard errors of the mean over objects (module docstring).
     """
-    from . import flags as _flags
+    bad_bits = flags.BAD_MOMENTS if bad_bits is None else bad_bits
 
-    bad_bits = _flags.BAD_MOMENTS if bad_bits is None else bad_bits
+    def center(table):
+        return CHIP_CENTER if centers is None else centers(np.asarray(table["chip"]))
+
     rows = []
     if distortion is not None:
         d = distortion
-        rows.append(stats_row("camera distortion", "", d["e1"], d["e2"], d["x"], d["y"], d["chip"], chips=chips))
+        rows.append(stats_row("camera distortion", "", d["e1"], d["e2"], d["x"], d["y"], d["chip"], chips=chips,
+                              center=center(d)))
     if stars:
         groups = []
         names = list(star_fields or [])
         if len(names) > 1 and all(n in stars for n in names):
-            from astropy.table import vstack
             groups.append(("+".join(names), vstack([stars[n] for n in names], metadata_conflicts="silent")))
         groups += list(stars.items())
         for name, table in groups:
@@ -251,11 +263,11 @@ def stats_table(distortion=None, stars=None, model_psf=None, galaxies=None, *,
                     continue
                 e1, e2 = _stage_columns(table, stage)
                 rows.append(stats_row(f"stars {name}", stage.label, e1, e2, table["x"], table["y"], table["chip"],
-                                      chips=chips, mask=good))
+                                      chips=chips, mask=good, center=center(table)))
     for label, table in (model_psf or {}).items():
         good = np.asarray(table["flags"]) == 0 if "flags" in table.colnames else None
         rows.append(stats_row(f"model PSF {label}", "", table["e1"], table["e2"], table["x"], table["y"],
-                              table["chip"], chips=chips, mask=good))
+                              table["chip"], chips=chips, mask=good, center=center(table)))
     if galaxies is not None:
         g = galaxies
         ok = (np.asarray(g["flags"]) & bad_bits) == 0
@@ -265,7 +277,7 @@ def stats_table(distortion=None, stars=None, model_psf=None, galaxies=None, *,
                 with np.errstate(invalid="ignore"):
                     keep = ok & np.asarray(g[sample], bool) & (np.hypot(e1, e2) < e_max)
                 rows.append(stats_row(f"{sample} galaxies", stage.label, e1, e2, g["x"], g["y"], g["chip"],
-                                      chips=chips, mask=keep))
+                                      chips=chips, mask=keep, center=center(g)))
     table = Table(rows=[[row[c] for c in STATS_COLUMNS] for row in rows] or None, names=STATS_COLUMNS,
                   dtype=[str, str, int] + [float] * 9)
     table.meta["description"] = ("Chip-averaged ellipticities (tab:stats of Rhodes, Refregier & Groth 2000); "
@@ -511,10 +523,6 @@ def validity_errors(psf, sizes=(1.0, 1.5, 2.0, 3.0, 4.0), ellipticities=np.linsp
         model says it equals ``Delta e(0)``), ``de_rms`` (rms over angles of
         the part the model leaves out).  Meta: the PSF's ``g`` and ``e1, e2``.
     """
-    from .correct import correct
-    from .moments import measure_moments
-    from .psf import psf_moments
-
     q = 1.0 / float(scale)
     if np.ndim(psf) == 1:
         psf = gaussian_psf_stamp(*psf, scale=scale)

@@ -26,15 +26,16 @@ from pathlib import Path, PurePath
 
 from astropy.io import fits
 
+from . import instrument
 from .errors import DataError
 
 __all__ = ["Key", "TOP_KEYS", "FIELD_KEYS", "FIELD_KINDS", "INSTRUMENTS", "parse_manifest",
            "dataset_warnings", "schema_markdown", "SATURATION_KEYWORDS"]
 
 FIELD_KINDS = ("stars", "model_psf", "galaxies")
-#: Instruments a data set may name (``instrument`` key); the Instrument
-#: interface of the pipeline adds to this list.
-INSTRUMENTS = ("WFPC2",)
+#: Instruments a data set may name (``instrument`` key): those registered
+#: with :func:`ksbcore.instrument.register` (asked when a manifest is read).
+INSTRUMENTS = instrument.names
 #: Header keywords that may give an image's saturation level (image units).
 SATURATION_KEYWORDS = ("SATURATE", "SATLEVEL", "ATODSAT")
 
@@ -45,7 +46,8 @@ class Key:
 
     ``type`` is one of ``"str"``, ``"bool"``, ``"number"`` (int or float,
     finite), ``"int"``, ``"path"`` (a string, resolved against the data set's
-    directory), ``"choice"`` (a string among ``choices``).  ``kinds`` limits
+    directory), ``"choice"`` (a string among ``choices``, a tuple or a callable
+    returning one).  ``kinds`` limits
     a field key to fields of those kinds (empty: every kind).  ``results``
     says whether the value changes ksbcore's numbers; ``reads`` what reads it.
     """
@@ -55,7 +57,11 @@ class Key:
     doc: str
     required: bool = False
     default: object = None
-    choices: tuple = ()
+    choices: object = ()
+
+    def allowed(self):
+        """The allowed values of a ``"choice"`` key."""
+        return tuple(self.choices()) if callable(self.choices) else tuple(self.choices)
     kinds: tuple = ()
     results: bool = False
     reads: str = "recorded as metadata only"
@@ -146,8 +152,9 @@ def _check_value(key, value, where, directory):
     if not isinstance(value, str):
         hint = ' (quote it: "01")' if key.name == "pointing" else ""
         fail(("a string" if key.type != "path" else "a string (a path)") + hint)
-    if key.type == "choice" and value not in key.choices:
-        raise DataError(f"{where}: key {key.name} {value!r} is not allowed (expected one of {', '.join(key.choices)})")
+    if key.type == "choice" and value not in key.allowed():
+        raise DataError(f"{where}: key {key.name} {value!r} is not allowed (expected one of "
+                        f"{', '.join(key.allowed())})")
     if key.type == "str" and key.name == "name" and not value.strip():
         fail("a non-empty string")
     if key.type == "path":
@@ -289,7 +296,7 @@ def schema_markdown():
         head = "| key | type | default | changes results | read by | meaning |\n|---|---|---|---|---|---|"
         lines = [head]
         for k in keys:
-            kind = k.type if k.type != "choice" else " / ".join(f"`{c}`" for c in k.choices)
+            kind = k.type if k.type != "choice" else " / ".join(f"`{c}`" for c in k.allowed())
             default = "**required**" if k.required else ("" if k.default is None else f"`{k.default}`"
                                                          if not isinstance(k.default, str) or k.default
                                                          in ("WFPC2", "") else k.default)

@@ -50,15 +50,36 @@ def _chip_rows(catalogue, images, name):
     return {c: np.flatnonzero(chips == c) for c in images if np.any(chips == c)}
 
 
-def measure_field(images, catalogue, omega, name="catalogue"):
+def measure_field(images, catalogue, omega, name="catalogue", *, noise=None):
     """Moments of every catalogue object on its chip, in catalogue order, after
-    subtracting each chip's sky, with pixel-noise errors from its robust noise
-    estimate (:func:`sky_and_noise`; columns ``sky``, ``noise``)."""
+    subtracting each chip's sky, with pixel-noise errors.
+
+    Parameters
+    ----------
+    images : dict of int -> ChipImage or 2-D array
+        Chip number -> image.
+    catalogue : Table
+        ``x, y`` (0-based pixels), ``chip``; ``id, mag, area, kind`` are copied.
+    omega : float or array
+        Weight width per object, pixels.
+    name : str
+        For error messages.
+    noise : float or None
+        Pixel-noise rms, image units; None: each chip's robust estimate
+        (:func:`sky_and_noise`), which also gives the sky subtracted.
+
+    Returns
+    -------
+    Table
+        :func:`ksbcore.measure_moments` columns plus ``chip``, ``sky`` and
+        ``noise`` (image units).
+    """
     arrays = _image_arrays(images)
     omega = np.broadcast_to(np.asarray(omega, float), (len(catalogue),))
     pieces, order = [], []
     for chip, rows in _chip_rows(catalogue, arrays, name).items():
         sky, sigma = sky_and_noise(arrays[chip])
+        sigma = sigma if noise is None else float(noise)
         image = arrays[chip] - sky
         table = measure_moments(image, np.asarray(catalogue["x"], float)[rows],
                                 np.asarray(catalogue["y"], float)[rows], omega[rows], variance=sigma**2)

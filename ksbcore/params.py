@@ -24,15 +24,15 @@ import math
 import numbers
 import tomllib
 
-from . import strategies
+from . import instrument, strategies
 from .errors import DataError
-from .wfpc2 import SOLUTIONS
+from .wfpc2 import DEFAULT_SOLUTION, WF_CHIPS
 
 __all__ = ["Params", "Spec", "GROUPS", "PRODUCTS", "DISTORTION_NONE", "specs", "spec", "parse_value",
            "from_mapping", "read_params_file"]
 
 #: ``Params.distortion`` value that switches the camera-distortion correction off.
-DISTORTION_NONE = "none"
+DISTORTION_NONE = instrument.DISTORTION_NONE
 
 #: Groups of parameters, in the order a user meets them: name -> title.
 GROUPS = {"stars": "Stars", "psf": "PSF fit", "galaxies": "Galaxy weights", "samples": "Samples",
@@ -121,7 +121,7 @@ def _field(default, group, label, **kwargs):
 
 
 def _distortion_choices():
-    return (*SOLUTIONS, DISTORTION_NONE)
+    return instrument.all_distortion_solutions()
 
 
 @dataclasses.dataclass(frozen=True)
@@ -189,14 +189,17 @@ class Params:
         help="Correction method (ksbcore.strategies): 'paper' the paper's series for the weight and "
              "isotropic corrections; 'improved' exact Gaussian inversions (ksbcore.psf, ksbcore.correct).")
     # --- instrument -------------------------------------------------------------------
+    # defaults are WFPC2's (the paper's camera); for another instrument the pipeline
+    # uses its science chips and default solution instead (Pipeline.resolve)
     distortion: str = _field(
-        "trauger", "instrument", "Camera distortion solution", kind="str", affects="psf_stars",
+        DEFAULT_SOLUTION, "instrument", "Camera distortion solution", kind="str", affects="psf_stars",
         choices=_distortion_choices,
-        help="Published camera distortion polynomial used for the d correction ('none' for data without "
-             "camera distortion).")
+        help="Published camera distortion polynomial of the data set's instrument used for the d correction "
+             "('none' for data without camera distortion; the default is the instrument's).")
     chips: tuple = _field(
-        (2, 3, 4), "instrument", "Chips", kind="ints", affects="psf_model",
-        help="Chips used for the PSF model, the statistics and the shear (WFPC2: the WF chips 2, 3, 4).")
+        WF_CHIPS, "instrument", "Chips", kind="ints", affects="psf_model",
+        help="Chips used for the PSF model, the statistics and the shear (default the instrument's science "
+             "chips: WFPC2's WF chips 2, 3, 4).")
     # --- samples (cheap: nothing is re-measured or re-fitted) -------------------------
     small_range: tuple = _field(
         (1.0, 1.5), "samples", "Small galaxies d'", unit="px", kind="floats", length=2, soft_bounds=(0.5, 4.0),

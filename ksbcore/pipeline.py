@@ -36,7 +36,9 @@ from astropy.table import vstack
 
 from . import diagnostics as dg
 from . import flags as F
+from . import instrument as instruments
 from . import products
+from . import psfmodel
 from . import strategies
 from .cache import LRUCache
 from .errors import DataError
@@ -47,7 +49,6 @@ from .params import DISTORTION_NONE, Params
 from .pointing import camera_phi, correct_pointing, galaxy_omega, measure_pointing, positions, process_pointing
 from .products import Result
 from .psf import correct_psf_distortion
-from .psffield import PSFFieldModel
 from .selection import neighbour_contamination, select_stars
 from .shear import shear_table
 
@@ -82,6 +83,8 @@ class Pipeline:
                                 "`ksbcore simulate`, or give a data directory)")
             data = path
         self.dataset = data if isinstance(data, Dataset) else load_dataset(data)
+        #: the camera of the data set (its manifest's ``instrument``)
+        self.instrument = instruments.get(self.dataset.instrument)
         self._caches = {}
         self._caches_lock = threading.Lock()
         #: how many times each expensive step ran (for tests and profiling)
@@ -117,8 +120,31 @@ class Pipeline:
         raise DataError(f"{self.dataset.path}: star field(s) {', '.join(missing) or '(none)'} not in the data set "
                         f"(has {', '.join(available) or 'no star fields'})")
 
+    def resolve(self, params=Params()):
+        """``params`` for this data set: the star fields found
+        (:meth:`star_fields`) and, where the defaults are WFPC2's and the data
+        set's instrument is another, its science chips and default distortion.
+
+        Raises
+        ------
+        DataError
+            Chips or a distortion solution the instrument does not have.
+        """
+        camera, defaults = self.instrument, Params()
+        chips, distortion = params.chips, params.distortion
+        if chips == defaults.chips and not set(chips) <= set(camera.chips):
+            chips = camera.science_chips
+        if distortion == defaults.distortion and distortion not in camera.distortion_solutions:
+            distortion = camera.default_distortion
+        camera.check_chips(chips)
+        camera.check_distortion(distortion)
+        resolved = {"star_fields": self.star_fields(params), "chips": chips, "distortion": distortion}
+        if all(getattr(params, k) == v for k, v in resolved.items()):
+            return params
+        return dataclasses.replace(params, **resolved)
+
     def _psf_key(self, params):
-        return params.key("psf_model", star_fields=self.star_fields(params))
+        return params.key("psf_model")
 
     def star_moments(self, field, omega_star):
         """Moments of a star (or model-PSF) field's stars at weight ``omega_star``
@@ -130,12 +156,14 @@ class Pipeline:
         return self._cached("star_moments", (field, float(omega_star)), make)
 
     def _psf_stars_field(self, field, params):
+        params = self.resolve(params)
+
         def make():
             stars = self.star_moments(field, params.omega_star)
             images, catalogue = self._field_inputs(field)
             psf = strategies.get(params.method).star_psf(stars, params.omega_star)
             x, y = positions(stars)
-            phi = camera_phi(stars["chip"], x, y, params.distortion)
+            phi = camera_phi(stars["chip"], x, y, params.distortion, self.instrument)
             if phi is not None:
                 psf = correct_psf_distortion(psf, phi)
             flags, snr = select_stars(stars, catalogue, images, params, self.dataset.field(field).meta)
@@ -156,15 +184,16 @@ class Pipeline:
         camera distortion (:func:`ksbcore.psf.correct_psf_distortion`), with
         the selection flags (:func:`ksbcore.selection.select_stars`) and columns ``field, snr,
         selected``."""
-        fields = self.star_fields(params)
-        return vstack([self._psf_stars_field(f, params) for f in fields], metadata_conflicts="silent")
+        params = self.resolve(params)
+        return vstack([self._psf_stars_field(f, params) for f in params.star_fields], metadata_conflicts="silent")
 
     def psf_model(self, params=Params()):
         """The PSF model fitted to the selected stars (a polynomial of
         ``fit_order`` per chip and moment component); cached on
         ``params.key("psf_model")`` (star fields, omega_star, selection,
         method, distortion, fit_order, clip_sigma, chips)."""
-        fields = self.star_fields(params)
+        params = self.resolve(params)
+        fields = params.star_fields
 
         def make():
             stars = self.psf_stars(params)
@@ -176,13 +205,16 @@ class Pipeline:
                 raise DataError(f"{self.dataset.path}: no stars on chips {list(params.chips)} in "
                                 f"{', '.join(fields)}")
             self.calls["fit_psf"] += 1
-            return PSFFieldModel.fit(stars, order=int(params.fit_order), clip_sigma=params.clip_sigma, chips=chips)
+            model = psfmodel.get(strategies.get(params.method).psf_field)
+            return model.fit_stars(stars, params, chips=chips, chip_shape=self.instrument.chip_shape)
         return self._cached("psf_model", self._psf_key(params), make)
 
     # -- galaxies
     def galaxy_moments(self, params=Params()):
         """Measured moments of every galaxy of every pointing, with ``pointing``
         and ``field`` columns; cached on the weight-rule parameters only."""
+        params = self.resolve(params)
+
         def make():
             pieces = []
             for spec in self.dataset.of_kind("galaxies"):
@@ -198,14 +230,16 @@ class Pipeline:
         return self._cached("galaxy_moments", params.key("galaxy_moments"), make)
 
     def _corrected(self, params):
+        params = self.resolve(params)
+
         def make():
             moments = self.galaxy_moments(params)
             self.calls["correct"] += 1
-            table = correct_pointing(moments, self.psf_model(params), params)
+            table = correct_pointing(moments, self.psf_model(params), params, instrument=self.instrument)
             table.add_column(moments["pointing"], name="pointing", index=0)
             table.add_column(moments["field"], name="field", index=1)
             return table
-        return self._cached("corrected", params.key("corrected", star_fields=self.star_fields(params)), make)
+        return self._cached("corrected", params.key("corrected"), make)
 
     def galaxies(self, params=Params()):
         """Every galaxy at every stage, with the subsamples of ``params``.
@@ -223,30 +257,35 @@ class Pipeline:
         profiles, shear).  A fresh table each call (the cached correction is
         not touched).
         """
+        params = self.resolve(params)
         return products.with_subsamples(self._corrected(params), params)
 
     # -- the other tables of a Result
     def distortion_grid(self, params=Params()):
         """Camera distortion ellipticity (eq:epsilon_phi) on a grid of every
         chip in ``params.chips``: ``chip, x, y, e1, e2, e1r, e2r``."""
+        params = self.resolve(params)
         return self._cached("distortion", params.values("distortion", "chips"),
-                            lambda: products.distortion_grid(params.chips, params.distortion))
+                            lambda: products.distortion_grid(params.chips, params.distortion, self.instrument))
 
     def psf_grid(self, params=Params()):
         """The fitted PSF on a grid: ``chip, x, y, g, e1, e2, e1r, e2r, flags``."""
+        params = self.resolve(params)
         return self._cached("psf_grid", self._psf_key(params),
-                            lambda: products.psf_grid(self.psf_model(params), params.chips))
+                            lambda: products.psf_grid(self.psf_model(params), params.chips, self.instrument))
 
     def stars(self, params=Params()):
         """Star field -> star table of :attr:`Result.stars` (raw and
         self-corrected with the PSF model, stages d, a)."""
+        params = self.resolve(params)
+
         def make():
             model = self.psf_model(params)
             out = {}
             for spec in self.dataset.of_kind("stars"):
                 moments = self.star_moments(spec.name, params.omega_star)
                 psf_stars = self._psf_stars_field(spec.name, params)
-                table = correct_pointing(moments, model, params, stages="da")
+                table = correct_pointing(moments, model, params, stages="da", instrument=self.instrument)
                 table["flags"] = np.asarray(table["flags"], np.int64) | np.asarray(psf_stars["flags"], np.int64)
                 table["selected"] = psf_stars["selected"]
                 table["snr"] = psf_stars["snr"]
@@ -261,33 +300,36 @@ class Pipeline:
             for spec in self.dataset.of_kind("model_psf"):
                 focus = spec.meta.get("focus_um")
                 label = f"{float(focus):+.1f}um" if focus is not None else spec.name
-                out[label] = products.model_psf_table(self.star_moments(spec.name, params.omega_star))
+                out[label] = products.model_psf_table(self.star_moments(spec.name, params.omega_star),
+                                                      self.instrument)
             return out
         return self._cached("model_psf", params.key("star_moments"), make)
 
     def shear_table(self, galaxies, params=Params()):
         """``shear.ecsv`` of ``galaxies`` (:func:`ksbcore.shear.shear_table`
         with the ``shear_sample`` galaxies, the data set's truth if any)."""
+        params = self.resolve(params)
         return shear_table(galaxies, chips=params.chips, e_max=params.e_max, sample=params.shear_sample,
                            truth=self.dataset.read_truth())
 
     def run(self, params=Params()):
-        """The whole chain for ``params``: a :class:`Result` (cached on params)."""
+        """The whole chain for ``params``: a :class:`Result` (cached on the
+        resolved params, which it holds: :meth:`resolve`)."""
+        params = self.resolve(params)
+
         def make():
-            fields = self.star_fields(params)
+            fields = params.star_fields
             distortion = self.distortion_grid(params)
             stars = self.stars(params)
             model_psf = self.model_psf(params)
             galaxies = self.galaxies(params)
             stats = dg.stats_table(distortion, stars, model_psf, galaxies, star_fields=fields,
-                                   chips=params.chips, e_max=params.e_max)
-            profiles = products.profiles(distortion, stars, model_psf, galaxies, fields, params)
+                                   chips=params.chips, e_max=params.e_max, centers=self.instrument.centers)
+            profiles = products.profiles(distortion, stars, model_psf, galaxies, fields, params, self.instrument)
             meta = {"dataset": self.dataset.name, "simulated": self.dataset.simulated,
-                    "description": self.dataset.description, "star_fields": fields}
-            # the Result says which star fields were used (the default names
-            # fall back to the data set's own star fields)
-            used = dataclasses.replace(params, star_fields=fields)
-            return Result(params=used, distortion=distortion, stars=stars, psf_grid=self.psf_grid(params),
+                    "description": self.dataset.description, "star_fields": fields,
+                    "instrument": self.instrument.name}
+            return Result(params=params, distortion=distortion, stars=stars, psf_grid=self.psf_grid(params),
                           model_psf=model_psf, galaxies=galaxies, stats=stats,
                           shear=self.shear_table(galaxies, params), profiles=profiles, meta=meta,
                           psf_model=self.psf_model(params))

@@ -6,7 +6,9 @@ corrected catalogue, every stage kept.
 pointing's images, catalogue, the fitted PSF model and :class:`Params`): no
 cache, no files, no global state, so pointings can be mapped over a dask
 cluster as they are.  The correction method is a strategy
-(:func:`ksbcore.strategies.get`); the stages are :class:`ksbcore.vocabulary.Stage`.
+(:func:`ksbcore.strategies.get`); the stages are :class:`ksbcore.vocabulary.Stage`;
+the camera (chip centres, distortion) is an :class:`ksbcore.instrument.Instrument`
+(default WFPC2).
 
 Conventions (pixels, e, rotated e): :mod:`ksbcore.conventions`.
 """
@@ -20,7 +22,7 @@ from . import strategies
 from .measure import measure_field
 from .params import DISTORTION_NONE
 from .vocabulary import Stage
-from .wfpc2 import distortion_matrix
+from .wfpc2 import WFPC2
 
 __all__ = ["galaxy_omega", "measure_pointing", "correct_pointing", "process_pointing", "positions",
            "camera_phi", "psf_at", "with_rotated"]
@@ -35,19 +37,21 @@ def positions(table):
     return x, y
 
 
-def camera_phi(chip, x, y, distortion):
-    """Camera distortion matrix (eq:phi_def) at the objects, or None for
-    "none"; NaN-free: objects without a position get phi = 0 (they are flagged)."""
+def camera_phi(chip, x, y, distortion, instrument=WFPC2):
+    """Camera distortion matrix (eq:phi_def) of the instrument's solution
+    ``distortion`` at the objects, or None for "none"; NaN-free: objects
+    without a position get phi = 0 (they are flagged)."""
     if distortion == DISTORTION_NONE:
         return None
-    phi = distortion_matrix(np.asarray(chip, int), x, y, solution=distortion)
+    phi = instrument.distortion_matrix(np.asarray(chip, int), x, y, distortion)
     return np.where(np.isfinite(phi), phi, 0.0)
 
 
-def with_rotated(table, suffix=""):
-    """Add ``e1r<suffix>, e2r<suffix>`` (about the chip centre) from ``e1<suffix>, e2<suffix>``, in place."""
-    e1r, e2r = dg.rotate_ellipticity(table["e1" + suffix], table["e2" + suffix],
-                                     *positions(table)) if len(table) else (np.zeros(0), np.zeros(0))
+def with_rotated(table, suffix="", instrument=WFPC2):
+    """Add ``e1r<suffix>, e2r<suffix>`` (about each object's chip centre) from
+    ``e1<suffix>, e2<suffix>``, in place."""
+    e1r, e2r = dg.rotate_ellipticity(table["e1" + suffix], table["e2" + suffix], *positions(table),
+                                     instrument.centers(table["chip"])) if len(table) else (np.zeros(0), np.zeros(0))
     table["e1r" + suffix], table["e2r" + suffix] = e1r, e2r
     return table
 
@@ -96,7 +100,7 @@ def psf_at(psf_model, chip, x, y):
     return psf
 
 
-def correct_pointing(moments, psf_model, params, stages="dai"):
+def correct_pointing(moments, psf_model, params, stages="dai", instrument=WFPC2):
     """Correct measured moments for camera distortion, PSF anisotropy and
     isotropic PSF, keeping every stage (pure).
 
@@ -111,6 +115,8 @@ def correct_pointing(moments, psf_model, params, stages="dai"):
         ``distortion`` and ``method`` (the strategy, :mod:`ksbcore.strategies`) are used.
     stages : str
         "dai" (galaxies) or "da" (stars corrected as galaxies).
+    instrument : ksbcore.instrument.Instrument
+        The camera (distortion solutions, chip centres).
 
     Returns
     -------
@@ -128,7 +134,7 @@ def correct_pointing(moments, psf_model, params, stages="dai"):
     x, y = positions(moments)
     chip = np.asarray(moments["chip"], int)
     psf = psf_at(psf_model, chip, x, y)
-    phi = camera_phi(chip, x, y, params.distortion)
+    phi = camera_phi(chip, x, y, params.distortion, instrument)
     corrected = strategies.get(params.method).correct(moments, psf, phi, stages)
     if phi is None:
         phi = np.zeros((len(x), 2, 2))
@@ -162,13 +168,13 @@ def correct_pointing(moments, psf_model, params, stages="dai"):
     out["e2_comb"] = dg.comb_model(dprime, g, e_star2, 0.5 * ephi2)
     out["flags"] = flags
     for stage in (Stage.RAW, *corrected):
-        with_rotated(out, stage.suffix)
+        with_rotated(out, stage.suffix, instrument)
     return out
 
 
-def process_pointing(images, catalogue, psf_model, params):
+def process_pointing(images, catalogue, psf_model, params, instrument=WFPC2):
     """One pointing from images and catalogue to the corrected catalogue
     (every stage): :func:`measure_pointing` then :func:`correct_pointing`.
     A pure function of its arguments (map it over pointings as you like)."""
-    return correct_pointing(measure_pointing(images, catalogue, params), psf_model, params)
+    return correct_pointing(measure_pointing(images, catalogue, params), psf_model, params, instrument=instrument)
 

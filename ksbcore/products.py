@@ -17,7 +17,6 @@ from . import flags as F
 from .params import Params
 from .pointing import camera_phi, positions, psf_at, with_rotated
 from .vocabulary import Stage
-from .wfpc2 import chip_grid
 
 __all__ = ["Result", "GRID_STEP", "distortion_grid", "psf_grid", "model_psf_table", "with_subsamples",
            "profiles"]
@@ -80,39 +79,39 @@ class Result:
     psf_model: object = None
 
 
-def _grid(chips):
-    gx, gy = chip_grid(GRID_STEP)
-    chip = np.repeat(chips, gx.size)
-    return chip, np.tile(gx, len(chips)), np.tile(gy, len(chips))
+def _grid(chips, instrument):
+    grids = [instrument.chip_grid(c, GRID_STEP) for c in chips]
+    chip = np.concatenate([np.full(gx.size, c) for c, (gx, _) in zip(chips, grids)]).astype(int)
+    return chip, np.concatenate([g[0] for g in grids]), np.concatenate([g[1] for g in grids])
 
 
-def distortion_grid(chips, distortion):
+def distortion_grid(chips, distortion, instrument):
     """Camera distortion ellipticity ``e^phi = 2 gamma`` (eq:epsilon_phi) on a
     grid of every chip of ``chips``: ``chip, x, y, e1, e2, e1r, e2r``
     (zero for ``distortion="none"``)."""
-    chip, x, y = _grid(chips)
-    phi = camera_phi(chip, x, y, distortion)
+    chip, x, y = _grid(chips, instrument)
+    phi = camera_phi(chip, x, y, distortion, instrument)
     phi = np.zeros((len(x), 2, 2)) if phi is None else phi
     table = Table({"chip": chip, "x": x, "y": y, "e1": phi[:, 0, 0] - phi[:, 1, 1],
                    "e2": phi[:, 0, 1] + phi[:, 1, 0]})
-    return with_rotated(table)
+    return with_rotated(table, instrument=instrument)
 
 
-def psf_grid(psf_model, chips):
+def psf_grid(psf_model, chips, instrument):
     """The fitted PSF on a grid of every chip of ``chips``: ``chip, x, y, g,
     e1, e2, e1r, e2r, flags``."""
-    chip, x, y = _grid(chips)
+    chip, x, y = _grid(chips, instrument)
     psf = psf_at(psf_model, chip, x, y)
     table = Table({"chip": chip, "x": x, "y": y, "g": psf["g"], "e1": psf["e1"], "e2": psf["e2"],
                    "flags": psf["flags"]})
-    return with_rotated(table)
+    return with_rotated(table, instrument=instrument)
 
 
-def model_psf_table(moments):
+def model_psf_table(moments, instrument):
     """Model-PSF stars (raw, weighted, as observed): ``chip, x, y, e1, e2, e1r, e2r, flags``."""
     table = Table({"chip": moments["chip"], "x": moments["x"], "y": moments["y"], "e1": moments["e1"],
                    "e2": moments["e2"], "flags": moments["flags"]})
-    return with_rotated(table)
+    return with_rotated(table, instrument=instrument)
 
 
 def with_subsamples(corrected, params):
@@ -127,7 +126,7 @@ def with_subsamples(corrected, params):
     return table
 
 
-def profiles(distortion, stars, model_psf, galaxies, fields, params):
+def profiles(distortion, stars, model_psf, galaxies, fields, params, instrument):
     """Radial profiles of every tab:stats sample and stage (and eq:comb).
 
     Returns
@@ -136,7 +135,7 @@ def profiles(distortion, stars, model_psf, galaxies, fields, params):
         (sample, corrections) as in tab:stats -> :func:`ksbcore.diagnostics.radial_profile`
         table, plus ("small galaxies", "model") and ("large galaxies", "model").
     """
-    rmax = dg.CHIP_CORNER_RADIUS
+    rmax = instrument.corner_radius(params.chips)
     bins = int(params.radial_bins)
     chips = np.asarray(params.chips)
 
@@ -145,8 +144,9 @@ def profiles(distortion, stars, model_psf, galaxies, fields, params):
         if mask is not None:
             use &= mask
         x, y = positions(table)
+        xc, yc = instrument.centers(np.asarray(table["chip"])[use])
         return dg.radial_profile(x[use], y[use], np.asarray(table["e1" + suffix])[use],
-                                 np.asarray(table["e2" + suffix])[use], bins, rmax)
+                                 np.asarray(table["e2" + suffix])[use], bins, rmax, center=(xc, yc))
 
     out = {("camera distortion", Stage.RAW.label): profile(distortion, "")}
     star_tables = dict(stars)

@@ -2,7 +2,9 @@
 
 The paper corrects the star moments for the weight function and the camera
 distortion, then "fitted a fifth order polynomial in chip position for each
-moment component and for each chip".  :class:`PSFFieldModel` does that for
+moment component and for each chip".  :class:`PolynomialPSFField` (the
+``"polynomial"`` :class:`ksbcore.psfmodel.PSFField`; also known as
+:class:`PSFFieldModel`) does that for
 any set of columns (by default the eight unweighted PSF moments ``p11, p12,
 p22, p1111 ... p2222`` of :func:`ksbcore.psf_moments`), evaluates it at
 galaxy positions, and reports residuals and k-fold cross-validated residuals
@@ -14,8 +16,9 @@ Each component ``c`` of chip ``k`` is
     c(x, y) = \\sum_{p + q \\le n} a^{(k)}_{pq}\\, L_p(u)\\, L_q(v), \\qquad
     u = \\frac{x - x_c}{h},\\ v = \\frac{y - y_c}{h},
 
-with ``L_p`` the Legendre polynomials, ``(x_c, y_c) = (399.5, 399.5)`` and
-``h = 399.5`` px, so that pixel centres 0 ... 799 map onto [-1, 1].  The span
+with ``L_p`` the Legendre polynomials, ``(x_c, y_c)`` the chip centre and
+``h = (x_c, y_c)`` per axis (``(n - 1) / 2`` for a chip of ``n`` pixels), so
+that pixel centres ``0 ... n - 1`` map onto [-1, 1] (399.5 px on an 800-px chip).  The span
 of the basis is exactly that of the monomials ``x^p y^q``, ``p + q <= n``
 ("a polynomial of order n"); scaling to [-1, 1] and the Legendre basis only
 keep the least-squares problem well conditioned (the monomial design of order
@@ -32,13 +35,14 @@ from astropy.table import Table
 from . import flags as fl
 from .errors import DataError, FitError
 from .psf import PSF_COLUMNS, psf_size_ellipticity
+from .psfmodel import PASS_THROUGH, PSFField, register
+from .wfpc2 import CHIP_SIZE
 
-__all__ = ["PSFFieldModel", "select_order", "polynomial_terms", "DEFAULT_ORDER", "CLIP_COLUMNS"]
+__all__ = ["PolynomialPSFField", "PSFFieldModel", "select_order", "polynomial_terms", "DEFAULT_ORDER",
+           "CLIP_COLUMNS"]
 
 DEFAULT_ORDER = 5  # the paper's fifth-order fit
-_CHIP_SIZE = 800  # pixels, WFPC2 (ksbcore.wfpc2.CHIP_SIZE)
 _MAD_TO_SIGMA = 1.4826  # sigma of a Gaussian per median absolute deviation
-_PASS_THROUGH = ("id", "x", "y", "chip")
 #: Components whose residuals decide the sigma clipping by default: the
 #: second-order moments that set ``P^a`` and ``g`` (eq:pij_decomp).  The
 #: fourth-order ones are noisier with longer tails, and testing eight
@@ -70,7 +74,14 @@ def _design(u, v, order):
     return lu[:, p] * lv[:, q]
 
 
-class PSFFieldModel:
+def _shape(chip_size):
+    """``(nx, ny)`` pixels from a side (square chip) or a pair in pixel order."""
+    nx, ny = (chip_size, chip_size) if np.ndim(chip_size) == 0 else chip_size
+    return int(nx), int(ny)
+
+
+@register
+class PolynomialPSFField(PSFField):
     """Per-chip polynomial model of PSF moment components across the chip.
 
     Build it with :meth:`fit` (or :meth:`from_table`), evaluate with
@@ -95,12 +106,16 @@ class PSFFieldModel:
         :meth:`from_table`.
     """
 
-    def __init__(self, coefficients, order, columns, chip_size=_CHIP_SIZE, stars=None,
+    kind = "polynomial"
+
+    def __init__(self, coefficients, order, columns, chip_size=CHIP_SIZE, stars=None,
                  clip_sigma=None):
         self.coefficients = {int(c): np.asarray(a, dtype=float) for c, a in coefficients.items()}
         self.order = int(order)
         self.columns = tuple(columns)
-        self.chip_size = int(chip_size)
+        #: chip size (nx, ny), pixels in pixel order; ``chip_size`` is nx
+        self.chip_shape = _shape(chip_size)
+        self.chip_size = self.chip_shape[0]
         self.stars = stars
         self.clip_sigma = clip_sigma
         self.terms = polynomial_terms(self.order)
@@ -110,26 +125,46 @@ class PSFFieldModel:
                        f"({len(self.terms)}, {len(self.columns)}) for order {self.order}")
                 raise DataError(msg)
 
+    @property
+    def chips(self):
+        return list(self.coefficients)
+
     # -- geometry ------------------------------------------------------------
 
-    @property
-    def _half(self):
-        return (self.chip_size - 1) / 2.0
-
     def _scaled(self, x, y):
-        h = self._half
-        return (np.asarray(x, float) - h) / h, (np.asarray(y, float) - h) / h
+        hx, hy = ((n - 1) / 2.0 for n in self.chip_shape)
+        return (np.asarray(x, float) - hx) / hx, (np.asarray(y, float) - hy) / hy
 
     def _on_chip(self, x, y):
-        lo, hi = -0.5, self.chip_size - 0.5
+        nx, ny = self.chip_shape
         with np.errstate(invalid="ignore"):
-            return np.isfinite(x) & np.isfinite(y) & (x >= lo) & (x <= hi) & (y >= lo) & (y <= hi)
+            return np.isfinite(x) & np.isfinite(y) & (x >= -0.5) & (x <= nx - 0.5) & (y >= -0.5) & (y <= ny - 0.5)
+
+    # -- the PSFField interface ----------------------------------------------
+
+    @classmethod
+    def fit_stars(cls, stars, params, *, chips, chip_shape):
+        """The paper's fit: order ``params.fit_order``, clipping at
+        ``params.clip_sigma`` (one chip shape for the chips fitted)."""
+        shapes = {tuple(chip_shape(c)) for c in chips}
+        if len(shapes) != 1:
+            msg = f"chips {list(chips)} have different shapes {sorted(shapes)}: fit them separately"
+            raise DataError(msg)
+        return cls.fit(stars, order=int(params.fit_order), clip_sigma=params.clip_sigma, chips=list(chips),
+                       chip_size=shapes.pop())
+
+    def refit(self, stars):
+        return type(self).fit(stars, self.columns, self.order, None, chip_size=self.chip_shape,
+                              chips=[c for c in self.chips if np.any(np.asarray(stars["chip"]) == c)])
+
+    def chip_summary(self, chip):
+        return {"order": self.order, "n_terms": len(self.terms)}
 
     # -- fitting -------------------------------------------------------------
 
     @classmethod
     def fit(cls, table, columns=PSF_COLUMNS, order=DEFAULT_ORDER, clip_sigma=None, *,
-            chip_col="chip", x_col="x", y_col="y", max_iter=10, chip_size=_CHIP_SIZE, chips=None,
+            chip_col="chip", x_col="x", y_col="y", max_iter=10, chip_size=CHIP_SIZE, chips=None,
             clip_columns=None, clip_window=50):
         """Least-squares fit of each column, per chip, with optional sigma clipping.
 
@@ -169,8 +204,9 @@ class PSFFieldModel:
             Column names.
         max_iter : int
             Clipping passes.
-        chip_size : int
-            Chip side, pixels (800 for WFPC2).
+        chip_size : int or (int, int)
+            Chip side, or ``(nx, ny)`` in pixel order, pixels (default the
+            WFPC2 chip, :data:`ksbcore.wfpc2.CHIP_SIZE`).
         chips : sequence of int or None
             Chips to fit; default every chip with a row in ``table``.
         clip_columns : sequence of str or None
@@ -182,7 +218,7 @@ class PSFFieldModel:
 
         Returns
         -------
-        PSFFieldModel
+        PolynomialPSFField
 
         Raises
         ------
@@ -246,7 +282,7 @@ class PSFFieldModel:
             used[sel[keep]] = True
             model.coefficients[int(c)] = coef
 
-        stars = Table({name: table[name] for name in _PASS_THROUGH
+        stars = Table({name: table[name] for name in PASS_THROUGH
                        if name in table.colnames and name not in (x_col, y_col, chip_col)})
         stars["x"], stars["y"], stars["chip"] = x, y, chip
         for k, c in enumerate(columns):
@@ -305,136 +341,15 @@ class PSFFieldModel:
         table["flags"] = np.where(valid, 0, fl.PSF_INVALID).astype(np.int64)
         return table
 
-    # -- diagnostics ---------------------------------------------------------
-
-    def _require_stars(self):
-        if self.stars is None:
-            msg = "this PSF model carries no stars (read from a coefficient table); refit it"
-            raise DataError(msg)
-
-    def _residual_table(self, model_values):
-        """Star minus model, per star, as columns ``d<column>`` (and ``dg, de1, de2``)."""
-        s = self.stars
-        res = Table({name: s[name] for name in (*_PASS_THROUGH, "used", "flags") if name in s.colnames})
-        for k, c in enumerate(self.columns):
-            res["d" + c] = np.asarray(s[c]) - model_values[:, k]
-        if {"p11", "p12", "p22"} <= set(self.columns):
-            idx = [self.columns.index(n) for n in ("p11", "p12", "p22")]
-            gs, e1s, e2s = psf_size_ellipticity(*(np.asarray(s[n]) for n in ("p11", "p12", "p22")))
-            gm, e1m, e2m = psf_size_ellipticity(*(model_values[:, i] for i in idx))
-            res["dg"], res["de1"], res["de2"] = gs - gm, e1s - e1m, e2s - e2m
-            res["model_e1"], res["model_e2"] = e1m, e2m
-        return res
-
-    def residuals(self):
-        """Star minus model at every fit-input star (for residual whiskers).
-
-        Returns
-        -------
-        astropy.table.Table
-            One row per input star, in input order: ``x, y, chip`` (and
-            ``id``), ``used``, ``flags`` (as :attr:`stars`), ``d<column>`` for
-            every fitted column (the column's units) and, with ``p11, p12,
-            p22``, ``dg`` (pixels), ``de1, de2`` (star minus model ellipticity)
-            and ``model_e1, model_e2``.  NaN where the star has no finite value
-            or lies off a fitted chip.  Rows not ``used`` are out-of-sample.
-        """
-        self._require_stars()
-        s = self.stars
-        ev = self.evaluate(s["chip"], s["x"], s["y"])
-        model_values = np.stack([np.asarray(ev[c]) for c in self.columns], -1)
-        return self._residual_table(model_values)
-
-    def cross_validate(self, k=5, rng=0):
-        """k-fold cross-validated residuals of every component per star.
-
-        The stars used in the fit (after clipping) of each chip are split at
-        random into ``k`` folds; each fold is predicted by a fit, of the same
-        order, to the other ``k - 1`` (no re-clipping).  The held-out residuals
-        estimate the model's error at a new position plus the star's own noise:
-        for a correct model, their rms is ``sigma sqrt(1 + ~p/n)``.
-
-        Parameters
-        ----------
-        k : int
-            Number of folds (>= 2).
-        rng : numpy.random.Generator or int
-            Random generator or seed for the fold assignment.
-
-        Returns
-        -------
-        astropy.table.Table
-            As :meth:`residuals`, with held-out residuals for ``used`` stars
-            (NaN for the others) and a ``fold`` column (-1 for stars not used).
-
-        Raises
-        ------
-        FitError
-            A training set has fewer stars than polynomial terms.
-        """
-        self._require_stars()
-        if int(k) != k or k < 2:
-            msg = f"k={k!r}: cross-validation needs an integer number of folds >= 2"
-            raise DataError(msg)
-        rng = np.random.default_rng(rng)
-        s = self.stars
-        x, y = np.asarray(s["x"], float), np.asarray(s["y"], float)
-        chip, used = np.asarray(s["chip"]), np.asarray(s["used"], bool)
-        values = np.stack([np.asarray(s[c], float) for c in self.columns], -1)
-        pred = np.full(values.shape, np.nan)
-        fold = np.full(len(s), -1, dtype=int)
-        for c in self.coefficients:
-            sel = np.flatnonzero(used & (chip == c))
-            f = rng.permutation(np.arange(sel.size) % k)
-            fold[sel] = f
-            u, v = self._scaled(x[sel], y[sel])
-            A = _design(u, v, self.order)
-            for j in range(k):
-                train = f != j
-                if train.sum() < len(self.terms):
-                    msg = (f"chip {c}: fold {j} leaves {train.sum()} training stars for "
-                           f"{len(self.terms)} terms (order {self.order}); use fewer folds or a lower order")
-                    raise FitError(msg)
-                coef = _lstsq(A[train], values[sel][train], c, self.order)
-                pred[sel[~train]] = A[~train] @ coef
-        res = self._residual_table(pred)
-        res["fold"] = fold
-        return res
-
-    def summary(self):
-        """Per-chip fit summary.
-
-        Returns
-        -------
-        astropy.table.Table
-            One row per fitted chip: ``chip, order, n_terms, n_input`` (rows on
-            the chip), ``n_flagged`` (not used because of input flags, non-finite
-            values or off-chip positions), ``n_rejected`` (clipped), ``n_used``
-            and ``rms_<column>`` (rms residual of the used stars).
-        """
-        self._require_stars()
-        s, res = self.stars, self.residuals()
-        rows = []
-        for c in sorted(self.coefficients):
-            on = np.asarray(s["chip"]) == c
-            used = on & np.asarray(s["used"])
-            rejected = on & ((np.asarray(s["flags"]) & fl.STAR_REJECTED) != 0)
-            row = {"chip": c, "order": self.order, "n_terms": len(self.terms),
-                   "n_input": int(on.sum()), "n_flagged": int((on & ~used & ~rejected).sum()),
-                   "n_rejected": int(rejected.sum()), "n_used": int(used.sum())}
-            for col in self.columns:
-                row["rms_" + col] = float(np.sqrt(np.mean(np.asarray(res["d" + col])[used] ** 2)))
-            rows.append(row)
-        return Table(rows=rows)
-
     # -- persistence ---------------------------------------------------------
 
     def to_table(self):
         """The coefficients as a table (for :func:`ksbcore.io.write_table`).
 
         One row per chip and term: ``chip``, ``p``, ``q`` (Legendre degrees in
-        u and v) and one column per component; ``meta`` holds ``order``,
-        ``columns``, ``chip_size``, ``basis`` and ``clip_sigma``.
+        u and v) and one column per component; ``meta`` holds ``psf_field``
+        ("polynomial"), ``order``, ``columns``, ``chip_size`` (the side, or
+        ``[nx, ny]``), ``basis`` and ``clip_sigma``.
         """
         rows = {"chip": [], "p": [], "q": []}
         vals = {c: [] for c in self.columns}
@@ -446,9 +361,10 @@ class PSFFieldModel:
                 for k, c in enumerate(self.columns):
                     vals[c].append(self.coefficients[chip][t, k])
         table = Table({**rows, **vals})
-        table.meta.update(order=self.order, columns=list(self.columns), chip_size=self.chip_size,
-                          clip_sigma=self.clip_sigma,
-                          basis="sum a_pq L_p(u) L_q(v), u = (x - h)/h, v = (y - h)/h, h = (chip_size - 1)/2")
+        nx, ny = self.chip_shape
+        table.meta.update(psf_field=self.kind, order=self.order, columns=list(self.columns),
+                          chip_size=nx if nx == ny else [nx, ny], clip_sigma=self.clip_sigma,
+                          basis="sum a_pq L_p(u) L_q(v), u = (x - hx)/hx, v = (y - hy)/hy, h = (chip_size - 1)/2")
         return table
 
     @classmethod
@@ -458,7 +374,7 @@ class PSFFieldModel:
         try:
             order, columns = int(meta["order"]), tuple(meta["columns"])
         except KeyError as err:
-            msg = f"PSF model table lacks meta key {err.args[0]!r}; was it written by PSFFieldModel.to_table?"
+            msg = f"PSF model table lacks meta key {err.args[0]!r}; was it written by PolynomialPSFField.to_table?"
             raise DataError(msg) from None
         terms = polynomial_terms(order)
         coefficients = {}
@@ -470,7 +386,7 @@ class PSFFieldModel:
                 raise DataError(msg)
             order_rows = [index[t] for t in terms]
             coefficients[int(chip)] = np.stack([np.asarray(sub[c], float)[order_rows] for c in columns], -1)
-        return cls(coefficients, order, columns, chip_size=int(meta.get("chip_size", _CHIP_SIZE)),
+        return cls(coefficients, order, columns, chip_size=meta.get("chip_size", CHIP_SIZE),
                    clip_sigma=meta.get("clip_sigma"))
 
 
@@ -528,8 +444,8 @@ def select_order(table, orders=range(0, 7), columns=PSF_COLUMNS, *, k=5, rng=0, 
                  **fit_kwargs):
     """Choose the polynomial order by k-fold cross-validation.
 
-    Each order is fitted (:meth:`PSFFieldModel.fit`) and scored by its
-    held-out residuals (:meth:`PSFFieldModel.cross_validate`): per star, the
+    Each order is fitted (:meth:`PolynomialPSFField.fit`) and scored by its
+    held-out residuals (:meth:`PolynomialPSFField.cross_validate`): per star, the
     mean over components of the squared held-out residual divided by that
     component's variance across the used stars; the score is the mean over
     stars, with its standard error.  The order chosen is the lowest whose
@@ -541,7 +457,7 @@ def select_order(table, orders=range(0, 7), columns=PSF_COLUMNS, *, k=5, rng=0, 
     Parameters
     ----------
     table, columns, clip_sigma, **fit_kwargs
-        As :meth:`PSFFieldModel.fit`.
+        As :meth:`PolynomialPSFField.fit`.
     orders : iterable of int
         Candidate orders.
     k : int
@@ -561,7 +477,7 @@ def select_order(table, orders=range(0, 7), columns=PSF_COLUMNS, *, k=5, rng=0, 
     seed = np.random.default_rng(rng).integers(2**63)
     for order in orders:
         try:
-            model = PSFFieldModel.fit(table, columns, order, clip_sigma, **fit_kwargs)
+            model = PolynomialPSFField.fit(table, columns, order, clip_sigma, **fit_kwargs)
             cv = model.cross_validate(k, np.random.default_rng(seed))
         except FitError:
             rows.append({"order": order, "n_terms": len(polynomial_terms(order)),
@@ -584,3 +500,7 @@ def select_order(table, orders=range(0, 7), columns=PSF_COLUMNS, *, k=5, rng=0, 
     limit = s[best_i] + scores["score_err"][best_i]
     best = int(min(o for o, val in zip(scores["order"], s) if np.isfinite(val) and val <= limit))
     return best, scores
+
+
+#: The name the polynomial model had before the interface (kept for scripts).
+PSFFieldModel = PolynomialPSFField

@@ -5,6 +5,8 @@ so that a benchmark or the dashboard can put a measured table beside the
 paper's without anyone copying numbers by hand again.
 """
 
+import math
+
 from astropy.table import Table
 
 #: tab:stats of the paper: (sample, corrections, <e1r>, err, <e2r>, err,
@@ -79,8 +81,6 @@ def stats_beside_paper(stats):
         ``"-"`` for a non-finite measured mean, blank where the paper has no
         such row or value.
     """
-    import math
-
     paper = paper_stats()
     rows = []
     for row in stats:

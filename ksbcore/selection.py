@@ -9,11 +9,9 @@ never dropped.  Pixels: :mod:`ksbcore.conventions`.
 import numpy as np
 
 from . import flags as F
+from .manifest import SATURATION_KEYWORDS
 
 __all__ = ["select_stars", "neighbour_contamination", "SATURATION_KEYWORDS"]
-
-#: Header keywords that may give an image's saturation level (image units).
-SATURATION_KEYWORDS = ("SATURATE", "SATLEVEL", "ATODSAT")
 
 
 def _neighbour_pairs(x, y, chip, reach):

@@ -7,7 +7,7 @@ All functions take batched tensors (see :mod:`ksbcore.tensors`), shapes
 
 import numpy as np
 
-from .conventions import CHIP_CENTER
+from .wfpc2_geometry import CHIP_CENTER
 
 
 def d2(J):

@@ -31,9 +31,12 @@ class CorrectionStrategy:
     ----------
     name : str
         The :class:`~ksbcore.vocabulary.Method` value it is registered under.
+    psf_field : str
+        The PSF-field model it needs (a :func:`ksbcore.psfmodel.register` kind).
     """
 
     name = None
+    psf_field = "polynomial"
 
     def star_psf(self, stars, omega_star):
         """PSF moments at the stars from their measured moments (before the
