@@ -381,5 +381,5 @@ def run_to_directory(data, out, params=Params(), progress=None, overwrite=False)
         say("correcting galaxies and computing statistics")
         result = pipe.run(params)
         say(f"writing results to {out}")
-        write_run_products(result_set, result, params)
+        write_run_products(result_set, result, result.params)  # the parameters used (Pipeline.resolve)
     return result
