@@ -9,8 +9,12 @@
     The whole RRG chain on a data set (the shipped sample data by default),
     with any parameter of :class:`ksbcore.params.Params` (later sources win:
     the file, then ``--param``, then ``--NAME``).
-``ksbcore simulate [--out DIR]``
-    Regenerate the simulated WFPC2 sample data (needs the ``sim`` extra).
+``ksbcore simulate [--out DIR] [--archival]``
+    Regenerate the simulated WFPC2 sample data (needs the ``sim`` extra);
+    ``--archival`` writes the same scenes as archival-format exposures.
+``ksbcore prepare RAW... --out DIR``
+    Archival WFPC2 exposures (with their data-quality files) to a data set
+    (:mod:`ksbcore.archival`).
 
 Errors reach the user as one line on stderr and exit status 2 (1 for an
 internal error, whose traceback ``KSBCORE_DEBUG=1`` shows), never a traceback.
@@ -87,12 +91,46 @@ def _parser():
     simulate.add_argument("--pointings", type=int, default=None,
                           help="number of Survey-Strip-like pointings (default: as shipped; 28 is the full strip)")
     simulate.add_argument("--quiet", action="store_true", help="no progress bar")
+    simulate.add_argument("--archival", action="store_true",
+                          help="write the scenes as archival-format WFPC2 exposures (CR-split pairs with cosmic "
+                               "rays, hot pixels, saturated stars, data-quality files) for `ksbcore prepare`")
+    _add_prepare(sub)
     return parser
+
+
+def _add_prepare(sub):
+    prepare = sub.add_parser("prepare", help="archival WFPC2 exposures to a data set",
+                             description="Group WFPC2 exposures by target and filter, combine CR-split exposures "
+                                         "with cosmic-ray rejection, mask data-quality flags, detect with sep, "
+                                         "separate stars from galaxies, mask saturated stars, bleed columns, "
+                                         "spikes, edges and the vignetted strip, and write a data set "
+                                         "(dataset.toml, images, catalogues) for `ksbcore run`.")
+    prepare.add_argument("raw", nargs="+", help="science exposures (*_c0m.fits / *_c0f.fits, multi-extension); "
+                                                 "their *_c1m / *_c1f data-quality files are found beside them "
+                                                 "or may be listed too")
+    prepare.add_argument("--out", required=True, help="data set directory to write")
+    prepare.add_argument("--no-dq", action="store_true",
+                         help="go on when a data-quality file is missing (bad pixels unmasked; objects flagged)")
+    prepare.add_argument("--stars", action="append", default=[], metavar="FIELD",
+                         help="treat FIELD (its TARGNAME) as a star field for the PSF model (default: decided "
+                              "from its detections); repeatable")
+    prepare.add_argument("--galaxies", action="append", default=[], metavar="FIELD",
+                         help="treat FIELD as a galaxy field; repeatable")
+    prepare.add_argument("--truth", default=None, help="input-shear table of simulated exposures to record in "
+                                                       "the manifest (pointing, chip, gamma1_true, gamma2_true)")
+    prepare.add_argument("--mag-limit", type=float, default=26.0,
+                         help="galaxies fainter than this (header zero point) are flagged FAINT and left out "
+                              "(default 26, the paper's I < 26)")
+    prepare.add_argument("--overwrite", action="store_true", help="replace an existing data set in --out")
 
 
 def _measure(args):
     """The field measurement of ``ksbcore run`` (:func:`ksbcore.measure.measure_field`:
     sky subtracted, noise estimated) with the pipeline's weight rule."""
+    if args.noise is not None and not (np.isfinite(args.noise) and args.noise >= 0):
+        raise DataError(f"--noise {args.noise}: must be a finite pixel noise sigma >= 0")
+    if not (np.isfinite(args.omega) and args.omega > 0):
+        raise DataError(f"--omega {args.omega}: must be a positive finite width in pixels")
     inputs = (args.image, args.catalogue)
     check_output_path(args.out, inputs=inputs, overwrite=args.overwrite)  # before any work
     images = read_chip_images(args.image)
@@ -193,6 +231,17 @@ def _simulate(args):
         from .simulate.dataset import default_output_dir
     except ImportError as exc:
         raise KsbcoreError(f"ksbcore simulate needs the sim extra (pip install 'ksbcore[sim]'): {exc}") from None
+    if args.archival:
+        from .simulate.archival import make_archival_exposures
+
+        if args.out is None:
+            raise KsbcoreError("--archival needs --out DIR (the shipped sample data are not archival exposures)")
+        kwargs = {key: value for key, value in (("seed", args.seed), ("n_pointings", args.pointings))
+                  if value is not None}
+        say = None if args.quiet else (lambda message: print(message, file=sys.stderr))
+        out = make_archival_exposures(args.out, progress=say, **kwargs)
+        print(f"wrote simulated archival-format WFPC2 exposures to {out}/raw (NOT HST data)")
+        return
     kwargs = {key: value for key, value in (("seed", args.seed), ("n_pointings", args.pointings))
               if value is not None}
     out = args.out if args.out is not None else default_output_dir()
@@ -200,7 +249,16 @@ def _simulate(args):
     print(f"wrote the simulated sample data to {out}")
 
 
-COMMANDS = {"measure": _measure, "run": _run, "simulate": _simulate}
+def _prepare(args):
+    from .archival import PrepareOptions, prepare
+
+    options = PrepareOptions(allow_missing_dq=args.no_dq, star_fields=tuple(args.stars),
+                             galaxy_fields=tuple(args.galaxies), truth=args.truth, overwrite=args.overwrite,
+                             mag_limit=args.mag_limit)
+    prepare(args.raw, args.out, options)
+
+
+COMMANDS = {"measure": _measure, "run": _run, "simulate": _simulate, "prepare": _prepare}
 
 
 class _Terminated(KeyboardInterrupt):

@@ -81,6 +81,7 @@ Conventions: :mod:`ksbcore.conventions`; tensors: :mod:`ksbcore.tensors`.
 import numpy as np
 
 from . import flags as fl
+from . import arguments
 from ._callable import make_callable
 from .distortion import _inv_omega2, distortion_response, sixth_contraction_form
 from .errors import DataError
@@ -301,7 +302,7 @@ def _validate(galaxies, psf, phi, stages, method):
             msg = f"psf table has {len(psf)} rows for {n} galaxies (one PSF row per galaxy is needed)"
             raise DataError(msg)
     if phi is not None:
-        phi = np.asarray(phi, dtype=float)
+        phi = arguments.numbers(phi, "phi", unit=None, ndim=3)
         if phi.shape not in ((2, 2), (n, 2, 2)):
             msg = f"phi must have shape (2, 2) or ({n}, 2, 2), got {phi.shape}"
             raise DataError(msg)
@@ -381,7 +382,8 @@ def _stage_columns(galaxies, psf, phi, stages, method):
     nan = np.full(n, np.nan)
     psf_info = (nan, nan, nan)
     if psf is not None and ("a" in stages or "i" in stages):
-        P, P4 = table_components(psf, "p") if method == "paper" else (table_components(psf, "p")[0], None)
+        P = np.stack([np.asarray(psf["p" + s], dtype=float) for s in QUAD_SUFFIXES])
+        P4 = table_components(psf, "p")[1] if method == "paper" else None
         g2 = 0.5 * (P[0] + P[2])
         with np.errstate(invalid="ignore"):
             det = P[0] * P[2] - P[1] * P[1]
