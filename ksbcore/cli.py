@@ -76,6 +76,11 @@ def _parser():
     simulate.add_argument("--seed", type=int, default=None, help="random seed (default: the sample data's seed)")
     simulate.add_argument("--pointings", type=int, default=None,
                           help="number of Survey-Strip-like pointings (default: as shipped; 28 is the full strip)")
+    simulate.add_argument("--survey", action="store_true",
+                          help="instead of rendering, write a survey of --pointings pointings (default 200) that "
+                               "reuse the images, catalogues and star fields of --base (no new pixels; for "
+                               "throughput measurements, see ksbcore.simulate.survey); needs --out")
+    simulate.add_argument("--base", default=None, help="with --survey: the data set reused (default the sample data)")
     simulate.add_argument("--quiet", action="store_true", help="no progress bar")
     return parser
 
@@ -154,6 +159,9 @@ def _summary(result):
 
 
 def _simulate(args):
+    if args.survey:
+        _survey(args)
+        return
     try:
         from .simulate import make_sample_data
         from .simulate.dataset import default_output_dir
@@ -164,6 +172,16 @@ def _simulate(args):
     out = args.out if args.out is not None else default_output_dir()
     out = make_sample_data(out, progress=not args.quiet, overwrite=args.overwrite, **kwargs)
     print(f"wrote the simulated sample data to {out}")
+
+
+def _survey(args):
+    from .simulate.survey import make_survey
+
+    if args.out is None:
+        raise KsbcoreError("ksbcore simulate --survey: give --out (a new directory)")
+    n = 200 if args.pointings is None else args.pointings
+    out = make_survey(args.out, n, base=args.base, overwrite=args.overwrite)
+    print(f"wrote a survey of {n} pointings (reusing {args.base or 'the sample data'}) to {out}")
 
 
 COMMANDS = {"measure": _measure, "run": _run, "simulate": _simulate}
