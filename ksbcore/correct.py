@@ -81,6 +81,8 @@ Conventions: :mod:`ksbcore.conventions`; tensors: :mod:`ksbcore.tensors`.
 import numpy as np
 
 from . import flags as fl
+from . import arguments
+from ._callable import make_callable
 from .distortion import _inv_omega2, distortion_response, sixth_contraction_form
 from .errors import DataError
 from .tensors import (
@@ -101,6 +103,7 @@ from .tensors import (
     to_form,
 )
 from .shapes import component_shape_columns
+from .vocabulary import MOMENT_METHODS
 
 __all__ = [
     "correct",
@@ -112,7 +115,7 @@ __all__ = [
     "STAGE_COLUMNS",
 ]
 
-_METHODS = ("improved", "paper")
+_METHODS = MOMENT_METHODS
 _MOMENT_COLUMNS = tuple("j" + s for s in QUAD_SUFFIXES + QUARTIC_SUFFIXES)
 #: Columns each stage table recomputes (the rest is copied from the input).
 STAGE_COLUMNS = (*_MOMENT_COLUMNS, "omega_g", "d2", "e1", "e2", "lam", "mu1", "mu2", "nu1", "nu2",
@@ -299,7 +302,7 @@ def _validate(galaxies, psf, phi, stages, method):
             msg = f"psf table has {len(psf)} rows for {n} galaxies (one PSF row per galaxy is needed)"
             raise DataError(msg)
     if phi is not None:
-        phi = np.asarray(phi, dtype=float)
+        phi = arguments.numbers(phi, "phi", unit=None, ndim=3)
         if phi.shape not in ((2, 2), (n, 2, 2)):
             msg = f"phi must have shape (2, 2) or ({n}, 2, 2), got {phi.shape}"
             raise DataError(msg)
@@ -470,3 +473,6 @@ def merge_stages(stage_tables, columns=("e1", "e2", "d2", "lam", "mu1", "mu2", "
             out[f"{col}_{stage}"] = tab[col]
     return out
 
+
+# ksbcore.correct is this module, and calling it calls correct() (ksbcore._callable)
+make_callable(__name__)
