@@ -2,12 +2,13 @@
 
     python benchmarks/bench_pipeline.py [--data DIR] [--repeat 3]
 
-Prints the time of a cold run and of re-runs after each kind of parameter
-change (the dashboard calls ``Pipeline.run`` on every widget change; goals:
-cheap changes -- size cuts, e_max, radial_bins -- well under 0.3 s, expensive
-ones -- omega_star, fit_order -- under ~1.5 s), which steps each change re-ran,
-then the tab:stats table and a summary of the recovered shear against the
-truth.
+Prints the time (wall clock and, for a shared machine, this process's CPU
+time) of a cold run and of re-runs after each kind of parameter change (the
+dashboard calls ``Pipeline.run`` on every widget change), which steps each
+change re-ran, then the tab:stats table and a summary of the recovered shear
+against the truth.  Goals on the sample data (issue 13): cold run under 2 s,
+an omega_star change under 0.4 s, a weight-rule change (omega_min) under 1 s;
+cheap changes -- size cuts, e_max, radial_bins -- well under 0.3 s.
 """
 
 import argparse
@@ -23,15 +24,16 @@ def timed(pipe, params, repeat):
     """Best-of-``repeat`` time of ``pipe.run(params)`` on a pipeline whose
     cache holds everything except the run's own result and what ``params``
     invalidates (each repeat drops the entries the change made)."""
-    best = np.inf
+    best = (np.inf, np.inf)
     before = dict(pipe.calls)
     for _ in range(repeat):
-        keys = set(pipe._cache)
-        start = time.perf_counter()
+        keys = {kind: set(cache._values) for kind, cache in pipe._caches.items()}
+        start, cpu = time.perf_counter(), time.process_time()
         pipe.run(params)
-        best = min(best, time.perf_counter() - start)
-        for key in set(pipe._cache) - keys:
-            del pipe._cache[key]
+        best = min(best, (time.perf_counter() - start, time.process_time() - cpu))
+        for kind, cache in pipe._caches.items():
+            for key in set(cache._values) - keys.get(kind, set()):
+                del cache._values[key]
     calls = {k: (v - before[k]) // repeat for k, v in pipe.calls.items() if v != before[k]}
     return best, calls
 
@@ -42,16 +44,16 @@ def main():
     ap.add_argument("--repeat", type=int, default=3)
     args = ap.parse_args()
 
-    start = time.perf_counter()
+    start, cpu = time.perf_counter(), time.process_time()
     pipe = Pipeline(args.data)
     base = Params()
     result = pipe.run(base)
-    cold = time.perf_counter() - start
+    cold, cold_cpu = time.perf_counter() - start, time.process_time() - cpu
     n_gal = len(result.galaxies)
     n_star = sum(len(t) for t in result.stars.values())
     print(f"data set {pipe.dataset.name!r} (simulated: {pipe.dataset.simulated}): "
           f"{n_star} stars, {n_gal} galaxies in {len(pipe.dataset.of_kind('galaxies'))} pointings")
-    print(f"cold run: {cold:.2f} s  (steps: {pipe.calls})")
+    print(f"cold run: {cold:.2f} s wall, {cold_cpu:.2f} s CPU (goal < 2 s)  (steps: {pipe.calls})")
     changes = {
         "e_max 0.9": dict(e_max=0.9),
         "small_range (1.1, 1.6)": dict(small_range=(1.1, 1.6)),
@@ -64,10 +66,11 @@ def main():
         "omega_star 2.5": dict(omega_star=2.5),
         "omega_min 2.5": dict(omega_min=2.5),
     }
-    print(f"\n{'change':26s} {'time (s)':>9s}  steps re-run")
+    goals = {"omega_star 2.5": " (goal < 0.4 s)", "omega_min 2.5": " (goal < 1 s)"}
+    print(f"\n{'change':26s} {'wall (s)':>9s} {'CPU (s)':>8s}  steps re-run")
     for label, change in changes.items():
-        elapsed, calls = timed(pipe, dataclasses.replace(base, **change), args.repeat)
-        print(f"{label:26s} {elapsed:9.3f}  {calls or '-'}")
+        (elapsed, cpu), calls = timed(pipe, dataclasses.replace(base, **change), args.repeat)
+        print(f"{label:26s} {elapsed:9.3f} {cpu:8.3f}  {calls or '-'}{goals.get(label, '')}")
 
     print("\ntab:stats (chips", list(base.chips), ")")
     stats = result.stats.copy()

@@ -195,7 +195,7 @@ class Pipeline:
         def make():
             pieces = []
             for spec in self.dataset.of_kind("galaxies"):
-                images, catalogue = spec.read_images(), spec.read_catalogue()
+                images, catalogue = self._field_inputs(spec.name)  # read once, kept for re-measuring
                 self.calls["measure_galaxies"] += 1
                 table = measure_pointing(images, catalogue, params)
                 table["pointing"] = np.full(len(table), str(spec.meta.get("pointing", spec.name)))
