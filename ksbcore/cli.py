@@ -8,10 +8,13 @@
 ``ksbcore run [--data DIR] --out DIR [--params FILE.toml] [--param NAME=VALUE ...] [--NAME VALUE ...]``
     The whole RRG chain on a data set (the shipped sample data by default),
     with any parameter of :class:`ksbcore.params.Params` (later sources win:
-    the file, then ``--param``, then ``--NAME``).
-``ksbcore simulate [--out DIR] [--archival]``
+    the file, then ``--param``, then ``--NAME``); ``--scheduler ADDRESS`` or
+    ``--workers N`` run the pointings on a dask cluster (:mod:`ksbcore.distributed`).
+``ksbcore simulate [--out DIR] [--archival] [--survey --pointings N]``
     Regenerate the simulated WFPC2 sample data (needs the ``sim`` extra);
-    ``--archival`` writes the same scenes as archival-format exposures.
+    ``--archival`` writes the same scenes as archival-format exposures;
+    ``--survey`` a survey of N pointings reusing a data set's pixels
+    (:mod:`ksbcore.simulate.survey`).
 ``ksbcore prepare RAW... --out DIR``
     Archival WFPC2 exposures (with their data-quality files) to a data set
     (:mod:`ksbcore.archival`).
@@ -21,6 +24,7 @@ internal error, whose traceback ``KSBCORE_DEBUG=1`` shows), never a traceback.
 """
 
 import argparse
+import contextlib
 import os
 import signal
 import sys
@@ -77,6 +81,12 @@ def _parser():
     run.add_argument("--overwrite", action="store_true",
                      help="replace a previous ksbcore run result in --out (never other files)")
     run.add_argument("--quiet", action="store_true", help="no progress messages")
+    cluster = run.add_mutually_exclusive_group()
+    cluster.add_argument("--scheduler", metavar="ADDRESS", default=None,
+                         help="send the per-pointing work to a running dask.distributed scheduler "
+                              "(e.g. tcp://127.0.0.1:8786; needs the distributed extra)")
+    cluster.add_argument("--workers", metavar="N", type=int, default=None,
+                         help="start a local dask cluster of N worker processes for the per-pointing work")
     _add_parameter_options(run)
 
     simulate = sub.add_parser("simulate", help="regenerate the simulated WFPC2 sample data",
@@ -90,6 +100,11 @@ def _parser():
     simulate.add_argument("--seed", type=int, default=None, help="random seed (default: the sample data's seed)")
     simulate.add_argument("--pointings", type=int, default=None,
                           help="number of Survey-Strip-like pointings (default: as shipped; 28 is the full strip)")
+    simulate.add_argument("--survey", action="store_true",
+                          help="instead of rendering, write a survey of --pointings pointings (default 200) that "
+                               "reuse the images, catalogues and star fields of --base (no new pixels; for "
+                               "throughput measurements, see ksbcore.simulate.survey); needs --out")
+    simulate.add_argument("--base", default=None, help="with --survey: the data set reused (default the sample data)")
     simulate.add_argument("--quiet", action="store_true", help="no progress bar")
     simulate.add_argument("--archival", action="store_true",
                           help="write the scenes as archival-format WFPC2 exposures (CR-split pairs with cosmic "
@@ -197,7 +212,15 @@ def _run(args):
     dataset = Pipeline(args.data).dataset  # reads the manifest only
     for line in dataset_warnings(dataset):
         print(f"ksbcore run: warning: {line}", file=sys.stderr)
-    result = run_to_directory(dataset, args.out, params=params, progress=progress, overwrite=args.overwrite)
+    with contextlib.ExitStack() as stack:
+        pointing_map = None
+        if args.scheduler is not None or args.workers is not None:
+            from .distributed import PointingMapper, connect
+
+            client = stack.enter_context(connect(args.scheduler, args.workers, say=progress or (lambda m: None)))
+            pointing_map = PointingMapper(client, progress=False if args.quiet else None)
+        result = run_to_directory(dataset, args.out, params=params, progress=progress, overwrite=args.overwrite,
+                                  pointing_map=pointing_map)
     print(f"wrote corrected catalogue, PSF model, stats.ecsv and shear.ecsv to {args.out} "
           f"({len(result.galaxies)} galaxies)")
     for line in _summary(result):
@@ -226,6 +249,9 @@ def _summary(result):
 
 
 def _simulate(args):
+    if args.survey:
+        _survey(args)
+        return
     try:
         from .simulate import make_sample_data
         from .simulate.dataset import default_output_dir
@@ -247,6 +273,16 @@ def _simulate(args):
     out = args.out if args.out is not None else default_output_dir()
     out = make_sample_data(out, progress=not args.quiet, overwrite=args.overwrite, **kwargs)
     print(f"wrote the simulated sample data to {out}")
+
+
+def _survey(args):
+    from .simulate.survey import make_survey
+
+    if args.out is None:
+        raise KsbcoreError("ksbcore simulate --survey: give --out (a new directory)")
+    n = 200 if args.pointings is None else args.pointings
+    out = make_survey(args.out, n, base=args.base, overwrite=args.overwrite)
+    print(f"wrote a survey of {n} pointings (reusing {args.base or 'the sample data'}) to {out}")
 
 
 def _prepare(args):

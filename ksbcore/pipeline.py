@@ -68,6 +68,12 @@ class Pipeline:
     data : str, Path, Dataset or None
         A data-set directory (with ``dataset.toml``), a loaded
         :class:`ksbcore.io.Dataset`, or None for the shipped sample data.
+    pointing_map : callable, optional
+        ``pointing_map(dataset, psf_model, params)`` returns every pointing's
+        corrected catalogue, stacked in manifest order: what the in-process
+        chain computes, computed elsewhere, e.g. one task per pointing on a
+        dask cluster (:class:`ksbcore.distributed.PointingMapper`).  The PSF
+        model is still fitted here, once.  Default: in process.
 
     Raises
     ------
@@ -75,7 +81,7 @@ class Pipeline:
         No sample data shipped (None given), or a bad data set.
     """
 
-    def __init__(self, data=None):
+    def __init__(self, data=None, *, pointing_map=None):
         if data is None:
             path = sample_data_path()
             if not (path / "dataset.toml").is_file():
@@ -89,6 +95,9 @@ class Pipeline:
         self._caches_lock = threading.Lock()
         #: how many times each expensive step ran (for tests and profiling)
         self.calls = {"measure_stars": 0, "measure_galaxies": 0, "fit_psf": 0, "correct": 0}
+        #: ``pointing_map(dataset, psf_model, params)``: every pointing measured and
+        #: corrected elsewhere (:class:`ksbcore.distributed.PointingMapper`); None: here
+        self.pointing_map = pointing_map
 
     # -- cache plumbing
     def _cached(self, kind, key, make):
@@ -218,7 +227,7 @@ class Pipeline:
         def make():
             pieces = []
             for spec in self.dataset.of_kind("galaxies"):
-                images, catalogue = spec.read_images(), spec.read_catalogue()
+                images, catalogue = self._field_inputs(spec.name)  # read once, kept for re-measuring
                 self.calls["measure_galaxies"] += 1
                 table = measure_pointing(images, catalogue, params)
                 table["pointing"] = np.full(len(table), str(spec.meta.get("pointing", spec.name)))
@@ -233,6 +242,9 @@ class Pipeline:
         params = self.resolve(params)
 
         def make():
+            if self.pointing_map is not None:  # the same table, pointing by pointing on a cluster
+                self.calls["correct"] += 1
+                return self.pointing_map(self.dataset, self.psf_model(params), params)
             moments = self.galaxy_moments(params)
             self.calls["correct"] += 1
             table = correct_pointing(moments, self.psf_model(params), params, instrument=self.instrument)
@@ -342,7 +354,7 @@ class Pipeline:
                 cache.clear()
 
 
-def run_to_directory(data, out, params=Params(), progress=None, overwrite=False):
+def run_to_directory(data, out, params=Params(), progress=None, overwrite=False, pointing_map=None):
     """Run the chain on a data set and write its products (``ksbcore run``).
 
     The products (:func:`ksbcore.outputs.write_run_products`: galaxies.fits,
@@ -363,6 +375,9 @@ def run_to_directory(data, out, params=Params(), progress=None, overwrite=False)
         Called with a one-line message before each step.
     overwrite : bool
         Replace a previous ``ksbcore run`` result in ``out``.
+    pointing_map : callable, optional
+        Measures and corrects the pointings elsewhere (see :class:`Pipeline`;
+        ``ksbcore run --scheduler/--workers``); the products are the same.
 
     Returns
     -------
@@ -370,14 +385,18 @@ def run_to_directory(data, out, params=Params(), progress=None, overwrite=False)
     """
     say = progress or (lambda message: None)
     say("reading the data set")
-    pipe = Pipeline(data)
+    pipe = Pipeline(data, pointing_map=pointing_map)
     with ResultSet(out, kind=RUN_KIND, overwrite=overwrite, inputs=[pipe.dataset.path]) as result_set:
         if pipe.dataset.simulated:
             say(f"data set {pipe.dataset.name!r} is simulated (not archival HST data)")
         say("measuring stars and fitting the PSF model")
         pipe.psf_model(params)
-        say("measuring galaxies")
-        pipe.galaxy_moments(params)
+        if pointing_map is None:
+            say("measuring galaxies")
+            pipe.galaxy_moments(params)
+        else:
+            say(f"measuring and correcting {len(pipe.dataset.of_kind('galaxies'))} pointings on the cluster")
+            pipe.galaxies(params)
         say("correcting galaxies and computing statistics")
         result = pipe.run(params)
         say(f"writing results to {out}")
