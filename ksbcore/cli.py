@@ -29,6 +29,7 @@ import os
 import signal
 import sys
 import threading
+import warnings
 
 import numpy as np
 
@@ -265,7 +266,7 @@ def _simulate(args):
         kwargs = {key: value for key, value in (("seed", args.seed), ("n_pointings", args.pointings))
                   if value is not None}
         say = None if args.quiet else (lambda message: print(message, file=sys.stderr))
-        out = make_archival_exposures(args.out, progress=say, **kwargs)
+        out = make_archival_exposures(args.out, progress=say, overwrite=args.overwrite, **kwargs)
         print(f"wrote simulated archival-format WFPC2 exposures to {out}/raw (NOT HST data)")
         return
     kwargs = {key: value for key, value in (("seed", args.seed), ("n_pointings", args.pointings))
@@ -316,10 +317,21 @@ def main(argv=None):
     if threading.current_thread() is threading.main_thread():
         previous = signal.signal(signal.SIGTERM, _raise_terminated)
     try:
-        return _dispatch(args)
+        with warnings.catch_warnings():
+            warnings.showwarning = _one_line_warning(args.command)
+            return _dispatch(args)
     finally:
         if previous is not None:
             signal.signal(signal.SIGTERM, previous)
+
+
+def _one_line_warning(command):
+    """Warnings from ksbcore or the libraries under it, one line each (no source
+    line, no file path of the library)."""
+    def show(message, category, filename, lineno, file=None, line=None):
+        text = " ".join(str(message).split())
+        print(f"ksbcore {command}: warning: {category.__name__}: {text}", file=file or sys.stderr)
+    return show
 
 
 def _dispatch(args):

@@ -9,7 +9,7 @@ never dropped.  Pixels: :mod:`ksbcore.conventions`.
 import numpy as np
 
 from . import flags as F
-from .manifest import SATURATION_KEYWORDS
+from .manifest import SATURATION_KEYWORDS  # written once, with the manifest's saturation_dn
 
 __all__ = ["select_stars", "neighbour_contamination", "SATURATION_KEYWORDS"]
 
