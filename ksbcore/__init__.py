@@ -7,6 +7,7 @@ The public contract (see the README and ``shared/DESIGN.md``):
 - :func:`correct` -- camera distortion, anisotropic and isotropic PSF corrections
 - :func:`shear` -- shear susceptibility G and the shear of an ensemble
 - :func:`rotate_ellipticity` -- rotated ellipticities about a chip centre
+- :func:`build_psf_image` -- oversampled effective PSF from stars at random sub-pixel positions
 - :mod:`ksbcore.wfpc2` -- the WFPC2 instrument, ``distortion_matrix``
 
 Conventions (pixels, e, gamma, rotations) are stated once in
@@ -22,7 +23,9 @@ from .psf import psf_moments
 from .correct import correct
 from .shear import shear
 from .shapes import rotate_ellipticity
+from .pixelfield import build_psf_image
 
 __version__ = "0.1.0"
 
-__all__ = ["measure_moments", "psf_moments", "correct", "shear", "rotate_ellipticity", "__version__"]
+__all__ = ["measure_moments", "psf_moments", "correct", "shear", "rotate_ellipticity", "build_psf_image",
+           "__version__"]
