@@ -20,7 +20,9 @@ then times the per-pointing work (read, measure, correct every pointing)
 
 and prints wall time, time per pointing, parallel efficiency (serial time /
 (workers x distributed time)) and each worker's peak resident memory
-(``ru_maxrss``).  Goals: efficiency >= 80 % at 2 workers on 28 pointings;
+(VmHWM, reset before each run), and the CPU time the workers and the client spent against
+the serial run's (a measure of the distributed run's overhead that the load
+of a shared machine does not change).  Goals: efficiency >= 80 % at 2 workers on 28 pointings;
 peak memory per worker within 10 % between 28 and 200 pointings; time per
 pointing on one worker within 20 % of the serial run's.  Results are checked
 equal to the serial run's (every value; NaN where NaN).
@@ -49,8 +51,26 @@ from ksbcore.pipeline import Params, Pipeline
 from ksbcore.simulate.survey import make_survey
 
 
+def cpu_seconds():
+    """CPU time (user + system) this process has used, s."""
+    usage = resource.getrusage(resource.RUSAGE_SELF)
+    return usage.ru_utime + usage.ru_stime
+
+
+def reset_peak_rss():
+    """Start this process's peak resident memory afresh (Linux >= 4.0:
+    ``/proc/self/clear_refs`` 5), so that it is a run's, not the start-up's
+    (a spawned worker's ru_maxrss starts at its parent's size)."""
+    with open("/proc/self/clear_refs", "w") as f:
+        f.write("5")
+
+
 def peak_rss_mib():
-    """This process's peak resident memory, MiB (Linux: ru_maxrss in KiB)."""
+    """This process's peak resident memory since :func:`reset_peak_rss`, MiB (VmHWM)."""
+    with open("/proc/self/status") as f:
+        for line in f:
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) / 1024
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
@@ -70,19 +90,22 @@ def same_values(a, b):
 def serial_run(dataset, psf, params):
     from astropy.table import vstack
 
-    start = time.perf_counter()
+    start, cpu = time.perf_counter(), cpu_seconds()
     tables = [pointing_task(spec, psf, params) for spec in dataset.of_kind("galaxies")]
     table = vstack(tables, metadata_conflicts="silent")
-    return time.perf_counter() - start, table
+    return time.perf_counter() - start, cpu_seconds() - cpu, table
 
 
 def distributed_run(client, dataset, psf, params):
-    client.run(lambda: None)  # workers up and connected before the clock starts
-    start = time.perf_counter()
+    before = client.run(cpu_seconds)  # also: workers up and connected before the clock starts
+    client.run(reset_peak_rss)
+    start, cpu = time.perf_counter(), cpu_seconds()
     table = PointingMapper(client, progress=False)(dataset, psf, params)
-    elapsed = time.perf_counter() - start
+    elapsed, client_cpu = time.perf_counter() - start, cpu_seconds() - cpu
+    after = client.run(cpu_seconds)
+    worker_cpu = sum(after[w] - before[w] for w in after if w in before)
     peaks = client.run(peak_rss_mib)
-    return elapsed, table, sorted(peaks.values())
+    return elapsed, worker_cpu + client_cpu, table, sorted(peaks.values())
 
 
 @contextlib.contextmanager
@@ -140,35 +163,41 @@ def main():
             n = len(dataset.of_kind("galaxies"))
             pipe = Pipeline(dataset)
             psf = pipe.psf_model(params)  # fitted once, as the distributed run does
+            reset_peak_rss()
             rss0 = peak_rss_mib()
-            t_serial, reference = serial_run(dataset, psf, params)
-            rows.append((label, "serial (this process)", n, t_serial, [peak_rss_mib()], True, t_serial))
+            t_serial, cpu_serial, reference = serial_run(dataset, psf, params)
+            rows.append((label, "serial (this process)", n, t_serial, cpu_serial, [peak_rss_mib()], True,
+                         t_serial, cpu_serial))
             print(f"{label}: {n} pointings, {len(reference)} galaxies; serial {t_serial:.1f} s "
-                  f"(this process's peak RSS {rss0:.0f} -> {peak_rss_mib():.0f} MiB)", flush=True)
+                  f"(this process's RSS {rss0:.0f} MiB before, peak {peak_rss_mib():.0f} MiB during, holding every table)", flush=True)
             for workers in args.workers:
                 with LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, host="127.0.0.1",
                                   dashboard_address=None) as cluster, Client(cluster) as client:
-                    elapsed, table, peaks = distributed_run(client, dataset, psf, params)
-                rows.append((label, f"LocalCluster {workers}", n, elapsed, peaks, same_values(table, reference),
-                             t_serial))
+                    elapsed, cpu, table, peaks = distributed_run(client, dataset, psf, params)
+                rows.append((label, f"LocalCluster {workers}", n, elapsed, cpu, peaks, same_values(table, reference),
+                             t_serial, cpu_serial))
                 print(f"  LocalCluster {workers}: {elapsed:.1f} s", flush=True)
             if not args.no_separate:
                 with separate_cluster(2) as client:
-                    elapsed, table, peaks = distributed_run(client, dataset, psf, params)
-                rows.append((label, "dask scheduler + 2 dask worker", n, elapsed, peaks,
-                             same_values(table, reference), t_serial))
+                    elapsed, cpu, table, peaks = distributed_run(client, dataset, psf, params)
+                rows.append((label, "dask scheduler + 2 dask worker", n, elapsed, cpu, peaks,
+                             same_values(table, reference), t_serial, cpu_serial))
                 print(f"  separate scheduler + 2 workers: {elapsed:.1f} s", flush=True)
     print(f"load average after: {os.getloadavg()}")
     print(f"\n{'data set':32s} {'run':32s} {'N':>4s} {'wall s':>7s} {'s/pointing':>10s} {'efficiency':>10s} "
-          f"{'peak RSS per worker, MiB':>26s} same")
-    for label, run, n, elapsed, peaks, same, t_serial in rows:
+          f"{'CPU s':>7s} {'CPU eff.':>8s} {'peak RSS per worker, MiB':>26s} same")
+    for label, run, n, elapsed, cpu, peaks, same, t_serial, cpu_serial in rows:
         k = int(run.split()[1]) if run.startswith("LocalCluster") else (2 if "2 dask" in run else 1)
         eff = t_serial / (k * elapsed)
         print(f"{label:32s} {run:32s} {n:4d} {elapsed:7.1f} {elapsed / n:10.3f} {100 * eff:9.0f}% "
-              f"{', '.join(f'{p:.0f}' for p in peaks):>26s} {'yes' if same else 'NO'}")
+              f"{cpu:7.1f} {100 * cpu_serial / cpu:7.0f}% {', '.join(f'{p:.0f}' for p in peaks):>26s} "
+              f"{'yes' if same else 'NO'}")
+    print("(efficiency: serial wall / (workers x wall); CPU eff.: serial CPU / (workers' + client's CPU), "
+          "the share of the cluster's CPU doing the serial run's work, which load on a shared machine "
+          "does not change)")
     print("\ngoals: efficiency >= 80 % at 2 workers on 28 pointings; peak RSS per worker within 10 % between "
           "28 and 200 pointings; s/pointing on 1 worker within 20 % of serial")
-    by = {(label, run): (n, elapsed, peaks) for label, run, n, elapsed, peaks, _, _ in rows}
+    by = {(label, run): (n, elapsed, peaks) for label, run, n, elapsed, _, peaks, _, _, _ in rows}
     labels = list(sets)
     for run in [f"LocalCluster {w}" for w in args.workers] + ([] if args.no_separate else
                                                               ["dask scheduler + 2 dask worker"]):

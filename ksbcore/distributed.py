@@ -12,10 +12,11 @@ and catalogue, the fitted PSF model and the parameters.  So:
   readable at the same path there: one machine, or a shared file system)
   and returns its corrected catalogue; a worker holds one pointing at a
   time, so its memory does not grow with the number of pointings;
-* the client gathers the tables as they finish (releasing each one on the
-  cluster at once) and stacks them in the data set's pointing order: every
-  value is computed row by row, so the stacked table is identical, bit for
-  bit, to the serial run's.
+* a window of pointings is in flight (twice the workers), the next one
+  submitted as one finishes; the client gathers the tables as they finish
+  (releasing each one on the cluster at once) and stacks them in the data
+  set's pointing order: every value is computed row by row, so the stacked
+  table is identical, bit for bit, to the serial run's.
 
 A worker that dies mid-task (killed, out of memory) is dropped by the
 scheduler and its tasks are run again on the others (up to Dask's
@@ -25,6 +26,17 @@ Dask dashboard's address.
 
 ``dask[distributed]`` is an optional dependency (``pip install
 "ksbcore[distributed]"``); without it the serial run is unaffected.
+
+A cluster started by hand (ksbcore importable on every worker; one
+single-threaded worker per core)::
+
+    dask scheduler --host 127.0.0.1 --port 8786 &
+    dask worker tcp://127.0.0.1:8786 --nthreads 1 &     # as many as cores
+    ksbcore run --data SURVEY --out OUT --scheduler tcp://127.0.0.1:8786
+
+or, on one machine, ``ksbcore run --data SURVEY --out OUT --workers 2``.
+In Python, ``Pipeline(data, pointing_map=PointingMapper(client))`` runs the
+same way (e.g. a dashboard recomputing a large data set on a cluster).
 """
 
 import contextlib
@@ -109,28 +121,40 @@ class PointingMapper:
     task : callable, optional
         The per-pointing function (default :func:`pointing_task`), same
         signature; tests wrap it.
+    in_flight : int, optional
+        Most pointings submitted and not yet gathered (default twice the
+        workers, at least 4): what bounds the memory of the workers (and of
+        the scheduler) whatever the number of pointings.
     """
 
-    def __init__(self, client, *, progress=None, task=pointing_task):
+    def __init__(self, client, *, progress=None, task=pointing_task, in_flight=None):
         if Client is None:
             raise DataError(_NEEDS_DASK)
-        self.client, self.progress, self.task = client, progress, task
+        self.client, self.progress, self.task, self.in_flight = client, progress, task, in_flight
 
     def __call__(self, dataset, psf_model, params):
         specs = dataset.of_kind("galaxies")
         if not specs:
             raise DataError(f"{dataset.path}: no galaxy fields in the data set")
         psf = self.client.scatter(psf_model, broadcast=True, hash=False)
-        futures = [self.client.submit(self.task, spec, psf, params, pure=False, key=f"pointing-{spec.name}-{k}")
-                   for k, spec in enumerate(specs)]
-        slot = {f.key: k for k, f in enumerate(futures)}
-        bar = None if self.progress is False else ProgressBar(len(futures), self.progress)
-        tables = [None] * len(futures)
+        bar = None if self.progress is False else ProgressBar(len(specs), self.progress)
+        tables = [None] * len(specs)
+        window = self.in_flight or max(4, 2 * len(self.client.scheduler_info().get("workers", {})))
+        todo = iter(enumerate(specs))
+        slot = {}
+
+        def submit():
+            for k, spec in todo:
+                future = self.client.submit(self.task, spec, psf, params, pure=False, key=f"pointing-{spec.name}-{k}")
+                slot[future.key] = k
+                return future
+            return None
+
+        # A window of tasks in flight, the next submitted as one finishes; only
+        # the iterator holds the futures, so each result is forgotten on the
+        # cluster once gathered: a worker never holds more than a few pointings.
+        finished = as_completed([f for f in (submit() for _ in range(window)) if f is not None])
         done = 0
-        # Only the iterator holds the futures: each result is forgotten on the
-        # cluster once gathered, so no worker accumulates pointings.
-        finished = as_completed(futures)
-        del futures
         for future in finished:
             k = slot[future.key]
             if tables[k] is None:
@@ -138,6 +162,9 @@ class PointingMapper:
                 done += 1
                 if bar is not None:
                     bar.update(done)
+                following = submit()
+                if following is not None:
+                    finished.add(following)
             del future
         del psf
         return vstack(tables, metadata_conflicts="silent")

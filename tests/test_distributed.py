@@ -62,7 +62,9 @@ def test_local_cluster_is_bitwise_the_serial_run(serial, capsys):
     with connect(workers=2, say=print) as client:
         psf = pipe.psf_model(params)
         got = PointingMapper(client)(pipe.dataset, psf, params)
+        one_at_a_time = PointingMapper(client, in_flight=1, progress=False)(pipe.dataset, psf, params)
     assert_same_table(got, expected)
+    assert_same_table(one_at_a_time, expected)
     out = capsys.readouterr()
     assert "dask dashboard: http://127.0.0.1:" in out.out
     assert "pointings 6/6" in out.err
