@@ -8,6 +8,7 @@ The public contract (see the README and ``shared/DESIGN.md``):
 - :func:`shear` -- shear susceptibility G and the shear of an ensemble
 - :func:`rotate_ellipticity` -- rotated ellipticities about a chip centre
 - :func:`build_psf_image` -- oversampled effective PSF from stars at random sub-pixel positions
+- :func:`measure_deconvolved` -- intrinsic (PSF-free) weighted moments through that PSF
 - :mod:`ksbcore.wfpc2` -- the WFPC2 instrument, ``distortion_matrix``
 
 Conventions (pixels, e, gamma, rotations) are stated once in
@@ -24,8 +25,9 @@ from .correct import correct
 from .shear import shear
 from .shapes import rotate_ellipticity
 from .pixelfield import build_psf_image
+from .exact import measure_deconvolved
 
 __version__ = "0.1.0"
 
-__all__ = ["measure_moments", "psf_moments", "correct", "shear", "rotate_ellipticity", "build_psf_image",
+__all__ = ["measure_moments", "psf_moments", "correct", "shear", "rotate_ellipticity", "build_psf_image", "measure_deconvolved",
            "__version__"]

@@ -22,6 +22,7 @@ OFF_IMAGE = 1 << 7
 PSF_INVALID = 1 << 8
 CORRECTION_FAILED = 1 << 9
 STAR_REJECTED = 1 << 10
+DECONVOLUTION_UNRESOLVED = 1 << 11
 
 FLAG_BITS = {
     "EDGE": (EDGE, "stamp runs off or across the image edge"),
@@ -35,11 +36,13 @@ FLAG_BITS = {
     "PSF_INVALID": (PSF_INVALID, "PSF moments could not be computed or evaluated here"),
     "CORRECTION_FAILED": (CORRECTION_FAILED, "a correction stage gave a non-positive-definite tensor or non-finite value"),
     "STAR_REJECTED": (STAR_REJECTED, "star rejected by the selection (saturated, faint, close pair, clipped)"),
+    "DECONVOLUTION_UNRESOLVED": (DECONVOLUTION_UNRESOLVED, "exact PSF correction not exact here: weight out of "
+                                 "the pixel band or stamp narrower than 15 omega_t (ksbcore.exact)"),
 }
 
 #: Bits that make a moment measurement unusable.
 BAD_MOMENTS = (EDGE | MASKED | NONFINITE | CENTROID_NOT_CONVERGED | CENTROID_SHIFT
-               | NONPOSITIVE_FLUX | NOT_POSITIVE_DEFINITE | OFF_IMAGE)
+               | NONPOSITIVE_FLUX | NOT_POSITIVE_DEFINITE | OFF_IMAGE | DECONVOLUTION_UNRESOLVED)
 
 __all__ = ["FLAG_BITS", "BAD_MOMENTS", "describe", "explain", *FLAG_BITS]
 
