@@ -14,7 +14,6 @@ from .manifest import SATURATION_KEYWORDS  # written once, with the manifest's s
 __all__ = ["select_stars", "neighbour_contamination", "SATURATION_KEYWORDS"]
 
 
-
 def _neighbour_pairs(x, y, chip, reach):
     """Index pairs ``(i, j)`` of objects of the same chip closer than
     ``reach`` pixels, and their separations (a sweep over x-sorted

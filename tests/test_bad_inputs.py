@@ -356,7 +356,8 @@ def _set(table, column, value):
     return table
 
 
-TWO_CHIPS = {2: np.arange(64 * 64, dtype=np.float32).reshape(64, 64), 3: np.ones((64, 64), np.float32)}
+# chip 3: a galaxy on a sky of 1 (ksbcore measure subtracts the sky, as ksbcore run: a flat chip has no object)
+TWO_CHIPS = {2: np.arange(64 * 64, dtype=np.float32).reshape(64, 64), 3: (1 + GALAXY).astype(np.float32)}
 CASES = API_CASES + _truncated_cases() + CLI_CASES + DATASET_CASES + _manifest_cases()
 
 

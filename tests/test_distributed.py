@@ -62,7 +62,9 @@ def test_local_cluster_is_bitwise_the_serial_run(serial, capsys):
     with connect(workers=2, say=print) as client:
         psf = pipe.psf_model(params)
         got = PointingMapper(client)(pipe.dataset, psf, params)
+        one_at_a_time = PointingMapper(client, in_flight=1, progress=False)(pipe.dataset, psf, params)
     assert_same_table(got, expected)
+    assert_same_table(one_at_a_time, expected)
     out = capsys.readouterr()
     assert "dask dashboard: http://127.0.0.1:" in out.out
     assert "pointings 6/6" in out.err
@@ -177,3 +179,43 @@ def test_separate_scheduler_and_a_killed_worker(serial, separate_cluster, capsys
     assert "error" not in result, result.get("error")
     assert_same_table(result["table"], expected)
     assert "dask scheduler tcp://127.0.0.1:" in capsys.readouterr().out
+
+
+@pytest.fixture(scope="module")
+def serial_run_dir(tmp_path_factory):
+    from ksbcore.cli import main
+
+    out = tmp_path_factory.mktemp("serial") / "run"
+    assert main(["run", "--out", str(out), "--quiet"]) == 0
+    return out
+
+
+def _same_products(a, b):
+    for name in ("stats.ecsv", "shear.ecsv"):
+        assert (a / name).read_bytes() == (b / name).read_bytes(), name
+
+
+def test_cli_workers_gives_the_serial_products(serial_run_dir, tmp_path, capsys):
+    from ksbcore.cli import main
+
+    out = tmp_path / "run"
+    assert main(["run", "--out", str(out), "--workers", "2"]) == 0
+    _same_products(out, serial_run_dir)
+    err = capsys.readouterr().err
+    assert "dask dashboard: http://127.0.0.1:" in err and "pointings 6/6" in err
+
+
+def test_cli_scheduler_gives_the_serial_products(serial_run_dir, separate_cluster, tmp_path, capsys):
+    import json
+
+    from ksbcore.cli import main
+
+    scheduler_file, _ = separate_cluster
+    address = json.loads(scheduler_file.read_text())["address"]
+    with distributed.Client(address) as client:
+        client.wait_for_workers(2, timeout=DEADLINE)
+    out = tmp_path / "run"
+    assert main(["run", "--out", str(out), "--scheduler", address, "--quiet"]) == 0
+    _same_products(out, serial_run_dir)
+    assert main(["run", "--out", str(tmp_path / "x"), "--scheduler", "tcp://127.0.0.1:9", "--quiet"]) == 2
+    assert "cannot reach the dask scheduler" in capsys.readouterr().err
