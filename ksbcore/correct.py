@@ -67,10 +67,12 @@ Fourth-order moments
 Limits
     Both stages a and i take the PSF to be a Gaussian (``p = p^i * p^a``,
     eq:pi_Gaussian).  On Gaussian PSFs the improved chain is unbiased (tests
-    here; ``benchmarks/shear_recovery.py --control``).  On the WFPC2 optical
-    PSF, whose weighted moments depend on the weight, it is not: the
-    multiplicative shear bias is about +6% to +15% for small (1 < d' < 1.5 px)
-    and -2% to -7% for large galaxies (``benchmarks/shear_recovery.py``).
+    here; ``validation/shear_recovery.py --control``, results in
+    ``validation/results/shear_recovery_control.ecsv``).  On the WFPC2 optical
+    PSF, whose weighted moments depend on the weight, it is not: small (1 < d'
+    < 1.5 px) galaxies get a positive multiplicative shear bias of several
+    percent, large ones a negative one (``validation/shear_recovery.py``,
+    results in ``validation/results/shear_recovery.ecsv``).
     :mod:`ksbcore.deconvolve` measures the intrinsic ``omega_g``-weighted
     moments exactly for any PSF from an oversampled star image and replaces
     stages a and i (and d, given the camera's ``phi``).
@@ -108,7 +110,6 @@ from .vocabulary import MOMENT_METHODS
 __all__ = [
     "correct",
     "correct_stages",
-    "merge_stages",
     "c_tensor",
     "anisotropic_correction",
     "isotropic_correction",
@@ -460,18 +461,6 @@ def correct(galaxies, psf=None, *, phi=None, stages="dai", method="improved"):
     phi = _validate(galaxies, psf, phi, stages, method)
     columns = _stage_columns(galaxies, psf, phi, stages, method)
     return _stage_table(galaxies, list(columns.values())[-1])
-
-
-def merge_stages(stage_tables, columns=("e1", "e2", "d2", "lam", "mu1", "mu2", "omega_g", "flags")):
-    """One table with every stage: the last stage's columns plus
-    ``{column}_{stage}`` for each stage and each of ``columns``
-    (e.g. ``e1_raw, e1_d, e1_da, e1_dai``)."""
-    tables = list(stage_tables.items())
-    out = tables[-1][1].copy()
-    for stage, tab in tables:
-        for col in columns:
-            out[f"{col}_{stage}"] = tab[col]
-    return out
 
 
 # ksbcore.correct is this module, and calling it calls correct() (ksbcore._callable)

@@ -11,7 +11,8 @@ Why
     +6% to +15% for small galaxies (1 < d' < 1.5 px) and -2% to -7% for large
     ones, depending on size and profile, while the same chain on Gaussian PSFs
     of the same size and shape is unbiased to <= 0.3%
-    (``benchmarks/shear_recovery.py``, and its ``--control`` run).  No single
+    (``validation/shear_recovery.py`` and its ``--control`` run; results in
+    ``validation/results/``).  No single
     ``g`` fixes this; measuring the stars at each galaxy's own omega moves the
     large-galaxy bias to +2% to +6%.
 
@@ -54,7 +55,7 @@ The PSF
     of the galaxies the aliasing vanishes (the mean of a sampled sum over a
     uniform phase is the integral).
 
-Accuracy (``benchmarks/shear_recovery.py``: noiseless GalSim exponential and
+Accuracy (``validation/shear_recovery.py``: noiseless GalSim exponential and
 de Vaucouleurs rings in the WFPC2 optical PSF at four chip positions / focus
 values, |e^p| up to 0.22, 4 x 4 interlaced star phases)
     |m| <= 0.04% for d' > 1.5 px and <= 0.16% for 1 < d' < 1.5 px,

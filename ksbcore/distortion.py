@@ -37,8 +37,6 @@ from .tensors import (
     quartic_components,
     quartic_contraction,
     quartic_from_components,
-    table_components,
-    components_columns,
     to_form,
 )
 
@@ -48,7 +46,6 @@ __all__ = [
     "d_tensor",
     "distort_moments",
     "undistort_moments",
-    "correct_distortion",
     "sixth_moment_contraction",
     "sixth_contraction_form",
     "distortion_response",
@@ -237,35 +234,3 @@ def undistort_moments(J_obs, J4_obs, phi, omega, *, method="improved"):
     J4_obs = np.asarray(J4_obs, dtype=float)
     dJ, dJ4 = _tensor_response(J_obs, J4_obs, phi, omega, method)
     return J_obs - dJ, J4_obs - dJ4
-
-
-def correct_distortion(table, phi, *, omega=None, prefix="j", method="improved"):
-    """Table version of :func:`undistort_moments`.
-
-    Parameters
-    ----------
-    table : astropy.table.Table
-        Has the columns ``{prefix}11 ... {prefix}2222`` (and ``omega`` unless
-        given).
-    phi : (N, 2, 2) or (2, 2) array
-        Distortion matrix at each row.
-    omega : float, (N,) array or None
-        Weight width, pixels; default the ``omega`` column; ``inf`` for
-        unweighted moments.
-    prefix : str
-        Column prefix (``"j"`` for moments, ``"p"`` for PSF moments).
-
-    Returns
-    -------
-    astropy.table.Table
-        A copy with the moment columns replaced by the corrected ones; other
-        columns (flags included) untouched.
-    """
-    if omega is None:
-        omega = np.asarray(table["omega"], dtype=float)
-    j2, j4 = table_components(table, prefix)
-    dJ, dJ4 = distortion_response(j2, j4, phi, omega, method)
-    out = table.copy()
-    for name, values in components_columns(j2 - dJ, j4 - dJ4, prefix).items():
-        out[name] = values
-    return out

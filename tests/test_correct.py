@@ -8,7 +8,7 @@ from numpy.testing import assert_allclose
 
 from closed_forms import covariance, gauss_j4, moments, moments_table, psf_table, shear_matrix, transform, weighted
 from ksbcore import flags as fl
-from ksbcore.correct import c_tensor, correct, correct_stages, merge_stages
+from ksbcore.correct import c_tensor, correct, correct_stages
 from ksbcore.distortion import phi_matrix
 from ksbcore.errors import DataError
 from ksbcore.psf import correct_psf_distortion, psf_moments
@@ -178,10 +178,7 @@ def test_every_stage_is_kept(rng):
     assert_allclose(stages["da"]["omega_g"], 2.0) and np.all(stages["dai"]["omega_g"] > 2.0)
     last = correct(gal, psf, phi=phi)
     assert_allclose(last["e1"], stages["dai"]["e1"], rtol=0)
-    merged = merge_stages(stages)
-    for stage in stages:
-        assert_allclose(merged[f"e1_{stage}"], stages[stage]["e1"], rtol=0)
-    assert list(merged["x"]) == list(gal["x"])
+    assert all(list(table["x"]) == list(gal["x"]) for table in stages.values())
     assert set(["j11", "j2222", "omega_g", "d2", "e1", "e2", "lam", "mu1", "mu2", "nu1", "nu2",
                 "flags"]) <= set(last.colnames)
 

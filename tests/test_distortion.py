@@ -8,9 +8,8 @@ import numpy as np
 import pytest
 from numpy.testing import assert_allclose
 
-from closed_forms import covariance, moments, moments_table, transform
+from closed_forms import covariance, moments, transform
 from ksbcore.distortion import (
-    correct_distortion,
     d_tensor,
     distort_moments,
     phi_components,
@@ -19,7 +18,7 @@ from ksbcore.distortion import (
     undistort_moments,
 )
 from ksbcore.shapes import ellipticity
-from ksbcore.tensors import quad_tensor, quartic_tensor, symmetrize
+from ksbcore.tensors import symmetrize
 
 
 @pytest.fixture
@@ -140,16 +139,3 @@ def test_sixth_moment_contraction_matches_brute_force(rng):
     J6 = 15 * sym6(np.einsum("ijkl,mn->ijklmn", J4, J)) - 30 * sym6(np.einsum("ij,kl,mn->ijklmn", J, J, J))
     brute = np.einsum("mn,mnijkl->ijkl", A, J6)
     assert_allclose(sixth_moment_contraction(A, J, J4), brute, rtol=1e-12, atol=1e-12)
-
-
-def test_correct_distortion_table(rng):
-    Sigma, phi, omega = _population(rng, 5)
-    Jo, J4o = moments(transform(Sigma, np.eye(2) + 0.01 * phi), omega)
-    table = moments_table(Jo, J4o, omega, x=np.arange(5.0))
-    before = quad_tensor(table)
-    out = correct_distortion(table, 0.01 * phi)
-    J, J4 = undistort_moments(before, quartic_tensor(table), 0.01 * phi, omega)
-    assert_allclose(quad_tensor(out), J, rtol=1e-14)
-    assert_allclose(quartic_tensor(out), J4, rtol=1e-14)
-    assert_allclose(quad_tensor(table), before, rtol=0)  # input untouched
-    assert list(out["x"]) == list(table["x"])

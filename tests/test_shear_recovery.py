@@ -7,7 +7,7 @@ sums), sheared by +-gamma, convolved with an elliptical PSF and the pixel.
 Stars of the same PSF on a 4 x 4 grid of sub-pixel phases give the PSF.  The
 chain is the public one: ``measure_moments`` -> ``psf_moments`` ->
 ``correct`` -> ``shear``, with omega = max(2, r_half') as in
-``benchmarks/shear_recovery.py`` (which runs the full grid of sizes, profiles
+``validation/shear_recovery.py`` (which runs the full grid of sizes, profiles
 and PSFs; this is its small, fast cut).
 
 With an elliptical Gaussian PSF the improved chain is exact but for the
@@ -143,7 +143,7 @@ def test_exact_method_meets_the_goals_in_the_wfpc2_optical_psf():
     kernels are built from the interlaced stars, meets the goals with a
     margin (measured: m = 2e-4, alpha ~ 1e-7; bounds 5x that and more).  The
     improved RRG chain on the same images gives m = -3.4% and alpha = 0.012:
-    the PSF is not Gaussian (``benchmarks/shear_recovery.py``)."""
+    the PSF is not Gaussian (``validation/shear_recovery.py``)."""
     from ksbcore.simulate.optics import wfpc2_psf
 
     psf = wfpc2_psf(3, 700.0, 700.0, focus_um=-1.5)

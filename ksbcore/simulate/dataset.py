@@ -594,7 +594,7 @@ PSF states (the real PSF differs from the model and changes within days):
 
 `radial_astig_waves` is a third-order astigmatism about the chip centre
 (waves RMS at 547 nm at 400 px) that the model grid lacks.  The cluster
-values (fitted with `benchmarks/tune_psf_states.py`) make both clusters'
+values (fitted with `python -m ksbcore.simulate.tune_psf_states`) make both clusters'
 true PSFs more tangential than the model grid's, as the paper finds: by
 0.006 (M4) and 0.016 (NGC 6572) in <e1r>, where the paper's clusters lie
 0.005 and 0.018 beyond Tiny Tim's -0.035.  This simulation's model grid is

@@ -60,7 +60,7 @@ MODEL_STATES = {f: PSFState(f"model {f:+.1f}um", focus_um=f) for f in MODEL_FOCU
 
 #: The cluster fields: name -> (PSF state, detector).  The focus offsets
 #: stand for orbital breathing about -1.5 um (fig:focus); the radial
-#: astigmatism amplitudes (fitted with benchmarks/tune_psf_states.py) make
+#: astigmatism amplitudes (fitted with python -m ksbcore.simulate.tune_psf_states) make
 #: the true PSFs' <e1r> -0.048 and -0.058, 0.006 and 0.016 more tangential
 #: than the model grid's -0.042, as the paper's clusters (-0.040, -0.053) are
 #: 0.005 and 0.018 beyond its Tiny Tim grid (-0.035).

@@ -10,7 +10,7 @@ of ``make_sample_data`` (same seeds); only the PSF changes.
 
 Usage::
 
-    python benchmarks/tune_psf_states.py [--workers 2] [--trials M4:0.0053,NGC6572:0.0102]
+    python -m ksbcore.simulate.tune_psf_states [--workers 2] [--trials M4:0.0053,NGC6572:0.0102]
 
 Prints, per field and trial, <e1r>, <e1>, <e2>, g and the kept stars per
 chip, then the fitted ``A`` and a check run with it.

@@ -1,6 +1,6 @@
 """The validity simulation of section "validity" (fig:errors) on a WFPC2 PSF.
 
-    python benchmarks/bench_validity.py [--scale 0.1] [--method improved] [--focus -1.5]
+    python validation/validity.py [--scale 0.1] [--method improved] [--focus -1.5]
 
 The PSF is the simulator's GalSim model of the WFPC2 optics
 (:func:`ksbcore.simulate.optics.wfpc2_psf`, from Tiny Tim's numbers) at chip 2,
@@ -17,6 +17,7 @@ import argparse
 import time
 
 import numpy as np
+from study_results import write
 
 
 def psf_stamp(scale, focus, chip=2, x=100.0, y=100.0, size_px=12.0):
@@ -62,6 +63,7 @@ def main():
         for d in sizes:
             sel = table["d"] == d
             print(f"{d:4.1f} " + " ".join(f"{v:+.4f} " for v in table[name][sel]))
+    write(f"validity_{args.method}", table, focus_um=args.focus)
 
 
 if __name__ == "__main__":

@@ -1,6 +1,6 @@
 """Figures of the WFPC2 camera distortion for every solution and chip.
 
-    python benchmarks/bench_wfpc2.py [--step 2]
+    python validation/wfpc2_distortion.py [--step 2]
 
 Prints, per solution and chip: the chip-mean rotated distortion ellipticity
 <e1r>, <e2r> and chip-frame <e1>, <e2> (eq:epsilon_phi about the chip centre,
@@ -17,6 +17,7 @@ import numpy as np
 
 from ksbcore import wfpc2
 from ksbcore.shapes import rotate_ellipticity
+from study_results import write
 
 
 def main():
@@ -30,6 +31,7 @@ def main():
     print(f"grid step {args.step} px ({x.size} points per chip)")
     print(f"{'solution':14s} chip  <e1r>    <e1r>unvig  <e2r>     <e1>      <e2>     "
           "corner|e|      mid|e|        corner |dx|,|dy| px   skew|e|")
+    rows = []
     for sol in wfpc2.SOLUTIONS:
         for chip in wfpc2.CHIPS:
             e1, e2 = wfpc2.distortion_ellipticity(chip, x, y, solution=sol)
@@ -39,6 +41,11 @@ def main():
             xt, yt = wfpc2.corrected_position(chip, cx, cy, solution=sol)
             comp = np.abs(np.concatenate([xt - cx, yt - cy]))
             s1, s2 = wfpc2.distortion_ellipticity(chip, 399.5, 399.5, solution=sol, linear="similarity")
+            rows.append({"solution": sol, "chip": chip, "wavelength_nm": wfpc2.DEFAULT_WAVELENGTH_NM,
+                         "e1r": r1.mean(), "e1r_unvignetted": r1[unvig].mean(), "e2r": r2.mean(), "e1": e1.mean(),
+                         "e2": e2.mean(), "corner_e_min": ce.min(), "corner_e_max": ce.max(), "mid_e_min": me.min(),
+                         "mid_e_max": me.max(), "corner_shift_max_px": comp.max(),
+                         "skew_e": float(np.hypot(s1[0], s2[0]))})
             print(f"{sol:14s} {chip}   {r1.mean():.5f}  {r1[unvig].mean():.5f}    {r2.mean():+.1e}  "
                   f"{e1.mean():+.1e}  {e2.mean():+.1e}  {ce.min():.4f}-{ce.max():.4f}  "
                   f"{me.min():.4f}-{me.max():.4f}  {comp.min():.2f}-{comp.max():.2f}           "
@@ -47,6 +54,11 @@ def main():
         e1, e2 = wfpc2.distortion_ellipticity(3, x, y, wavelength_nm=lam)
         r1, _ = rotate_ellipticity(e1, e2, x, y)
         print(f"trauger WF3 at {lam:.0f} nm: n(MgF2) = {float(wfpc2.mgf2_index(lam)):.5f}, <e1r> = {r1.mean():.5f}")
+        if lam != wfpc2.DEFAULT_WAVELENGTH_NM:
+            rows.append({"solution": "trauger", "chip": 3, "wavelength_nm": lam, "e1r": r1.mean(),
+                         **{k: np.nan for k in rows[0] if k not in ("solution", "chip", "wavelength_nm", "e1r")}})
+    write("wfpc2_distortion", rows, grid_step_px=args.step,
+          description="chip means of the camera distortion ellipticity e^phi (eq:epsilon_phi) per solution")
     n = 10**6
     rng = np.random.default_rng(0)
     xs, ys = rng.uniform(0, 799, (2, n))

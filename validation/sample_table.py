@@ -1,6 +1,6 @@
 """tab:stats of a data set beside the paper's, and the shear against the truth.
 
-    python benchmarks/sample_table.py [--data DIR] [--method improved|paper] [--markdown]
+    python validation/sample_table.py [--data DIR] [--method improved|paper] [--markdown]
 
 Runs the whole chain (:class:`ksbcore.pipeline.Pipeline`, default parameters)
 on the shipped simulated sample data (or ``--data``) and prints:
@@ -20,7 +20,8 @@ import numpy as np
 
 from ksbcore.io import load_dataset
 from ksbcore.pipeline import Params, Pipeline, sample_data_path
-from ksbcore.reference import BESIDE_PAPER_COLUMNS, find_stats_row, stats_beside_paper
+from ksbcore.reference import BESIDE_PAPER_COLUMNS, find_stats_row, paper_stats, stats_beside_paper
+from study_results import write
 
 QUANTITIES = ("e1r", "e2r", "e1", "e2")
 
@@ -109,8 +110,16 @@ def main():
               f"median 1-sigma error per chip {np.median(shear['gamma1_err']):.3f}, input rms "
               f"{np.sqrt(np.mean(np.concatenate([shear['gamma1_true'], shear['gamma2_true']]) ** 2)):.3f}")
     print("\nthe paper's story:")
-    for claim, holds, numbers in story(result.stats, fit):
+    claims = story(result.stats, fit)
+    for claim, holds, numbers in claims:
         print(f"  [{'yes' if holds else 'NO '}] {claim}: {numbers}")
+    table = result.stats.copy()
+    paper = paper_stats()
+    for c in (*QUANTITIES, "sigma_e"):
+        refs = [find_stats_row(paper, r["sample"], r["corrections"] or "") for r in table]
+        table[f"paper_{c}"] = [np.nan if ref is None else ref[c] for ref in refs]
+    write(f"sample_table_{args.method}", table, dataset=dataset.name, simulated=bool(dataset.simulated),
+          truth_fit=fit, story=[{"claim": c, "holds": bool(h), "numbers": n} for c, h, n in claims])
 
 
 if __name__ == "__main__":

@@ -1,6 +1,6 @@
 """Shear recovery of the RRG chain on GalSim galaxies in the WFPC2 optical PSF.
 
-    python benchmarks/shear_recovery.py [--camera] [--quick] [--psfs A,B,C,D]
+    python validation/shear_recovery.py [--camera] [--quick] [--psfs A,B,C,D]
 
 What it does
     Exponential and de Vaucouleurs galaxies (intrinsic distortion |e| = 0.3, rings
@@ -71,6 +71,7 @@ import argparse
 import time
 
 import numpy as np
+from study_results import write
 
 STAMP = 96  # px, stamp side: the exact method's fourth-order kernels need ~12 omega_t
 OMEGA_STAR = 2.0  # px, the paper's stellar weight width (section "Tiny Tim")
@@ -367,6 +368,7 @@ def main():
     header = (f"{'PSF':<3} {'|e_p|':>5} {'g':>5} {'prof':<4} {'bin':<5} {'n':>4} {'<d`>':>5} {'method':<8} "
               f"{'m1':>8} {'m2':>8} {'c1':>9} {'c2':>9} {'alpha':>8} {'rej':>5}")
     summary = {}
+    rows = []
     tasks = [(label, rotate, sizes, offsets, methods, args.camera, args.control, args.seed)
              for label in labels for rotate in (False, True)]
     if args.jobs > 1:
@@ -406,6 +408,10 @@ def main():
                     # alpha = dc/de^p is only measurable for a clearly elliptical PSF
                     summary.setdefault((method, bin_name), []).append(
                         (m, c, alpha if np.hypot(*e_psf) > 0.05 else 0.0))
+                    rows.append({"psf": label, "psf_e": float(np.hypot(*e_psf)), "psf_g": float(g), "profile": kind,
+                                 "size_bin": bin_name, "n": n, "dprime_mean": dmean, "method": method,
+                                 "m1": float(m[0]), "m2": float(m[1]), "c1": float(c[0]), "c2": float(c[1]),
+                                 "alpha": float(alpha), "n_rejected": int(n_rej)})
                     print(f"{label:<3} {np.hypot(*e_psf):5.3f} {float(g):5.3f} {kind:<4} {bin_name:<5} {n:4d} "
                           f"{dmean:5.2f} {method:<8} {m[0]:+8.4f} {m[1]:+8.4f} {c[0]:+9.5f} {c[1]:+9.5f} "
                           f"{alpha:+8.4f} {n_rej:5d}")
@@ -418,6 +424,9 @@ def main():
         mean_m = np.mean([v[0].mean() for v in vals])
         print(f"  {method:<8} {bin_name:<5}  mean m {mean_m:+.4f}  max|m| {m:.4f}  max|c| {c:.5f}  max|alpha| {a:.4f}")
     print(f"\ntotal time {time.time() - t_start:.0f} s")
+    write("shear_recovery" + ("_control" if args.control else "") + ("_camera" if args.camera else ""), rows,
+          quick=bool(args.quick),
+          description="m, c per PSF, profile, size bin and method: gamma_hat = (1 + m) gamma + c")
 
 
 if __name__ == "__main__":

@@ -8,7 +8,7 @@ differences in e1, e2 and the relative difference in d^2.
 
 Usage::
 
-    python benchmarks/simulate_psf_accuracy.py [--chip 4] [--n 30] [--nodes 10]
+    python validation/simulate_psf_accuracy.py [--chip 4] [--n 30] [--nodes 10]
 """
 
 import argparse
@@ -17,6 +17,7 @@ import time
 import numpy as np
 
 from ksbcore.simulate import render
+from study_results import write
 from ksbcore.simulate.fields import STAR_FIELDS
 from ksbcore.simulate.optics import apply_jacobian
 
@@ -54,6 +55,9 @@ def main():
     d = np.abs(np.array(diffs))
     print(f"chip {args.chip}, {args.n} positions: max |de1| {d[:, 0].max():.1e}, max |de2| {d[:, 1].max():.1e}, "
           f"max |dd2/d2| {d[:, 2].max():.1e}; rms {np.sqrt((d ** 2).mean(0))}")
+    diffs = np.array(diffs)
+    write("simulate_psf_accuracy", {"de1": diffs[:, 0], "de2": diffs[:, 1], "dd2_over_d2": diffs[:, 2]},
+          chip=args.chip, nodes=args.nodes, description="PSFGrid minus OpticalPSF weighted moments (omega = 2 px)")
 
 
 if __name__ == "__main__":
