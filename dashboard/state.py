@@ -12,6 +12,7 @@ page's URL, so that a link reproduces the view.
 
 import param
 
+from ksbcore import instrument
 from ksbcore import params as kp
 from ksbcore import wfpc2
 from ksbcore.vocabulary import Stage
@@ -127,6 +128,10 @@ class DashboardState(param.Parameterized):
         state.param.star_field.objects = fields or [COMBINED]
         if state.star_field not in state.param.star_field.objects:
             state.star_field = state.param.star_field.objects[0]
+        chips = list(instrument.get(dataset.instrument).science_chips)  # the data set's camera
+        state.param.chips.objects = chips
+        if not set(state.chips) <= set(chips):
+            state.chips = chips
         return state
 
     def set_focus_labels(self, labels):
@@ -144,7 +149,7 @@ class DashboardState(param.Parameterized):
 
     def to_params(self):
         """The :class:`ksbcore.params.Params` of the current choices."""
-        chips = self.chips or list(wfpc2.WF_CHIPS)  # no chip ticked: all of them, not an empty table
+        chips = self.chips or list(self.param.chips.objects)  # no chip ticked: all of them, not an empty table
         values = {name: getattr(self, name) for name in MIRRORED}
         return kp.Params(**{**values, "star_fields": self.star_fields(), "chips": sorted(int(c) for c in chips)})
 

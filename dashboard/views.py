@@ -44,8 +44,8 @@ class LazyResult:
 
     def __init__(self, pipeline, params):
         self.pipeline = pipeline
-        # which star fields are used (the default names fall back to the data set's own)
-        self.params = dataclasses.replace(params, star_fields=pipeline.star_fields(params))
+        # the parameters used: the data set's star fields, its instrument's chips and distortion
+        self.params = pipeline.resolve(params)
         self._asked = params
 
     distortion = _piece("distortion_grid")

@@ -227,6 +227,7 @@ def _summary(result):
 
 def _simulate(args):
     try:
+        # deferred: the simulator needs the optional sim extra (GalSim, sep)
         from .simulate import make_sample_data
         from .simulate.dataset import default_output_dir
     except ImportError as exc:
@@ -250,7 +251,7 @@ def _simulate(args):
 
 
 def _prepare(args):
-    from .archival import PrepareOptions, prepare
+    from .archival import PrepareOptions, prepare  # deferred: ksbcore prepare needs the optional sep
 
     options = PrepareOptions(allow_missing_dq=args.no_dq, star_fields=tuple(args.stars),
                              galaxy_fields=tuple(args.galaxies), truth=args.truth, overwrite=args.overwrite,

@@ -37,8 +37,15 @@ from astropy.table import Table, vstack
 
 from .. import flags as F
 from ..errors import DataError, OutputError
-from ..io import load_dataset, write_chip_images, write_manifest, write_table
+from ..io import load_dataset, read_catalogue, write_chip_images, write_manifest, write_table
+from ..moments import measure_moments
 from ..outputs import ResultSet, write_text
+from ..params import Params
+from ..pointing import measure_pointing
+from ..psf import psf_moments
+from ..selection import select_stars
+from ..shapes import rotate_ellipticity
+from ..tensors import QUAD_SUFFIXES, QUARTIC_SUFFIXES
 from .fields import (DEFAULT_SEED, MODEL_FOCUS_UM, STAR_FIELDS, STRIP_DETECTOR, STRIP_STATE, SimConfig,
                      _rng, _KIND_GALAXIES, _KIND_SHEAR, _KIND_STARS, galaxy_chip, model_grid_chip,
                      phased_grid, star_field_chip)
@@ -110,10 +117,6 @@ def _task_psf_truth(key, chip, config):
     omega* = 2, their moments averaged over ``psf_truth_phases`` squared
     sub-pixel positions, since a single undersampled star's moments depend on
     where it falls in its pixel."""
-    from ..moments import measure_moments
-    from ..psf import psf_moments
-    from ..tensors import QUAD_SUFFIXES, QUARTIC_SUFFIXES
-
     grid = _grid(key, chip)
     names = ["j" + s for s in (*QUAD_SUFFIXES, *QUARTIC_SUFFIXES)] + ["x", "y"]
     phases, n_grid = int(config.psf_truth_phases), int(config.psf_truth_grid)
@@ -434,12 +437,6 @@ def measure_facts(directory, omega_star=2.0):
     -------
     dict
     """
-    from ..io import load_dataset
-    from ..moments import measure_moments
-    from ..pipeline import Params, measure_pointing, select_stars
-    from ..psf import psf_moments
-    from ..shapes import rotate_ellipticity
-
     ds = load_dataset(directory)
     params = Params()
     facts = {"stars": {}, "model_psf": {}, "galaxies": {}}
@@ -507,9 +504,6 @@ def measure_facts(directory, omega_star=2.0):
 def _true_e1r(directory, field):
     """Mean rotated ellipticity of a field's true PSF (``truth/psf_truth.ecsv``:
     noiseless, averaged over sub-pixel phases, on a uniform grid), or NaN."""
-    from ..io import read_catalogue
-    from ..shapes import rotate_ellipticity
-
     path = directory / "truth/psf_truth.ecsv"
     if not path.is_file():
         return float("nan")

@@ -43,6 +43,7 @@ import numpy as np
 import sep
 from astropy.table import Table
 
+from .. import wfpc2
 from .optics import DEFAULT_WAVELENGTH_NM, PSFState
 from .render import CHIP_SHAPE, DetectorModel, PSFGrid, add_noise, render_chip
 
@@ -228,8 +229,6 @@ def phased_grid(chip, n, shape=CHIP_SHAPE, distortion=True, phase=None):
     x_true, y_true, x_obs, y_obs : ndarray
         0-based pixels.
     """
-    from .. import wfpc2
-
     xt, yt = model_grid_positions(n, shape)
     xo, yo = wfpc2.observed_position(chip, xt, yt) if distortion else (xt, yt)
     k = np.arange(xt.size)

@@ -67,6 +67,7 @@ import galsim
 import numpy as np
 
 from ..errors import DataError
+from ..wfpc2 import CHIP_CENTER
 
 __all__ = [
     "DEFAULT_WAVELENGTH_NM", "TINYTIM_WAVELENGTH_NM", "FOCUS_WAVES_PER_UM",
@@ -456,8 +457,6 @@ class PSFState:
     def extra_aberrations(self, x, y):
         """Extra Noll terms at detector position ``(x, y)`` (0-based pixels),
         detector frame, waves RMS at 547 nm, for :func:`wfpc2_psf`."""
-        from ..conventions import CHIP_CENTER
-
         X, Y = float(x) - CHIP_CENTER[0], float(y) - CHIP_CENTER[1]
         a = self.radial_astig_waves / RADIAL_ASTIG_RADIUS_PX ** 2
         extra = {5: a * 2.0 * X * Y + self.astig_waves[0], 6: a * (X * X - Y * Y) + self.astig_waves[1]}
