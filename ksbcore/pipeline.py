@@ -206,28 +206,33 @@ class Pipeline:
                                 f"{', '.join(fields)}")
             self.calls["fit_psf"] += 1
             model = psfmodel.get(strategies.get(params.method).psf_field)
-            return model.fit_stars(stars, params, chips=chips, chip_shape=self.instrument.chip_shape)
+            images = {f: self._field_inputs(f)[0] for f in fields}
+            return model.fit_stars(stars, params, chips=chips, chip_shape=self.instrument.chip_shape, images=images)
         return self._cached("psf_model", self._psf_key(params), make)
 
     # -- galaxies
     def galaxy_moments(self, params=Params()):
         """Measured moments of every galaxy of every pointing, with ``pointing``
-        and ``field`` columns; cached on the weight-rule parameters only."""
+        and ``field`` columns; cached on the weight-rule parameters only (and
+        the PSF model's, for a method that measures through it)."""
         params = self.resolve(params)
+        through_psf = strategies.get(params.method).measures_through_psf
 
         def make():
             pieces = []
+            psf_model = self.psf_model(params) if through_psf else None
             for spec in self.dataset.of_kind("galaxies"):
                 images, catalogue = spec.read_images(), spec.read_catalogue()
                 self.calls["measure_galaxies"] += 1
-                table = measure_pointing(images, catalogue, params)
+                table = measure_pointing(images, catalogue, params, psf_model)
                 table["pointing"] = np.full(len(table), str(spec.meta.get("pointing", spec.name)))
                 table["field"] = np.full(len(table), spec.name)
                 pieces.append(table)
             if not pieces:
                 raise DataError(f"{self.dataset.path}: no galaxy fields in the data set")
             return vstack(pieces, metadata_conflicts="silent")
-        return self._cached("galaxy_moments", params.key("galaxy_moments"), make)
+        key = params.key("corrected") if through_psf else params.key("galaxy_moments")
+        return self._cached("galaxy_moments", key, make)
 
     def _corrected(self, params):
         params = self.resolve(params)

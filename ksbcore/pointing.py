@@ -19,7 +19,6 @@ from astropy.table import Table
 from . import diagnostics as dg
 from . import flags as F
 from . import strategies
-from .measure import measure_field
 from .params import DISTORTION_NONE
 from .vocabulary import Stage
 from .wfpc2 import WFPC2
@@ -65,8 +64,9 @@ def galaxy_omega(catalogue, params):
     return dg.weight_rule_rrg(area, params.omega_min)
 
 
-def measure_pointing(images, catalogue, params):
-    """Measured moments of one pointing's galaxies (pure).
+def measure_pointing(images, catalogue, params, psf_model=None):
+    """Measured moments of one pointing's galaxies (pure): the method's
+    measurement (:meth:`ksbcore.strategies.CorrectionStrategy.measure`).
 
     Parameters
     ----------
@@ -75,7 +75,9 @@ def measure_pointing(images, catalogue, params):
         ``x, y`` (0-based pixels), ``chip``, optional ``area`` (pixels^2),
         ``id``, ``mag``.
     params : Params
-        Only the weight-rule parameters are used.
+        The weight-rule parameters and ``method`` are used.
+    psf_model : PSFField or None
+        For a method that measures through the PSF model only.
 
     Returns
     -------
@@ -83,7 +85,8 @@ def measure_pointing(images, catalogue, params):
         :func:`ksbcore.moments.measure_moments` columns plus ``chip``,
         ``noise`` (pixel rms), ``dprime = sqrt(d2)`` (pixels), in catalogue order.
     """
-    table = measure_field(images, catalogue, galaxy_omega(catalogue, params), "galaxy catalogue")
+    table = strategies.get(params.method).measure(images, catalogue, galaxy_omega(catalogue, params),
+                                                  "galaxy catalogue", psf_model=psf_model)
     with np.errstate(invalid="ignore"):  # NaN for a non-positive d2 (flagged)
         table["dprime"] = np.sqrt(np.asarray(table["d2"], float))
     return table
@@ -176,5 +179,6 @@ def process_pointing(images, catalogue, psf_model, params, instrument=WFPC2):
     """One pointing from images and catalogue to the corrected catalogue
     (every stage): :func:`measure_pointing` then :func:`correct_pointing`.
     A pure function of its arguments (map it over pointings as you like)."""
-    return correct_pointing(measure_pointing(images, catalogue, params), psf_model, params, instrument=instrument)
+    return correct_pointing(measure_pointing(images, catalogue, params, psf_model), psf_model, params,
+                            instrument=instrument)
 

@@ -143,7 +143,7 @@ class PolynomialPSFField(PSFField):
     # -- the PSFField interface ----------------------------------------------
 
     @classmethod
-    def fit_stars(cls, stars, params, *, chips, chip_shape):
+    def fit_stars(cls, stars, params, *, chips, chip_shape, images=None):
         """The paper's fit: order ``params.fit_order``, clipping at
         ``params.clip_sigma`` (one chip shape for the chips fitted)."""
         shapes = {tuple(chip_shape(c)) for c in chips}

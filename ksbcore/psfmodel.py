@@ -60,7 +60,7 @@ class PSFField(abc.ABC):
 
     @classmethod
     @abc.abstractmethod
-    def fit_stars(cls, stars, params, *, chips, chip_shape):
+    def fit_stars(cls, stars, params, *, chips, chip_shape, images=None):
         """Fit the model to the pipeline's PSF stars.
 
         Parameters
@@ -73,6 +73,9 @@ class PSFField(abc.ABC):
             Chips to fit.
         chip_shape : callable
             ``chip_shape(chip) -> (nx, ny)`` pixels, in pixel order (x, y).
+        images : dict or None
+            Star field name (the ``field`` column) -> its images (chip ->
+            ChipImage), for models fitted to pixels.
         """
 
     @abc.abstractmethod

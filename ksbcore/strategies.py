@@ -1,8 +1,12 @@
 """Correction methods as strategies: what ``params.method`` selects.
 
-A strategy says how the stars' measured moments become the PSF the galaxies
-are corrected with, and how measured galaxy moments are corrected, stage by
-stage (:class:`ksbcore.vocabulary.Stage`).  The per-pointing work
+A strategy says how galaxies are measured (:meth:`CorrectionStrategy.measure`,
+by default the field measurement of :mod:`ksbcore.measure`; a method that
+measures through the PSF model, such as a deconvolution, sets
+``measures_through_psf``), how the stars' measured moments become the PSF the
+galaxies are corrected with, which PSF-field model it fits (``psf_field``) and
+how measured galaxy moments are corrected, stage by stage
+(:class:`ksbcore.vocabulary.Stage`).  The per-pointing work
 (:mod:`ksbcore.pointing`) and the star chain (:mod:`ksbcore.pipeline`) only
 call :func:`get`; they never test the method's name.
 
@@ -16,6 +20,7 @@ Adding a method: a :class:`ksbcore.vocabulary.Method` member, a subclass of
 
 from . import correct as _correct
 from .errors import DataError
+from .measure import measure_field
 from .psf import psf_moments
 from .vocabulary import MOMENT_METHODS, Method, Stage
 
@@ -33,10 +38,20 @@ class CorrectionStrategy:
         The :class:`~ksbcore.vocabulary.Method` value it is registered under.
     psf_field : str
         The PSF-field model it needs (a :func:`ksbcore.psfmodel.register` kind).
+    measures_through_psf : bool
+        True if :meth:`measure` uses the PSF model (the galaxies' measurement
+        is then cached with the PSF model's parameters, and re-done when they change).
     """
 
     name = None
     psf_field = "polynomial"
+    measures_through_psf = False
+
+    def measure(self, images, catalogue, omega, name, *, psf_model=None):
+        """Measured moments of a field's objects (a :func:`ksbcore.measure_moments`
+        table with ``chip, sky, noise``); by default :func:`ksbcore.measure.measure_field`
+        (``psf_model`` unused)."""
+        return measure_field(images, catalogue, omega, name)
 
     def star_psf(self, stars, omega_star):
         """PSF moments at the stars from their measured moments (before the

@@ -67,3 +67,26 @@ def test_shear_and_correct_are_modules_and_functions():
     from astropy.table import Table
 
     assert ksbcore.shear(Table(table)) == m.shear(Table(table))
+
+
+def test_a_method_that_measures_through_the_psf_model(tiny_dataset, monkeypatch):
+    """The seam of a deconvolving method: the strategy's measure() gets the
+    fitted PSF model, and a new PSF fit re-measures the galaxies."""
+    from ksbcore.pipeline import Params, Pipeline
+
+    strategy = strategies.get("improved")
+    seen = []
+
+    def measure(images, catalogue, omega, name, *, psf_model=None):
+        seen.append(psf_model)
+        return strategies.CorrectionStrategy.measure(strategy, images, catalogue, omega, name)
+    monkeypatch.setattr(strategy, "measures_through_psf", True)
+    monkeypatch.setattr(strategy, "measure", measure)
+    pipe = Pipeline(tiny_dataset)
+    params = Params(distortion="none", fit_order=3)
+    pipe.galaxies(params)
+    assert seen and seen[-1] is pipe.psf_model(params)
+    calls = pipe.calls["measure_galaxies"]
+    pipe.galaxies(Params(distortion="none", fit_order=2))
+    assert pipe.calls["measure_galaxies"] == calls + 1 and seen[-1] is pipe.psf_model(Params(distortion="none",
+                                                                                            fit_order=2))
