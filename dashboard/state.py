@@ -22,9 +22,10 @@ STAGES = tuple(s.title for s in Stage)
 VIEWS = ("distortion", "psf", "psf_qa", "profiles", "galaxies", "corrections", "table", "validity", "shear",
          "teaching")
 
-#: Params fields with a control of the same name (``star_field`` chooses ``star_fields``).
-MIRRORED = ("omega_star", "weight_rule", "omega_min", "omega_fixed", "fit_order", "method", "distortion",
-            "small_range", "large_min", "e_max", "radial_bins", "chips")
+#: Params fields with a parameter of the same name here: every one but ``star_fields``
+#: (chosen by ``star_field``); those not declared in the class are generated from
+#: their declaration (:func:`pipeline_parameter`), so a new Params field needs no edit here.
+MIRRORED = tuple(name for name in kp.specs() if name != "star_fields")
 #: Parameters that change the pipeline's Params (the rest only change the display).
 PIPELINE_PARAMETERS = ("star_field", *MIRRORED)
 #: Pipeline parameters that re-measure or re-fit (seconds, not milliseconds):
@@ -37,7 +38,7 @@ def pipeline_parameter(name, **overrides):
     declaration (:func:`ksbcore.params.spec`): default, label with unit, help,
     the control range (soft bounds) and step, or the choices."""
     spec = kp.spec(name)
-    kwargs = {"default": getattr(kp.Params(), name), "doc": spec.help,
+    kwargs = {"default": getattr(kp.Params(), name), "doc": spec.help, "allow_None": spec.allow_none,
               "label": f"{spec.label} ({spec.unit})" if spec.unit else spec.label}
     allowed = spec.allowed()
     if allowed:
@@ -160,3 +161,8 @@ class DashboardState(param.Parameterized):
     def sync_url(self, location):
         """Keep every parameter in ``location``'s query string (``pn.state.location``)."""
         location.sync(self, self.url_parameters())
+
+
+for _name in MIRRORED:  # the Params fields not declared above, from their declaration
+    if _name not in DashboardState.param:
+        DashboardState.param.add_parameter(_name, pipeline_parameter(_name))

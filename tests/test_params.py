@@ -133,3 +133,19 @@ def test_cli_runs_without_camera_distortion(tiny_dataset, tmp_path):
                  "--param", "fit_order=3", "--quiet"]) == 0
     stats = Table.read(out / "stats.ecsv")
     assert stats.meta["params"]["distortion"] == "none" and stats.meta["params"]["fit_order"] == 3
+
+
+def test_every_parameter_reaches_the_dashboard_state():
+    """A Params field needs no edit of the dashboard to be in its state (and URL):
+    the state's parameters are generated from the declarations."""
+    from dashboard.state import EXPENSIVE, PIPELINE_PARAMETERS, DashboardState
+
+    state = DashboardState()
+    for name, spec in P.specs().items():
+        if name == "star_fields":
+            continue
+        assert name in state.param and name in PIPELINE_PARAMETERS, name
+        assert (name in EXPENSIVE) == spec.expensive, name
+    state.param.update(clip_sigma=None, shear_sample="small", star_snr_min=50.0)
+    params = state.to_params()
+    assert (params.clip_sigma, params.shear_sample, params.star_snr_min) == (None, "small", 50.0)
