@@ -23,6 +23,7 @@ PSF_INVALID = 1 << 8
 CORRECTION_FAILED = 1 << 9
 STAR_REJECTED = 1 << 10
 WEIGHT_TOO_LARGE = 1 << 11
+DECONVOLUTION_UNRESOLVED = 1 << 12
 # Reasons ``ksbcore prepare`` gives for masking or rejecting a detection
 # (ksbcore.archival); high bits, so the chain's own list can grow below them.
 DQ_BAD_PIXEL = 1 << 20
@@ -53,6 +54,8 @@ FLAG_BITS = {
     "STAR_REJECTED": (STAR_REJECTED, "star rejected by the selection (saturated, faint, close pair, clipped)"),
     "WEIGHT_TOO_LARGE": (WEIGHT_TOO_LARGE, "the weight's stamp (2 ceil(5 omega) + 1 px) is larger than the image: "
                          "not measured"),
+    "DECONVOLUTION_UNRESOLVED": (DECONVOLUTION_UNRESOLVED, "exact PSF correction not exact here: weight out of "
+                                 "the pixel band or stamp narrower than 15 omega_t (ksbcore.exact)"),
     "DQ_BAD_PIXEL": (DQ_BAD_PIXEL, "a pixel near the object is bad in the data-quality file or in every exposure"),
     "NO_CR_REJECTION": (NO_CR_REJECTION, "a single exposure: cosmic rays could not be rejected"),
     "SATURATED": (SATURATED, "the object has saturated pixels"),
@@ -70,7 +73,8 @@ FLAG_BITS = {
 
 #: Bits that make a moment measurement unusable.
 BAD_MOMENTS = (EDGE | MASKED | NONFINITE | CENTROID_NOT_CONVERGED | CENTROID_SHIFT
-               | NONPOSITIVE_FLUX | NOT_POSITIVE_DEFINITE | OFF_IMAGE | WEIGHT_TOO_LARGE)
+               | NONPOSITIVE_FLUX | NOT_POSITIVE_DEFINITE | OFF_IMAGE | WEIGHT_TOO_LARGE
+               | DECONVOLUTION_UNRESOLVED)
 
 __all__ = ["FLAG_BITS", "BAD_MOMENTS", "describe", "explain", *FLAG_BITS]
 
