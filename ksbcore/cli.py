@@ -254,6 +254,7 @@ def _simulate(args):
         _survey(args)
         return
     try:
+        # deferred: the simulator needs the optional sim extra (GalSim, sep)
         from .simulate import make_sample_data
         from .simulate.dataset import default_output_dir
     except ImportError as exc:
@@ -287,7 +288,7 @@ def _survey(args):
 
 
 def _prepare(args):
-    from .archival import PrepareOptions, prepare
+    from .archival import PrepareOptions, prepare  # deferred: ksbcore prepare needs the optional sep
 
     options = PrepareOptions(allow_missing_dq=args.no_dq, star_fields=tuple(args.stars),
                              galaxy_fields=tuple(args.galaxies), truth=args.truth, overwrite=args.overwrite,

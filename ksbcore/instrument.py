@@ -21,7 +21,8 @@ import numpy as np
 
 from .errors import DataError
 
-__all__ = ["Instrument", "Camera", "register", "get", "names", "all_distortion_solutions", "DISTORTION_NONE"]
+__all__ = ["Instrument", "Camera", "register", "unregister", "get", "names", "all_distortion_solutions",
+           "DISTORTION_NONE"]
 
 #: The distortion "solution" of data without camera distortion.
 DISTORTION_NONE = "none"
@@ -172,6 +173,11 @@ def register(instrument):
         raise TypeError(msg)
     _REGISTRY[instrument.name] = instrument
     return instrument
+
+
+def unregister(name):
+    """Forget the instrument registered as ``name`` (e.g. a test's camera)."""
+    _REGISTRY.pop(name, None)
 
 
 def names():

@@ -25,7 +25,16 @@ CENTER = ((SHAPE[0] - 1) / 2, (SHAPE[1] - 1) / 2)
 RADIUS = 2000.0  # px at which the PSF ellipticity reaches E_EDGE
 E_EDGE = 0.06
 SHEAR = (0.03, -0.02)
-TESTCAM = instrument.register(instrument.Camera("TESTCAM", SHAPE, 0.05))
+TESTCAM = instrument.Camera("TESTCAM", SHAPE, 0.05)
+
+
+@pytest.fixture(scope="module", autouse=True)
+def registered_camera():
+    """TESTCAM is known to data sets while this module runs (the manifest's
+    instrument choices, and the README's schema, are the registered ones)."""
+    instrument.register(TESTCAM)
+    yield TESTCAM
+    instrument.unregister(TESTCAM.name)
 
 
 def psf_covariance(x, y):
@@ -107,6 +116,7 @@ def test_the_manifest_names_the_instrument(camera_dataset):
 
 
 def test_geometry_of_the_camera():
+    assert "TESTCAM" in instrument.names() and "WFPC2" in instrument.names()
     assert TESTCAM.chip_center(1) == CENTER
     assert TESTCAM.corner_radius() == pytest.approx(np.hypot(1024, 2048))
     x, y = TESTCAM.chip_grid(1, 50)
