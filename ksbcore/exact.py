@@ -53,7 +53,7 @@ Conventions: :mod:`ksbcore.conventions`; flags :mod:`ksbcore.flags`.
 """
 
 import numpy as np
-from astropy.table import vstack
+import scipy.fft as sfft
 
 from . import flags as fl
 from .epsf import PixelPSFField
@@ -95,8 +95,15 @@ def _weighted_monomial_ft(nu_x, nu_y, omega, powers):
 
     def axis(nu, n):
         # n-th derivative of exp(-c nu^2) over exp(-c nu^2): Hermite polynomials
-        h = {0: 1.0, 1: -2 * c * nu, 2: 4 * c**2 * nu**2 - 2 * c,
-             4: 16 * c**4 * nu**4 - 48 * c**3 * nu**2 + 12 * c**2}[n]
+        if n == 0:
+            return 1.0
+        if n == 1:
+            h = -2 * c * nu
+        elif n == 2:
+            h = 4 * c**2 * nu**2 - 2 * c
+        else:  # n == 4
+            nu2 = nu**2
+            h = 16 * c**4 * nu2**2 - 48 * c**3 * nu2 + 12 * c**2
         return h * (1j / (2 * np.pi)) ** n
 
     g = np.exp(-c * (nu_x**2 + nu_y**2))
@@ -138,29 +145,43 @@ class _Transfer:
         return self._cache[S]
 
     def coarse(self, S, x, y):
-        """(n, S, S) normalised transfer function ``p^`` on the pixel band at positions."""
+        """Normalised transfer function ``p^`` on the half pixel band of real FFTs,
+        ``(n, S, S//2 + 1)`` at the positions (``(1, S, S//2 + 1)`` for one PSF image)."""
         coarse, _ = self.spectra(S)
+        coarse = coarse[..., : S // 2 + 1]
         if self.field is None:
-            return np.broadcast_to(coarse[0] / coarse[0, 0, 0].real, (len(x), S, S))
+            return coarse[:1] / coarse[0, 0, 0].real
         L = self.field._basis(x, y)
-        otf = np.einsum("kt,tyx->kyx", L, coarse)
+        otf = np.einsum("kt,tyx->kyx", L, coarse, optimize=True)
         return otf / otf[:, :1, :1].real
 
-    def min_omega(self, S):
-        """Smallest omega_t whose fourth-order kernel is inside the pixel band (the PSF at the centre)."""
-        _, fine = self.spectra(S)
-        otf = fine.sum(0)
-        otf = otf / otf[0, 0].real
-        nu = np.fft.fftfreq(self.N * S, d=1.0 / self.N)
-        NX, NY = np.meshgrid(nu, nu)
-        good = np.abs(otf) > OTF_FLOOR
-        out = (np.abs(NX) >= 0.5) | (np.abs(NY) >= 0.5)
-        for w in np.arange(0.5, 20.0, 0.05):
-            k = np.abs(_weighted_monomial_ft(NX, NY, w, [(4, 0)])[0])
-            k = np.where(good, k / np.where(good, np.abs(otf), 1.0), 0.0)
-            if k[out].sum() <= OUT_OF_BAND_TOLERANCE * k.sum():
-                return w
-        return np.inf
+    def min_omega(self):
+        """Smallest omega_t whose fourth-order kernel ``(x^4 w)^ / p^`` keeps all but
+        :data:`OUT_OF_BAND_TOLERANCE` of its weight inside the pixel band (the PSF at
+        the chip centre, on its own grid; bisection, to 0.01 px)."""
+        if "min_omega" not in self._cache:
+            _, fine = self.spectra(self.side)
+            otf = fine.sum(0)
+            otf = otf / otf[0, 0].real
+            nu = np.fft.fftfreq(self.N * self.side, d=1.0 / self.N)
+            NX, NY = np.meshgrid(nu, nu)
+            good = np.abs(otf) > OTF_FLOOR
+            inv = np.where(good, 1.0 / np.where(good, np.abs(otf), 1.0), 0.0)
+            out = (np.abs(NX) >= 0.5) | (np.abs(NY) >= 0.5)
+
+            def leaks(w):
+                k = np.abs(_weighted_monomial_ft(NX, NY, w, [(4, 0)])[0]) * inv
+                return k[out].sum() > OUT_OF_BAND_TOLERANCE * k.sum()
+
+            lo, hi = 0.3, 20.0
+            if leaks(hi):
+                self._cache["min_omega"] = np.inf
+            else:
+                while hi - lo > 0.01:
+                    mid = 0.5 * (lo + hi)
+                    lo, hi = (mid, hi) if leaks(mid) else (lo, mid)
+                self._cache["min_omega"] = hi
+        return self._cache["min_omega"]
 
 
 def measure_deconvolved(image, x, y, omega, psf_image, *, oversampling=4, variance=None, mask=None,
@@ -229,13 +250,47 @@ def measure_deconvolved(image, x, y, omega, psf_image, *, oversampling=4, varian
         if S_all[0] < transfer.side or S_all[0] % 2:
             raise DataError(f"stamp_size: must be even and at least the PSF's side ({transfer.side} px), "
                             f"got {stamp_size}")
-    parts, order = [], []
+    # Deconvolve per stamp side; measure every deconvolved stamp in one mosaic of
+    # tiles of the largest side (zero-padded: the weight is cut at 5 omega_t anyway).
+    T = int(S_all.max())
+    cols = int(np.ceil(np.sqrt(G)))
+    rows = int(np.ceil(G / cols))
+    tiles = np.zeros((rows * cols, T, T))
+    flags = np.zeros(G, dtype=np.int64)
+    base = np.zeros((G, 2), dtype=int)
+    groups = []
     for S in np.unique(S_all):
         idx = np.flatnonzero(S_all == S)
-        parts.append(_measure_group(image, variance, mask, x[idx], y[idx], w_t[idx], transfer, int(S)))
-        order.append(idx)
-    table = vstack(parts, metadata_conflicts="silent") if len(parts) > 1 else parts[0]
-    return _assemble(table[np.argsort(np.concatenate(order), kind="stable")], x, y, w_t, S_all)
+        S = int(S)
+        stamps, flags[idx], base[idx], yi, xi = _cut_stamps(image, mask, x[idx], y[idx], S)
+        off = flags[idx] & fl.OFF_IMAGE
+        otf = transfer.coarse(S, np.where(off, 0.0, x[idx]), np.where(off, 0.0, y[idx]))
+        good = np.abs(otf) > OTF_FLOOR
+        inv = np.where(good, 1.0 / np.where(good, otf, 1.0), 0.0)
+        lo = (T - S) // 2
+        tiles[idx, lo:lo + S, lo:lo + S] = np.fft.fftshift(sfft.irfft2(sfft.rfft2(stamps) * inv, s=(S, S)),
+                                                           axes=(-2, -1))
+        sigma2 = None
+        if variance is not None:
+            sigma2 = np.full(idx.size, float(variance)) if np.ndim(variance) == 0 else variance[yi, xi].mean((1, 2))
+        groups.append((idx, S, otf, sigma2))
+    mosaic = tiles.reshape(rows, cols, T, T).transpose(0, 2, 1, 3).reshape(rows * T, cols * T)
+    tx, ty = (np.arange(G) % cols) * T + T // 2, (np.arange(G) // cols) * T + T // 2
+    dx, dy = np.where(np.isfinite(x), x - base[:, 0], 0.0), np.where(np.isfinite(y), y - base[:, 1], 0.0)
+    table = measure_moments(mosaic, tx + dx, ty + dy, w_t)
+    table["x"] = table["x"] - tx + base[:, 0]
+    table["y"] = table["y"] - ty + base[:, 1]
+    # the mosaic's tiles are whole (no EDGE); a stamp that could not be cut has no moments to flag
+    flags |= np.where(flags & _PIXEL_FLAGS, 0, np.asarray(table["flags"]) & ~fl.EDGE)
+    unresolved = (S_all < MIN_STAMP_OMEGA * w_t) | (w_t < transfer.min_omega())
+    table["flags"] = flags | np.where(unresolved, fl.DECONVOLUTION_UNRESOLVED, 0)
+    if variance is not None:
+        V = np.empty((G, 4, 4))
+        for idx, S, otf, sigma2 in groups:
+            V[idx] = _noise_sums(otf, w_t[idx], sigma2, S)
+        _errors(table, V)
+    return _assemble(table, x, y, w_t, S_all)
+
 
 
 def _cut_stamps(image, mask, x, y, S):
@@ -259,44 +314,25 @@ def _cut_stamps(image, mask, x, y, S):
     return np.where(finite, stamps, 0.0), flags, base, yi, xi
 
 
-def _measure_group(image, variance, mask, x, y, w_t, transfer, S):
-    """Deconvolve the stamps of one side S and measure them; a list of row dicts."""
-    stamps, flags, base, yi, xi = _cut_stamps(image, mask, x, y, S)
-    otf = transfer.coarse(S, np.where(flags & fl.OFF_IMAGE, 0.0, x), np.where(flags & fl.OFF_IMAGE, 0.0, y))
-    good = np.abs(otf) > OTF_FLOOR
-    inv = np.where(good, 1.0 / np.where(good, otf, 1.0), 0.0)
-    deconvolved = np.fft.fftshift(np.fft.ifft2(np.fft.fft2(stamps) * inv).real, axes=(-2, -1))
-    # Mosaic of the deconvolved stamps: measure_moments does the rest.
-    n = x.size
-    cols = int(np.ceil(np.sqrt(n)))
-    mosaic = np.zeros((int(np.ceil(n / cols)) * S, cols * S))
-    tx, ty = (np.arange(n) % cols) * S, (np.arange(n) // cols) * S
-    for k in range(n):
-        mosaic[ty[k]:ty[k] + S, tx[k]:tx[k] + S] = deconvolved[k]
-    dx, dy = np.where(np.isfinite(x), x - base[:, 0], 0.0), np.where(np.isfinite(y), y - base[:, 1], 0.0)
-    table = measure_moments(mosaic, tx + S // 2 + dx, ty + S // 2 + dy, w_t)
-    table["x"] = table["x"] - tx - S // 2 + base[:, 0]
-    table["y"] = table["y"] - ty - S // 2 + base[:, 1]
-    # the mosaic's tiles are whole (no EDGE); a stamp that could not be cut has no moments to flag
-    flags |= np.where(flags & _PIXEL_FLAGS, 0, np.asarray(table["flags"]) & ~fl.EDGE)
-    unresolved = (S < MIN_STAMP_OMEGA * w_t) | (w_t < transfer.min_omega(S))
-    flags |= np.where(unresolved, fl.DECONVOLUTION_UNRESOLVED, 0)
-    table["flags"] = flags
-    if variance is not None:
-        sigma2 = np.full(n, float(variance)) if np.ndim(variance) == 0 else variance[yi, xi].mean((1, 2))
-        _errors(table, otf, w_t, sigma2, S)
-    return table
-
-
-def _errors(table, otf, w_t, sigma2, S):
-    """flux_err, e1_err, e2_err from the pixel noise through the deconvolved kernels (Parseval)."""
-    nu = np.fft.fftfreq(S)
-    NX, NY = np.meshgrid(nu, nu)
-    inv2 = np.where(np.abs(otf) > OTF_FLOOR, 1.0 / np.maximum(np.abs(otf), OTF_FLOOR) ** 2, 0.0)
+def _noise_sums(otf, w_t, sigma2, S):
+    """cov(I_f, I_g) of the weighted sums of 1, x^2, xy, y^2 through the deconvolved kernels (Parseval)."""
+    NX, NY = np.meshgrid(np.fft.rfftfreq(S), np.fft.fftfreq(S))  # the half plane of real FFTs
+    # the transforms of even monomials are even: the other half counts twice, but for nu_x = 0 and 1/2
+    twice = np.r_[1.0, np.full(S // 2 - 1, 2.0), 1.0]
+    inv2 = np.where(np.abs(otf) > OTF_FLOOR, 1.0 / np.maximum(np.abs(otf), OTF_FLOOR) ** 2, 0.0) * twice
+    inv2 = np.broadcast_to(inv2, (len(w_t),) + inv2.shape[1:])
     V = np.empty((len(w_t), 4, 4))
-    for k, w in enumerate(w_t):
-        F = np.stack(_weighted_monomial_ft(NX, NY, w, [(0, 0), (2, 0), (1, 1), (0, 2)]))
-        V[k] = sigma2[k] * np.einsum("ayx,byx,yx->ab", F, F.conj(), inv2[k]).real / S**2
+    for start in range(0, len(w_t), 64):  # chunks bound the memory: 4 (S, S) transforms per galaxy
+        k = slice(start, start + 64)
+        w = w_t[k, None, None]
+        F = np.stack(_weighted_monomial_ft(NX[None], NY[None], w, [(0, 0), (2, 0), (1, 1), (0, 2)]), 1)
+        V[k] = sigma2[k, None, None] * np.einsum("kayx,kbyx,kyx->kab", F, F.conj(), inv2[k],
+                                                 optimize=True).real / S**2
+    return V
+
+
+def _errors(table, V):
+    """flux_err, e1_err, e2_err from the noise sums V (centroid held fixed)."""
     flux = np.asarray(table["flux"], float)
     e1, e2 = np.asarray(table["e1"], float), np.asarray(table["e2"], float)
     tr = flux * (np.asarray(table["j11"], float) + np.asarray(table["j22"], float))

@@ -1,0 +1,124 @@
+"""Speed of the exact method (build_psf_image + measure_deconvolved) beside GalSim's KSB, same run.
+
+    python benchmarks/exact_speed.py [--galaxies 400] [--order 1]
+
+One 800 x 800 WF chip: exponential galaxies (hlr 1-3 px, |e| = 0.3) in the
+GalSim WFPC2 optical PSF (WF3, -1.5 um) with the pixel and charge diffusion,
+on a grid 40 px apart; a star field of the same PSF (150 stars at random
+sub-pixel positions) for the pixel PSF.  Timed on one core (the machine is
+shared: quote the ratios, not the milliseconds):
+
+- ``measure_moments`` (the improved chain's measurement, for scale);
+- ``measure_deconvolved`` with one PSF image, and with a pixel PSF field of
+  order ``--order`` (its transfer function evaluated at every galaxy: the
+  kernel construction over the chip's positions is included);
+- ``galsim.hsm.EstimateShear(shear_est="KSB")`` on 48-px stamps of the same
+  galaxies with the star stamp as PSF image.
+
+Goal (issue 11): <= 0.1 ms per galaxy for the exact method including kernel
+construction.  The PSF build itself (once per chip) is timed separately.
+"""
+
+import argparse
+import os
+import time
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import numpy as np  # noqa: E402
+
+
+def _chip(n_gal, rng):
+    import galsim
+
+    from ksbcore.simulate.optics import charge_diffusion, wfpc2_psf
+
+    psf = wfpc2_psf(3, 400.0, 400.0, focus_um=-1.5)
+    side = 800
+    image = galsim.ImageD(side, side, scale=1.0)
+    image.setOrigin(0, 0)
+    pitch = 40
+    n_row = side // pitch - 1
+    k = np.arange(min(n_gal, n_row * n_row))
+    x = pitch * (k % n_row + 1) + rng.uniform(-0.5, 0.5, k.size)
+    y = pitch * (k // n_row + 1) + rng.uniform(-0.5, 0.5, k.size)
+    hlr = rng.uniform(1.0, 3.0, k.size)
+    for a, b, h in zip(x, y, hlr):
+        gal = galsim.Exponential(half_light_radius=h, flux=1e4).shear(e=0.3, beta=rng.uniform(0, np.pi) * galsim.radians)
+        stamp = galsim.Convolve(gal, psf).drawImage(nx=pitch, ny=pitch, scale=1.0, center=galsim.PositionD(a, b))
+        image[stamp.bounds & image.bounds] += stamp[stamp.bounds & image.bounds]
+    stars = galsim.ImageD(side, side, scale=1.0)
+    stars.setOrigin(0, 0)
+    sx, sy = rng.uniform(30, side - 30, 150), rng.uniform(30, side - 30, 150)
+    keep = np.ones(sx.size, bool)
+    for i in range(sx.size):  # isolated stars: no neighbour within 34 px
+        keep[i] = not np.any((np.hypot(sx[:i] - sx[i], sy[:i] - sy[i]) < 34) & keep[:i])
+    sx, sy = sx[keep], sy[keep]
+    for a, b in zip(sx, sy):
+        stamp = psf.withFlux(rng.uniform(2e4, 2e5)).drawImage(nx=40, ny=40, scale=1.0, center=galsim.PositionD(a, b))
+        stars[stamp.bounds & stars.bounds] += stamp[stamp.bounds & stars.bounds]
+    psf_stamp = psf.drawImage(nx=48, ny=48, scale=1.0, center=galsim.PositionD(24.5, 24.5))
+    return (charge_diffusion(image.array), x, y, hlr, charge_diffusion(stars.array), sx, sy,
+            charge_diffusion(psf_stamp.array))
+
+
+def _best(fn, repeat=3):
+    times = []
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        out = fn()
+        times.append(time.perf_counter() - t0)
+    return min(times), out
+
+
+def main():
+    import galsim
+
+    from ksbcore import build_psf_image, measure_deconvolved, measure_moments
+    from ksbcore.epsf import PixelPSFField
+
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--galaxies", type=int, default=361)
+    ap.add_argument("--order", type=int, default=1)
+    ap.add_argument("--seed", type=int, default=1)
+    args = ap.parse_args()
+    rng = np.random.default_rng(args.seed)
+    image, x, y, hlr, stars, sx, sy, psf_stamp = _chip(args.galaxies, rng)
+    n = x.size
+    omega = np.maximum(2.0, 1.2 * hlr)
+    print(__doc__.split("\n")[0])
+    print(f"{n} galaxies, {sx.size} stars, OMP/OPENBLAS threads = 1; best of 3")
+
+    t_build, psf = _best(lambda: build_psf_image(stars, sx, sy), repeat=1)
+    t_field, field = _best(lambda: PixelPSFField.fit(stars, sx, sy, order=args.order), repeat=1)
+    print(f"PSF build (once per chip): constant {t_build:.1f} s; order-{args.order} field {t_field:.1f} s")
+
+    t_mm, raw = _best(lambda: measure_moments(image, x, y, omega))
+    t_one, out_one = _best(lambda: measure_deconvolved(image, raw["x"], raw["y"], omega, psf))
+    t_fld, out_fld = _best(lambda: measure_deconvolved(image, raw["x"], raw["y"], omega, field))
+
+    psf_img = galsim.ImageD(psf_stamp, scale=1.0)
+
+    def ksb():
+        res = []
+        for a, b in zip(x, y):
+            ix, iy = int(round(a)), int(round(b))
+            stamp = galsim.ImageD(np.ascontiguousarray(image[iy - 24:iy + 24, ix - 24:ix + 24]), scale=1.0)
+            res.append(galsim.hsm.EstimateShear(stamp, psf_img, shear_est="KSB", strict=False).corrected_g1)
+        return res
+
+    t_ksb, _ = _best(ksb)
+    rows = [("measure_moments", t_mm), ("exact, one PSF image", t_one),
+            (f"exact, order-{args.order} field", t_fld), ("GalSim KSB", t_ksb)]
+    print(f"\n{'step':<26} {'ms/galaxy':>10} {'/ KSB':>8}")
+    for name, t in rows:
+        print(f"{name:<26} {1e3 * t / n:10.3f} {t / t_ksb:8.3f}")
+    ok = (out_fld["flags"] == 0).sum()
+    print(f"\nexact (field) unflagged: {ok}/{n}; stamp sides used: {sorted(set(out_fld['stamp']))} px")
+    print(f"goal: exact <= 0.1 ms/galaxy including kernel construction -> "
+          f"{'met' if 1e3 * t_fld / n <= 0.1 else 'NOT met'} ({1e3 * t_fld / n:.3f} ms)")
+
+
+if __name__ == "__main__":
+    main()
