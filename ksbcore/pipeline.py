@@ -39,6 +39,7 @@ from astropy.table import Table, vstack
 from . import diagnostics as dg
 from . import flags as F
 from .errors import DataError
+from .archival.lensing import write_shear_catalogue
 from .io import Dataset, load_dataset, write_table
 
 __all__ = ["Params", "Pipeline", "Result", "measure_pointing", "correct_pointing", "process_pointing",
@@ -1002,7 +1003,8 @@ def run_to_directory(data, out, params=Params(), progress=None):
     ``stars.fits`` (the star fields, raw and self-corrected, with the
     selection), ``psf_model.ecsv`` (the fitted PSF on a grid per chip),
     ``psf_coefficients.ecsv`` (the fit's coefficients, when the model provides
-    them), ``stats.ecsv`` (tab:stats) and ``shear.ecsv``.
+    them), ``stats.ecsv`` (tab:stats), ``shear.ecsv`` and
+    ``shear_catalogue.fits`` (per-galaxy shear, :mod:`ksbcore.archival.lensing`).
 
     Parameters
     ----------
@@ -1052,4 +1054,5 @@ def run_to_directory(data, out, params=Params(), progress=None):
         table = table.copy()
         table.meta.update(meta)
         write_table(table, out / name)
+    write_shear_catalogue(result, pipe.dataset, out, params)
     return result
