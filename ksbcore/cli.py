@@ -3,8 +3,10 @@
 ``ksbcore measure IMAGE CATALOGUE -o OUT``
     Weighted moments (eq:centroid, eq:iij_def, eq:jij_def) of every catalogue
     object on its chip; writes one row per input object, in input order.
-``ksbcore run [--data DIR] --out DIR``
-    The whole RRG chain on a data set (the shipped sample data by default).
+``ksbcore run [--data DIR] --out DIR [--params FILE.toml] [--param NAME=VALUE ...] [--NAME VALUE ...]``
+    The whole RRG chain on a data set (the shipped sample data by default),
+    with any parameter of :class:`ksbcore.params.Params` (later sources win:
+    the file, then ``--param``, then ``--NAME``).
 ``ksbcore simulate [--out DIR] [--archival]``
     Regenerate the simulated WFPC2 sample data (needs the ``sim`` extra);
     ``--archival`` writes the same scenes as archival-format exposures.
@@ -18,11 +20,14 @@ internal error, whose traceback ``KSBCORE_DEBUG=1`` shows), never a traceback.
 
 import argparse
 import os
+import signal
 import sys
+import threading
 
 import numpy as np
 
 from . import __version__
+from . import params as P
 from .errors import DataError, KsbcoreError
 
 EXIT_USAGE = 2
@@ -51,6 +56,7 @@ def _parser():
                          help="pixel noise sigma (image units) for e1_err, e2_err")
     measure.add_argument("--one-based", action="store_true",
                          help="catalogue positions are 1-based (SExtractor, IRAF, FOCAS): subtract 1")
+    measure.add_argument("--overwrite", action="store_true", help="replace an existing output file")
 
     run = sub.add_parser("run", help="the whole correction chain on a data set",
                          description="Star fields -> PSF model per chip; galaxy fields -> corrected catalogue "
@@ -58,16 +64,19 @@ def _parser():
     run.add_argument("--data", default=None, help="data set directory with dataset.toml "
                                                   "(default: the shipped simulated sample data)")
     run.add_argument("--out", required=True, help="output directory")
-    run.add_argument("--method", choices=("improved", "paper"), default="improved",
-                     help="4th-order and star-weight corrections (default improved)")
-    run.add_argument("--omega-star", type=float, default=2.0, help="star weight width, px (default 2.0)")
-    run.add_argument("--fit-order", type=int, default=5, help="PSF polynomial order per chip (default 5)")
+    run.add_argument("--overwrite", action="store_true",
+                     help="replace a previous ksbcore run result in --out (never other files)")
     run.add_argument("--quiet", action="store_true", help="no progress messages")
+    _add_parameter_options(run)
 
     simulate = sub.add_parser("simulate", help="regenerate the simulated WFPC2 sample data",
                               description="Simulate the WFPC2 sample data set with GalSim from published "
                                           "instrument facts (not archival HST data).")
-    simulate.add_argument("--out", default=None, help="output directory (default: the shipped sample_data/)")
+    simulate.add_argument("--out", default=None,
+                          help="output directory (default: the shipped sample_data/, which is replaced only "
+                               "with --overwrite)")
+    simulate.add_argument("--overwrite", action="store_true",
+                          help="replace an existing simulated data set at --out (never other files)")
     simulate.add_argument("--seed", type=int, default=None, help="random seed (default: the sample data's seed)")
     simulate.add_argument("--pointings", type=int, default=None,
                           help="number of Survey-Strip-like pointings (default: as shipped; 28 is the full strip)")
@@ -108,8 +117,15 @@ def _add_prepare(sub):
 def _measure(args):
     from .io import check_on_image, read_catalogue, read_chip_images, write_table
     from .moments import measure_moments
+    from .outputs import check_output_path
     from astropy.table import vstack
 
+    if args.noise is not None and not (np.isfinite(args.noise) and args.noise >= 0):
+        raise DataError(f"--noise {args.noise}: must be a finite pixel noise sigma >= 0")
+    if not (np.isfinite(args.omega) and args.omega > 0):
+        raise DataError(f"--omega {args.omega}: must be a positive finite width in pixels")
+    inputs = (args.image, args.catalogue)
+    check_output_path(args.out, inputs=inputs, overwrite=args.overwrite)  # before any work
     images = read_chip_images(args.image)
     catalogue = read_catalogue(args.catalogue, one_based=args.one_based)
     check_on_image(catalogue, images, args.catalogue)
@@ -134,16 +150,61 @@ def _measure(args):
         order.append(rows)
     result = vstack(pieces)
     result = result[np.argsort(np.concatenate(order), kind="stable")]
-    write_table(result, args.out)
+    write_table(result, args.out, inputs=inputs, overwrite=args.overwrite)
     print(f"measured {len(result)} objects, {int(np.sum(result['flags'] != 0))} flagged -> {args.out}")
 
 
-def _run(args):
-    from .pipeline import Params, run_to_directory
+def _add_parameter_options(command):
+    """``--params FILE``, ``--param NAME=VALUE`` and one ``--NAME VALUE`` per
+    parameter, generated from the parameters' metadata (:func:`ksbcore.params.specs`)."""
+    command.add_argument("--params", metavar="FILE", default=None,
+                         help="TOML file of parameters: NAME = VALUE, flat or in [group] tables "
+                              f"({', '.join(P.GROUPS)})")
+    command.add_argument("--param", metavar="NAME=VALUE", action="append", default=[],
+                         help="set one parameter (repeatable); tuples comma-separated, e.g. chips=2,3")
+    defaults = P.Params()
+    for title_key, title in P.GROUPS.items():
+        group = command.add_argument_group(f"parameters: {title.lower()}")
+        for name, spec in P.specs().items():
+            if spec.group != title_key:
+                continue
+            default = getattr(defaults, name)
+            shown = ",".join(map(str, default)) if isinstance(default, tuple) else default
+            allowed = spec.allowed()
+            choices = f" ({', '.join(map(str, allowed))})" if allowed else ""
+            unit = f", {spec.unit}" if spec.unit else ""
+            help_text = f"{spec.help}{choices} [{spec.label}{unit}; default {shown}]".replace("%", "%%")
+            group.add_argument("--" + name.replace("_", "-"), dest=f"param_{name}", metavar="VALUE", default=None,
+                               help=help_text)
 
-    params = Params(method=args.method, omega_star=args.omega_star, fit_order=args.fit_order)
+
+def _params_from_args(args):
+    """The :class:`ksbcore.params.Params` of ``--params``, ``--param`` and ``--NAME`` (in that order)."""
+    values = P.read_params_file(args.params) if args.params else {}
+    params = P.from_mapping(values)
+    changes = {}
+    for item in args.param:
+        name, sep, text = item.partition("=")
+        if not sep:
+            raise DataError(f"--param {item!r}: expected NAME=VALUE")
+        changes[name.strip()] = P.parse_value(name.strip(), text.strip())
+    for name in P.specs():
+        text = getattr(args, f"param_{name}")
+        if text is not None:
+            changes[name] = P.parse_value(name, text)
+    return P.from_mapping(changes, base=params)
+
+
+def _run(args):
+    from .manifest import dataset_warnings
+    from .pipeline import Pipeline, run_to_directory
+
+    params = _params_from_args(args)
     progress = None if args.quiet else (lambda message: print(message, file=sys.stderr))
-    result = run_to_directory(args.data, args.out, params=params, progress=progress)
+    dataset = Pipeline(args.data).dataset  # reads the manifest only
+    for line in dataset_warnings(dataset):
+        print(f"ksbcore run: warning: {line}", file=sys.stderr)
+    result = run_to_directory(dataset, args.out, params=params, progress=progress, overwrite=args.overwrite)
     print(f"wrote corrected catalogue, PSF model, stats.ecsv and shear.ecsv to {args.out} "
           f"({len(result.galaxies)} galaxies)")
     for line in _summary(result):
@@ -174,6 +235,7 @@ def _summary(result):
 def _simulate(args):
     try:
         from .simulate import make_sample_data
+        from .simulate.dataset import default_output_dir
     except ImportError as exc:
         raise KsbcoreError(f"ksbcore simulate needs the sim extra (pip install 'ksbcore[sim]'): {exc}") from None
     if args.archival:
@@ -184,12 +246,13 @@ def _simulate(args):
         kwargs = {key: value for key, value in (("seed", args.seed), ("n_pointings", args.pointings))
                   if value is not None}
         say = None if args.quiet else (lambda message: print(message, file=sys.stderr))
-        out = make_archival_exposures(args.out, progress=say, **kwargs)
+        out = make_archival_exposures(args.out, progress=say, overwrite=args.overwrite, **kwargs)
         print(f"wrote simulated archival-format WFPC2 exposures to {out}/raw (NOT HST data)")
         return
     kwargs = {key: value for key, value in (("seed", args.seed), ("n_pointings", args.pointings))
               if value is not None}
-    out = make_sample_data(args.out, progress=not args.quiet, **kwargs)
+    out = args.out if args.out is not None else default_output_dir()
+    out = make_sample_data(out, progress=not args.quiet, overwrite=args.overwrite, **kwargs)
     print(f"wrote the simulated sample data to {out}")
 
 
@@ -205,9 +268,32 @@ def _prepare(args):
 COMMANDS = {"measure": _measure, "run": _run, "simulate": _simulate, "prepare": _prepare}
 
 
+class _Terminated(KeyboardInterrupt):
+    """SIGTERM, handled as SIGINT is: outputs in progress are discarded."""
+
+    def __init__(self, signum):
+        super().__init__(signum)
+        self.signum = signum
+
+
+def _raise_terminated(signum, frame):
+    raise _Terminated(signum)
+
+
 def main(argv=None):
     """Entry point of the ``ksbcore`` console script; returns the exit status."""
     args = _parser().parse_args(argv)
+    previous = None
+    if threading.current_thread() is threading.main_thread():
+        previous = signal.signal(signal.SIGTERM, _raise_terminated)
+    try:
+        return _dispatch(args)
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
+
+
+def _dispatch(args):
     try:
         COMMANDS[args.command](args)
     except KsbcoreError as exc:
@@ -216,9 +302,11 @@ def main(argv=None):
     except (OSError, MemoryError) as exc:
         print(f"ksbcore {args.command}: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
-    except KeyboardInterrupt:
-        print(f"ksbcore {args.command}: interrupted", file=sys.stderr)
-        return 130
+    except KeyboardInterrupt as exc:
+        signum = getattr(exc, "signum", signal.SIGINT)
+        print(f"ksbcore {args.command}: interrupted ({signal.Signals(signum).name}); "
+              "nothing was written in place", file=sys.stderr)
+        return 128 + int(signum)
     except Exception as exc:  # a bug: still one line for the user, the traceback on request
         if os.environ.get("KSBCORE_DEBUG"):
             raise

@@ -96,15 +96,16 @@ def test_prepared_data_set_is_in_the_documented_format(prepared):
     assert kinds == {"M4": "stars", "NGC6572": "stars", "STRIP-01": "galaxies"}
     assert ds.simulated and ds.read_truth() is not None
     strip = ds.field("STRIP-01")
-    for key in ("exptime_s", "gain_e_per_dn", "saturation_dn", "zeropoint_mag", "sky_dn_chip2",
-                "sky_sigma_dn_chip2", "read_noise_e_chip2"):
+    for key in ("exptime_s", "gain_e_per_dn", "saturation_dn", "zeropoint_mag", "sky_dn", "sky_sigma_dn",
+                "read_noise_e", "mag_limit", "detections", "filter", "exposures"):
         assert key in strip.meta, key
-    assert strip.meta["exptime_s"] == 2800.0 and strip.meta["cr_rejected"] and strip.meta["dq"]
+    assert strip.meta["exptime_s"] == 2800.0 and strip.meta["cr_rejected"] and strip.meta["dq_file"]
+    assert strip.meta["n_exposures"] == 2 and strip.meta["filter"] == "F814W"
     images = strip.read_images()
     assert sorted(images) == [2, 3, 4]
     # sky subtracted: the median is ~0; the recorded noise is the images' own
     for chip, image in images.items():
-        assert abs(np.median(image.data)) < 0.2 * strip.meta[f"sky_sigma_dn_chip{chip}"]
+        assert abs(np.median(image.data)) < 0.2 * image.header["SKYSIGMA"]
         assert image.header["SATURATE"] == pytest.approx(strip.meta["saturation_dn"], rel=0.01)
     cat = strip.read_catalogue()
     assert {"x", "y", "chip", "area"} <= set(cat.colnames) and len(cat) > 80
@@ -123,12 +124,15 @@ def test_sky_and_noise_match_the_simulation(prepared):
     # total over the two exposures: sky 20.2 DN, noise (Poisson + 2 read noises) / gain
     sky = STRIP_DETECTOR.sky_dn
     sigma = np.sqrt(sky * STRIP_DETECTOR.gain + 2 * STRIP_DETECTOR.read_noise_e ** 2) / STRIP_DETECTOR.gain
+    images = strip.read_images()
     for chip in (2, 3, 4):
-        assert strip.meta[f"sky_dn_chip{chip}"] == pytest.approx(sky, rel=0.03)
+        header = images[chip].header
+        assert header["SKYLEVEL"] == pytest.approx(sky, rel=0.03)
         # at least the two exposures' noise; up to ~10% more: where one exposure lost a pixel to a
         # cosmic ray (~10% of the pixels with the neighbours) the other counts twice, doubling its variance,
         # and the dense faint galaxies add their light
-        assert sigma <= strip.meta[f"sky_sigma_dn_chip{chip}"] <= 1.15 * sigma
+        assert sigma <= header["SKYSIGMA"] <= 1.15 * sigma
+    assert strip.meta["sky_sigma_dn"] == pytest.approx(np.mean([images[c].header["SKYSIGMA"] for c in images]))
 
 
 def test_star_and_galaxy_selection_against_the_truth(archive, prepared, results):

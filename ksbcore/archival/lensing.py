@@ -41,7 +41,6 @@ from astropy.table import Table
 
 from .. import flags as F
 from .. import wfpc2
-from ..io import write_table
 from ..shear import shear
 from .headers import chip_wcs
 
@@ -224,10 +223,10 @@ def shear_catalogue(galaxies, dataset, small_range=(1.0, 1.5), large_min=1.5, e_
     return table
 
 
-def write_shear_catalogue(result, dataset, out_dir, params):
-    """Write ``shear_catalogue.fits`` for a run (called by the run's writer)."""
+def write_shear_catalogue(result_set, result, dataset, params):
+    """Write ``shear_catalogue.fits`` into a run's result set
+    (:class:`ksbcore.outputs.ResultSet`; called by ``run_to_directory``)."""
     table = shear_catalogue(result.galaxies, dataset, small_range=params.small_range, large_min=params.large_min,
                             e_max=params.e_max, distortion=params.distortion)
-    path = f"{out_dir}/{FILE_NAME}"
-    write_table(table, path)
-    return path
+    result_set.write_table(table, FILE_NAME)
+    return table

@@ -21,7 +21,6 @@ import dataclasses
 import os
 import re
 import shutil
-import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -31,6 +30,7 @@ from astropy.table import Table, vstack
 from .. import flags as F
 from ..errors import DataError
 from ..io import MANIFEST_NAME, write_manifest, write_table
+from ..outputs import ResultSet
 from .classify import classify, stellar_locus
 from .crreject import combine_exposures
 from .detect import DETECT_MINAREA, DETECT_THRESH, detect, sky_and_noise
@@ -51,6 +51,8 @@ SCIENCE_MIN_PX = 400
 #: Largest offset between exposures of one field, arcsec (dithers of a few
 #: pixels are not CR-split pairs: they would need registering first).
 POINTING_TOLERANCE_ARCSEC = 0.5
+#: Opening of a prepared data set's description (how --overwrite recognises one).
+PREPARED_DESCRIPTION = "prepared by ksbcore prepare from"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -371,7 +373,7 @@ def _flag_names(values):
     return np.array([",".join(F.describe(v)) for v in values]) if len(values) else np.zeros(0, "<U1")
 
 
-def _write_field(root, field, index):
+def _write_field(root, field, index, options):
     stem = f"{index:02d}_{field.name}"
     image_rel, cat_rel, det_rel = f"images/{stem}.fits", f"catalogues/{stem}.ecsv", f"catalogues/{stem}_detections.ecsv"
     primary = fits.PrimaryHDU()
@@ -411,7 +413,7 @@ def _write_field(root, field, index):
     entry = {"name": field.name, "kind": field.kind, "image": image_rel, "catalogue": cat_rel,
              "detections": det_rel, "filter": field.filter, "n_exposures": len(field.members),
              "exposures": ",".join(m.rootname for m in field.members),
-             "cr_rejected": len(field.members) > 1, "dq": all(m.dq_path for m in field.members),
+             "cr_rejected": len(field.members) > 1, "dq_file": all(bool(m.dq_path) for m in field.members),
              "exptime_s": float(sum(m.exptime_s for m in field.members)),
              "gain_e_per_dn": float(first.gain_e_per_dn),
              "saturation_dn": float(min(c.header["SATURATE"] for c in field.chips)) if field.chips else 0.0,
@@ -420,12 +422,13 @@ def _write_field(root, field, index):
         entry["pointing"] = field.name
     if np.isfinite(first.zeropoint_mag):
         entry["zeropoint_mag"] = float(first.zeropoint_mag)
-    for c in field.chips:
-        entry[f"sky_dn_chip{c.chip}"] = float(c.sky)
-        entry[f"sky_sigma_dn_chip{c.chip}"] = float(c.noise)
-        entry[f"read_noise_e_chip{c.chip}"] = float(c.header["RDNOISE"])
-    if any(m.simulated for m in field.members):
-        entry["simulated"] = True
+    if field.chips:  # means over the chips; each chip's own in its header (SKYLEVEL, SKYSIGMA, RDNOISE)
+        entry["sky_dn"] = float(np.mean([c.sky for c in field.chips]))
+        entry["sky_sigma_dn"] = float(np.mean([c.noise for c in field.chips]))
+        entry["read_noise_e"] = float(np.mean([c.header["RDNOISE"] for c in field.chips]))
+    entry["mag_limit"] = float(options.mag_limit)
+    entry["detection"] = (f"ksbcore prepare: sep, {options.detect_thresh} sigma on the 3x3-filtered image, "
+                          f"{options.detect_minarea} px, deblended")
     return entry, len(cat)
 
 
@@ -448,54 +451,41 @@ def prepare(paths, out, options=PrepareOptions(), say=print):
     list of FieldProduct
     """
     out = Path(out)
-    inputs = {Path(p).resolve() for p in paths}
-    if out.exists() and not out.is_dir():
-        raise DataError(f"{out}: exists and is not a directory")
-    if (out / MANIFEST_NAME).exists() and not options.overwrite:
-        raise DataError(f"{out}: already holds a data set ({MANIFEST_NAME}); pass --overwrite to replace it")
-    if out.resolve() in inputs or any(out.resolve() in p.parents for p in inputs):
-        raise DataError(f"{out}: would write over the inputs; choose another --out")
     if options.truth is not None and not Path(options.truth).is_file():
         raise DataError(f"{options.truth}: truth table not found")
-    exposures = read_inputs(paths, options.allow_missing_dq)
-    groups = group_exposures(exposures, options.pointing_tolerance_arcsec)
-    fields = [process_field(name, flt, members, options) for (name, flt), members in groups.items()]
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
-    try:
+    with ResultSet(out, kind="ksbcore prepare", overwrite=options.overwrite, inputs=list(paths),
+                   recognise=_is_prepared, record=False) as result_set:  # out checked and locked before work
+        exposures = read_inputs(paths, options.allow_missing_dq)
+        groups = group_exposures(exposures, options.pointing_tolerance_arcsec)
+        fields = [process_field(name, flt, members, options) for (name, flt), members in groups.items()]
+        tmp = result_set.directory
         entries, kept = [], []
         for index, field in enumerate(fields, start=1):
-            entry, n = _write_field(tmp, field, index)
+            entry, n = _write_field(tmp, field, index, options)
             entries.append(entry)
             kept.append(n)
         simulated = any(e.simulated for e in exposures)
         manifest = {"name": f"prepared from {len(exposures)} WFPC2 exposure(s)", "simulated": simulated,
-                    "description": ("prepared by ksbcore prepare from "
-                                    + ("SIMULATED exposures (not HST data)" if simulated else "WFPC2 exposures"))}
+                    "description": PREPARED_DESCRIPTION + (" SIMULATED exposures (not HST data)" if simulated
+                                                           else " WFPC2 exposures")}
         if options.truth is not None:
             (tmp / "truth").mkdir(exist_ok=True)
             shutil.copyfile(options.truth, tmp / "truth" / "shear_truth.ecsv")
             manifest["truth"] = "truth/shear_truth.ecsv"
         manifest["fields"] = entries
         write_manifest(tmp, manifest)
-        _move_into(tmp, out)
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
     for line in summary_lines(exposures, fields, kept, out):
         say(line)
     return fields
 
 
-def _move_into(tmp, out):
-    """Move the written tree into ``out`` file by file (each an atomic rename)."""
-    out.mkdir(parents=True, exist_ok=True)
-    for path in sorted(tmp.rglob("*")):
-        if path.is_file():
-            target = out / path.relative_to(tmp)
-            if target.exists() and not target.is_file():
-                raise DataError(f"{target}: exists and is not a regular file")
-            target.parent.mkdir(parents=True, exist_ok=True)
-            os.replace(path, target)
+def _is_prepared(directory):
+    """True for a data set ``ksbcore prepare`` wrote (which --overwrite may replace)."""
+    manifest = Path(directory) / MANIFEST_NAME
+    try:
+        return manifest.is_file() and PREPARED_DESCRIPTION in manifest.read_text()
+    except (OSError, UnicodeDecodeError):
+        return False
 
 
 def summary_lines(exposures, fields, kept, out):

@@ -42,6 +42,7 @@ from astropy.table import Table, vstack
 from .. import wfpc2
 from ..io import write_table
 from ..moments import measure_moments
+from ..outputs import ResultSet
 from .fields import (DEFAULT_SEED, STAR_FIELDS, STRIP_DETECTOR, STRIP_STATE, SimConfig, _KIND_GALAXIES,
                      _KIND_STARS, _rng, _star_truth, galaxy_profile, galaxy_truth)
 from .dataset import shear_truth
@@ -333,7 +334,7 @@ def _write_exposure(path, primary, chips):
             hdu.header[key] = value
         hdus.append(hdu)
     Path(path).parent.mkdir(parents=True, exist_ok=True)
-    fits.HDUList(hdus).writeto(path, overwrite=True)
+    fits.HDUList(hdus).writeto(path)
 
 
 def _chip_cards(chip, rootname, wcs_cards, data=None, zeropoint=21.66):
@@ -359,7 +360,7 @@ def _fields(n_pointings):
 
 
 def make_archival_exposures(out_dir, seed=DEFAULT_SEED, n_pointings=1, config=ArchivalConfig(), star_fields=True,
-                            psf_grids=None, progress=None):
+                            psf_grids=None, progress=None, overwrite=False):
     """Write the simulated scenes as archival-format WFPC2 exposures.
 
     Parameters
@@ -377,13 +378,20 @@ def make_archival_exposures(out_dir, seed=DEFAULT_SEED, n_pointings=1, config=Ar
         ``(state name, chip) -> PSFGrid`` to reuse (tests); built otherwise.
     progress : callable, optional
         Called with a line per field.
+    overwrite : bool
+        Replace a previous set of simulated exposures in ``out_dir``.
 
     Returns
     -------
     Path
-        ``out_dir``.
+        ``out_dir``, written as one :class:`ksbcore.outputs.ResultSet`.
     """
-    out = Path(out_dir)
+    with ResultSet(out_dir, kind="ksbcore simulate --archival", overwrite=overwrite) as result_set:
+        _make(result_set.directory, seed, n_pointings, config, star_fields, psf_grids, progress)
+    return Path(out_dir)
+
+
+def _make(out, seed, n_pointings, config, star_fields, psf_grids, progress):
     sim = config.sim
     chips = tuple(sim.chips)
     truth_shear = shear_truth(seed, n_pointings, chips, sim.shear_rms)
@@ -434,7 +442,6 @@ def make_archival_exposures(out_dir, seed=DEFAULT_SEED, n_pointings=1, config=Ar
     write_table(truth_shear, out / "truth" / "shear_truth.ecsv")
     write_table(vstack(objects), out / "truth" / "objects.ecsv")
     (out / "README.md").write_text(README.format(seed=seed, n=n_pointings, nexp=config.n_exposures))
-    return out
 
 
 def _truth_rows(target, kind, chip, gal, stars, gx, gy, sx, sy, image_e, wcs_cards, detector, n_exposures):
