@@ -4,7 +4,8 @@ not the repository, on the shipped sample data (issue 9 section 5).
 Python blocks run in a subprocess; bash blocks run line by line in bash,
 except the lines that install software, start a server or take minutes
 (``pip install``, ``panel serve``, ``scripts/test.sh``, ``ksbcore
-simulate``): for those that are ``ksbcore`` commands the command line is
+simulate`` and the archival path that reads its output, ``ksbcore prepare``
+and ``--data prepared``): for those that are ``ksbcore`` commands the command line is
 parsed by the real argument parser, so an option the README names exists.
 The TOML block is checked against the manifest schema with the sample
 data's files, and the README's key tables are the schema's own.
@@ -26,7 +27,7 @@ from ksbcore.manifest import parse_manifest, schema_markdown
 REPO = Path(__file__).resolve().parents[1]
 README = (REPO / "README.md").read_text()
 BLOCKS = re.findall(r"^```(\w+)\n(.*?)^```", README, flags=re.S | re.M)
-NOT_RUN = ("pip install", "panel serve", "scripts/test.sh", "ksbcore simulate")
+NOT_RUN = ("pip install", "panel serve", "scripts/test.sh", "ksbcore simulate", "ksbcore prepare", "--data prepared")
 
 
 def _env():

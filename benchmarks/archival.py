@@ -1,0 +1,107 @@
+"""From the archive to a shear catalogue, on the six simulated Survey-Strip pointings.
+
+    python benchmarks/archival.py [--work DIR] [--pointings 6]
+
+1. ``ksbcore simulate --archival``: the shipped sample data's scenes (same
+   seed: the same galaxies and stars) as two CR-split exposures per field with
+   cosmic rays, hot pixels, saturated stars and DQ files (skipped when
+   ``DIR/sim`` exists);
+2. ``ksbcore prepare`` on them, timed (the goal: under 60 s on 2 cores for 6
+   pointings x 2 exposures);
+3. ``ksbcore run`` on the prepared data set and on the shipped sample data
+   (the curated catalogues of one 2800 s image per pointing), timed;
+4. the figures: the shear of both runs against the input (m, c, chi2), the
+   two runs' per-chip shears against each other, and the completeness and
+   purity of the star and galaxy selection against the simulation's truth.
+
+Timings are wall-clock on a shared machine: other processes' load inflates them.
+"""
+
+import argparse
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+from astropy.table import Table
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from ksbcore.archival import PrepareOptions, prepare  # noqa: E402
+from ksbcore.archival.truth import selection_scores  # noqa: E402
+from ksbcore.pipeline import Params, run_to_directory  # noqa: E402
+from ksbcore.simulate.archival import make_archival_exposures  # noqa: E402
+
+
+def _timed(label, fn):
+    t0, c0 = time.perf_counter(), time.process_time()
+    out = fn()
+    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+    print(f"{label}: {wall:.1f} s wall, {cpu:.1f} s CPU (this process)")
+    return out, wall
+
+
+def _fit_line(name, shear):
+    fit = shear.meta.get("truth_fit")
+    if fit is None:
+        return f"  {name}: no fit ({shear.meta.get('truth_fit_error')})"
+    return (f"  {name}: {fit['n']} chips, chi2 {fit['chi2']:.1f} for {fit['dof']} dof, m = {fit['m']:+.3f} +- "
+            f"{fit['m_err']:.3f}, c = ({fit['c1']:+.4f}, {fit['c2']:+.4f}) +- ({fit['c1_err']:.4f}, "
+            f"{fit['c2_err']:.4f})")
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--work", default="/tmp/ksbcore-archival-benchmark", help="working directory")
+    parser.add_argument("--pointings", type=int, default=6)
+    args = parser.parse_args(argv)
+    work = Path(args.work)
+    sim = work / "sim"
+    if not (sim / "raw").is_dir():
+        _timed(f"simulate --archival ({args.pointings} pointings + 2 star fields)",
+               lambda: make_archival_exposures(sim, n_pointings=args.pointings, progress=print))
+    raw = sorted(str(p) for p in (sim / "raw").glob("*_c0m.fits"))
+    print(f"{len(raw)} exposures, {os.cpu_count()} CPUs")
+    _, t_prepare = _timed("ksbcore prepare", lambda: prepare(
+        raw, work / "prepared", PrepareOptions(truth=str(sim / "truth/shear_truth.ecsv"), overwrite=True)))
+    params = Params()
+    archival, t_run = _timed("ksbcore run (prepared)", lambda: run_to_directory(
+        work / "prepared", work / "results", params, overwrite=True))
+    curated, t_curated = _timed("ksbcore run (shipped sample data, curated catalogues)", lambda: run_to_directory(
+        ROOT / "sample_data", work / "results_curated", params, overwrite=True))
+    print(f"prepare {t_prepare:.1f} s (goal < 60 s) beside run {t_run:.1f} s")
+    print("shear against the input (large galaxies, d,a,i):")
+    print(_fit_line("from the archive", archival.shear))
+    print(_fit_line("curated catalogues", curated.shear))
+    a, c = archival.shear, curated.shear
+    a_key = {(str(r["pointing"]).split("-")[-1], int(r["chip"])): r for r in a}
+    diffs = []
+    for r in c:
+        other = a_key.get((str(r["pointing"]), int(r["chip"])))
+        if other is None:
+            continue
+        for k in ("1", "2"):
+            err = np.hypot(r[f"gamma{k}_err"], other[f"gamma{k}_err"])
+            diffs.append((other[f"gamma{k}"] - r[f"gamma{k}"]) / err)
+    diffs = np.asarray(diffs)
+    print(f"archive - curated per chip and component: {diffs.size} values, mean {diffs.mean():+.2f}, "
+          f"rms {np.sqrt(np.mean(diffs ** 2)):.2f} in units of the errors added in quadrature "
+          "(the two share galaxies, so < 1 is expected)")
+    print(f"galaxies in the shear: archive {int(np.sum(a['n']))}, curated {int(np.sum(c['n']))}")
+    scores = selection_scores(sim, work / "prepared", Table.read(work / "results/stars.fits"),
+                              curated=Table.read(ROOT / "sample_data/truth/galaxies.ecsv"))
+    print("selection against the truth:")
+    print(f"  PSF stars that are true stars: {scores['psf_star_purity']:.3f} of {scores['n_psf_stars']} (goal >= 0.95)")
+    print(f"  true galaxies (d' > 1 px, I < 25, outside the edges and the vignetted strip) detected and kept: "
+          f"{scores['completeness_unmasked']:.3f} of {scores['n_galaxies_scored']} (goal >= 0.90); "
+          f"everywhere {scores['completeness_all']:.3f}")
+    print(f"  of those the curated catalogue has: {scores['completeness_vs_curated']:.3f} of "
+          f"{scores['n_curated_scored']}")
+    print(f"  kept galaxies that are true galaxies: {scores['galaxy_purity']:.3f} of {scores['n_galaxies_kept']}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
