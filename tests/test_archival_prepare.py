@@ -174,8 +174,13 @@ def test_shear_catalogue_positions_shapes_and_weights(archive, results):
     cosd = np.cos(np.deg2rad(np.median(used["dec"])))
     d = np.hypot((used["ra"][:, None] - truth["ra"][None, :]) * cosd, used["dec"][:, None] - truth["dec"][None, :])
     assert np.median(d.min(axis=1)) * 3600 < 0.05  # half a WF pixel
-    # weights: inverse variance, larger for the larger (better measured) galaxies on average
+    # weights: inverse variance with the shape noise (the simulation's intrinsic e has 0.27 per
+    # component, which Gaussian-weighted moments see reduced) and the measurement error, larger on
+    # average for the large (better measured) galaxies
     assert np.all(np.isclose(used["weight"], 1 / used["gamma_err"] ** 2))
+    assert 0.1 < table.meta["SIGMA_SN"] < 0.35
+    small, large = used[used["subsample"] == "small"], used[used["subsample"] == "large"]
+    assert np.median(large["weight"]) > np.median(small["weight"])
 
 
 def test_shear_catalogue_is_readable_by_treecorr(results):

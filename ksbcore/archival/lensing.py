@@ -21,10 +21,11 @@ catalogue (none dropped: unusable ones have ``weight = 0`` and their
     ``gamma1_chip, gamma2_chip`` are the same in chip pixels (x, y).
 ``gamma_err, weight``
     ``gamma_err^2 = (sigma_SN^2 + sigma_i^2) / G^2`` per component: the
-    shape noise ``sigma_SN`` of the subsample (the variance of its ``e``
-    less the mean measurement variance) and the galaxy's measurement error
-    (pixel noise, ``e1_err, e2_err``, scaled by the correction's
-    amplification of the subsample, rms(e_dai) / rms(e_raw)); ``weight =
+    shape noise ``sigma_SN`` (the variance of the large galaxies' ``e``, the
+    best measured, less their mean measurement variance; the corrected ``e``
+    estimates the intrinsic shape at every size) and the galaxy's
+    measurement error (pixel noise, ``e1_err, e2_err``, scaled by the
+    corrections' amplification of its subsample, rms(e_dai) / rms(e_raw)); ``weight =
     1 / gamma_err^2`` (inverse variance), 0 for galaxies outside the shear
     sample (flagged, ``|e| >= e_max``, or in neither subsample).
 
@@ -169,10 +170,13 @@ def shear_catalogue(galaxies, dataset, small_range=(1.0, 1.5), large_min=1.5, e_
     subsample[good & np.asarray(galaxies["small"], bool)] = "small"
     subsample[good & np.asarray(galaxies["large"], bool)] = "large"
     G = np.full(n, np.nan)
-    gamma_err = np.full(n, np.inf)
     meta = {}
     raw_err2 = 0.5 * (np.asarray(galaxies["e1_err"], float) ** 2 + np.asarray(galaxies["e2_err"], float) ** 2) \
         if "e1_err" in galaxies.colnames else np.zeros(n)
+    # measurement variance of each galaxy's corrected e: its pixel-noise error scaled by its subsample's
+    # amplification by the corrections; the shape noise, a property of the galaxies' intrinsic shapes
+    # (which the corrected e estimates at every size), from the best-measured subsample ("large")
+    meas2 = np.full(n, np.nan)
     for name in ("small", "large"):
         rows = subsample == name
         if rows.sum() < 2:
@@ -182,13 +186,18 @@ def shear_catalogue(galaxies, dataset, small_range=(1.0, 1.5), large_min=1.5, e_
                          "flags": np.zeros(rows.sum(), np.int64)}))
         raw = np.hypot(np.asarray(galaxies["e1"], float)[rows], np.asarray(galaxies["e2"], float)[rows])
         amplification = np.sqrt(np.mean(e1[rows] ** 2 + e2[rows] ** 2) / max(np.mean(raw ** 2), 1e-12))
-        meas2 = raw_err2[rows] * amplification ** 2
-        shape_noise2 = max(0.5 * (np.var(e1[rows]) + np.var(e2[rows])) - float(np.nanmean(meas2)), 0.0)
+        meas2[rows] = raw_err2[rows] * amplification ** 2
         G[rows] = s["G"]
-        gamma_err[rows] = np.sqrt(shape_noise2 + np.nan_to_num(meas2, nan=np.inf)) / abs(s["G"])
         meta[f"G_{name}"] = float(s["G"])
-        meta[f"sigma_sn_{name}"] = float(np.sqrt(shape_noise2))
         meta[f"n_{name}"] = int(rows.sum())
+    reference = subsample == "large" if np.sum(subsample == "large") >= 2 else subsample != ""
+    shape_noise2 = 0.0
+    if reference.sum() >= 2:
+        shape_noise2 = max(0.5 * (np.var(e1[reference]) + np.var(e2[reference]))
+                           - float(np.nanmean(meas2[reference])), 0.0)
+    meta["sigma_sn"] = float(np.sqrt(shape_noise2))
+    with np.errstate(invalid="ignore"):
+        gamma_err = np.where(np.isfinite(G), np.sqrt(shape_noise2 + meas2) / np.abs(G), np.inf)
     g1_chip, g2_chip = e1 / G, e2 / G
     ra, dec, matrix = sky_positions(galaxies, _chip_headers(dataset), distortion)
     g1, g2 = _to_sky(np.nan_to_num(g1_chip), np.nan_to_num(g2_chip), matrix)

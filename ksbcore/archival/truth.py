@@ -12,6 +12,7 @@ from astropy.table import Table
 
 from .. import flags as F
 from ..io import load_dataset, read_catalogue
+from ..wfpc2 import VIGNETTED_EDGE_PX
 from .prepare import REJECT_BITS
 
 __all__ = ["match_to_truth", "selection_scores"]
@@ -69,8 +70,6 @@ def selection_scores(simulation, prepared, stars_table=None, dprime_min=1.0, mag
         ``n_galaxies_scored``; ``galaxy_purity`` (kept galaxies that are true
         galaxies), ``n_galaxies_kept``.
     """
-    from ..wfpc2 import VIGNETTED_EDGE_PX
-
     truth = read_catalogue(f"{simulation}/truth/objects.ecsv", required=("x", "y", "chip", "target", "kind"))
     ds = load_dataset(prepared)
     out = {"n_psf_stars": 0, "psf_true": 0, "scored": 0, "found": 0, "scored_unmasked": 0, "found_unmasked": 0,

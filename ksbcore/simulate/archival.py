@@ -40,6 +40,7 @@ from astropy.io import fits
 from astropy.table import Table, vstack
 
 from .. import wfpc2
+from ..archival.headers import DQ_SATURATED, chip_wcs
 from ..io import write_table
 from ..moments import measure_moments
 from ..outputs import ResultSet
@@ -124,8 +125,6 @@ def _chip_wcs_cards(chip, ra0, dec0, pa_deg, shape):
 
 
 def _sky(cards, x, y):
-    from ..archival.headers import chip_wcs
-
     ra, dec = chip_wcs(fits.Header({k: v[0] for k, v in cards.items()})).all_pix2world(x, y, 0)
     return ra, dec
 
@@ -257,8 +256,6 @@ def render_exposures(image_e, detector, seed, field_index, chip, config=Archival
     list of (data_dn, dq, n_cosmic_rays)
         Per exposure: calibrated DN with the sky (float32), DQ bits (int16).
     """
-    from ..archival.headers import DQ_SATURATED
-
     n = int(config.n_exposures)
     t = detector.exptime_s / n
     hot, rate, flagged, bad_column = _defects(image_e.shape, seed, field_index, chip, config)
