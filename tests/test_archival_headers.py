@@ -52,7 +52,13 @@ def test_targname_is_documented_as_absent_from_the_cut_file(real):
 
 
 def test_every_registered_keyword_is_tested_or_explained():
-    assert set(H.KEYWORDS) - set(REAL_VALUES) == {"TARGNAME"}
+    assert set(H.KEYWORDS) - set(REAL_VALUES) == {"TARGNAME", "NCOMBINE"}
+
+
+def test_ncombine_is_absent_from_a_single_exposure(real):
+    primary, extensions = real
+    assert "NCOMBINE" not in primary and "NCOMBINE" not in extensions[0]
+    assert H.read_exposure(TEST0).ncombine == 1
 
 
 def test_dq_bits_are_the_real_headers_counters(real):

@@ -266,3 +266,14 @@ def test_real_test0_goes_through_prepare_and_is_too_small_for_science(tmp_path, 
     assert len(out.splitlines()) <= 24  # one screen
     ds = load_dataset(tmp_path / "t0")
     assert ds.fields[0].kind == "galaxies" and not ds.simulated
+
+
+def test_the_combined_single_image_form_needs_no_cr_rejection(prepared, tmp_path, capsys):
+    # a prepared image is itself a combined WFPC2 image (NCOMBINE = 2): it reads as an archival file
+    image = prepared / load_dataset(prepared).field("STRIP-01").image.relative_to(prepared)
+    assert main(["prepare", str(image), "--out", str(tmp_path / "again"), "--no-dq"]) == 0
+    out = capsys.readouterr().out
+    assert "already combined from 2 exposures" in out and "no cosmic-ray rejection possible" not in out
+    ds = load_dataset(tmp_path / "again")
+    det = Table.read(tmp_path / "again" / ds.fields[0].meta["detections"])
+    assert len(det) and not np.any(det["flags"] & F.NO_CR_REJECTION)

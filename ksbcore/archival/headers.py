@@ -57,6 +57,7 @@ KEYWORDS = {
     "PHOTFLAM": ("SCI", "inverse sensitivity, erg/s/cm^2/A per DN/s (0 when not computed)"),
     "PHOTZPT": ("SCI", "ST magnitude zero point (-21.10)"),
     "BACKGRND": ("SCI", "estimated background level, DN"),
+    "NCOMBINE": ("primary", "exposures already combined into this image (a CR-rejected product; absent: 1)"),
 }
 
 #: Data-quality bits of WFPC2 ``c1m``/``c1f`` files, as the SCI header of
@@ -122,6 +123,7 @@ class Exposure:
     saturation_dn: float
     zeropoint_mag: float
     mode: str
+    ncombine: int
     simulated: bool
     chips: dict
 
@@ -262,7 +264,8 @@ def read_exposure(path, dq_path=None):
         filter="+".join(f for f in filters if f) or "CLEAR",
         exptime_s=_number(head, "EXPTIME", path), expstart_mjd=_number(head, "EXPSTART", path, default=np.nan),
         gain_e_per_dn=_number(head, "ATODGAIN", path), saturation_dn=_number(head, "SATURATE", path, default=4095.0),
-        zeropoint_mag=float(zeropoint), mode=str(head.get("MODE", "FULL")).strip().upper(), simulated=bool(head.get("SIMULATE", False)),
+        zeropoint_mag=float(zeropoint), mode=str(head.get("MODE", "FULL")).strip().upper(),
+        ncombine=int(_number(head, "NCOMBINE", path, default=1)), simulated=bool(head.get("SIMULATE", False)),
         chips={c: ChipHeader(c, data, dq.get(c), header) for c, (data, header) in chips.items()})
 
 

@@ -240,7 +240,7 @@ def _process_chip(members, chip, options):
     if np.isfinite(first.zeropoint_mag):
         with np.errstate(invalid="ignore"):
             flags |= np.where(~(np.asarray(detections["mag"], float) < options.mag_limit), F.FAINT, 0)
-    if len(members) == 1:
+    if len(members) == 1 and first.ncombine < 2:
         flags |= F.NO_CR_REJECTION
     if first.chips[chip].dq is None:
         flags |= F.NO_DQ_FILE
@@ -306,7 +306,7 @@ def _output_header(members, chip, sky, noise, result):
         h["CTYPE1"], h["CTYPE2"] = "RA---TAN", "DEC--TAN"
     h["BUNIT"] = ("DN", "in the total exposure time, sky subtracted")
     h["EXPTIME"] = (result.exptime_s, "total exposure time, s")
-    h["NCOMBINE"] = (len(members), "exposures combined")
+    h["NCOMBINE"] = (sum(m.ncombine for m in members), "exposures combined")
     h["ATODGAIN"] = (first.gain_e_per_dn, "electrons per DN")
     h["RDNOISE"] = (result.read_noise_dn * first.gain_e_per_dn, "read noise of the sum, e-")
     h["SKYLEVEL"] = (sky, "sky subtracted, DN")
@@ -413,7 +413,7 @@ def _write_field(root, field, index, options):
     entry = {"name": field.name, "kind": field.kind, "image": image_rel, "catalogue": cat_rel,
              "detections": det_rel, "filter": field.filter, "n_exposures": len(field.members),
              "exposures": ",".join(m.rootname for m in field.members),
-             "cr_rejected": len(field.members) > 1, "dq_file": all(bool(m.dq_path) for m in field.members),
+             "cr_rejected": len(field.members) > 1 or first.ncombine > 1, "dq_file": all(bool(m.dq_path) for m in field.members),
              "exptime_s": float(sum(m.exptime_s for m in field.members)),
              "gain_e_per_dn": float(first.gain_e_per_dn),
              "saturation_dn": float(min(c.header["SATURATE"] for c in field.chips)) if field.chips else 0.0,
@@ -507,7 +507,10 @@ def summary_lines(exposures, fields, kept, out):
         lines.append(f"    {kinds.size} detections: {np.sum(kinds == 'star')} stars, {np.sum(kinds == 'galaxy')} "
                      f"galaxies, {np.sum(kinds == 'artefact')} artefacts; {n_kept} in the catalogue; "
                      f"{100 * area:.0f}% of the area masked; {locus}")
-        if len(field.members) == 1:
+        if len(field.members) == 1 and field.members[0].ncombine > 1:
+            lines.append(f"    one image, already combined from {field.members[0].ncombine} exposures "
+                         "(NCOMBINE): no cosmic-ray rejection needed")
+        elif len(field.members) == 1:
             lines.append(f"    warning: one exposure ({field.members[0].rootname}): no cosmic-ray rejection "
                          "possible; objects flagged NO_CR_REJECTION")
         if not all(m.dq_path for m in field.members):
