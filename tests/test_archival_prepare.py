@@ -61,6 +61,8 @@ def test_simulated_exposures_are_archival_wfpc2(archive):
             primary = hdul[0].header
             assert primary["SIMULATE"] is True and primary["FILETYPE"] == "SCI"
             for key, (where, _) in H.KEYWORDS.items():
+                if key == "NCOMBINE":  # single exposures do not carry it, as U2EQ0201T does not
+                    continue
                 header = primary if where == "primary" else hdul[1].header
                 assert key in header, (path.name, key)
             assert [h.header["DETECTOR"] for h in hdul[1:]] == [2, 3, 4]
