@@ -2,14 +2,19 @@
 
 ``ksbcore measure IMAGE CATALOGUE -o OUT``
     Weighted moments (eq:centroid, eq:iij_def, eq:jij_def) of every catalogue
-    object on its chip; writes one row per input object, in input order.
+    object on its chip, measured as ``ksbcore run`` measures a field (sky
+    subtracted, pixel noise estimated: :func:`ksbcore.measure.measure_field`);
+    writes one row per input object, in input order.
 ``ksbcore run [--data DIR] --out DIR [--params FILE.toml] [--param NAME=VALUE ...] [--NAME VALUE ...]``
     The whole RRG chain on a data set (the shipped sample data by default),
     with any parameter of :class:`ksbcore.params.Params` (later sources win:
-    the file, then ``--param``, then ``--NAME``).
-``ksbcore simulate [--out DIR] [--archival]``
+    the file, then ``--param``, then ``--NAME``); ``--scheduler ADDRESS`` or
+    ``--workers N`` run the pointings on a dask cluster (:mod:`ksbcore.distributed`).
+``ksbcore simulate [--out DIR] [--archival] [--survey --pointings N]``
     Regenerate the simulated WFPC2 sample data (needs the ``sim`` extra);
-    ``--archival`` writes the same scenes as archival-format exposures.
+    ``--archival`` writes the same scenes as archival-format exposures;
+    ``--survey`` a survey of N pointings reusing a data set's pixels
+    (:mod:`ksbcore.simulate.survey`).
 ``ksbcore prepare RAW... --out DIR``
     Archival WFPC2 exposures (with their data-quality files) to a data set
     (:mod:`ksbcore.archival`).
@@ -19,16 +24,25 @@ internal error, whose traceback ``KSBCORE_DEBUG=1`` shows), never a traceback.
 """
 
 import argparse
+import contextlib
 import os
 import signal
 import sys
 import threading
+import warnings
 
 import numpy as np
 
 from . import __version__
+from . import instrument
 from . import params as P
+from .diagnostics import weight_rule_rrg
 from .errors import DataError, KsbcoreError
+from .io import check_on_image, read_catalogue, read_chip_images, write_table
+from .manifest import dataset_warnings
+from .measure import measure_field
+from .outputs import check_output_path
+from .pipeline import Pipeline, run_to_directory
 
 EXIT_USAGE = 2
 
@@ -53,7 +67,8 @@ def _parser():
                          help="use the paper's rule omega = max(OMEGA, sqrt(area/pi)) from the "
                               "catalogue's area column")
     measure.add_argument("--noise", type=float, default=None,
-                         help="pixel noise sigma (image units) for e1_err, e2_err")
+                         help="pixel noise sigma (image units) for e1_err, e2_err (default: each chip's "
+                              "robust estimate, as ksbcore run)")
     measure.add_argument("--one-based", action="store_true",
                          help="catalogue positions are 1-based (SExtractor, IRAF, FOCAS): subtract 1")
     measure.add_argument("--overwrite", action="store_true", help="replace an existing output file")
@@ -67,6 +82,12 @@ def _parser():
     run.add_argument("--overwrite", action="store_true",
                      help="replace a previous ksbcore run result in --out (never other files)")
     run.add_argument("--quiet", action="store_true", help="no progress messages")
+    cluster = run.add_mutually_exclusive_group()
+    cluster.add_argument("--scheduler", metavar="ADDRESS", default=None,
+                         help="send the per-pointing work to a running dask.distributed scheduler "
+                              "(e.g. tcp://127.0.0.1:8786; needs the distributed extra)")
+    cluster.add_argument("--workers", metavar="N", type=int, default=None,
+                         help="start a local dask cluster of N worker processes for the per-pointing work")
     _add_parameter_options(run)
 
     simulate = sub.add_parser("simulate", help="regenerate the simulated WFPC2 sample data",
@@ -80,6 +101,11 @@ def _parser():
     simulate.add_argument("--seed", type=int, default=None, help="random seed (default: the sample data's seed)")
     simulate.add_argument("--pointings", type=int, default=None,
                           help="number of Survey-Strip-like pointings (default: as shipped; 28 is the full strip)")
+    simulate.add_argument("--survey", action="store_true",
+                          help="instead of rendering, write a survey of --pointings pointings (default 200) that "
+                               "reuse the images, catalogues and star fields of --base (no new pixels; for "
+                               "throughput measurements, see ksbcore.simulate.survey); needs --out")
+    simulate.add_argument("--base", default=None, help="with --survey: the data set reused (default the sample data)")
     simulate.add_argument("--quiet", action="store_true", help="no progress bar")
     simulate.add_argument("--archival", action="store_true",
                           help="write the scenes as archival-format WFPC2 exposures (CR-split pairs with cosmic "
@@ -115,11 +141,8 @@ def _add_prepare(sub):
 
 
 def _measure(args):
-    from .io import check_on_image, read_catalogue, read_chip_images, write_table
-    from .moments import measure_moments
-    from .outputs import check_output_path
-    from astropy.table import vstack
-
+    """The field measurement of ``ksbcore run`` (:func:`ksbcore.measure.measure_field`:
+    sky subtracted, noise estimated) with the pipeline's weight rule."""
     if args.noise is not None and not (np.isfinite(args.noise) and args.noise >= 0):
         raise DataError(f"--noise {args.noise}: must be a finite pixel noise sigma >= 0")
     if not (np.isfinite(args.omega) and args.omega > 0):
@@ -129,27 +152,16 @@ def _measure(args):
     images = read_chip_images(args.image)
     catalogue = read_catalogue(args.catalogue, one_based=args.one_based)
     check_on_image(catalogue, images, args.catalogue)
-    chips = (np.asarray(catalogue["chip"]) if "chip" in catalogue.colnames
-             else np.full(len(catalogue), next(iter(images))))
+    if "chip" not in catalogue.colnames:
+        catalogue["chip"] = np.full(len(catalogue), next(iter(images)))
     if args.omega_from_area:
         if "area" not in catalogue.colnames:
             raise DataError(f"{args.catalogue}: --omega-from-area needs an area column")
-        omega = np.maximum(args.omega, np.sqrt(np.asarray(catalogue["area"], float) / np.pi))
+        omega = weight_rule_rrg(catalogue["area"], args.omega)  # a missing area gets --omega
     else:
         omega = np.full(len(catalogue), args.omega)
-    pieces, order = [], []
-    for number, image in images.items():
-        rows = np.flatnonzero(chips == number)
-        if rows.size == 0:
-            continue
-        variance = None if args.noise is None else args.noise ** 2
-        table = measure_moments(image.data, catalogue["x"][rows], catalogue["y"][rows], omega[rows],
-                                variance=variance)
-        table.add_column(np.full(rows.size, number), name="chip", index=0)
-        pieces.append(table)
-        order.append(rows)
-    result = vstack(pieces)
-    result = result[np.argsort(np.concatenate(order), kind="stable")]
+    result = measure_field(images, catalogue, omega, args.catalogue, noise=args.noise)
+    result = result[["chip", *(c for c in result.colnames if c != "chip")]]
     write_table(result, args.out, inputs=inputs, overwrite=args.overwrite)
     print(f"measured {len(result)} objects, {int(np.sum(result['flags'] != 0))} flagged -> {args.out}")
 
@@ -196,15 +208,20 @@ def _params_from_args(args):
 
 
 def _run(args):
-    from .manifest import dataset_warnings
-    from .pipeline import Pipeline, run_to_directory
-
     params = _params_from_args(args)
     progress = None if args.quiet else (lambda message: print(message, file=sys.stderr))
     dataset = Pipeline(args.data).dataset  # reads the manifest only
     for line in dataset_warnings(dataset):
         print(f"ksbcore run: warning: {line}", file=sys.stderr)
-    result = run_to_directory(dataset, args.out, params=params, progress=progress, overwrite=args.overwrite)
+    with contextlib.ExitStack() as stack:
+        pointing_map = None
+        if args.scheduler is not None or args.workers is not None:
+            from .distributed import PointingMapper, connect
+
+            client = stack.enter_context(connect(args.scheduler, args.workers, say=progress or (lambda m: None)))
+            pointing_map = PointingMapper(client, progress=False if args.quiet else None)
+        result = run_to_directory(dataset, args.out, params=params, progress=progress, overwrite=args.overwrite,
+                                  pointing_map=pointing_map)
     print(f"wrote corrected catalogue, PSF model, stats.ecsv and shear.ecsv to {args.out} "
           f"({len(result.galaxies)} galaxies)")
     for line in _summary(result):
@@ -214,13 +231,13 @@ def _run(args):
 def _summary(result):
     """A few lines a user checks first: the stars behind the PSF model and,
     with a truth table, the recovered shear against the input."""
-    import numpy as np
-
     lines = []
     for field, stars in result.stars.items():
         chips = np.asarray(stars["chip"])
         selected = np.asarray(stars["selected"], bool)
-        per_chip = ", ".join(f"WF{c}: {int(np.sum(selected & (chips == c)))}" for c in result.params.chips)
+        camera = instrument.get(result.meta.get("instrument", "WFPC2"))
+        per_chip = ", ".join(f"{camera.chip_name(c)}: {int(np.sum(selected & (chips == c)))}"
+                             for c in result.params.chips)
         lines.append(f"  stars {field}: {int(selected.sum())} of {len(stars)} selected ({per_chip})")
     fit, problem = result.shear.meta.get("truth_fit"), result.shear.meta.get("truth_fit_error")
     if fit is not None:
@@ -233,6 +250,9 @@ def _summary(result):
 
 
 def _simulate(args):
+    if args.survey:
+        _survey(args)
+        return
     try:
         from .simulate import make_sample_data
         from .simulate.dataset import default_output_dir
@@ -254,6 +274,16 @@ def _simulate(args):
     out = args.out if args.out is not None else default_output_dir()
     out = make_sample_data(out, progress=not args.quiet, overwrite=args.overwrite, **kwargs)
     print(f"wrote the simulated sample data to {out}")
+
+
+def _survey(args):
+    from .simulate.survey import make_survey
+
+    if args.out is None:
+        raise KsbcoreError("ksbcore simulate --survey: give --out (a new directory)")
+    n = 200 if args.pointings is None else args.pointings
+    out = make_survey(args.out, n, base=args.base, overwrite=args.overwrite)
+    print(f"wrote a survey of {n} pointings (reusing {args.base or 'the sample data'}) to {out}")
 
 
 def _prepare(args):
@@ -287,10 +317,21 @@ def main(argv=None):
     if threading.current_thread() is threading.main_thread():
         previous = signal.signal(signal.SIGTERM, _raise_terminated)
     try:
-        return _dispatch(args)
+        with warnings.catch_warnings():
+            warnings.showwarning = _one_line_warning(args.command)
+            return _dispatch(args)
     finally:
         if previous is not None:
             signal.signal(signal.SIGTERM, previous)
+
+
+def _one_line_warning(command):
+    """Warnings from ksbcore or the libraries under it, one line each (no source
+    line, no file path of the library)."""
+    def show(message, category, filename, lineno, file=None, line=None):
+        text = " ".join(str(message).split())
+        print(f"ksbcore {command}: warning: {category.__name__}: {text}", file=file or sys.stderr)
+    return show
 
 
 def _dispatch(args):

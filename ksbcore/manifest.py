@@ -26,15 +26,16 @@ from pathlib import Path, PurePath
 
 from astropy.io import fits
 
+from . import instrument
 from .errors import DataError
 
 __all__ = ["Key", "TOP_KEYS", "FIELD_KEYS", "FIELD_KINDS", "INSTRUMENTS", "parse_manifest",
            "dataset_warnings", "schema_markdown", "SATURATION_KEYWORDS"]
 
 FIELD_KINDS = ("stars", "model_psf", "galaxies")
-#: Instruments a data set may name (``instrument`` key); the Instrument
-#: interface of the pipeline adds to this list.
-INSTRUMENTS = ("WFPC2",)
+#: Instruments a data set may name (``instrument`` key): those registered
+#: with :func:`ksbcore.instrument.register` (asked when a manifest is read).
+INSTRUMENTS = instrument.names
 #: Header keywords that may give an image's saturation level (image units).
 SATURATION_KEYWORDS = ("SATURATE", "SATLEVEL", "ATODSAT")
 
@@ -45,7 +46,8 @@ class Key:
 
     ``type`` is one of ``"str"``, ``"bool"``, ``"number"`` (int or float,
     finite), ``"int"``, ``"path"`` (a string, resolved against the data set's
-    directory), ``"choice"`` (a string among ``choices``).  ``kinds`` limits
+    directory), ``"choice"`` (a string among ``choices``, a tuple or a callable
+    returning one).  ``kinds`` limits
     a field key to fields of those kinds (empty: every kind).  ``results``
     says whether the value changes ksbcore's numbers; ``reads`` what reads it.
     """
@@ -55,7 +57,11 @@ class Key:
     doc: str
     required: bool = False
     default: object = None
-    choices: tuple = ()
+    choices: object = ()
+
+    def allowed(self):
+        """The allowed values of a ``"choice"`` key."""
+        return tuple(self.choices()) if callable(self.choices) else tuple(self.choices)
     kinds: tuple = ()
     results: bool = False
     reads: str = "recorded as metadata only"
@@ -153,8 +159,9 @@ def _check_value(key, value, where, directory):
     if not isinstance(value, str):
         hint = ' (quote it: "01")' if key.name == "pointing" else ""
         fail(("a string" if key.type != "path" else "a string (a path)") + hint)
-    if key.type == "choice" and value not in key.choices:
-        raise DataError(f"{where}: key {key.name} {value!r} is not allowed (expected one of {', '.join(key.choices)})")
+    if key.type == "choice" and value not in key.allowed():
+        raise DataError(f"{where}: key {key.name} {value!r} is not allowed (expected one of "
+                        f"{', '.join(key.allowed())})")
     if key.type == "str" and key.name == "name" and not value.strip():
         fail("a non-empty string")
     if key.type == "path":
@@ -272,7 +279,8 @@ def dataset_warnings(dataset):
     saturation keyword (:data:`SATURATION_KEYWORDS`) in its image's headers
     keeps its saturated stars in the PSF model (on the sample data, 627
     instead of 477 M4 stars).  Reads image headers only.  For the CLI (which
-    prints them) and the dashboard.
+    prints them) and the dashboard.  Also a galaxy field whose pointing the
+    truth table lacks (reads the truth table).
     """
     lines = list(getattr(dataset, "warnings", ()))
     for spec in dataset.fields:
@@ -287,6 +295,28 @@ def dataset_warnings(dataset):
             lines.append(f"{dataset.path / 'dataset.toml'}: field {spec.name} has no saturation_dn and its image "
                          f"no {'/'.join(SATURATION_KEYWORDS)} keyword: saturated stars are not rejected "
                          "from the PSF model")
+    lines += _truth_warnings(dataset)
+    return lines
+
+
+def _truth_warnings(dataset):
+    """Galaxy fields whose pointing label the truth table lacks (their input
+    shear would silently be NaN, e.g. pointing "1" against a truth's "01")."""
+    if dataset.truth is None:
+        return []
+    try:
+        truth = dataset.read_truth()
+    except DataError:
+        return []  # reported as an error when the shear is compared
+    known = sorted({str(p) for p in truth["pointing"]})
+    lines = []
+    for spec in dataset.fields:
+        if spec.kind == "galaxies":
+            label = spec.meta.get("pointing", spec.name)
+            if label not in known:
+                shown = ", ".join(repr(k) for k in known[:6]) + (", ..." if len(known) > 6 else "")
+                lines.append(f"{dataset.path / 'dataset.toml'}: field {spec.name}: key pointing {label!r} is not in "
+                             f"the truth table {dataset.truth.name} (has {shown}): no input shear for it")
     return lines
 
 
@@ -295,7 +325,7 @@ def _default_text(value):
         return ""
     if isinstance(value, bool):
         return f"`{str(value).lower()}`"
-    if value == "" or value in INSTRUMENTS:
+    if value == "" or value in INSTRUMENTS():
         return f'`"{value}"`'
     return str(value)  # a description, e.g. "the field's name"
 
@@ -306,7 +336,7 @@ def schema_markdown():
         head = "| key | type | default | changes results | read by | meaning |\n|---|---|---|---|---|---|"
         lines = [head]
         for k in keys:
-            kind = k.type if k.type != "choice" else " / ".join(f"`{c}`" for c in k.choices)
+            kind = k.type if k.type != "choice" else " / ".join(f"`{c}`" for c in k.allowed())
             default = "**required**" if k.required else _default_text(k.default)
             where = f" ({', '.join(k.kinds)} only)" if field and k.kinds else ""
             lines.append(f"| `{k.name}` | {kind}{where} | {default} | {'yes' if k.results else ''} | "

@@ -29,7 +29,7 @@ from astropy.table import Table, vstack
 
 from .. import flags as F
 from ..errors import DataError
-from ..io import MANIFEST_NAME, write_manifest, write_table
+from ..io import load_dataset, write_manifest, write_table
 from ..outputs import ResultSet
 from .classify import classify, stellar_locus
 from .crreject import combine_exposures
@@ -51,8 +51,6 @@ SCIENCE_MIN_PX = 400
 #: Largest offset between exposures of one field, arcsec (dithers of a few
 #: pixels are not CR-split pairs: they would need registering first).
 POINTING_TOLERANCE_ARCSEC = 0.5
-#: Opening of a prepared data set's description (how --overwrite recognises one).
-PREPARED_DESCRIPTION = "prepared by ksbcore prepare from"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -453,8 +451,9 @@ def prepare(paths, out, options=PrepareOptions(), say=print):
     out = Path(out)
     if options.truth is not None and not Path(options.truth).is_file():
         raise DataError(f"{options.truth}: truth table not found")
-    with ResultSet(out, kind="ksbcore prepare", overwrite=options.overwrite, inputs=list(paths),
-                   recognise=_is_prepared, record=False) as result_set:  # out checked and locked before work
+    # checked and locked before any work; written as one unit (ksbcore.outputs.ResultSet)
+    with ResultSet(out, kind="ksbcore prepare", overwrite=options.overwrite, inputs=paths,
+                   recognise=_is_prepared_dataset, record=False) as result_set:
         exposures = read_inputs(paths, options.allow_missing_dq)
         groups = group_exposures(exposures, options.pointing_tolerance_arcsec)
         fields = [process_field(name, flt, members, options) for (name, flt), members in groups.items()]
@@ -466,8 +465,8 @@ def prepare(paths, out, options=PrepareOptions(), say=print):
             kept.append(n)
         simulated = any(e.simulated for e in exposures)
         manifest = {"name": f"prepared from {len(exposures)} WFPC2 exposure(s)", "simulated": simulated,
-                    "description": PREPARED_DESCRIPTION + (" SIMULATED exposures (not HST data)" if simulated
-                                                           else " WFPC2 exposures")}
+                    "description": (_PREPARED + ("SIMULATED exposures (not HST data)" if simulated
+                                                 else "WFPC2 exposures"))}
         if options.truth is not None:
             (tmp / "truth").mkdir(exist_ok=True)
             shutil.copyfile(options.truth, tmp / "truth" / "shear_truth.ecsv")
@@ -479,12 +478,14 @@ def prepare(paths, out, options=PrepareOptions(), say=print):
     return fields
 
 
-def _is_prepared(directory):
-    """True for a data set ``ksbcore prepare`` wrote (which --overwrite may replace)."""
-    manifest = Path(directory) / MANIFEST_NAME
+_PREPARED = "prepared by ksbcore prepare from "
+
+
+def _is_prepared_dataset(directory):
+    """True for a data set this command wrote (``--overwrite`` may replace it; nothing else)."""
     try:
-        return manifest.is_file() and PREPARED_DESCRIPTION in manifest.read_text()
-    except (OSError, UnicodeDecodeError):
+        return load_dataset(directory).description.startswith(_PREPARED)
+    except DataError:
         return False
 
 
