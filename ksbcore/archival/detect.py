@@ -69,8 +69,10 @@ def detect(image, noise, mask=None, exptime_s=1.0, zeropoint_mag=np.nan, thresh=
     ----------
     image : ndarray
         Sky-subtracted DN, ``image[y, x]``; masked pixels may hold anything.
-    noise : float
-        Pixel noise rms, DN.
+    noise : float or ndarray
+        Pixel noise rms, DN: one value, or one per pixel (where a cosmic ray
+        took a pixel from one exposure, the other counts alone and its noise
+        is larger), so the threshold follows the noise.
     mask : ndarray of bool, optional
         Pixels not to detect on (bad, no data).
     exptime_s, zeropoint_mag : float
@@ -92,9 +94,14 @@ def detect(image, noise, mask=None, exptime_s=1.0, zeropoint_mag=np.nan, thresh=
     _need_sep()
     data = np.ascontiguousarray(np.where(np.isfinite(image), image, 0.0), dtype=np.float64)
     m = None if mask is None else np.ascontiguousarray(mask, dtype=bool)
-    if not (noise > 0):
-        return _empty(), np.zeros(data.shape, np.int32)
-    objects, segmap = sep.extract(data, thresh, err=float(noise), mask=m, minarea=minarea,
+    if np.ndim(noise) == 0:
+        if not (noise > 0):
+            return _empty(), np.zeros(data.shape, np.int32)
+        err = float(noise)
+    else:
+        err = np.ascontiguousarray(np.where(np.isfinite(noise) & (noise > 0), noise, np.nanmax(noise)),
+                                   dtype=np.float64)
+    objects, segmap = sep.extract(data, thresh, err=err, mask=m, minarea=minarea,
                                   deblend_nthresh=32, deblend_cont=0.005, clean=True, segmentation_map=True)
     if len(objects) == 0:
         return _empty(), segmap
@@ -102,7 +109,7 @@ def detect(image, noise, mask=None, exptime_s=1.0, zeropoint_mag=np.nan, thresh=
     a, b = np.maximum(objects["a"].astype(float), 0.5), np.maximum(objects["b"].astype(float), 0.5)
     kron, kflag = sep.kron_radius(data, x, y, a, b, theta, 6.0, mask=m)
     kron = np.where(np.isfinite(kron) & (kron > 0), kron, 2.5)
-    flux, flux_err, fflag = sep.sum_ellipse(data, x, y, a, b, theta, 2.5 * np.maximum(kron, 1.4), err=float(noise),
+    flux, flux_err, fflag = sep.sum_ellipse(data, x, y, a, b, theta, 2.5 * np.maximum(kron, 1.4), err=err,
                                             mask=m, subpix=1)
     r50, rflag = sep.flux_radius(data, x, y, 6.0 * a, 0.5, normflux=np.where(flux > 0, flux, 1.0), mask=m, subpix=5)
     sharp = _sharpness(data, objects["xpeak"], objects["ypeak"])

@@ -208,10 +208,15 @@ def _combine_chip(members, chip):
 def _process_chip(members, chip, options):
     first = members[0]
     result, saturated = _combine_chip(members, chip)
-    sky, noise = sky_and_noise(result.data, mask=result.no_data | saturated)
+    n_exp = len(members)
+    sky, noise = sky_and_noise(result.data, mask=result.no_data | saturated | (result.n_used < n_exp))
+    if not np.isfinite(sky):
+        sky, noise = sky_and_noise(result.data, mask=result.no_data | saturated)
     if not np.isfinite(sky):
         raise DataError(f"{first.path}: chip {chip} has no usable pixels")
     image = _fill_bad(result.data - sky, result.no_data)
+    # the threshold is in units of the noise where every exposure counts (sep's matched filter with a
+    # per-pixel noise map detected fewer of the simulation's galaxies than this)
     detections, segmentation = detect(image, noise, mask=result.no_data, exptime_s=result.exptime_s,
                                       zeropoint_mag=first.zeropoint_mag, thresh=options.detect_thresh,
                                       minarea=options.detect_minarea)
@@ -308,7 +313,7 @@ def _output_header(members, chip, sky, noise, result):
     h["ATODGAIN"] = (first.gain_e_per_dn, "electrons per DN")
     h["RDNOISE"] = (result.read_noise_dn * first.gain_e_per_dn, "read noise of the sum, e-")
     h["SKYLEVEL"] = (sky, "sky subtracted, DN")
-    h["SKYSIGMA"] = (noise, "pixel noise rms, DN")
+    h["SKYSIGMA"] = (noise, "pixel noise rms (all exposures used), DN")
     h["SATURATE"] = (len(members) * first.saturation_dn - sky, "saturation of this image, DN")
     h["FILTNAM1"] = first.filter
     h["ROOTNAME"] = ",".join(m.rootname for m in members)[:68]
