@@ -118,6 +118,13 @@ FIELD_KEYS = (
     Key("radial_astig_waves", "number", "Simulator: radial astigmatism, waves."),
     Key("astig_z5_waves", "number", "Simulator: Zernike 5 astigmatism, waves."),
     Key("astig_z6_waves", "number", "Simulator: Zernike 6 astigmatism, waves."),
+    Key("detections", "path", "`ksbcore prepare`: every detection of the field with its class (star, galaxy, "
+        "artefact) and the flags saying why it was kept, masked or rejected."),
+    Key("filter", "str", "`ksbcore prepare`: the filter (header FILTNAM1)."),
+    Key("exposures", "str", "`ksbcore prepare`: the exposures combined (ROOTNAMEs)."),
+    Key("n_exposures", "int", "`ksbcore prepare`: how many exposures were combined."),
+    Key("cr_rejected", "bool", "`ksbcore prepare`: whether cosmic rays were rejected (false for one exposure)."),
+    Key("dq_file", "bool", "`ksbcore prepare`: whether data-quality files masked bad pixels."),
 )
 
 _TOP = {k.name: k for k in TOP_KEYS}

@@ -41,6 +41,7 @@ from . import products
 from . import psfmodel
 from . import strategies
 from .cache import LRUCache
+from .archival.lensing import write_shear_catalogue
 from .errors import DataError
 from .io import Dataset, load_dataset, sample_data_path
 from .measure import measure_field, sky_and_noise
@@ -364,7 +365,9 @@ def run_to_directory(data, out, params=Params(), progress=None, overwrite=False,
 
     The products (:func:`ksbcore.outputs.write_run_products`: galaxies.fits,
     stars.fits, psf_model.ecsv, psf_coefficients.ecsv, stats.ecsv,
-    shear.ecsv) are written as one :class:`ksbcore.outputs.ResultSet`:
+    shear.ecsv) and the per-galaxy shear catalogue
+    (:func:`ksbcore.archival.lensing.write_shear_catalogue`) are written as
+    one :class:`ksbcore.outputs.ResultSet`:
     ``out`` is locked and checked before any work, and appears complete or
     not at all.
 
@@ -406,4 +409,5 @@ def run_to_directory(data, out, params=Params(), progress=None, overwrite=False,
         result = pipe.run(params)
         say(f"writing results to {out}")
         write_run_products(result_set, result, result.params)  # the parameters used (Pipeline.resolve)
+        write_shear_catalogue(result_set, result, pipe.dataset, result.params)
     return result
