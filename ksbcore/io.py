@@ -28,7 +28,7 @@ Data sets
         kind = "stars"                     # "stars", "model_psf" or "galaxies"
         image = "stars/m4.fits"            # relative to the directory
         catalogue = "stars/m4.ecsv"
-        focus_um = -1.5                    # any other keys are kept as metadata
+        focus_um = -1.5                    # every key: ksbcore.manifest (README "Data sets")
 
         [[fields]]
         name = "p01"
@@ -39,6 +39,7 @@ Data sets
 """
 
 import dataclasses
+import json
 import os
 import tomllib
 import warnings
@@ -47,11 +48,13 @@ from pathlib import Path
 import numpy as np
 from astropy.io import fits
 from astropy.table import Table
+from astropy.utils.exceptions import AstropyUserWarning
 
+from . import outputs
 from .errors import DataError
+from .manifest import FIELD_KINDS, parse_manifest
 
 MANIFEST_NAME = "dataset.toml"
-FIELD_KINDS = ("stars", "model_psf", "galaxies")
 # Header keywords that carry the chip number, in order of preference.
 CHIP_KEYWORDS = ("DETECTOR", "CHIP", "CCDCHIP")
 # Lossy tile compression quantisation: noise sigma / q.  q = 64 keeps the
@@ -110,6 +113,17 @@ def _image_data(hdu, path, where):
     return data
 
 
+def _has_pixels(hdu, path):
+    """True if an image HDU holds pixels; DataError if they cannot be read
+    (a truncated file: the header promises more data than the file holds)."""
+    try:
+        return hdu.data is not None and hdu.data.size > 0
+    except (OSError, ValueError, TypeError, IndexError) as exc:
+        where = f"HDU {hdu.name}" if hdu.name else "an HDU"
+        raise DataError(f"{path}: {where} cannot be read, the file is truncated or corrupt "
+                        f"({_first_line(exc)})") from None
+
+
 def read_chip_images(path, chip=None):
     """Read the chip images of one exposure.
 
@@ -134,8 +148,17 @@ def read_chip_images(path, chip=None):
         missing (several images, none labelled) or repeated.
     """
     path = os.fspath(path)
+    with warnings.catch_warnings():
+        # astropy warns (several lines) about truncated or odd files; what cannot
+        # be read becomes one DataError below, what can is read as it is
+        warnings.simplefilter("ignore", AstropyUserWarning)
+        warnings.simplefilter("ignore", fits.verify.VerifyWarning)
+        return _read_chip_images(path, chip)
+
+
+def _read_chip_images(path, chip):
     with _open_fits(path) as hdul:
-        hdus = [h for h in hdul if h.is_image and h.data is not None and h.data.size > 0]
+        hdus = [h for h in hdul if h.is_image and _has_pixels(h, path)]
         sci = [h for h in hdus if h.name == "SCI"]
         hdus = sci or hdus
         if not hdus:
@@ -156,13 +179,15 @@ def read_chip_images(path, chip=None):
     return images
 
 
-def write_chip_images(path, images, header=None, compress=False):
+def write_chip_images(path, images, header=None, compress=False, *, overwrite=False, inputs=()):
     """Write chip images as one multi-extension FITS file.
 
     Parameters
     ----------
     path : str or Path
-        Output file (overwritten).
+        Output file, written atomically (:func:`ksbcore.outputs.write_file`:
+        an existing file only with ``overwrite``; never an input in ``inputs``
+        or a non-regular file).
     images : dict of int -> 2-D array
         Pixels ``[y, x]`` per chip number.
     header : dict or fits.Header, optional
@@ -188,8 +213,7 @@ def write_chip_images(path, images, header=None, compress=False):
         hdu.header["EXTVER"] = int(number)
         hdu.header["DETECTOR"] = (int(number), "chip number")
         hdus.append(hdu)
-    Path(path).parent.mkdir(parents=True, exist_ok=True)
-    fits.HDUList(hdus).writeto(path, overwrite=True)
+    outputs.write_file(path, lambda tmp: fits.HDUList(hdus).writeto(tmp), overwrite=overwrite, inputs=inputs)
 
 
 def read_catalogue(path, required=("x", "y"), one_based=False):
@@ -235,6 +259,8 @@ def validate_catalogue(table, name, required=("x", "y"), one_based=False):
     missing = [c for c in required if c not in table.colnames]
     if missing:
         raise DataError(f"{name}: missing column(s) {', '.join(missing)} (has {', '.join(table.colnames) or 'none'})")
+    if len(table) == 0:
+        raise DataError(f"{name}: has no rows (no objects to measure)")
     table = table.copy()
     for col in ("x", "y", "area", "mag"):
         if col in table.colnames:
@@ -285,18 +311,30 @@ def _only_chip(images, name):
     return next(iter(images))
 
 
-def write_table(table, path):
-    """Write a table as ECSV (``.ecsv``) or FITS (otherwise), overwriting."""
-    path = os.fspath(path)
-    Path(path).parent.mkdir(parents=True, exist_ok=True)
-    fmt = "ascii.ecsv" if path.lower().endswith(".ecsv") else "fits"
-    with warnings.catch_warnings():
-        # Long meta keys become HIERARCH cards in FITS, which is what we want.
-        warnings.filterwarnings("ignore", message=".*HIERARCH card will be created", category=fits.verify.VerifyWarning)
-        table.write(path, format=fmt, overwrite=True)
+def write_table(table, path, *, overwrite=False, inputs=()):
+    """Write a table as ECSV (``.ecsv``) or FITS (otherwise), atomically;
+    an existing file only with ``overwrite`` (:func:`ksbcore.outputs.write_table`)."""
+    return outputs.write_table(table, path, overwrite=overwrite, inputs=inputs)
 
 
 # --- data sets ---------------------------------------------------------------
+
+#: Environment variable that points ksbcore at the sample data when the
+#: package is installed away from its repository.
+SAMPLE_DATA_ENV = "KSBCORE_SAMPLE_DATA"
+
+
+def sample_data_path():
+    """The shipped sample data directory, found from any working directory.
+
+    ``$KSBCORE_SAMPLE_DATA`` if set, else ``<repository>/sample_data`` next to
+    the installed package (an editable or source install, as the README's).
+    """
+    override = os.environ.get(SAMPLE_DATA_ENV)
+    if override:
+        return Path(override)
+    return Path(__file__).resolve().parent.parent / "sample_data"
+
 
 @dataclasses.dataclass(frozen=True)
 class FieldSpec:
@@ -315,7 +353,7 @@ class FieldSpec:
     def read_catalogue(self):
         """The field's validated catalogue, checked against its images' chips."""
         return read_catalogue(self.catalogue, required=("x", "y", "chip"),
-                              one_based=bool(self.meta.get("one_based", False)))
+                              one_based=self.meta.get("one_based", False))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -328,6 +366,9 @@ class Dataset:
     description: str
     fields: tuple
     truth: Path | None
+    instrument: str = "WFPC2"
+    #: One line per unknown manifest key (see :func:`ksbcore.manifest.dataset_warnings`).
+    warnings: tuple = ()
 
     def of_kind(self, kind):
         """The fields of one kind, in manifest order."""
@@ -347,14 +388,19 @@ class Dataset:
 
 
 def load_dataset(directory):
-    """Read a data set's manifest (``dataset.toml``) and check its files exist.
+    """Read a data set's manifest (``dataset.toml``), check it against the
+    schema (:mod:`ksbcore.manifest`) and check that its files exist.
 
     Raises
     ------
     DataError
-        Missing directory or manifest, TOML syntax errors, missing keys,
-        unknown field kinds, missing image or catalogue files.
+        Missing directory or manifest, TOML syntax errors, any value of the
+        wrong type or outside its allowed values (no coercion), repeated field
+        names or pointing labels, missing image, catalogue or truth files; one
+        line naming the manifest, the field and the key.
     """
+    if not isinstance(directory, (str, os.PathLike)):
+        raise DataError(f"data set: expected a directory path, got {type(directory).__name__} {directory!r}")
     directory = Path(directory)
     manifest = directory / MANIFEST_NAME
     if not directory.is_dir():
@@ -362,50 +408,44 @@ def load_dataset(directory):
     if not manifest.is_file():
         raise DataError(f"{directory}: no {MANIFEST_NAME} manifest (see the README for its format)")
     try:
-        spec = tomllib.loads(manifest.read_text())
+        spec = tomllib.loads(manifest.read_text(encoding="utf-8"))
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
         raise DataError(f"{manifest}: invalid TOML ({_first_line(exc)})") from None
+    except OSError as exc:
+        raise DataError(f"{manifest}: cannot be read ({exc.strerror})") from None
+    top, entries, notes = parse_manifest(spec, manifest, directory)
     fields = []
-    for index, entry in enumerate(spec.get("fields", [])):
-        where = f"{manifest}: field {index + 1}"
-        missing = [k for k in ("name", "kind", "image", "catalogue") if k not in entry]
-        if missing:
-            raise DataError(f"{where} lacks {', '.join(missing)}")
-        if entry["kind"] not in FIELD_KINDS:
-            raise DataError(f"{where} ({entry['name']}) has kind {entry['kind']!r}, expected one of {', '.join(FIELD_KINDS)}")
-        paths = {}
+    for index, entry in enumerate(entries):
+        where = f"{manifest}: field {index + 1} ({entry['name']})"
         for key in ("image", "catalogue"):
-            paths[key] = directory / entry[key]
-            if not paths[key].is_file():
-                raise DataError(f"{where} ({entry['name']}): {key} {paths[key]} not found")
+            if not entry[key].is_file():
+                raise DataError(f"{where}: key {key} file {entry[key]} not found")
         meta = {k: v for k, v in entry.items() if k not in ("name", "kind", "image", "catalogue")}
-        fields.append(FieldSpec(str(entry["name"]), entry["kind"], paths["image"], paths["catalogue"], meta))
-    if not fields:
-        raise DataError(f"{manifest}: no [[fields]] listed")
-    truth = spec.get("truth")
-    if truth is not None:
-        truth = directory / truth
-        if not truth.is_file():
-            raise DataError(f"{manifest}: truth table {truth} not found")
-    return Dataset(directory, str(spec.get("name", directory.name)), bool(spec.get("simulated", False)),
-                   str(spec.get("description", "")), tuple(fields), truth)
+        fields.append(FieldSpec(entry["name"], entry["kind"], entry["image"], entry["catalogue"], meta))
+    truth = top["truth"]
+    if truth is not None and not truth.is_file():
+        raise DataError(f"{manifest}: key truth file {truth} not found")
+    return Dataset(directory, top["name"], top["simulated"], top["description"], tuple(fields), truth,
+                   instrument=top["instrument"], warnings=tuple(notes))
 
 
 def _toml_value(value):
-    if isinstance(value, bool):
+    if isinstance(value, (bool, np.bool_)):
         return "true" if value else "false"
-    if isinstance(value, (int, float)):
-        return repr(value)
+    if isinstance(value, (int, np.integer)) and not isinstance(value, (bool, np.bool_)):
+        return str(int(value))
+    if isinstance(value, (float, np.floating)):
+        return repr(float(value))  # nan, inf, -inf and 1e+20 are TOML too
     if isinstance(value, str):
-        return '"' + value.replace("\\", "\\\\").replace('"', '\\"').replace("\n", "\\n") + '"'
-    raise TypeError(f"manifest value {value!r} is not a string, number or boolean")
+        # JSON's escapes are TOML basic-string escapes; TOML also forbids a raw DEL
+        return json.dumps(value, ensure_ascii=False).replace("\x7f", "\\u007f")
+    raise DataError(f"manifest value {value!r} is not a string, number or boolean")
 
 
-def write_manifest(directory, manifest):
+def write_manifest(directory, manifest, *, overwrite=False):
     """Write ``dataset.toml`` from a dict: top-level scalars plus a list
     ``fields`` of dicts (see the module docstring for the keys)."""
     lines = [f"{key} = {_toml_value(value)}" for key, value in manifest.items() if key != "fields"]
     for entry in manifest.get("fields", []):
         lines += ["", "[[fields]]"] + [f"{key} = {_toml_value(value)}" for key, value in entry.items()]
-    Path(directory).mkdir(parents=True, exist_ok=True)
-    (Path(directory) / MANIFEST_NAME).write_text("\n".join(lines) + "\n")
+    outputs.write_text(Path(directory) / MANIFEST_NAME, "\n".join(lines) + "\n", overwrite=overwrite)

@@ -8,7 +8,7 @@ from numpy.testing import assert_allclose
 
 from closed_forms import covariance, gauss_j4, moments, moments_table, psf_table, shear_matrix, transform, weighted
 from ksbcore import flags as fl
-from ksbcore.correct import c_tensor, correct, correct_stages, merge_stages
+from ksbcore.correct import c_tensor, correct, correct_stages
 from ksbcore.distortion import phi_matrix
 from ksbcore.errors import DataError
 from ksbcore.psf import correct_psf_distortion, psf_moments
@@ -178,10 +178,7 @@ def test_every_stage_is_kept(rng):
     assert_allclose(stages["da"]["omega_g"], 2.0) and np.all(stages["dai"]["omega_g"] > 2.0)
     last = correct(gal, psf, phi=phi)
     assert_allclose(last["e1"], stages["dai"]["e1"], rtol=0)
-    merged = merge_stages(stages)
-    for stage in stages:
-        assert_allclose(merged[f"e1_{stage}"], stages[stage]["e1"], rtol=0)
-    assert list(merged["x"]) == list(gal["x"])
+    assert all(list(table["x"]) == list(gal["x"]) for table in stages.values())
     assert set(["j11", "j2222", "omega_g", "d2", "e1", "e2", "lam", "mu1", "mu2", "nu1", "nu2",
                 "flags"]) <= set(last.colnames)
 
@@ -241,3 +238,21 @@ def test_bad_arguments():
     del gal["omega"]
     with pytest.raises(DataError, match="omega"):
         correct(gal, psf)
+
+
+def test_improved_method_needs_only_the_psf_quadrupole(rng):
+    """The improved chain reads p11, p12, p22 and flags only (a PSF model may
+    carry no fourth-order moments); the paper's reads p1111 ... p2222 too."""
+    n = 6
+    Sigma = covariance(rng.uniform(1, 3, n), rng.uniform(0, 0.5, n), rng.uniform(0, np.pi, n))
+    omega = np.full(n, 2.0)
+    P = np.broadcast_to(_psf(0.05, -0.02), (n, 2, 2))
+    J, J4 = moments(Sigma + P, omega)
+    full = psf_table(P)
+    quad_only = full[["p11", "p12", "p22", "flags"]]
+    a = correct(moments_table(J, J4, omega), full, stages="ai")
+    b = correct(moments_table(J, J4, omega), quad_only, stages="ai")
+    for col in ("j11", "j12", "j22", "j1111", "j2222", "e1", "e2", "lam"):
+        assert_allclose(b[col], a[col], rtol=0, atol=0)
+    with pytest.raises(DataError, match="p1111"):
+        correct(moments_table(J, J4, omega), quad_only, stages="ai", method="paper")

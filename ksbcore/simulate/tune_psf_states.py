@@ -10,7 +10,7 @@ of ``make_sample_data`` (same seeds); only the PSF changes.
 
 Usage::
 
-    python benchmarks/tune_psf_states.py [--workers 2] [--trials M4:0.0053,NGC6572:0.0102]
+    python -m ksbcore.simulate.tune_psf_states [--workers 2] [--trials M4:0.0053,NGC6572:0.0102]
 
 Prints, per field and trial, <e1r>, <e1>, <e2>, g and the kept stars per
 chip, then the fitted ``A`` and a check run with it.
@@ -29,7 +29,8 @@ import numpy as np
 from astropy.table import vstack
 
 from ksbcore.moments import measure_moments
-from ksbcore.pipeline import Params, select_stars
+from ksbcore.params import Params
+from ksbcore.selection import select_stars
 from ksbcore.psf import psf_moments
 from ksbcore.shapes import rotate_ellipticity
 from ksbcore.simulate.fields import DEFAULT_SEED, STAR_FIELDS, SimConfig, _KIND_STARS, _rng, star_field_chip
