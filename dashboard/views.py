@@ -259,7 +259,7 @@ def residual_tables(model, k=5, rng=0):
     fit, heldout : Table
         :meth:`ksbcore.psffield.PSFFieldModel.residuals` and
         :meth:`~ksbcore.psffield.PSFFieldModel.cross_validate` rows of the
-        stars used in the fit, with ``mag`` from the fit input when present.
+        stars used in the fit (``mag`` among them when the star table has it).
     """
     fit = model.residuals()
     try:
@@ -269,8 +269,6 @@ def residual_tables(model, k=5, rng=0):
         held["fold"] = np.zeros(0, int)
     out = []
     for table in (fit, held):
-        if "mag" in model.stars.colnames and len(table) == len(model.stars):
-            table["mag"] = model.stars["mag"]
         used = np.asarray(table["used"], bool) if len(table) else np.zeros(0, bool)
         out.append(table[used])
     return tuple(out)

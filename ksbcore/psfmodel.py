@@ -30,8 +30,9 @@ from .psf import psf_size_ellipticity
 
 __all__ = ["PSFField", "register", "get", "kinds", "load", "PASS_THROUGH"]
 
-#: Star-table columns copied into the residual tables.
-PASS_THROUGH = ("id", "x", "y", "chip")
+#: Star-table columns copied into the fit input and the residual tables (``mag``
+#: for the PSF QA's residuals against magnitude).
+PASS_THROUGH = ("id", "x", "y", "chip", "mag")
 _REGISTRY = {}
 
 

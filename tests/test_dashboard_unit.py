@@ -192,6 +192,19 @@ def test_url_settings_the_pipeline_refuses_together_fall_back_to_the_defaults(da
     assert len(other.url_notes) == 1 and "small_range=[1.4, 1.4]" in other.url_notes[0], other.url_notes
 
 
+def test_heldout_residuals_against_magnitude_are_plotted(dash):
+    fit, held = views.residual_tables(dash.result.psf_model)
+    for table in (fit, held):  # the PSF fit carries the catalogue magnitude through to its residuals
+        assert len(table) > 10 and np.all(np.isfinite(np.asarray(table["mag"], float))), table.colnames
+    dash.state.view = "psf_qa"
+    plotted = [s.data for s in sources(figure(dash, "residual_mag")) if "de" in s.data]
+    assert len(plotted) == 2, "de1 and de2"
+    for data in plotted:  # a plot of NaN magnitudes is empty axes: fail on it
+        x, y = np.asarray(data["x"], float), np.asarray(data["de"], float)
+        assert len(x) == len(held) and np.isfinite(x).all() and np.isfinite(y).sum() == len(held), data
+    assert_allclose(sorted(plotted[0]["x"]), sorted(np.asarray(held["mag"], float)))
+
+
 def test_whiskers_update_in_place(dash):
     dash.state.view = "psf"
     fig = figure(dash, "stars_0")
