@@ -472,7 +472,8 @@ def validity_panel(table, column, *, title, name, ylabel):
                 color=PALETTE[index % len(PALETTE)], line_width=2))
     return hv.Overlay(layers).opts(hv.opts.Overlay(
         title=title, width=PROFILE_WIDTH, height=PROFILE_HEIGHT, legend_position="bottom_left",
-        hooks=[named(name)], show_grid=True, xlabel="galaxy ellipticity |e| (unweighted)", ylabel=ylabel))
+        hooks=[named(name)], show_grid=True, xlabel="galaxy ellipticity |e| (unweighted)", ylabel=ylabel,
+        framewise=True))
 
 
 # --- teaching ----------------------------------------------------------------
@@ -582,4 +583,5 @@ def validity_constant(table, *, title, name):
         layers.append(hv.Scatter(frame, ddim, vdim).opts(color=PALETTE[index], size=6))
     return hv.Overlay(layers).opts(hv.opts.Overlay(
         title=title, width=PROFILE_WIDTH, height=PROFILE_HEIGHT, legend_position="top_right",
-        hooks=[named(name)], show_grid=True, xlabel="galaxy size d (px)", ylabel="Delta e_i(0)"))
+        hooks=[named(name)], show_grid=True, xlabel="galaxy size d (px)", ylabel="Delta e_i(0)",
+        framewise=True))

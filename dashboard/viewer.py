@@ -297,10 +297,11 @@ class Dashboard(pn.viewable.Viewer):
         return views.cached_order_scan(dataclasses.replace(params, fit_order=0, e_max=1.0, radial_bins=1,
                                                            small_range=(0.0, 1.0), large_min=0.0), fit, ORDER_SCAN)
 
-    def validity(self, psf_model, kind, omega_star, method):
+    def validity(self, psf_model, kind, omega_star, method, omega_min=None):
         if kind == "optics" and not views.optics_available():
             kind = "gaussian"
-        return views.validity_table(kind, omega_star=omega_star, omega_min=self.state.omega_min, method=method,
+        return views.validity_table(kind, omega_star=omega_star,
+                                    omega_min=self.state.omega_min if omega_min is None else omega_min, method=method,
                                     psf_model=psf_model)
 
     def what_if(self, d, e1, e2, g, pe1, pe2, gamma1, gamma2, camera, omega_star, method):
@@ -532,11 +533,12 @@ class Dashboard(pn.viewable.Viewer):
 
     def _tab_validity(self):
         f = self.feeds["validity"]
-        refs = self._refs(f, "psf_model", "validity_psf", "omega_star", "method")
+        # omega_min too: the simulation's galaxy weight is max(omega_min, d)
+        refs = self._refs(f, "psf_model", "validity_psf", "omega_star", "method", "omega_min")
 
         def panel(draw):
-            return _dmap(lambda psf_model, validity_psf, omega_star, method: draw(
-                self.validity(psf_model, validity_psf, omega_star, method)), **refs)
+            return _dmap(lambda psf_model, validity_psf, omega_star, method, omega_min: draw(
+                self.validity(psf_model, validity_psf, omega_star, method, omega_min)), **refs)
         note = ("" if views.optics_available() else
                 " GalSim is not installed, so the Gaussian PSF is used instead of the optics model.")
         return pn.Column(

@@ -205,6 +205,23 @@ def test_heldout_residuals_against_magnitude_are_plotted(dash):
     assert_allclose(sorted(plotted[0]["x"]), sorted(np.asarray(held["mag"], float)))
 
 
+def test_validity_plots_follow_omega_min(dash):
+    dash.state.param.update(view="validity", validity_psf="gaussian")
+
+    def curves():
+        return [np.asarray(s.data["f"], float) for s in sources(figure(dash, "errors_b")) if "f" in s.data]
+    before = curves()
+    dash.state.omega_min = 3.0  # the simulation's weight is max(omega_min, d): the small galaxies change
+    after = curves()
+    dash.state.omega_min = 2.0
+    assert len(before) == len(after) > 1
+    expected = views.validity_table("gaussian", omega_star=dash.state.omega_star, omega_min=3.0,
+                                    method=dash.state.method, psf_model=dash.result.psf_model)
+    small = np.asarray(expected["d"]) == np.min(expected["d"])
+    assert_allclose(after[0], np.asarray(expected["f"], float)[small], rtol=1e-12)
+    assert not np.allclose(before[0], after[0], rtol=0, atol=0), "the plot did not follow omega_min"
+
+
 def test_whiskers_update_in_place(dash):
     dash.state.view = "psf"
     fig = figure(dash, "stars_0")
