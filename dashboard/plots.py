@@ -109,6 +109,9 @@ def _chip_outlines(chips):
     return np.array(edges), labels
 
 
+#: Hover text of a whisker: what a user knows (chip pixels, ellipticity), not the drawing's columns.
+WHISKER_TOOLTIPS = [("chip", "@chip{0}"), ("x", "@x{0.0} px"), ("y", "@y{0.0} px"), ("e1", "@e1{+0.0000}"),
+                    ("e2", "@e2{+0.0000}"), ("|e|", "@e{0.0000}")]
 _OUTLINE_COLOR, _OUTLINE_WIDTH = "#999999", 1.0
 _KEY_X, _KEY_Y = 450.0, 420.0  # the scale key sits where PC1 would be (upper right), which is not drawn
 
@@ -169,7 +172,7 @@ def whiskers(table, *, scale, key_e, title, name, e1="e1", e2="e2", color=PALETT
     })
     segments = hv.Segments(frame, kdims=[_X, _Y, "X1", "Y1"],
                            vdims=["chip", "x", "y", "e1", "e2", "e", "kind", "color", "width"], label=label).opts(
-        color="color", line_width="width", tools=["hover"])
+        color="color", line_width="width", tools=["hover"], hover_tooltips=WHISKER_TOOLTIPS)
     text = pd.DataFrame({"X": [v[0] for v in names] + [_KEY_X], "Y": [v[1] for v in names] + [_KEY_Y + 90.0],
                          "text": [v[2] for v in names] + [f"|e| = {key_e:g}"],
                          "tcolor": ["#bbbbbb"] * len(names) + ["#000000"]})

@@ -222,6 +222,15 @@ def test_validity_plots_follow_omega_min(dash):
     assert not np.allclose(before[0], after[0], rtol=0, atol=0), "the plot did not follow omega_min"
 
 
+def test_whisker_hover_shows_physical_names_only(dash):
+    from bokeh.models import HoverTool
+
+    dash.state.view = "distortion"
+    tools = [t for t in figure(dash, "wf_shear").tools if isinstance(t, HoverTool)]
+    labels = [label for t in tools for label, _ in t.tooltips]
+    assert labels == ["chip", "x", "y", "e1", "e2", "|e|"], labels
+
+
 def test_whiskers_update_in_place(dash):
     dash.state.view = "psf"
     fig = figure(dash, "stars_0")
