@@ -6,7 +6,9 @@ its galaxies, correct them), is a pure function of that pointing's images
 and catalogue, the fitted PSF model and the parameters.  So:
 
 * the client fits the PSF model once (from the star fields, as the serial
-  run does) and scatters it to every worker;
+  run does) and sends it to the cluster once, as a task returning it
+  (workers fetch it from each other, once each; unlike scattered data it is
+  recomputed from the graph if the worker holding it dies);
 * each pointing is one task, :func:`pointing_task`, which reads that
   pointing's images and catalogue on the worker (the data set must be
   readable at the same path there: one machine, or a shared file system)
@@ -41,6 +43,7 @@ same way (e.g. a dashboard recomputing a large data set on a cluster).
 
 import contextlib
 import sys
+import time
 
 import numpy as np
 from astropy.table import vstack
@@ -66,7 +69,7 @@ def pointing_task(spec, psf_model, params):
     spec : ksbcore.io.FieldSpec
         The galaxy field (its image and catalogue paths, its manifest meta).
     psf_model : ksbcore.psffield.PSFFieldModel
-        The fitted PSF model (scattered once to every worker).
+        The fitted PSF model (sent once to the cluster).
     params : ksbcore.pipeline.Params
 
     Returns
@@ -79,6 +82,12 @@ def pointing_task(spec, psf_model, params):
     table.add_column(np.full(len(table), str(spec.meta.get("pointing", spec.name))), name="pointing", index=0)
     table.add_column(np.full(len(table), spec.name), name="field", index=1)
     return table
+
+
+def _model(psf_model):
+    """The PSF model itself (a task, so the scheduler can recompute it if the
+    worker holding it dies)."""
+    return psf_model
 
 
 class ProgressBar:
@@ -136,7 +145,10 @@ class PointingMapper:
         specs = dataset.of_kind("galaxies")
         if not specs:
             raise DataError(f"{dataset.path}: no galaxy fields in the data set")
-        psf = self.client.scatter(psf_model, broadcast=True, hash=False)
+        # Sent once, as a task that returns it rather than scattered data: a
+        # scattered future dies with the worker holding it (and cancels every
+        # pointing), a task's result is recomputed from the graph.
+        psf = self.client.submit(_model, psf_model, pure=False, key=f"psf-model-{id(psf_model):x}-{time.time_ns()}")
         bar = None if self.progress is False else ProgressBar(len(specs), self.progress)
         tables = [None] * len(specs)
         window = self.in_flight or max(4, 2 * len(self.client.scheduler_info().get("workers", {})))
