@@ -6,8 +6,9 @@ tooltip).  The pipeline's are generated from their declaration in
 :mod:`ksbcore.params` (label, unit, help, control range, choices) by
 :func:`pipeline_parameter`.  :meth:`DashboardState.to_params` builds the
 ``Params`` the pipeline runs with; :data:`PIPELINE_PARAMETERS` and
-:data:`EXPENSIVE` (from the same declarations) say which changes re-run what.  :meth:`DashboardState.sync_url` keeps every parameter in the
-page's URL, so that a link reproduces the view.
+:data:`EXPENSIVE` (from the same declarations) say which changes re-run
+what.  :meth:`DashboardState.sync_url` keeps every parameter in the page's
+URL, so that a link reproduces the view.
 """
 
 import param

@@ -62,8 +62,9 @@ class Result:
         eq:comb prediction.
     meta : dict
         Data set name, whether it is simulated, the star fields used.
-    psf_model : object
-        The fitted :class:`ksbcore.psffield.PSFFieldModel`.
+    psf_model : ksbcore.psfmodel.PSFField
+        The fitted PSF-field model (the per-chip polynomial,
+        :class:`ksbcore.psffield.PolynomialPSFField`, for the moment methods).
     """
 
     params: Params
