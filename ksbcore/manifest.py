@@ -25,6 +25,7 @@ import os
 from pathlib import Path, PurePath
 
 from astropy.io import fits
+from astropy.table import Table
 
 from . import instrument
 from .errors import DataError
@@ -117,6 +118,13 @@ FIELD_KEYS = (
     Key("radial_astig_waves", "number", "Simulator: radial astigmatism, waves."),
     Key("astig_z5_waves", "number", "Simulator: Zernike 5 astigmatism, waves."),
     Key("astig_z6_waves", "number", "Simulator: Zernike 6 astigmatism, waves."),
+    Key("detections", "path", "`ksbcore prepare`: every detection of the field with its class (star, galaxy, "
+        "artefact) and the flags saying why it was kept, masked or rejected."),
+    Key("filter", "str", "`ksbcore prepare`: the filter (header FILTNAM1)."),
+    Key("exposures", "str", "`ksbcore prepare`: the exposures combined (ROOTNAMEs)."),
+    Key("n_exposures", "int", "`ksbcore prepare`: how many exposures were combined."),
+    Key("cr_rejected", "bool", "`ksbcore prepare`: whether cosmic rays were rejected (false for one exposure)."),
+    Key("dq_file", "bool", "`ksbcore prepare`: whether data-quality files masked bad pixels."),
 )
 
 _TOP = {k.name: k for k in TOP_KEYS}
@@ -273,7 +281,8 @@ def dataset_warnings(dataset):
     keeps its saturated stars in the PSF model (on the sample data, 627
     instead of 477 M4 stars).  Reads image headers only.  For the CLI (which
     prints them) and the dashboard.  Also a galaxy field whose pointing the
-    truth table lacks (reads the truth table).
+    truth table lacks, or whose catalogue has no ``area`` column for the
+    weight rule (reads the truth table and the galaxy catalogues).
     """
     lines = list(getattr(dataset, "warnings", ()))
     for spec in dataset.fields:
@@ -289,6 +298,25 @@ def dataset_warnings(dataset):
                          f"no {'/'.join(SATURATION_KEYWORDS)} keyword: saturated stars are not rejected "
                          "from the PSF model")
     lines += _truth_warnings(dataset)
+    lines += _area_warnings(dataset)
+    return lines
+
+
+def _area_warnings(dataset):
+    """Galaxy catalogues without the detection area the paper's weight rule
+    needs: every galaxy would get the weight omega_min."""
+    lines = []
+    for spec in dataset.fields:
+        if spec.kind != "galaxies":
+            continue
+        try:
+            fmt = "ascii.ecsv" if str(spec.catalogue).lower().endswith(".ecsv") else "fits"
+            columns = Table.read(spec.catalogue, format=fmt).colnames
+        except Exception:  # noqa: BLE001 - an unreadable catalogue is reported when it is read
+            continue
+        if "area" not in columns:
+            lines.append(f"{dataset.path / 'dataset.toml'}: field {spec.name}: catalogue {spec.catalogue.name} has "
+                         "no area column: with the rrg weight rule every galaxy gets omega_min")
     return lines
 
 

@@ -208,10 +208,15 @@ def _combine_chip(members, chip):
 def _process_chip(members, chip, options):
     first = members[0]
     result, saturated = _combine_chip(members, chip)
-    sky, noise = sky_and_noise(result.data, mask=result.no_data | saturated)
+    n_exp = len(members)
+    sky, noise = sky_and_noise(result.data, mask=result.no_data | saturated | (result.n_used < n_exp))
+    if not np.isfinite(sky):
+        sky, noise = sky_and_noise(result.data, mask=result.no_data | saturated)
     if not np.isfinite(sky):
         raise DataError(f"{first.path}: chip {chip} has no usable pixels")
     image = _fill_bad(result.data - sky, result.no_data)
+    # the threshold is in units of the noise where every exposure counts (sep's matched filter with a
+    # per-pixel noise map detected fewer of the simulation's galaxies than this)
     detections, segmentation = detect(image, noise, mask=result.no_data, exptime_s=result.exptime_s,
                                       zeropoint_mag=first.zeropoint_mag, thresh=options.detect_thresh,
                                       minarea=options.detect_minarea)
@@ -238,7 +243,7 @@ def _process_chip(members, chip, options):
     if np.isfinite(first.zeropoint_mag):
         with np.errstate(invalid="ignore"):
             flags |= np.where(~(np.asarray(detections["mag"], float) < options.mag_limit), F.FAINT, 0)
-    if len(members) == 1:
+    if len(members) == 1 and first.ncombine < 2:
         flags |= F.NO_CR_REJECTION
     if first.chips[chip].dq is None:
         flags |= F.NO_DQ_FILE
@@ -304,11 +309,11 @@ def _output_header(members, chip, sky, noise, result):
         h["CTYPE1"], h["CTYPE2"] = "RA---TAN", "DEC--TAN"
     h["BUNIT"] = ("DN", "in the total exposure time, sky subtracted")
     h["EXPTIME"] = (result.exptime_s, "total exposure time, s")
-    h["NCOMBINE"] = (len(members), "exposures combined")
+    h["NCOMBINE"] = (sum(m.ncombine for m in members), "exposures combined")
     h["ATODGAIN"] = (first.gain_e_per_dn, "electrons per DN")
     h["RDNOISE"] = (result.read_noise_dn * first.gain_e_per_dn, "read noise of the sum, e-")
     h["SKYLEVEL"] = (sky, "sky subtracted, DN")
-    h["SKYSIGMA"] = (noise, "pixel noise rms, DN")
+    h["SKYSIGMA"] = (noise, "pixel noise rms (all exposures used), DN")
     h["SATURATE"] = (len(members) * first.saturation_dn - sky, "saturation of this image, DN")
     h["FILTNAM1"] = first.filter
     h["ROOTNAME"] = ",".join(m.rootname for m in members)[:68]
@@ -371,7 +376,7 @@ def _flag_names(values):
     return np.array([",".join(F.describe(v)) for v in values]) if len(values) else np.zeros(0, "<U1")
 
 
-def _write_field(root, field, index):
+def _write_field(root, field, index, options):
     stem = f"{index:02d}_{field.name}"
     image_rel, cat_rel, det_rel = f"images/{stem}.fits", f"catalogues/{stem}.ecsv", f"catalogues/{stem}_detections.ecsv"
     primary = fits.PrimaryHDU()
@@ -411,7 +416,7 @@ def _write_field(root, field, index):
     entry = {"name": field.name, "kind": field.kind, "image": image_rel, "catalogue": cat_rel,
              "detections": det_rel, "filter": field.filter, "n_exposures": len(field.members),
              "exposures": ",".join(m.rootname for m in field.members),
-             "cr_rejected": len(field.members) > 1, "dq": all(m.dq_path for m in field.members),
+             "cr_rejected": len(field.members) > 1 or first.ncombine > 1, "dq_file": all(bool(m.dq_path) for m in field.members),
              "exptime_s": float(sum(m.exptime_s for m in field.members)),
              "gain_e_per_dn": float(first.gain_e_per_dn),
              "saturation_dn": float(min(c.header["SATURATE"] for c in field.chips)) if field.chips else 0.0,
@@ -420,12 +425,13 @@ def _write_field(root, field, index):
         entry["pointing"] = field.name
     if np.isfinite(first.zeropoint_mag):
         entry["zeropoint_mag"] = float(first.zeropoint_mag)
-    for c in field.chips:
-        entry[f"sky_dn_chip{c.chip}"] = float(c.sky)
-        entry[f"sky_sigma_dn_chip{c.chip}"] = float(c.noise)
-        entry[f"read_noise_e_chip{c.chip}"] = float(c.header["RDNOISE"])
-    if any(m.simulated for m in field.members):
-        entry["simulated"] = True
+    if field.chips:  # means over the chips; each chip's own in its header (SKYLEVEL, SKYSIGMA, RDNOISE)
+        entry["sky_dn"] = float(np.mean([c.sky for c in field.chips]))
+        entry["sky_sigma_dn"] = float(np.mean([c.noise for c in field.chips]))
+        entry["read_noise_e"] = float(np.mean([c.header["RDNOISE"] for c in field.chips]))
+    entry["mag_limit"] = float(options.mag_limit)
+    entry["detection"] = (f"ksbcore prepare: sep, {options.detect_thresh} sigma on the 3x3-filtered image, "
+                          f"{options.detect_minarea} px, deblended")
     return entry, len(cat)
 
 
@@ -459,7 +465,7 @@ def prepare(paths, out, options=PrepareOptions(), say=print):
         tmp = result_set.directory
         entries, kept = [], []
         for index, field in enumerate(fields, start=1):
-            entry, n = _write_field(tmp, field, index)
+            entry, n = _write_field(tmp, field, index, options)
             entries.append(entry)
             kept.append(n)
         simulated = any(e.simulated for e in exposures)
@@ -507,7 +513,10 @@ def summary_lines(exposures, fields, kept, out):
         lines.append(f"    {kinds.size} detections: {np.sum(kinds == 'star')} stars, {np.sum(kinds == 'galaxy')} "
                      f"galaxies, {np.sum(kinds == 'artefact')} artefacts; {n_kept} in the catalogue; "
                      f"{100 * area:.0f}% of the area masked; {locus}")
-        if len(field.members) == 1:
+        if len(field.members) == 1 and field.members[0].ncombine > 1:
+            lines.append(f"    one image, already combined from {field.members[0].ncombine} exposures "
+                         "(NCOMBINE): no cosmic-ray rejection needed")
+        elif len(field.members) == 1:
             lines.append(f"    warning: one exposure ({field.members[0].rootname}): no cosmic-ray rejection "
                          "possible; objects flagged NO_CR_REJECTION")
         if not all(m.dq_path for m in field.members):
