@@ -49,7 +49,9 @@ import numpy as np
 from astropy.table import vstack
 
 from .errors import DataError
+from . import instrument as instruments
 from .pipeline import process_pointing
+from .wfpc2 import WFPC2
 
 try:  # optional dependency: the serial run never needs it
     from dask.distributed import Client, LocalCluster, as_completed
@@ -61,7 +63,7 @@ __all__ = ["pointing_task", "PointingMapper", "connect", "ProgressBar"]
 _NEEDS_DASK = 'the distributed run needs dask.distributed: pip install "ksbcore[distributed]"'
 
 
-def pointing_task(spec, psf_model, params):
+def pointing_task(spec, psf_model, params, instrument=WFPC2):
     """One pointing's corrected catalogue, run on a worker (pure).
 
     Parameters
@@ -71,6 +73,8 @@ def pointing_task(spec, psf_model, params):
     psf_model : ksbcore.psffield.PSFFieldModel
         The fitted PSF model (sent once to the cluster).
     params : ksbcore.pipeline.Params
+    instrument : ksbcore.instrument.Instrument
+        The data set's camera (chip centres, camera distortion); WFPC2 by default.
 
     Returns
     -------
@@ -78,7 +82,7 @@ def pointing_task(spec, psf_model, params):
         :func:`ksbcore.pipeline.process_pointing` output with ``pointing``
         and ``field`` first, as the serial pipeline's corrected catalogue.
     """
-    table = process_pointing(spec.read_images(), spec.read_catalogue(), psf_model, params)
+    table = process_pointing(spec.read_images(), spec.read_catalogue(), psf_model, params, instrument)
     table.add_column(np.full(len(table), str(spec.meta.get("pointing", spec.name))), name="pointing", index=0)
     table.add_column(np.full(len(table), spec.name), name="field", index=1)
     return table
@@ -148,6 +152,7 @@ class PointingMapper:
         # Sent once, as a task that returns it rather than scattered data: a
         # scattered future dies with the worker holding it (and cancels every
         # pointing), a task's result is recomputed from the graph.
+        instrument = instruments.get(dataset.instrument)
         psf = self.client.submit(_model, psf_model, pure=False, key=f"psf-model-{id(psf_model):x}-{time.time_ns()}")
         bar = None if self.progress is False else ProgressBar(len(specs), self.progress)
         tables = [None] * len(specs)
@@ -157,7 +162,7 @@ class PointingMapper:
 
         def submit():
             for k, spec in todo:
-                future = self.client.submit(self.task, spec, psf, params, pure=False, key=f"pointing-{spec.name}-{k}")
+                future = self.client.submit(self.task, spec, psf, params, instrument, pure=False, key=f"pointing-{spec.name}-{k}")
                 slot[future.key] = k
                 return future
             return None

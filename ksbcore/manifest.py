@@ -37,8 +37,10 @@ FIELD_KINDS = ("stars", "model_psf", "galaxies")
 #: Instruments a data set may name (``instrument`` key): those registered
 #: with :func:`ksbcore.instrument.register` (asked when a manifest is read).
 INSTRUMENTS = instrument.names
-#: Header keywords that may give an image's saturation level (image units).
-SATURATION_KEYWORDS = ("SATURATE", "SATLEVEL", "ATODSAT")
+#: Header keywords that give an image's saturation level (image units).  Not
+#: WFPC2's ATODSAT: in its SCI headers that is the *number* of A/D-saturated
+#: pixels (0 in U2EQ0201T), which read as a level would reject every star.
+SATURATION_KEYWORDS = ("SATURATE", "SATLEVEL")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -97,7 +99,7 @@ FIELD_KEYS = (
         "string: write \"01\", not 1); unique among galaxy fields.", default="the field's name",
         kinds=("galaxies",), results=True, reads="shear.ecsv, truth match"),
     Key("saturation_dn", "number", "Saturation level in image units: stars with a pixel above 0.9 x this are "
-        "not used for the PSF model. Needed unless the image header has SATURATE, SATLEVEL or ATODSAT.",
+        "not used for the PSF model. Needed unless the image header has SATURATE or SATLEVEL.",
         results=True, reads="star selection", positive=True),
     Key("focus_um", "number", "Secondary-mirror focus offset, microns (labels the model-PSF fields).",
         reads="model PSF labels (dashboard, stats.ecsv sample names)"),

@@ -161,7 +161,7 @@ class Params:
         0.9, "stars", "Saturation fraction", affects="star_selection", bounds=(0, None), inclusive=(False, True),
         soft_bounds=(0.5, 1.0), step=0.05,
         help="Stars whose peak pixel exceeds this fraction of the image's saturation level (header "
-             "SATURATE/SATLEVEL/ATODSAT or the field's saturation_dn) are rejected.")
+             "SATURATE/SATLEVEL or the field's saturation_dn) are rejected.")
     # --- PSF fit ----------------------------------------------------------------------
     fit_order: int = _field(
         5, "psf", "PSF fit order", kind="int", affects="psf_model", bounds=(0, None), soft_bounds=(0, 7),

@@ -140,9 +140,9 @@ def test_separate_scheduler_and_a_killed_worker(serial, separate_cluster, capsys
     address = json.loads(scheduler_file.read_text())["address"]
     gate_name = f"ksbcore-test-gate-{os.getpid()}"
 
-    def gated(spec, psf_model, params):
+    def gated(spec, psf_model, params, instrument):
         distributed.Event(gate_name).wait(timeout=DEADLINE)
-        return pointing_task(spec, psf_model, params)
+        return pointing_task(spec, psf_model, params, instrument)
 
     with connect(scheduler=address, say=print) as client:
         client.wait_for_workers(2, timeout=DEADLINE)

@@ -172,3 +172,21 @@ def test_cli_runs_the_camera(camera_dataset, tmp_path):
     assert list(stats["sample"]).count("stars S") == 2 and "large galaxies" in set(stats["sample"])
     assert list(shear["chip"]) == [1] and stats.meta["params"]["chips"] == [1]
     assert stats.meta["params"]["distortion"] == "none"
+
+
+def test_a_cluster_run_measures_with_the_camera(camera_dataset, result):
+    """The per-pointing tasks on a dask cluster get the data set's camera (its
+    chip centre for rotated ellipticities, no camera distortion), not WFPC2:
+    the same tables as the serial run, bit for bit."""
+    pytest.importorskip("distributed")
+    from ksbcore.distributed import PointingMapper, connect
+
+    with connect(workers=1, say=lambda message: None) as client:
+        cluster = Pipeline(camera_dataset, pointing_map=PointingMapper(client, progress=False)).run(PARAMS)
+    for name in ("galaxies", "shear", "stats"):
+        serial, distributed = getattr(result, name), getattr(cluster, name)
+        assert serial.colnames == distributed.colnames, name
+        for column in serial.colnames:
+            a, b = np.asarray(serial[column]), np.asarray(distributed[column])
+            same = np.array_equal(a, b, equal_nan=True) if a.dtype.kind == "f" else np.array_equal(a, b)
+            assert same, (name, column)

@@ -9,6 +9,7 @@ import dataclasses
 
 import numpy as np
 import pytest
+from astropy.io import fits
 from astropy.table import Table
 from numpy.testing import assert_allclose
 
@@ -17,6 +18,7 @@ import conftest
 from ksbcore import flags as F
 from ksbcore import pipeline as pl
 from ksbcore.diagnostics import STATS_COLUMNS
+from ksbcore.selection import _saturation_level
 from ksbcore.errors import DataError
 
 PARAMS = pl.Params(distortion="none", fit_order=3)
@@ -241,3 +243,12 @@ def test_neighbour_contamination_edge_cases():
     assert np.all(c == 0)
     c = pl.neighbour_contamination([0, 9], [0, 0], [2, 2], [1.0, np.nan], [0.7, 0.7], 2.0)
     assert c[0] == c[1] > 0.003
+
+
+def test_atodsat_is_a_count_of_saturated_pixels_not_a_saturation_level():
+    """WFPC2 SCI headers carry ATODSAT = the number of A/D-saturated pixels
+    (0 in the real U2EQ0201T); read as a level it would reject every star."""
+    header = fits.Header({"ATODSAT": 0})
+    assert _saturation_level(header) == np.inf
+    assert _saturation_level(header, {"saturation_dn": 3500.0}) == 3500.0
+    assert _saturation_level(fits.Header({"ATODSAT": 0, "SATURATE": 4095.0})) == 4095.0
