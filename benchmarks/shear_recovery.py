@@ -42,6 +42,12 @@ Methods
                      for the actual PSF p (interlaced from the 4 x 4 star phases)
                      and, with --camera, the camera map in the kernel, replacing
                      stages d, a and i; then shear.
+    ``built``     -- the exact correction as a user runs it: the effective PSF
+                     built by ``ksbcore.build_psf_image`` from N_STARS stars
+                     at random sub-pixel positions with pixel noise (not an
+                     interlaced grid, not the true PSF), then
+                     ``ksbcore.measure_deconvolved`` at omega_t = sqrt(omega^2
+                     + g^2) and, with --camera, stage d; then shear.
     ``KSB``       -- galsim.hsm.EstimateShear(shear_est="KSB"), the star stamp
                      centred on a pixel corner as PSF image (hsm's adaptive
                      moments collapse on a WF star centred on a pixel).
@@ -94,8 +100,16 @@ PSFS = {
     "B": ("WF3 (100,700) -1.5um", 3, 100.0, 700.0, -1.5),
     "C": ("WF2 (700,100) +2.0um", 2, 700.0, 100.0, 2.0),
     "D": ("WF4 (100,100) -5.0um", 4, 100.0, 100.0, -5.0),
+    # Added with the built-PSF method and never tuned on: strong defocus at two other corners.
+    "E": ("WF2 (60,740) +5.0um", 2, 60.0, 740.0, 5.0),
+    "F": ("WF4 (740,740) -6.0um", 4, 740.0, 740.0, -6.0),
 }
-METHODS = ("paper", "improved", "impr@w", "exact", "KSB")
+METHODS = ("paper", "improved", "impr@w", "exact", "built", "KSB")
+#: Stars of the built PSF: this many at random sub-pixel positions, flux S/N
+#: log-uniform in STAR_SNR (pixel noise; 0.2 px errors on the starting positions).
+N_STARS = 100
+STAR_SNR = (300.0, 3000.0)
+STAR_PITCH = 40  # px between stars (isolated within the 32-px PSF stamp)
 
 
 def _draw(profile, offset):
@@ -167,6 +181,7 @@ class Setup:
         self.psf_image = galsim.ImageD(_draw(apply_jacobian(psf, self.jac), (0.5, 0.5)), scale=1.0)
         self._kernels = {}
         self._psf_cache = {}
+        self.seed = int(rng.integers(2**31))
 
     def psf_at(self, omega_star, method):
         """Mean camera-corrected PSF moments of the stars measured at omega_star."""
@@ -182,6 +197,35 @@ class Setup:
             row["flags"] = [int(np.bitwise_or.reduce(np.asarray(p["flags"])))]
             self._psf_cache[key] = Table(row)
         return self._psf_cache[key]
+
+    def built_psf(self):
+        """The effective PSF built from N_STARS noisy stars at random sub-pixel positions (cached)."""
+        if not hasattr(self, "_built"):
+            import galsim
+
+            from ksbcore import build_psf_image
+            from ksbcore.simulate.optics import charge_diffusion
+
+            rng = np.random.default_rng(self.seed + 7)
+            n_side = int(np.ceil(np.sqrt(N_STARS)))
+            side = (n_side + 1) * STAR_PITCH
+            image = galsim.ImageD(side, side, scale=1.0)
+            image.setOrigin(0, 0)
+            k = np.arange(N_STARS)
+            x = STAR_PITCH * (k % n_side + 1) + rng.uniform(-0.5, 0.5, k.size)
+            y = STAR_PITCH * (k // n_side + 1) + rng.uniform(-0.5, 0.5, k.size)
+            snr = np.exp(rng.uniform(*np.log(STAR_SNR), k.size))
+            sigma = 1.0
+            star = self.apply_jacobian(self.optics, self.jac)
+            for a, b, sn in zip(x, y, snr):
+                # flux for a flux S/N sn against unit pixel noise over the ~10 px^2 the light covers
+                stamp = star.withFlux(sn * sigma * np.sqrt(10.0)).drawImage(
+                    nx=STAR_PITCH, ny=STAR_PITCH, scale=1.0, center=galsim.PositionD(a, b))
+                image[stamp.bounds & image.bounds] += stamp[stamp.bounds & image.bounds]
+            pixels = charge_diffusion(image.array) + rng.normal(0, sigma, image.array.shape)
+            self._built = build_psf_image(pixels, x + rng.normal(0, 0.2, k.size), y + rng.normal(0, 0.2, k.size),
+                                          variance=sigma**2)
+        return self._built
 
     def kernel(self, omega_t):
         """Deconvolved-weight kernels from the interlaced star stamps (cached)."""
@@ -254,6 +298,11 @@ def run_setup(setup, sizes, rng_offsets, methods):
             continue
         if method == "exact":
             corr = _deconvolved(setup, image, raw, omegas)  # PSF and camera removed together
+        elif method == "built":
+            from ksbcore import measure_deconvolved
+
+            corr = correct(measure_deconvolved(image, raw["x"], raw["y"], omegas, setup.built_psf()),
+                           stages="d", phi=phi)
         elif method == "impr@w":
             psf = _stack([setup.psf_at(w, "improved") for w in omegas])
             corr = correct(raw, psf, phi=phi, method="improved")

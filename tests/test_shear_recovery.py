@@ -156,3 +156,62 @@ def test_exact_method_meets_the_goals_in_the_wfpc2_optical_psf():
     assert np.all(np.abs(m) < 1e-3), f"m = {m}"
     assert np.all(np.abs(c) < 1e-5), f"c = {c}"
     assert np.all(np.abs(alpha) < 1e-4), f"alpha = {alpha}"
+
+
+def _built_psf(psf, n_stars=40, size=32, seed=3):
+    """The effective PSF built (ksbcore.build_psf_image) from noiseless stars at random
+    sub-pixel positions, 30 px apart, each drawn with the pixel."""
+    from ksbcore import build_psf_image
+
+    rng = np.random.default_rng(seed)
+    n_side = int(np.ceil(np.sqrt(n_stars)))
+    side = (n_side + 1) * 30
+    image = galsim.ImageD(side, side, scale=1.0)
+    image.setOrigin(0, 0)
+    k = np.arange(n_stars)
+    x = 30 * (k % n_side + 1) + rng.uniform(-0.5, 0.5, n_stars)
+    y = 30 * (k // n_side + 1) + rng.uniform(-0.5, 0.5, n_stars)
+    for a, b in zip(x, y):
+        stamp = psf.withFlux(rng.uniform(1e4, 1e5)).drawImage(nx=30, ny=30, scale=1.0, center=galsim.PositionD(a, b))
+        image[stamp.bounds & image.bounds] += stamp[stamp.bounds & image.bounds]
+    return build_psf_image(image.array, x + rng.normal(0, 0.2, n_stars), y + rng.normal(0, 0.2, n_stars), size=size)
+
+
+def test_built_psf_and_measure_deconvolved_recover_the_shear():
+    """The exact correction as a user runs it, on the WF3-corner optical PSF (|e^p| = 0.2):
+    the PSF built from 40 stars at random sub-pixel positions, then
+    measure_deconvolved -> shear.  The goals for large galaxies hold: |m| <= 0.5%,
+    |c| <= 5e-4, |alpha| <= 0.005 (what is left of a correct chain is the
+    light of the PSF beyond its 32-px stamp, ~1e-3 of the flux)."""
+    from ksbcore import measure_deconvolved
+    from ksbcore.simulate.optics import wfpc2_psf
+
+    def recovered(psf, built, gamma, hlr=2.5):
+        profiles, offsets = [], []
+        for k in range(8):
+            disc = galsim.Exponential(half_light_radius=hlr).shear(e=0.3, beta=k * np.pi / 8 * galsim.radians)
+            for phase in PHASES:
+                profiles.append(galsim.Convolve(disc.shear(g1=gamma[0], g2=gamma[1]), psf))
+                offsets.append(phase)
+        image, x, y = _mosaic(profiles, offsets)
+        galaxies = measure_moments(image, x, y, 2.8)
+        out = shear(measure_deconvolved(image, galaxies["x"], galaxies["y"], 2.8, built))
+        assert out["n"] == len(galaxies) and out["n_rejected"] == 0
+        return np.array([out["gamma1"], out["gamma2"]])
+
+    psf = wfpc2_psf(3, 700.0, 700.0, focus_um=-1.5)
+    gamma = np.array([0.03, -0.02])
+    stars = _psf_table(psf, 1, "improved")
+    p11, p12, p22 = (float(stars[c][0]) for c in ("p11", "p12", "p22"))
+    e_psf = np.array([p11 - p22, 2 * p12]) / (p11 + p22)
+    c_orient = []
+    for orient in (psf, psf.rotate(90 * galsim.degrees)):
+        built = _built_psf(orient)
+        plus, minus = recovered(orient, built, gamma), recovered(orient, built, -gamma)
+        m = (plus - minus) / (2 * gamma) - 1
+        c_orient.append((plus + minus) / 2)
+        print("built m", m, "c", c_orient[-1])
+        assert np.all(np.abs(m) <= 5e-3), f"m = {m}"
+        assert np.all(np.abs(c_orient[-1]) <= 5e-4), f"c = {c_orient[-1]}"
+    alpha = (c_orient[0] - c_orient[1]) / (2 * e_psf)
+    assert np.all(np.abs(alpha) <= 5e-3), f"alpha = {alpha}"
