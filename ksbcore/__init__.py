@@ -10,24 +10,26 @@ The public contract (see the README and ``shared/DESIGN.md``):
 - :func:`build_psf_image` -- oversampled effective PSF from stars at random sub-pixel positions
 - :func:`measure_deconvolved` -- intrinsic (PSF-free) weighted moments through that PSF
 - :mod:`ksbcore.wfpc2` -- the WFPC2 instrument, ``distortion_matrix``
+- :func:`sample_data_path` -- the shipped (simulated) sample data, from any directory
 
 Conventions (pixels, e, gamma, rotations) are stated once in
 :mod:`ksbcore.conventions`.
 """
 
-# The submodules ``correct`` and ``shear`` share their names with the
-# functions they define; importing the functions here, after the submodules,
-# makes ``ksbcore.correct`` and ``ksbcore.shear`` the functions of the public
-# contract (the modules stay importable as ``ksbcore.correct`` in sys.modules).
+# ``ksbcore.correct`` and ``ksbcore.shear`` are the modules, callable as the
+# functions of the public contract (ksbcore._callable): no function shadows a module.
+from . import correct, shear
 from .moments import measure_moments
 from .psf import psf_moments
-from .correct import correct
-from .shear import shear
 from .shapes import rotate_ellipticity
+# the built-in PSF-field model and instrument register themselves (ksbcore.psfmodel, ksbcore.instrument)
+from . import psffield, wfpc2  # noqa: F401
+from .io import sample_data_path
 from .pixelfield import build_psf_image
 from .exact import measure_deconvolved
 
 __version__ = "0.1.0"
 
-__all__ = ["measure_moments", "psf_moments", "correct", "shear", "rotate_ellipticity", "build_psf_image", "measure_deconvolved",
+__all__ = ["measure_moments", "psf_moments", "correct", "shear", "rotate_ellipticity", "build_psf_image",
+           "measure_deconvolved", "sample_data_path",
            "__version__"]

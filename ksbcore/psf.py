@@ -50,9 +50,11 @@ from astropy.table import Table
 
 from . import flags as fl
 from .distortion import undistort_moments
+from . import arguments
 from .errors import DataError
 from .shapes import is_positive_definite
 from .tensors import QUAD_SUFFIXES, QUARTIC_SUFFIXES, quad_columns, quad_tensor, quartic_columns, quartic_tensor
+from .vocabulary import MOMENT_METHODS
 
 __all__ = ["psf_moments", "correct_psf_distortion", "psf_size_ellipticity", "invert_star_moments",
            "PSF_COLUMNS", "PASS_THROUGH"]
@@ -61,7 +63,7 @@ __all__ = ["psf_moments", "correct_psf_distortion", "psf_size_ellipticity", "inv
 PSF_COLUMNS = tuple("p" + s for s in QUAD_SUFFIXES + QUARTIC_SUFFIXES)
 #: Columns copied unchanged from the star table when present.
 PASS_THROUGH = ("id", "x", "y", "chip", "mag", "flux")
-_METHODS = ("improved", "paper")
+_METHODS = MOMENT_METHODS
 
 
 def psf_size_ellipticity(p11, p12, p22):
@@ -222,11 +224,16 @@ def psf_moments(stars, omega_star=None, *, method="improved", kurtosis=False):
     >>> print(round(float(psf_moments(star, 2.0, method="paper")["g"][0]), 4))
     0.8778
     """
+    stars = arguments.table(stars, "stars")
     _require(stars, ["j" + s for s in QUAD_SUFFIXES + QUARTIC_SUFFIXES] + ["flags"], "star")
     if omega_star is None:
         _require(stars, ["omega"], "star")
         omega_star = np.asarray(stars["omega"], dtype=float)
-    omega_star = np.broadcast_to(np.asarray(omega_star, dtype=float), (len(stars),))
+    omega_star = arguments.pixels(omega_star, "omega_star")
+    if omega_star.ndim == 1 and omega_star.size != len(stars):
+        msg = f"omega_star: has {omega_star.size} values for {len(stars)} stars (one, or one per star)"
+        raise DataError(msg)
+    omega_star = np.broadcast_to(omega_star, (len(stars),))
     if not np.all((omega_star > 0) & np.isfinite(omega_star)):
         msg = "omega_star must be positive and finite (pixels)"
         raise DataError(msg)

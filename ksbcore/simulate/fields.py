@@ -43,6 +43,7 @@ import numpy as np
 import sep
 from astropy.table import Table
 
+from .. import wfpc2
 from .optics import DEFAULT_WAVELENGTH_NM, PSFState
 from .render import CHIP_SHAPE, DetectorModel, PSFGrid, add_noise, render_chip
 
@@ -60,7 +61,7 @@ MODEL_STATES = {f: PSFState(f"model {f:+.1f}um", focus_um=f) for f in MODEL_FOCU
 
 #: The cluster fields: name -> (PSF state, detector).  The focus offsets
 #: stand for orbital breathing about -1.5 um (fig:focus); the radial
-#: astigmatism amplitudes (fitted with benchmarks/tune_psf_states.py) make
+#: astigmatism amplitudes (fitted with python -m ksbcore.simulate.tune_psf_states) make
 #: the true PSFs' <e1r> -0.048 and -0.058, 0.006 and 0.016 more tangential
 #: than the model grid's -0.042, as the paper's clusters (-0.040, -0.053) are
 #: 0.005 and 0.018 beyond its Tiny Tim grid (-0.035).
@@ -228,8 +229,6 @@ def phased_grid(chip, n, shape=CHIP_SHAPE, distortion=True, phase=None):
     x_true, y_true, x_obs, y_obs : ndarray
         0-based pixels.
     """
-    from .. import wfpc2
-
     xt, yt = model_grid_positions(n, shape)
     xo, yo = wfpc2.observed_position(chip, xt, yt) if distortion else (xt, yt)
     k = np.arange(xt.size)
