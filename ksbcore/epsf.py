@@ -87,6 +87,8 @@ MIN_STARS_PER_UNKNOWN = 2.0
 #: star is rejected (a cosmic ray, a neighbour, a galaxy).
 CLIP_SIGMA = 5.0
 _N_ITER = 6
+#: Levenberg-Marquardt damping of the joint star step (fraction of the diagonal).
+LM_DAMPING = 0.0
 #: Star positions have converged when no Gauss-Newton step exceeds this, pixels.
 _POSITION_TOL = 1e-4
 #: Band limit of the PSF model, cycles/px along each axis.  Undersampled stars
@@ -270,7 +272,14 @@ class PixelPSFField:
             raise DataError(f"size: oversampling x size must be even, got {N} x {S}")
         order = _as_int(order, "order", 0)
         T = len(polynomial_terms(order))
-        stamps, flags, noise, base, delta = _cut(image, mask, variance, x, y, S)
+        # Start from the Gaussian-weighted centroids (eq:centroid, omega = 2 px):
+        # the PSF's centre is defined by the same centroid, so they start in its
+        # gauge up to the aliasing of the pixel sums; stamps are cut about them.
+        start = measure_moments(image, x, y, CENTROID_OMEGA, mask=mask)
+        moved = np.isfinite(start["x"]) & (np.asarray(start["flags"]) & fl.BAD_MOMENTS == 0)
+        moved &= np.hypot(start["x"] - x, start["y"] - y) < 1.0
+        x0, y0 = np.where(moved, start["x"], x), np.where(moved, start["y"], y)
+        stamps, flags, noise, base, delta = _cut(image, mask, variance, x0, y0, S)
         K = x.size
         if not 0 < float(band_limit) <= N / 2:
             raise DataError(f"band_limit: must be in (0, {N / 2}] cycles/px for oversampling {N}, got {band_limit!r}")
@@ -285,13 +294,6 @@ class PixelPSFField:
                            f"oversampling {N} and {T} polynomial term(s): needs at least {needed}")
         model = cls(np.zeros((T, N * S, N * S)), order, N, S, image.shape, band_limit=band_limit)
         spec = np.fft.fft2(stamps)  # (K, S, S) coarse spectra
-        # Start from the Gaussian-weighted centroids (eq:centroid, omega = 2 px):
-        # the PSF's centre is defined by the same centroid, so they start in its
-        # gauge up to the aliasing of the pixel sums.
-        start = measure_moments(image, x, y, CENTROID_OMEGA, mask=mask)
-        moved = np.isfinite(start["x"]) & (np.asarray(start["flags"]) & fl.BAD_MOMENTS == 0)
-        delta = np.where(moved[:, None], np.stack([start["x"], start["y"]], -1) - base, delta)
-        delta = np.where(np.abs(delta) <= 1.0, delta, 0.0)
         flux = np.where(usable, spec[:, 0, 0].real, 1.0)
         flux = np.where(flux > 0, flux, 1.0)
         weight = np.where(usable, 1.0 / np.where(noise > 0, noise, 1.0), 0.0)
@@ -430,7 +432,11 @@ class PixelPSFField:
             Es = E[:, :, jy][:, :, :, jx].reshape(3 * K, -1)
             G = (Es.conj() @ Es.T).reshape(K, 3, K, 3)
             full -= (H[:, None, :, None] * G).real
-        step = np.linalg.lstsq(full.reshape(3 * K, 3 * K), b.ravel(), rcond=1e-10)[0].reshape(K, 3)
+        # Levenberg-Marquardt damping: the star shifts the PSF nearly absorbs (smooth
+        # in sub-pixel phase) are weakly constrained; undamped, they wander.
+        full = full.reshape(3 * K, 3 * K)
+        full[np.diag_indices(3 * K)] *= 1 + LM_DAMPING
+        step = np.linalg.lstsq(full, b.ravel(), rcond=1e-10)[0].reshape(K, 3)
         step[:, 1:] = np.clip(step[:, 1:], -max_shift, max_shift)
         return flux + step[:, 0], delta + step[:, 1:]
 

@@ -210,7 +210,6 @@ def test_built_psf_and_measure_deconvolved_recover_the_shear():
         plus, minus = recovered(orient, built, gamma), recovered(orient, built, -gamma)
         m = (plus - minus) / (2 * gamma) - 1
         c_orient.append((plus + minus) / 2)
-        print("built m", m, "c", c_orient[-1])
         assert np.all(np.abs(m) <= 5e-3), f"m = {m}"
         assert np.all(np.abs(c_orient[-1]) <= 5e-4), f"c = {c_orient[-1]}"
     alpha = (c_orient[0] - c_orient[1]) / (2 * e_psf)
