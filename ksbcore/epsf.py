@@ -87,8 +87,6 @@ MIN_STARS_PER_UNKNOWN = 2.0
 #: star is rejected (a cosmic ray, a neighbour, a galaxy).
 CLIP_SIGMA = 5.0
 _N_ITER = 6
-#: Levenberg-Marquardt damping of the joint star step (fraction of the diagonal).
-LM_DAMPING = 0.0
 #: Star positions have converged when no Gauss-Newton step exceeds this, pixels.
 _POSITION_TOL = 1e-4
 #: Band limit of the PSF model, cycles/px along each axis.  Undersampled stars
@@ -432,11 +430,7 @@ class PixelPSFField:
             Es = E[:, :, jy][:, :, :, jx].reshape(3 * K, -1)
             G = (Es.conj() @ Es.T).reshape(K, 3, K, 3)
             full -= (H[:, None, :, None] * G).real
-        # Levenberg-Marquardt damping: the star shifts the PSF nearly absorbs (smooth
-        # in sub-pixel phase) are weakly constrained; undamped, they wander.
-        full = full.reshape(3 * K, 3 * K)
-        full[np.diag_indices(3 * K)] *= 1 + LM_DAMPING
-        step = np.linalg.lstsq(full, b.ravel(), rcond=1e-10)[0].reshape(K, 3)
+        step = np.linalg.lstsq(full.reshape(3 * K, 3 * K), b.ravel(), rcond=1e-10)[0].reshape(K, 3)
         step[:, 1:] = np.clip(step[:, 1:], -max_shift, max_shift)
         return flux + step[:, 0], delta + step[:, 1:]
 
