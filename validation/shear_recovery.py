@@ -61,6 +61,10 @@ profiles; alpha over the PSFs with |e^p| > 0.05):
     exact      +0.01% .. +0.04%           +0.07% .. +0.16%          <= 1e-4
     KSB        +2.7% .. +35%              +10% .. +72% (+failures)  <= 0.32
 and |c| < 1e-5 for every RRG method (the half-pixel phases remove aliasing).
+``built`` (``--quick --methods exact,built``, PSFs A, E and D, F in two runs;
+not yet the full grid): large |m| <= 0.07%, |c| <= 3.1e-4, |alpha| <= 6e-4;
+small |m| <= 0.42%, |c| <= 7.7e-4, |alpha| <= 0.0027 -- what is left is the
+noise of the 100 stars (S/N 300-3000) and the light beyond the 32-px PSF stamp.
 ``--control`` (Gaussian PSFs): improved |m| <= 0.3%, |alpha| <= 0.0012: the
 chain is right; the WFPC2 PSF is not Gaussian, so the first-order picture of
 a Gaussian isotropic part plus a compact anisotropic part is what limits it.
