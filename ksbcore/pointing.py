@@ -124,7 +124,8 @@ def correct_pointing(moments, psf_model, params, stages="dai", instrument=WFPC2)
     Returns
     -------
     Table
-        One row per object, in order: ``chip, x, y, omega, flux, d2, dprime``,
+        One row per object, in order: ``chip, x, y, omega, flux, d2, dprime``
+        (and ``omega_t``, the intrinsic weight width, for ``method="exact"``),
         raw ``e1, e2``; per stage ``e1_d, e2_d``, ``e1_da, e2_da``,
         ``e1_dai, e2_dai``, each with ``e1r*, e2r*``; ``omega_g`` and the
         final stage's ``d2_final, lam_final, mu1_final, mu2_final, nu1_final,
@@ -143,7 +144,7 @@ def correct_pointing(moments, psf_model, params, stages="dai", instrument=WFPC2)
         phi = np.zeros((len(x), 2, 2))
     out = Table()
     for col in ("id", "chip", "x", "y", "x_input", "y_input", "omega", "flux", "flux_err", "mag", "area",
-                "d2", "dprime", "sky", "noise", "e1", "e2", "e1_err", "e2_err"):
+                "d2", "dprime", "sky", "noise", "e1", "e2", "e1_err", "e2_err", "omega_t"):
         if col in moments.colnames:
             out[col] = moments[col]
     if "dprime" not in out.colnames:

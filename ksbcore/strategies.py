@@ -12,7 +12,9 @@ call :func:`get`; they never test the method's name.
 
 ``improved`` and ``paper`` are :class:`MomentStrategy` instances: the
 moment-based engine with its ``method`` switch (:func:`ksbcore.psf.psf_moments`,
-:func:`ksbcore.correct.correct_stages`).
+:func:`ksbcore.correct.correct_stages`).  ``exact`` is
+:class:`ksbcore.exact_method.ExactStrategy`: galaxies deconvolved by the
+pixel-level PSF model (PSF field ``"pixel"``).
 
 Adding a method: a :class:`ksbcore.vocabulary.Method` member, a subclass of
 :class:`CorrectionStrategy`, and ``register(YourStrategy(...))``.
@@ -118,3 +120,6 @@ def get(name):
 
 for _method in MOMENT_METHODS:
     register(MomentStrategy(_method))
+
+# registers "exact" (imported last: it builds on this module's interface)
+from . import exact_method  # noqa: E402,F401

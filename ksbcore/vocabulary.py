@@ -94,6 +94,7 @@ class Method(str, enum.Enum):
 
     IMPROVED = "improved"
     PAPER = "paper"
+    EXACT = "exact"
 
     def __str__(self):
         return self.value

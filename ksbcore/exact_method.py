@@ -1,0 +1,302 @@
+"""The ``exact`` correction method: galaxies deconvolved by a pixel-level PSF model.
+
+Two pieces, plugged into the seams of :mod:`ksbcore.strategies` and
+:mod:`ksbcore.psfmodel` (nothing else in the chain tests the method's name):
+
+:class:`PixelField` (PSF-field model ``"pixel"``)
+    One :class:`ksbcore.epsf.PixelPSFField` per chip and star field
+    (:class:`ksbcore.pixelfield.PixelPSFModel`), fitted to the selected stars'
+    pixels after each chip's sky, with the pipeline's noise estimate as the
+    variance.  The star fields a data set combines (e.g. M4 and NGC 6572) are
+    fitted apart and their term images averaged, weighted by the stars used,
+    as the moment model combines their moments.  The polynomial order of the
+    pixel values is :data:`PIXEL_ORDER` (0: one effective PSF per chip): the
+    moment model's ``fit_order`` (5 by default) is far beyond what a few
+    hundred stars carry at ``N^2 = 16`` unknowns per frequency and term, and a
+    cross-validated order costs minutes per chip
+    (:func:`ksbcore.pixelfield.select_pixel_order`).
+    :meth:`PixelField.evaluate` measures the model's PSF images as a star at a
+    pixel centre would be measured (every ``N``-th sample, weight
+    ``omega_star``), inverts them with the improved chain
+    (:func:`ksbcore.psf.psf_moments`) and removes the camera distortion as
+    for the stars (:func:`ksbcore.psf.correct_psf_distortion`): a
+    ``psf_moments`` table, so the star residuals, whiskers, PSF grid and the
+    stars' self-correction work as for the moment model.
+
+:class:`ExactStrategy` (``method="exact"``)
+    Measures each galaxy with :func:`ksbcore.measure_deconvolved` through the
+    chip's pixel PSF after the sky, variance the chip's noise estimate
+    (:func:`ksbcore.measure.sky_and_noise`): intrinsic moments at
+    ``omega_t = sqrt(omega^2 + g^2)``, flags ``DECONVOLUTION_UNRESOLVED``
+    where the kernel is out of band or the stamp too narrow, ``PSF_INVALID``
+    (NaN moments) on a chip without a PSF model.
+
+What the stage columns hold for this method
+    * ``e1, e2`` (raw) and ``dprime``: the deconvolved (intrinsic) moments at
+      ``omega_t`` -- PSF-free already, so ``d'`` is the intrinsic size;
+    * ``_d``: those after the camera correction (:func:`ksbcore.correct`,
+      stage ``d``);
+    * ``_da`` and ``_dai``: the same as ``_d`` (stages ``a`` and ``i`` have
+      nothing left to remove), so tab:stats' "d,a" and "d,a,i" rows and the
+      dashboard's final stage are the method's final shapes;
+    * the stars (measured, not deconvolved: they are the PSF) are
+      self-corrected through the improved chain with the pixel model's PSF
+      moments, stages d, a: their residual ellipticity tests the pixel
+      model as it tests the moment model.
+"""
+
+import numpy as np
+from astropy.table import Table, vstack
+
+from . import flags as fl
+from .correct import correct_stages
+from . import instrument as instruments
+from .errors import DataError, FitError
+from .exact import measure_deconvolved
+from .measure import _chip_rows, _image_arrays, sky_and_noise
+from .moments import measure_moments
+from .pixelfield import PixelPSFModel
+from .psf import PSF_COLUMNS, correct_psf_distortion, psf_moments
+from .psfmodel import PSFField, register
+from .strategies import CorrectionStrategy, register as register_strategy
+from .vocabulary import Method, Stage
+from .wfpc2 import WFPC2
+
+__all__ = ["PixelField", "ExactStrategy", "PIXEL_ORDER"]
+
+#: Polynomial order in chip position of the pixel values (module docstring: why 0).
+PIXEL_ORDER = 0
+_CHUNK = 256  # PSF images evaluated at a time (each (N S)^2 floats)
+
+
+def _field_image(images, chip):
+    """A chip's image after its sky, and its noise variance (:func:`sky_and_noise`)."""
+    image = _image_arrays({chip: images[chip]})[chip]
+    sky, sigma = sky_and_noise(image)
+    return image - sky, sky, sigma
+
+
+def _star_moments(images, oversampling, omega_star):
+    """``measure_moments`` of effective-PSF images ``(n, N S, N S)`` as stars at a pixel centre:
+    such a star samples the effective PSF every ``N``-th sample from the centre, times ``N^2``
+    (the convention of :func:`ksbcore.build_psf_image`)."""
+    N = int(oversampling)
+    pixels = images[:, ::N, ::N] * N**2
+    n, S = pixels.shape[0], pixels.shape[-1]
+    mosaic = pixels.transpose(1, 0, 2).reshape(S, n * S)
+    return measure_moments(mosaic, S // 2 + S * np.arange(n), np.full(n, S // 2), omega_star)
+
+
+@register
+class PixelField(PSFField):
+    """Pixel-level PSF model of the pipeline (module docstring): the ``"pixel"`` PSF field.
+
+    Attributes
+    ----------
+    model : ksbcore.pixelfield.PixelPSFModel
+        One field per chip (the star fields' average).
+    omega_star : float
+        Weight width (pixels) the PSF moments are measured with (the stars').
+    distortion : str
+        The camera solution removed from the PSF moments (``"none"``: none).
+    notes : list of str
+        Star fields left out of a chip's fit, and why (their stars carry
+        ``STAR_REJECTED``); a chip no field could fit has no model (objects
+        there are flagged ``PSF_INVALID``).
+    """
+
+    notes = ()
+
+    kind = "pixel"
+    columns = PSF_COLUMNS
+
+    def __init__(self, model, omega_star, distortion, instrument=WFPC2, stars=None, images=None):
+        self.model = model
+        self.omega_star = float(omega_star)
+        self.distortion = str(distortion)
+        self.instrument = instrument
+        self.chips = sorted(model.fields)
+        self.stars = stars
+        self._images = images
+
+    @classmethod
+    def fit_stars(cls, stars, params, *, chips, chip_shape, images=None):
+        if not images:
+            raise DataError("the pixel PSF model is fitted to the stars' pixels: no star images given")
+        instrument = getattr(chip_shape, "__self__", WFPC2)
+        return cls._fit(stars, chips, images, params.omega_star, params.distortion, instrument)
+
+    @classmethod
+    def _fit(cls, stars, chips, images, omega_star, distortion, instrument):
+        stars = stars.copy()
+        chip = np.asarray(stars["chip"], int)
+        field = np.asarray(stars["field"]) if "field" in stars.colnames else np.full(len(stars), "")
+        flags = np.asarray(stars["flags"], np.int64)
+        used = np.zeros(len(stars), bool)
+        fields, notes = {}, []
+        for c in chips:
+            parts = []
+            for name in np.unique(field[chip == c]):
+                rows = np.flatnonzero((chip == c) & (field == name))
+                field_images = images.get(name) if name else next(iter(images.values()))
+                if field_images is None or c not in field_images:
+                    raise DataError(f"star field {name!r}: no image of chip {c} for the pixel PSF model")
+                image, _, sigma = _field_image(field_images, c)
+                try:
+                    fit = PixelPSFModel.fit({c: image}, stars[rows], order=PIXEL_ORDER,
+                                            variances={c: sigma**2})
+                except FitError as exc:  # too few stars here: the other fields carry the chip
+                    notes.append(f"chip {c}, star field {str(name)!r}: not used ({exc})")
+                    flags[rows] |= np.where(flags[rows] == 0, fl.STAR_REJECTED, 0)
+                    continue
+                result = fit.stars
+                used[rows] = np.asarray(result["used"], bool)
+                # the pixel fit's own rejections (outliers, unusable stamps) flag the star
+                flags[rows] |= np.where(np.asarray(result["used"], bool) | (flags[rows] != 0), 0,
+                                        np.asarray(result["flags"], np.int64) | fl.STAR_REJECTED)
+                parts.append((fit.fields[c], int(used[rows].sum())))
+            if not parts:
+                continue
+            total = sum(n for _, n in parts)
+            first = parts[0][0]
+            terms = sum(f.terms_images * n for f, n in parts) / total
+            fields[c] = type(first)(terms, first.order, first.oversampling, first.size, first.shape,
+                                    band_limit=first.band_limit)
+        if not fields:
+            raise FitError("pixel PSF model: no chip could be fitted (" + "; ".join(notes) + ")")
+        stars["used"] = used
+        stars["flags"] = flags
+        model = cls(PixelPSFModel(fields), omega_star, distortion, instrument, stars=stars, images=images)
+        model.notes = notes
+        return model
+
+    def field(self, chip):
+        """The chip's :class:`ksbcore.epsf.PixelPSFField` (None if not fitted)."""
+        return self.model.fields.get(int(chip))
+
+    def evaluate(self, chip, x, y):
+        x = np.atleast_1d(np.asarray(x, float))
+        y = np.atleast_1d(np.asarray(y, float))
+        x, y = np.broadcast_arrays(x, y)
+        chip = np.broadcast_to(np.asarray(chip), x.shape)
+        n = x.size
+        star = Table({name: np.full(n, np.nan) for name in ("j11", "j12", "j22", "j1111", "j1112", "j1122",
+                                                             "j1222", "j2222")})
+        star["flags"] = np.full(n, fl.PSF_INVALID, np.int64)
+        # where a chip's PSF does not vary (order 0), its moments are measured once, at the
+        # chip centre, and given to every position on the chip (off-chip positions stay invalid)
+        where = np.arange(n)
+        sample_x, sample_y = x.copy(), y.copy()
+        for c, field in self.model.fields.items():
+            if field.order == 0:
+                sample_x[chip == c], sample_y[chip == c] = (field.shape[1] - 1) / 2, (field.shape[0] - 1) / 2
+        with np.errstate(invalid="ignore"):
+            on = np.isin(chip, list(self.model.fields)) & np.isfinite(x) & np.isfinite(y)
+            for c, field in self.model.fields.items():
+                ny, nx = field.shape
+                on &= (chip != c) | ((x >= -0.5) & (x <= nx - 0.5) & (y >= -0.5) & (y <= ny - 0.5))
+        good = where[on]
+        for start in range(0, good.size, _CHUNK):
+            rows = good[start:start + _CHUNK]
+            pairs = np.stack([np.asarray(chip[rows], float), sample_x[rows], sample_y[rows]], -1)
+            unique, inverse = np.unique(pairs, axis=0, return_inverse=True)
+            images, _ = self.model.evaluate(unique[:, 0].astype(int), unique[:, 1], unique[:, 2])
+            measured = _star_moments(images, next(iter(self.model.fields.values())).oversampling,
+                                     self.omega_star)
+            for name in star.colnames:
+                star[name][rows] = np.asarray(measured[name])[inverse.ravel()]
+        from .pointing import camera_phi  # pointing -> params -> strategies -> here: a cycle at import
+
+        psf = psf_moments(star, self.omega_star, method=Method.IMPROVED.value)
+        phi = camera_phi(chip, x, y, self.distortion, self.instrument)
+        if phi is not None:
+            psf = correct_psf_distortion(psf, phi)
+        table = Table({"x": x.copy(), "y": y.copy(), "chip": np.array(chip)})
+        for name in (*self.columns, "g", "e1", "e2"):
+            table[name] = psf[name]
+        table["flags"] = np.asarray(psf["flags"], np.int64)
+        return table
+
+    def refit(self, stars):
+        if self._images is None:
+            raise DataError("this pixel PSF model carries no star images; refit it from the data set")
+        stars = stars.copy()
+        stars["flags"] = np.zeros(len(stars), np.int64)  # the subset is the caller's choice
+        chips = [c for c in self.chips if np.any(np.asarray(stars["chip"]) == c)]
+        return self._fit(stars, chips, self._images, self.omega_star, self.distortion, self.instrument)
+
+    def chip_summary(self, chip):
+        return {"order": self.field(chip).order, "n_terms": len(self.field(chip).terms_images)}
+
+    def to_table(self):
+        table = self.model.to_table()
+        table.meta.update(psf_field=self.kind, omega_star=self.omega_star, distortion=self.distortion,
+                          instrument=self.instrument.name)
+        return table
+
+    @classmethod
+    def from_table(cls, table):
+        camera = instruments.get(table.meta.get("instrument", WFPC2.name))
+        return cls(PixelPSFModel.from_table(table), table.meta["omega_star"], table.meta["distortion"], camera)
+
+
+class ExactStrategy(CorrectionStrategy):
+    """``method="exact"`` (module docstring)."""
+
+    name = Method.EXACT.value
+    psf_field = PixelField.kind
+    measures_through_psf = True
+
+    def measure(self, images, catalogue, omega, name, *, psf_model=None):
+        if not isinstance(psf_model, PixelField):
+            raise DataError(f"method='exact' measures through the pixel PSF model, got {type(psf_model).__name__}")
+        arrays = _image_arrays(images)
+        omega = np.broadcast_to(np.asarray(omega, float), (len(catalogue),))
+        x_all, y_all = np.asarray(catalogue["x"], float), np.asarray(catalogue["y"], float)
+        pieces, order = [], []
+        for chip, rows in _chip_rows(catalogue, arrays, name).items():
+            sky, sigma = sky_and_noise(arrays[chip])
+            field = psf_model.field(chip)
+            if field is None:  # no PSF model on this chip: flagged, never measured with another's
+                table = Table({"x": np.full(rows.size, np.nan), "y": np.full(rows.size, np.nan)})
+                for col in ("flux", "j11", "j12", "j22", "j1111", "j1112", "j1122", "j1222", "j2222", "d2",
+                            "e1", "e2", "lam", "mu1", "mu2", "nu1", "nu2", "flux_err", "e1_err", "e2_err",
+                            "omega_t"):
+                    table[col] = np.full(rows.size, np.nan)
+                table["omega"] = omega[rows]
+                table["x_input"], table["y_input"] = x_all[rows], y_all[rows]
+                table["n_iter"] = np.zeros(rows.size, int)
+                table["stamp"] = np.zeros(rows.size, int)
+                table["flags"] = np.full(rows.size, fl.PSF_INVALID, np.int64)
+            else:
+                table = measure_deconvolved(arrays[chip] - sky, x_all[rows], y_all[rows], omega[rows], field,
+                                            oversampling=field.oversampling, variance=sigma**2)
+            table["chip"] = np.full(rows.size, chip)
+            table["sky"] = np.full(rows.size, sky)
+            table["noise"] = np.full(rows.size, sigma)
+            pieces.append(table)
+            order.append(rows)
+        if not pieces:
+            raise DataError(f"{name}: no objects on any chip")
+        out = vstack(pieces, metadata_conflicts="silent")
+        out = out[np.argsort(np.concatenate(order), kind="stable")]
+        for col in ("id", "mag", "area", "kind"):
+            if col in catalogue.colnames:
+                out[col] = catalogue[col]
+        return out
+
+    def star_psf(self, stars, omega_star):
+        return psf_moments(stars, omega_star, method=Method.IMPROVED.value)
+
+    def correct(self, moments, psf, phi, stages):
+        Stage.parse(stages)
+        if "omega_t" not in moments.colnames:  # stars (not deconvolved): the improved chain
+            tables = correct_stages(moments, psf, phi=phi, stages=stages, method=Method.IMPROVED.value)
+            return {Stage.parse(key): table for key, table in tables.items() if key != Stage.RAW.key}
+        tables = correct_stages(moments, None, phi=phi, stages="d", method=Method.IMPROVED.value)
+        camera = tables[Stage.D.key]
+        # the deconvolved moments are PSF-free: stages a and i leave them as they are
+        return {stage: camera for stage in Stage.upto(stages) if stage is not Stage.RAW}
+
+
+register_strategy(ExactStrategy())
