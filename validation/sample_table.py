@@ -1,6 +1,7 @@
 """tab:stats of a data set beside the paper's, and the shear against the truth.
 
-    python validation/sample_table.py [--data DIR] [--method improved|paper] [--markdown]
+    python validation/sample_table.py [--data DIR] [--method improved|paper|exact] [--markdown]
+    python validation/sample_table.py [--data DIR] --compare [improved,paper,exact]
 
 Runs the whole chain (:class:`ksbcore.pipeline.Pipeline`, default parameters)
 on the shipped simulated sample data (or ``--data``) and prints:
@@ -11,6 +12,13 @@ on the shipped simulated sample data (or ``--data``) and prints:
 3. with a truth table: the recovered shear of each chip against the input
    (:func:`ksbcore.shear.compare_to_truth`: chi2 and the fit
    ``gamma_rec = (1 + m) gamma_true + c``).
+
+With ``--compare`` it runs the listed methods (default every registered
+one: the improved and paper chains and ``exact``, issue 11 item 7) on the same
+data set and prints, one line per method, the shear against the input (chi2,
+m, c1, c2 of :func:`ksbcore.shear.compare_to_truth`) and the chain's time
+(wall clock, disturbed by other load on the machine); results in
+``results/sample_table_methods.ecsv``.
 """
 
 import argparse
@@ -18,6 +26,9 @@ import time
 
 import numpy as np
 
+from astropy.table import Table
+
+from ksbcore import strategies
 from ksbcore.io import load_dataset
 from ksbcore.pipeline import Params, Pipeline, sample_data_path
 from ksbcore.reference import BESIDE_PAPER_COLUMNS, find_stats_row, paper_stats, stats_beside_paper
@@ -85,14 +96,39 @@ def story(stats, fit):
     return out
 
 
+def compare(dataset, methods):
+    """The shear against the input of each method on the same data set (module docstring)."""
+    rows = []
+    for method in methods:
+        t0 = time.perf_counter()
+        result = Pipeline(dataset).run(Params(method=strategies.get(method).name))
+        seconds = time.perf_counter() - t0
+        fit = result.shear.meta.get("truth_fit")
+        if fit is None:
+            raise SystemExit(f"{dataset.name}: no truth table, no shear against the input")
+        rows.append({"method": method, "n_chips": fit["n"], "chi2": fit["chi2"], "dof": fit["dof"],
+                     "m": fit["m"], "m_err": fit["m_err"], "c1": fit["c1"], "c1_err": fit["c1_err"],
+                     "c2": fit["c2"], "c2_err": fit["c2_err"], "seconds": seconds,
+                     "n_galaxies": int(np.sum(result.shear["n"]))})
+        print(f"{method:>9}: chi2 {fit['chi2']:5.1f} / {fit['dof']}, m = {fit['m']:+.3f} ± {fit['m_err']:.3f}, "
+              f"c1 = {fit['c1']:+.4f} ± {fit['c1_err']:.4f}, c2 = {fit['c2']:+.4f} ± {fit['c2_err']:.4f} "
+              f"({rows[-1]['n_galaxies']} galaxies in the shear sample; chain {seconds:.0f} s)", flush=True)
+    write("sample_table_methods", Table(rows=rows), dataset=dataset.name, simulated=bool(dataset.simulated))
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--data", default=None, help="data set directory (default: the shipped sample data)")
-    ap.add_argument("--method", default="improved", choices=("improved", "paper"))
+    ap.add_argument("--method", default="improved", choices=strategies.names())
     ap.add_argument("--markdown", action="store_true", help="print the table as Markdown")
+    ap.add_argument("--compare", nargs="?", const=",".join(strategies.names()), default=None, metavar="M1,M2",
+                    help="the shear against the input for each method (default: every method)")
     args = ap.parse_args()
     path = args.data or sample_data_path()
     dataset = load_dataset(path)
+    if args.compare:
+        compare(dataset, args.compare.split(","))
+        return
     t0 = time.perf_counter()
     result = Pipeline(dataset).run(Params(method=args.method))
     print(f"data set: {dataset.name} ({'SIMULATED' if dataset.simulated else 'observed'}); "
