@@ -55,6 +55,7 @@ Conventions: :mod:`ksbcore.conventions`; flags :mod:`ksbcore.flags`.
 import numpy as np
 import scipy.fft as sfft
 
+from . import arguments
 from . import flags as fl
 from .epsf import PixelPSFField
 from .errors import DataError
@@ -191,9 +192,12 @@ def measure_deconvolved(image, x, y, omega, psf_image, *, oversampling=4, varian
     Parameters
     ----------
     image : (ny, nx) array_like
-        Background-subtracted image, ``image[y, x]``.
+        Background-subtracted image, ``image[y, x]``; a masked array's mask
+        joins ``mask`` (:mod:`ksbcore.arguments`, as for ``measure_moments``).
     x, y : (G,) array_like
-        Starting positions, 0-based pixels (e.g. ``measure_moments`` centroids).
+        Starting positions, 0-based pixels (e.g. ``measure_moments`` centroids);
+        a Quantity in ``u.pix`` is converted, another unit refused; ``x``,
+        ``y`` and array ``omega``/``omega_t`` must have one length.
     omega : float or (G,) array_like
         The galaxies' observed weight width, pixels (as for ``measure_moments``):
         the intrinsic moments are weighted with ``omega_t = sqrt(omega^2 + g^2)``
@@ -228,6 +232,17 @@ def measure_deconvolved(image, x, y, omega, psf_image, *, oversampling=4, varian
         ``NONFINITE`` / ``OFF_IMAGE`` for a stamp that cannot be deconvolved;
         those rows hold NaN in every measured column.
     """
+    # the public boundary (ksbcore.arguments): masked arrays, pixel Quantities, exact lengths
+    image, mask, variance = arguments.image_inputs(image, mask, variance)
+    x, y = arguments.pixels(x, "x"), arguments.pixels(y, "y")
+    if not isinstance(psf_image, PixelPSFField):
+        psf_image = arguments.numbers(psf_image, "psf_image", unit=None, allow_scalar=False, ndim=2)
+    if omega is not None:
+        omega = arguments.pixels(omega, "omega")
+    if omega_t is not None:
+        omega_t = arguments.pixels(omega_t, "omega_t")
+    arguments.matching_lengths(x=x, y=y, **({"omega": omega} if omega is not None else {}),
+                               **({"omega_t": omega_t} if omega_t is not None else {}))
     image = _as_image(image, "image")
     x, y = _as_positions(x, y)
     G = x.size

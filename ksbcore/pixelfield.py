@@ -25,6 +25,7 @@ stars cannot carry are skipped (their score is NaN), never fitted to noise.
 import numpy as np
 from astropy.table import Table, vstack
 
+from . import arguments
 from . import flags as fl
 from .epsf import DEFAULT_OVERSAMPLING, MIN_STARS_PER_UNKNOWN, PixelPSFField
 from .errors import DataError, FitError
@@ -246,10 +247,12 @@ def build_psf_image(image, x, y, *, oversampling=DEFAULT_OVERSAMPLING, size=None
     Parameters
     ----------
     image : (ny, nx) array_like
-        Background-subtracted image, ``image[y, x]`` (:mod:`ksbcore.conventions`).
+        Background-subtracted image, ``image[y, x]`` (:mod:`ksbcore.conventions`);
+        a masked array's mask joins ``mask`` (:mod:`ksbcore.arguments`).
     x, y : (K,) array_like
         Star positions, 0-based pixels; refined by the fit (errors of a few
-        tenths of a pixel are fine).
+        tenths of a pixel are fine).  A Quantity in ``u.pix`` is converted,
+        another unit refused; ``x`` and ``y`` must have one length.
     oversampling : int
         ``N``, PSF samples per pixel (default 4: the WF optics need > 2.8).
     size : int, optional
@@ -294,6 +297,10 @@ def build_psf_image(image, x, y, *, oversampling=DEFAULT_OVERSAMPLING, size=None
     >>> print(psf.shape, round(float(psf.sum()), 12), [int(i) for i in np.unravel_index(psf.argmax(), psf.shape)])
     (64, 64) 1.0 [32, 32]
     """
+    # the public boundary (ksbcore.arguments): masked arrays, pixel Quantities, exact lengths
+    image, mask, variance = arguments.image_inputs(image, mask, variance)
+    x, y = arguments.pixels(x, "x"), arguments.pixels(y, "y")
+    arguments.matching_lengths(x=x, y=y)
     model = PixelPSFField.fit(image, x, y, order=0, oversampling=oversampling, size=size, variance=variance,
                               mask=mask, **fit_options)
     ny, nx = model.shape
