@@ -1,13 +1,19 @@
-"""Cosmic-ray rejection, masks and star/galaxy classification on cases with
-known answers (ksbcore.archival.crreject, .masks, .classify)."""
+"""Cosmic-ray rejection, detection, masks, star/galaxy classification and the
+truth matching on cases with known answers (ksbcore.archival.crreject,
+.detect, .masks, .classify, .truth)."""
+
+import math
 
 import numpy as np
 import pytest
+from astropy.table import Table
 
 from ksbcore import flags as F
 from ksbcore.archival.classify import MIN_STAR_R50, classify, stellar_locus
 from ksbcore.archival.crreject import combine_exposures
+from ksbcore.archival.detect import DETECT_THRESH, detect, detection_kernel
 from ksbcore.archival.masks import chip_mask, object_flags
+from ksbcore.archival.truth import MATCH_RADIUS_PX, match_to_truth
 from ksbcore.errors import DataError
 
 GAIN, READ_NOISE = 7.0, 5.0
@@ -156,3 +162,51 @@ def test_no_locus_without_bright_sources_calls_nothing_a_star():
     assert locus.n == 0
     kind, _, _ = classify(r50, np.full(4, 10.0), np.zeros(4, bool))
     assert list(kind) == ["galaxy", "galaxy", "galaxy", "artefact"] and 0.4 < MIN_STAR_R50
+
+
+# --- detection ----------------------------------------------------------------------------
+
+def test_detection_kernel_is_a_unit_gaussian():
+    k = detection_kernel(1.0)
+    assert k.shape == (7, 7) and k.sum() == pytest.approx(1.0)
+    # the second moment of a unit-sum Gaussian of sigma 1 (truncated at 3 sigma: within 3%)
+    yy, xx = np.mgrid[-3:4, -3:4]
+    assert np.sum(k * xx ** 2) == pytest.approx(1.0, rel=0.03)
+    with pytest.raises(Exception, match="sigma"):
+        detection_kernel(0.0)
+
+
+@pytest.mark.parametrize("kernel_sigma_px", [1.0, 2.0])
+def test_detection_threshold_is_in_sigmas_of_the_filtered_noise(kernel_sigma_px):
+    # on white noise the filtered image is Gaussian with rms sigma sqrt(sum k^2): the pixels above
+    # "thresh" sigmas of it are the Gaussian tail, whatever the kernel (in units of the pixel noise
+    # they would be ~none: 2.5 pixel sigmas are 8.9 filtered sigmas for the 1 px kernel).  Also one-pixel
+    # objects, whose sep position angle can be a float32 pi/2 that sep's apertures refused.
+    noise = np.random.default_rng(11).normal(0.0, 2.0, (400, 400))
+    _, segmentation = detect(noise, 2.0, thresh=2.5, minarea=1, kernel_sigma_px=kernel_sigma_px)
+    tail = 0.5 * math.erfc(2.5 / math.sqrt(2.0))
+    assert 0.8 * tail < np.mean(segmentation > 0) < 1.15 * tail
+
+
+def test_faint_extended_galaxies_are_detected_and_noise_is_not():
+    # 25 round Gaussians of sigma 3 px, peak 1.5 pixel sigmas: through the sigma-1 px filter their peak is
+    # 1.5 x 9/10 / 0.282 = 4.8 filtered sigmas, above the 3.5 threshold (with sep's 3x3 filter at 1.5
+    # pixel sigmas, the threshold before, 3.8 against 4.0: 15 of the 25 on this noise)
+    n, sigma, noise_dn = 400, 3.0, 2.0
+    yy, xx = np.mgrid[:n, :n]
+    centres = [(x, y) for x in range(40, n - 20, 80) for y in range(40, n - 20, 80)]
+    scene = sum(1.5 * noise_dn * np.exp(-0.5 * ((xx - x) ** 2 + (yy - y) ** 2) / sigma ** 2) for x, y in centres)
+    noise = np.random.default_rng(5).normal(0.0, noise_dn, (n, n))
+    found, _ = detect(scene + noise, noise_dn)
+    assert DETECT_THRESH == 3.5
+    near = [np.min(np.hypot(found["x"] - x, found["y"] - y)) < 3.0 for x, y in centres]
+    assert sum(near) >= 23 and len(found) <= 27
+    spurious, _ = detect(noise, noise_dn)
+    assert len(spurious) <= 1
+
+
+def test_truth_matching_takes_the_brightest_input_within_the_radius():
+    truth = Table({"x": [100.0, 101.0, 200.0], "y": [100.0, 100.0, 200.0], "mag": [24.0, 21.0, 23.0]})
+    assert MATCH_RADIUS_PX == 2.5  # as ksbcore.simulate.fields.match_detections, for the curated catalogues
+    idx = match_to_truth([100.2, 200.0 + 2.3, 200.0 + 2.7, 400.0], [100.0, 200.0, 200.0, 400.0], truth)
+    assert idx.tolist() == [1, 2, -1, -1]

@@ -33,7 +33,7 @@ from ..io import load_dataset, write_manifest, write_table
 from ..outputs import ResultSet
 from .classify import classify, stellar_locus
 from .crreject import combine_exposures
-from .detect import DETECT_MINAREA, DETECT_THRESH, detect, sky_and_noise
+from .detect import DETECT_KERNEL_SIGMA_PX, DETECT_MINAREA, DETECT_THRESH, detect, sky_and_noise
 from .headers import DQ_BAD, DQ_SATURATED, file_type, read_exposure
 from .masks import MASK_BITS, chip_mask, masked_fraction, object_flags
 
@@ -64,6 +64,7 @@ class PrepareOptions:
     overwrite: bool = False
     detect_thresh: float = DETECT_THRESH
     detect_minarea: int = DETECT_MINAREA
+    detect_kernel_sigma_px: float = DETECT_KERNEL_SIGMA_PX
     mag_limit: float = MAG_LIMIT
     pointing_tolerance_arcsec: float = POINTING_TOLERANCE_ARCSEC
 
@@ -215,11 +216,14 @@ def _process_chip(members, chip, options):
     if not np.isfinite(sky):
         raise DataError(f"{first.path}: chip {chip} has no usable pixels")
     image = _fill_bad(result.data - sky, result.no_data)
-    # the threshold is in units of the noise where every exposure counts (sep's matched filter with a
-    # per-pixel noise map detected fewer of the simulation's galaxies than this)
+    # the threshold is in units of the noise where every exposure counts: a per-pixel noise map
+    # (sqrt(2) higher where a cosmic ray took one exposure) broke faint galaxies into fragments at the
+    # rejected pixels and detected fewer of the simulation's galaxies (benchmarks/archival.py, 3x3
+    # kernel: 0.749 of them against 0.762)
     detections, segmentation = detect(image, noise, mask=result.no_data, exptime_s=result.exptime_s,
                                       zeropoint_mag=first.zeropoint_mag, thresh=options.detect_thresh,
-                                      minarea=options.detect_minarea)
+                                      minarea=options.detect_minarea,
+                                      kernel_sigma_px=options.detect_kernel_sigma_px)
     mask, stars = chip_mask(image.shape, bad=result.no_data, saturated=saturated, segmentation=segmentation)
     n = len(detections)
     has_saturated = np.zeros(n, bool)
@@ -289,6 +293,9 @@ def _rejected_core_pixels(result, x, y):
 #: comes mostly from one exposure (at least 5 of 9 core pixels rejected in
 #: another) is taken for the residual of cosmic rays that hit both exposures
 #: at the same place: with two exposures nothing else can tell them apart.
+#: (Only below the locus, "sharper than the PSF", let 38 more non-sources
+#: into the simulated strip's catalogues and saved one of the 16 scored
+#: galaxies flagged COSMIC_RAY: benchmarks/archival.py.)
 CR_RESIDUAL_R50_PX = 0.4
 CR_RESIDUAL_CORE_PIXELS = 5
 
@@ -430,7 +437,8 @@ def _write_field(root, field, index, options):
         entry["sky_sigma_dn"] = float(np.mean([c.noise for c in field.chips]))
         entry["read_noise_e"] = float(np.mean([c.header["RDNOISE"] for c in field.chips]))
     entry["mag_limit"] = float(options.mag_limit)
-    entry["detection"] = (f"ksbcore prepare: sep, {options.detect_thresh} sigma on the 3x3-filtered image, "
+    entry["detection"] = (f"ksbcore prepare: sep, {options.detect_thresh} sigma of the filtered noise on the "
+                          f"image filtered with a Gaussian of sigma {options.detect_kernel_sigma_px} px, "
                           f"{options.detect_minarea} px, deblended")
     return entry, len(cat)
 

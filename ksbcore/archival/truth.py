@@ -2,9 +2,11 @@
 
 For :func:`ksbcore.simulate.archival.make_archival_exposures` output: every
 input object is in ``truth/objects.ecsv``.  Detections are matched to the
-input that dominates their light (the brightest within ``radius`` px), as
-the sample data's catalogues are (:func:`ksbcore.simulate.fields.match_detections`
-does the same).  Used by the tests and ``benchmarks/archival.py``.
+input that dominates their light (the brightest within
+:data:`MATCH_RADIUS_PX`), as the sample data's catalogues are
+(:func:`ksbcore.simulate.fields.match_detections`, 2.5 px: the 2 px used
+before counted as missed galaxies of I ~ 24 whose barycentre at low S/N
+was 2-2.5 px from the input, 9 of the 1281 scored).  Used by the tests and ``benchmarks/archival.py``.
 """
 
 import numpy as np
@@ -15,16 +17,21 @@ from ..io import load_dataset, read_catalogue
 from ..wfpc2 import VIGNETTED_EDGE_PX
 from .prepare import REJECT_BITS
 
-__all__ = ["match_to_truth", "selection_scores"]
+__all__ = ["match_to_truth", "selection_scores", "MATCH_RADIUS_PX"]
 
+#: Largest detection-input distance of a match, px: that of
+#: :func:`ksbcore.simulate.fields.match_detections`, which made the sample
+#: data's curated catalogues, so both are scored alike.
+MATCH_RADIUS_PX = 2.5
 #: Bits that mean "not used" for a galaxy, apart from being a star.
 _GALAXY_REJECT = REJECT_BITS & ~F.CLASSIFIED_STAR
 
 
-def match_to_truth(x, y, truth, radius=2.0):
+def match_to_truth(x, y, truth, radius=MATCH_RADIUS_PX):
     """Row of ``truth`` (columns ``x, y, mag``) matched to each position, -1 if none.
 
-    The brightest input within ``radius`` px of the position.
+    The brightest input within ``radius`` px of the position (default
+    :data:`MATCH_RADIUS_PX`).
     """
     x, y = np.asarray(x, float), np.asarray(y, float)
     if x.size == 0 or len(truth) == 0:
