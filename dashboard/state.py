@@ -8,7 +8,7 @@ tooltip).  The pipeline's are generated from their declaration in
 ``Params`` the pipeline runs with; :data:`PIPELINE_PARAMETERS` and
 :data:`EXPENSIVE` (from the same declarations) say which changes re-run
 what.  :meth:`DashboardState.sync_url` keeps every parameter in the page's
-URL, so that a link reproduces the view.
+URL (:mod:`dashboard.urlstate`), so that a link reproduces the view.
 """
 
 import param
@@ -17,6 +17,8 @@ from ksbcore import instrument
 from ksbcore import params as kp
 from ksbcore import wfpc2
 from ksbcore.vocabulary import Stage
+
+from . import urlstate
 
 COMBINED = "combined"
 STAGES = tuple(s.title for s in Stage)
@@ -48,7 +50,7 @@ def pipeline_parameter(name, **overrides):
     if spec.kind == "int":
         return param.Integer(**{**kwargs, **overrides})
     if spec.kind == "floats" and spec.length == 2:
-        return param.Range(**{**kwargs, **overrides})
+        return param.Range(step=spec.step, **{**kwargs, **overrides})
     return param.Number(step=spec.step, **{**kwargs, **overrides})
 
 
@@ -156,12 +158,36 @@ class DashboardState(param.Parameterized):
         return kp.Params(**{**values, "star_fields": self.star_fields(), "chips": sorted(int(c) for c in chips)})
 
     def url_parameters(self):
-        """Parameter name -> URL query key for every synced parameter."""
-        return {name: name for name in self.param if name != "name"}
+        """The parameters kept in the URL (query key = parameter name)."""
+        return [name for name in self.param if name != "name"]
+
+    def url_sync(self, location):
+        """A :class:`dashboard.urlstate.QuerySync` of every parameter with
+        ``location`` (``pn.state.location``); nothing is read or written yet."""
+        return urlstate.QuerySync(self, location, self.url_parameters())
+
+    def apply(self, values, sync):
+        """Set ``values`` (from :meth:`QuerySync.read`) one by one, so that one
+        the declaration refuses costs only itself; the notes of those refused."""
+        notes = []
+        for name, value in values.items():
+            before = getattr(self, name)
+            try:
+                setattr(self, name, value)
+            except Exception as exc:  # param's own check: say it, keep the value in use
+                reason = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+                notes.append(urlstate.Note(name, sync.query.get(name, ""), urlstate.serialize(self.param[name], before),
+                                           reason))
+        return notes
 
     def sync_url(self, location):
-        """Keep every parameter in ``location``'s query string (``pn.state.location``)."""
-        location.sync(self, self.url_parameters())
+        """Take the controls from ``location``'s query string and keep them
+        there; the :class:`dashboard.urlstate.Note` of each value not used as given."""
+        sync = self.url_sync(location)
+        values, notes, _ = sync.read()
+        notes += self.apply(values, sync)
+        sync.start()
+        return notes
 
 
 for _name in MIRRORED:  # the Params fields not declared above, from their declaration

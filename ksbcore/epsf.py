@@ -270,7 +270,14 @@ class PixelPSFField:
             raise DataError(f"size: oversampling x size must be even, got {N} x {S}")
         order = _as_int(order, "order", 0)
         T = len(polynomial_terms(order))
-        stamps, flags, noise, base, delta = _cut(image, mask, variance, x, y, S)
+        # Start from the Gaussian-weighted centroids (eq:centroid, omega = 2 px):
+        # the PSF's centre is defined by the same centroid, so they start in its
+        # gauge up to the aliasing of the pixel sums; stamps are cut about them.
+        start = measure_moments(image, x, y, CENTROID_OMEGA, mask=mask)
+        moved = np.isfinite(start["x"]) & (np.asarray(start["flags"]) & fl.BAD_MOMENTS == 0)
+        moved &= np.hypot(start["x"] - x, start["y"] - y) < 1.0
+        x0, y0 = np.where(moved, start["x"], x), np.where(moved, start["y"], y)
+        stamps, flags, noise, base, delta = _cut(image, mask, variance, x0, y0, S)
         K = x.size
         if not 0 < float(band_limit) <= N / 2:
             raise DataError(f"band_limit: must be in (0, {N / 2}] cycles/px for oversampling {N}, got {band_limit!r}")
@@ -285,13 +292,6 @@ class PixelPSFField:
                            f"oversampling {N} and {T} polynomial term(s): needs at least {needed}")
         model = cls(np.zeros((T, N * S, N * S)), order, N, S, image.shape, band_limit=band_limit)
         spec = np.fft.fft2(stamps)  # (K, S, S) coarse spectra
-        # Start from the Gaussian-weighted centroids (eq:centroid, omega = 2 px):
-        # the PSF's centre is defined by the same centroid, so they start in its
-        # gauge up to the aliasing of the pixel sums.
-        start = measure_moments(image, x, y, CENTROID_OMEGA, mask=mask)
-        moved = np.isfinite(start["x"]) & (np.asarray(start["flags"]) & fl.BAD_MOMENTS == 0)
-        delta = np.where(moved[:, None], np.stack([start["x"], start["y"]], -1) - base, delta)
-        delta = np.where(np.abs(delta) <= 1.0, delta, 0.0)
         flux = np.where(usable, spec[:, 0, 0].real, 1.0)
         flux = np.where(flux > 0, flux, 1.0)
         weight = np.where(usable, 1.0 / np.where(noise > 0, noise, 1.0), 0.0)
