@@ -30,7 +30,9 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from ksbcore.archival import PrepareOptions, prepare  # noqa: E402
-from ksbcore.archival.truth import selection_scores  # noqa: E402
+from ksbcore.archival.detect import detect, sky_and_noise  # noqa: E402
+from ksbcore.archival.truth import match_to_truth, selection_scores  # noqa: E402
+from ksbcore.io import load_dataset  # noqa: E402
 from ksbcore.pipeline import Params, run_to_directory  # noqa: E402
 from ksbcore.simulate.archival import make_archival_exposures  # noqa: E402
 
@@ -50,6 +52,33 @@ def _fit_line(name, shear):
     return (f"  {name}: {fit['n']} chips, chi2 {fit['chi2']:.1f} for {fit['dof']} dof, m = {fit['m']:+.3f} +- "
             f"{fit['m_err']:.3f}, c = ({fit['c1']:+.4f}, {fit['c2']:+.4f}) +- ({fit['c1_err']:.4f}, "
             f"{fit['c2_err']:.4f})")
+
+
+def _one_image_detection(simulation, sample_data):
+    """Fraction of the scored galaxies (as :func:`selection_scores`) that
+    :func:`ksbcore.archival.detect.detect` finds on the sample data's images
+    of the same scenes: one 2800 s exposure, no cosmic rays, read noise once
+    -- the detection limit of the data themselves."""
+    truth = Table.read(simulation / "truth" / "objects.ecsv")
+    found = scored_total = 0
+    for spec in load_dataset(sample_data).fields:
+        if spec.kind != "galaxies":
+            continue
+        rows = truth[np.asarray(truth["target"]).astype(str) == f"STRIP-{spec.meta['pointing']}"]
+        for chip, image in spec.read_images().items():
+            tc = rows[np.asarray(rows["chip"]) == chip]
+            x, y = np.asarray(tc["x"], float), np.asarray(tc["y"], float)
+            ny, nx = image.data.shape
+            scored = (np.asarray(tc["kind"]).astype(str) == "galaxy") & (np.asarray(tc["dprime_true"]) > 1.0) \
+                & (np.asarray(tc["mag"]) < 25.0) & (x >= 50) & (y >= 50) & (x < nx - 20) & (y < ny - 20)
+            sky, noise = sky_and_noise(image.data)
+            det, _ = detect(np.asarray(image.data, float) - sky, noise)
+            idx = match_to_truth(det["x"], det["y"], tc)
+            hit = np.zeros(len(tc), bool)
+            hit[idx[idx >= 0]] = True
+            found += int((hit & scored).sum())
+            scored_total += int(scored.sum())
+    return found / scored_total if scored_total else float("nan")
 
 
 def main(argv=None):
@@ -99,6 +128,9 @@ def main(argv=None):
           f"everywhere {scores['completeness_all']:.3f}")
     print(f"  of those the curated catalogue has: {scores['completeness_vs_curated']:.3f} of "
           f"{scores['n_curated_scored']}")
+    print(f"  of them detected at all (any class and flags): {scores['detected_unmasked']:.3f}; by the same "
+          f"detection on the shipped one-exposure 2800 s images (no cosmic rays): "
+          f"{_one_image_detection(sim, ROOT / 'sample_data'):.3f}")
     print(f"  kept galaxies that are true galaxies: {scores['galaxy_purity']:.3f} of {scores['n_galaxies_kept']}")
     return 0
 

@@ -74,7 +74,9 @@ def selection_scores(simulation, prepared, stars_table=None, dprime_min=1.0, mag
     dict
         ``psf_star_purity`` (fraction of PSF stars that are true stars),
         ``n_psf_stars``; ``completeness_unmasked``, ``completeness_all``,
-        ``n_galaxies_scored``; ``galaxy_purity`` (kept galaxies that are true
+        ``n_galaxies_scored``; ``detected_unmasked`` (of the scored unmasked
+        galaxies, those any detection matches, kept or not: the detection's
+        share of the losses); ``galaxy_purity`` (kept galaxies that are true
         galaxies), ``n_galaxies_kept``.
     """
     truth = read_catalogue(f"{simulation}/truth/objects.ecsv", required=("x", "y", "chip", "target", "kind"))
@@ -107,6 +109,9 @@ def selection_scores(simulation, prepared, stars_table=None, dprime_min=1.0, mag
             out["kept_true"] += int(np.sum((idx >= 0) & (kind_true[np.maximum(idx, 0)] == "galaxy")))
             found = np.zeros(len(tc), bool)
             found[idx[idx >= 0]] = True
+            detected = np.zeros(len(tc), bool)  # by any detection, whatever its class and flags
+            any_idx = match_to_truth(dc["x"], dc["y"], tc)
+            detected[any_idx[any_idx >= 0]] = True
             with np.errstate(invalid="ignore"):
                 scored = (kind_true == "galaxy") & (np.asarray(tc["dprime_true"], float) > dprime_min) \
                     & (np.asarray(tc["mag"], float) < mag_max)
@@ -121,6 +126,7 @@ def selection_scores(simulation, prepared, stars_table=None, dprime_min=1.0, mag
             out["found"] += int((scored & found).sum())
             out["scored_unmasked"] += int((scored & inner).sum())
             out["found_unmasked"] += int((scored & inner & found).sum())
+            out["detected_unmasked"] = out.get("detected_unmasked", 0) + int((scored & inner & detected).sum())
             if curated is not None:
                 pointing = spec.name.split("-")[-1]
                 cur = curated[(np.asarray(curated["pointing"]).astype(str) == pointing)
@@ -134,6 +140,7 @@ def selection_scores(simulation, prepared, stars_table=None, dprime_min=1.0, mag
     return {"psf_star_purity": ratio(out["psf_true"], out["n_psf_stars"]), "n_psf_stars": out["n_psf_stars"],
             "completeness_unmasked": ratio(out["found_unmasked"], out["scored_unmasked"]),
             "completeness_all": ratio(out["found"], out["scored"]), "n_galaxies_scored": out["scored_unmasked"],
+            "detected_unmasked": ratio(out.get("detected_unmasked", 0), out["scored_unmasked"]),
             "galaxy_purity": ratio(out["kept_true"], out["kept"]), "n_galaxies_kept": out["kept"],
             "completeness_vs_curated": ratio(out.get("curated_found", 0), out.get("curated", 0)),
             "n_curated_scored": out.get("curated", 0)}
