@@ -54,6 +54,19 @@ def _fit_line(name, shear):
             f"{fit['c2_err']:.4f})")
 
 
+def _curated_with_areas(sample_data):
+    """The sample data's truth/galaxies.ecsv with the detection area of
+    each catalogued galaxy (0 if none)."""
+    truth = Table.read(sample_data / "truth" / "galaxies.ecsv")
+    area = {}
+    for spec in load_dataset(sample_data).fields:
+        if spec.kind == "galaxies":
+            cat = spec.read_catalogue()
+            area.update(zip(np.asarray(cat["id"]).tolist(), np.asarray(cat["area"], float).tolist()))
+    truth["area"] = [area.get(int(i), 0.0) for i in truth["det_id"]]
+    return truth
+
+
 def _one_image_detection(simulation, sample_data):
     """Fraction of the scored galaxies (as :func:`selection_scores`) that
     :func:`ksbcore.archival.detect.detect` finds on the sample data's images
@@ -120,7 +133,7 @@ def main(argv=None):
           "(the two share galaxies, so < 1 is expected)")
     print(f"galaxies in the shear: archive {int(np.sum(a['n']))}, curated {int(np.sum(c['n']))}")
     scores = selection_scores(sim, work / "prepared", Table.read(work / "results/stars.fits"),
-                              curated=Table.read(ROOT / "sample_data/truth/galaxies.ecsv"))
+                              curated=_curated_with_areas(ROOT / "sample_data"))
     print("selection against the truth:")
     print(f"  PSF stars that are true stars: {scores['psf_star_purity']:.3f} of {scores['n_psf_stars']} (goal >= 0.95)")
     print(f"  true galaxies (d' > 1 px, I < 25, outside the edges and the vignetted strip) detected and kept: "
@@ -128,6 +141,8 @@ def main(argv=None):
           f"everywhere {scores['completeness_all']:.3f}")
     print(f"  of those the curated catalogue has: {scores['completeness_vs_curated']:.3f} of "
           f"{scores['n_curated_scored']}")
+    print(f"  of those whose RRG stamp (5 omega, the curated catalogue's omega) and edge strip fit on the chip: "
+          f"{scores['completeness_measurable']:.3f} of {scores['n_measurable']}")
     print(f"  of them detected at all (any class and flags): {scores['detected_unmasked']:.3f}; by the same "
           f"detection on the shipped one-exposure 2800 s images (no cosmic rays): "
           f"{_one_image_detection(sim, ROOT / 'sample_data'):.3f}")

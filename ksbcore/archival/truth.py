@@ -25,6 +25,8 @@ __all__ = ["match_to_truth", "selection_scores", "MATCH_RADIUS_PX"]
 MATCH_RADIUS_PX = 2.5
 #: Bits that mean "not used" for a galaxy, apart from being a star.
 _GALAXY_REJECT = REJECT_BITS & ~F.CLASSIFIED_STAR
+#: Rows and columns at the chip edge that ``ksbcore prepare`` masks (:func:`.masks.chip_mask`).
+EDGE_STRIP_PX = 3
 
 
 def match_to_truth(x, y, truth, radius=MATCH_RADIUS_PX):
@@ -67,7 +69,12 @@ def selection_scores(simulation, prepared, stars_table=None, dprime_min=1.0, mag
         The sample data's ``truth/galaxies.ecsv`` (same scenes: ``pointing,
         chip, x, y, in_catalogue``): ``completeness_vs_curated`` is then the
         fraction kept of the scored, unmasked galaxies that the curated
-        catalogue (one 2800 s image, sep) has.
+        catalogue (one 2800 s image, sep) has.  With an ``area`` column (its
+        catalogue's detection area, px^2), ``completeness_measurable`` is that
+        of the scored, unmasked galaxies whose RRG stamp (``5 omega`` with
+        ``omega = max(2, sqrt(area / pi))``, 2 px for those not in it) and
+        the ``CHIP_EDGE`` strip fit on the chip: ``ksbcore run`` cannot
+        measure the others from any catalogue.
 
     Returns
     -------
@@ -134,6 +141,16 @@ def selection_scores(simulation, prepared, stars_table=None, dprime_min=1.0, mag
                 d = np.hypot(x[:, None] - np.asarray(cur["x"], float)[None, :],
                              y[:, None] - np.asarray(cur["y"], float)[None, :]) if len(cur) else np.full((x.size, 1), 9.0)
                 in_curated = d.min(axis=1) < 1e-3
+                if "area" in cur.colnames and len(cur):
+                    # the RRG stamp (5 omega, omega = max(2, sqrt(A / pi)) with the curated catalogue's A)
+                    # inside the chip and its CHIP_EDGE strip: ksbcore run cannot measure it otherwise
+                    omega = np.where(in_curated, np.maximum(2.0, np.sqrt(np.asarray(cur["area"], float)[
+                        np.argmin(d, axis=1)] / np.pi)), 2.0)
+                    half = np.ceil(5.0 * omega) + EDGE_STRIP_PX
+                    fits_chip = (x - half >= 0) & (y - half >= 0) & (x + half <= nx - 1) & (y + half <= ny - 1)
+                    out["measurable"] = out.get("measurable", 0) + int((scored & inner & fits_chip).sum())
+                    out["measurable_found"] = out.get("measurable_found", 0) + int(
+                        (scored & inner & fits_chip & found).sum())
                 out["curated"] = out.get("curated", 0) + int((scored & inner & in_curated).sum())
                 out["curated_found"] = out.get("curated_found", 0) + int((scored & inner & in_curated & found).sum())
     ratio = lambda a, b: a / b if b else float("nan")  # noqa: E731
@@ -143,4 +160,6 @@ def selection_scores(simulation, prepared, stars_table=None, dprime_min=1.0, mag
             "detected_unmasked": ratio(out.get("detected_unmasked", 0), out["scored_unmasked"]),
             "galaxy_purity": ratio(out["kept_true"], out["kept"]), "n_galaxies_kept": out["kept"],
             "completeness_vs_curated": ratio(out.get("curated_found", 0), out.get("curated", 0)),
-            "n_curated_scored": out.get("curated", 0)}
+            "n_curated_scored": out.get("curated", 0),
+            "completeness_measurable": ratio(out.get("measurable_found", 0), out.get("measurable", 0)),
+            "n_measurable": out.get("measurable", 0)}
