@@ -143,7 +143,7 @@ def test_star_and_galaxy_selection_against_the_truth(archive, prepared, results)
     # the goal: >= 95% of the stars the PSF model uses are stars
     assert scores["n_psf_stars"] > 150 and scores["psf_star_purity"] >= 0.95
     # true galaxies with d' > 1 px and I < 25 away from the edges and the vignetted strip, detected and
-    # kept: the issue's goal is 90%, not met (at full size 81% of all and 86% of those the curated
+    # kept: the issue's goal is 90%, not met (at full size 83% of all and 88% of those the curated
     # catalogue has, benchmarks/archival.py): faint galaxies at the detection limit (I ~ 24.6, which the
     # curated one-image catalogue misses too), big ones whose stamp crosses the edge, spikes and
     # cosmic-ray residuals

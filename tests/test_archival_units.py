@@ -13,6 +13,7 @@ from ksbcore.archival.classify import MIN_STAR_R50, classify, stellar_locus
 from ksbcore.archival.crreject import combine_exposures
 from ksbcore.archival.detect import DETECT_THRESH, detect, detection_kernel
 from ksbcore.archival.masks import chip_mask, object_flags
+from ksbcore.archival.prepare import sharp_defects
 from ksbcore.archival.truth import MATCH_RADIUS_PX, match_to_truth
 from ksbcore.errors import DataError
 
@@ -210,3 +211,19 @@ def test_truth_matching_takes_the_brightest_input_within_the_radius():
     assert MATCH_RADIUS_PX == 2.5  # as ksbcore.simulate.fields.match_detections, for the curated catalogues
     idx = match_to_truth([100.2, 200.0 + 2.3, 200.0 + 2.7, 400.0], [100.0, 200.0, 200.0, 400.0], truth)
     assert idx.tolist() == [1, 2, -1, -1]
+
+
+def test_pixels_sharper_than_any_source_are_found_and_only_those():
+    # a star sharper than the WFPC2 PSF (Gaussian sigma 0.5 px: 0.47 of its 3 x 3 in the central pixel), a
+    # galaxy (sigma 3 px) with a hot pixel on its peak, and a lone hot pixel: the two hot pixels only
+    n, noise = 120, 2.0
+    yy, xx = np.mgrid[:n, :n]
+    image = np.random.default_rng(4).normal(0.0, noise, (n, n))
+    erf = np.vectorize(math.erf)
+    pixel = lambda d: 0.5 * (erf((d + 0.5) / (math.sqrt(2) * 0.5)) - erf((d - 0.5) / (math.sqrt(2) * 0.5)))  # noqa: E731
+    image += 5000.0 * pixel(xx - 30.0) * pixel(yy - 30.0)  # integrated over the pixels
+    image += 40.0 * np.exp(-0.5 * ((xx - 80) ** 2 + (yy - 80) ** 2) / 3.0 ** 2)
+    image[80, 80] += 1000.0
+    image[20, 90] += 60.0
+    found = sharp_defects(image, noise)
+    assert sorted(zip(*np.nonzero(found))) == [(20, 90), (80, 80)]

@@ -4,7 +4,7 @@
 
     exposures (+ DQ files) --group by target and filter--> fields
     field --combine CR-splits (crreject), mask DQ--> combined chips
-    chip --sky, noise--> --sep detection (detect)--> detections
+    chip --sky, noise--> --repair pixels sharper than the PSF--> --sep detection (detect)--> detections
     detections --stellar locus (classify), masks--> kinds and flags
     fields --write--> images/, catalogues/, dataset.toml (the README's format)
 
@@ -31,13 +31,14 @@ from .. import flags as F
 from ..errors import DataError
 from ..io import load_dataset, write_manifest, write_table
 from ..outputs import ResultSet
-from .classify import classify, stellar_locus
+from .classify import MAX_SHARPNESS, classify, stellar_locus
 from .crreject import combine_exposures
 from .detect import DETECT_KERNEL_SIGMA_PX, DETECT_MINAREA, DETECT_THRESH, detect, sky_and_noise
 from .headers import DQ_BAD, DQ_SATURATED, file_type, read_exposure
 from .masks import MASK_BITS, chip_mask, masked_fraction, object_flags
 
-__all__ = ["PrepareOptions", "prepare", "find_dq_file", "group_exposures", "REJECT_BITS", "SCIENCE_MIN_PX"]
+__all__ = ["PrepareOptions", "prepare", "find_dq_file", "group_exposures", "sharp_defects", "REJECT_BITS",
+           "SCIENCE_MIN_PX"]
 
 #: Flags that keep a detection out of a run catalogue's galaxies (and make a star rejected).
 REJECT_BITS = (int(np.bitwise_or.reduce(MASK_BITS)) | F.CLASSIFIED_STAR | F.ARTEFACT | F.SATURATED | F.FAINT
@@ -216,6 +217,10 @@ def _process_chip(members, chip, options):
     if not np.isfinite(sky):
         raise DataError(f"{first.path}: chip {chip} has no usable pixels")
     image = _fill_bad(result.data - sky, result.no_data)
+    # hot pixels not in the DQ file (warm pixels: the same in every exposure, so no CR rejection) and
+    # double-hit cosmic-ray residuals, repaired before detection: on a galaxy they made it an "artefact"
+    defects = sharp_defects(image, noise)
+    image = _fill_bad(image, defects)
     # the threshold is in units of the noise where every exposure counts: a per-pixel noise map
     # (sqrt(2) higher where a cosmic ray took one exposure) broke faint galaxies into fragments at the
     # rejected pixels and detected fewer of the simulation's galaxies (benchmarks/archival.py, 3x3
@@ -253,8 +258,31 @@ def _process_chip(members, chip, options):
         flags |= F.NO_DQ_FILE
     detections["flags"] = flags
     header = _output_header(members, chip, sky, noise, result)
+    header["NDEFECT"] = (int(defects.sum()), "pixels sharper than the PSF, repaired")
     return ChipProduct(chip, image.astype(np.float32), header, sky, noise, detections, mask,
                        int(result.cosmic_rays.sum()), stars)
+
+
+#: Pixels brighter than this many sky sigmas and sharper than any source
+#: (:func:`sharp_defects`) are repaired as defects.
+DEFECT_NSIGMA = 5.0
+
+
+def sharp_defects(image, noise, nsigma=DEFECT_NSIGMA):
+    """Pixels sharper than the PSF: above ``nsigma`` x ``noise`` and holding
+    more than :data:`~.classify.MAX_SHARPNESS` of the sum of the 3 x 3 pixels
+    about them (the WFPC2 PSF puts at most ~0.5 there, a galaxy less; a hot
+    pixel or a cosmic ray left by the rejection ~1).
+
+    Returns
+    -------
+    ndarray of bool
+    """
+    ny, nx = image.shape
+    padded = np.pad(np.asarray(image, float), 1)
+    box = sum(padded[j:j + ny, i:i + nx] for j in range(3) for i in range(3))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return (image > nsigma * noise) & (box > 0) & (image / box > MAX_SHARPNESS)
 
 
 def _fill_bad(image, bad, passes=4):
