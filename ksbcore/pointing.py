@@ -147,7 +147,8 @@ def correct_pointing(moments, psf_model, params, stages="dai", instrument=WFPC2)
         if col in moments.colnames:
             out[col] = moments[col]
     if "dprime" not in out.colnames:
-        out["dprime"] = np.sqrt(np.asarray(moments["d2"], float))
+        with np.errstate(invalid="ignore"):  # NaN for flagged objects (d2 NaN or not positive)
+            out["dprime"] = np.sqrt(np.asarray(moments["d2"], float))
     flags = np.asarray(moments["flags"], np.int64) | np.asarray(psf["flags"], np.int64)
     last = None
     for stage, table in corrected.items():
