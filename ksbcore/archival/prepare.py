@@ -4,7 +4,7 @@
 
     exposures (+ DQ files) --group by target and filter--> fields
     field --combine CR-splits (crreject), mask DQ--> combined chips
-    chip --sky, noise--> --sep detection (detect)--> detections
+    chip --sky, noise--> --repair pixels sharper than the PSF--> --sep detection (detect)--> detections
     detections --stellar locus (classify), masks--> kinds and flags
     fields --write--> images/, catalogues/, dataset.toml (the README's format)
 
@@ -31,13 +31,14 @@ from .. import flags as F
 from ..errors import DataError
 from ..io import load_dataset, write_manifest, write_table
 from ..outputs import ResultSet
-from .classify import classify, stellar_locus
+from .classify import MAX_SHARPNESS, classify, stellar_locus
 from .crreject import combine_exposures
-from .detect import DETECT_MINAREA, DETECT_THRESH, detect, sky_and_noise
+from .detect import DETECT_KERNEL_SIGMA_PX, DETECT_MINAREA, DETECT_THRESH, detect, sky_and_noise
 from .headers import DQ_BAD, DQ_SATURATED, file_type, read_exposure
 from .masks import MASK_BITS, chip_mask, masked_fraction, object_flags
 
-__all__ = ["PrepareOptions", "prepare", "find_dq_file", "group_exposures", "REJECT_BITS", "SCIENCE_MIN_PX"]
+__all__ = ["PrepareOptions", "prepare", "find_dq_file", "group_exposures", "sharp_defects", "REJECT_BITS",
+           "SCIENCE_MIN_PX"]
 
 #: Flags that keep a detection out of a run catalogue's galaxies (and make a star rejected).
 REJECT_BITS = (int(np.bitwise_or.reduce(MASK_BITS)) | F.CLASSIFIED_STAR | F.ARTEFACT | F.SATURATED | F.FAINT
@@ -64,6 +65,7 @@ class PrepareOptions:
     overwrite: bool = False
     detect_thresh: float = DETECT_THRESH
     detect_minarea: int = DETECT_MINAREA
+    detect_kernel_sigma_px: float = DETECT_KERNEL_SIGMA_PX
     mag_limit: float = MAG_LIMIT
     pointing_tolerance_arcsec: float = POINTING_TOLERANCE_ARCSEC
 
@@ -215,11 +217,18 @@ def _process_chip(members, chip, options):
     if not np.isfinite(sky):
         raise DataError(f"{first.path}: chip {chip} has no usable pixels")
     image = _fill_bad(result.data - sky, result.no_data)
-    # the threshold is in units of the noise where every exposure counts (sep's matched filter with a
-    # per-pixel noise map detected fewer of the simulation's galaxies than this)
+    # hot pixels not in the DQ file (warm pixels: the same in every exposure, so no CR rejection) and
+    # double-hit cosmic-ray residuals, repaired before detection: on a galaxy they made it an "artefact"
+    defects = sharp_defects(image, noise)
+    image = _fill_bad(image, defects)
+    # the threshold is in units of the noise where every exposure counts: a per-pixel noise map
+    # (sqrt(2) higher where a cosmic ray took one exposure) broke faint galaxies into fragments at the
+    # rejected pixels and detected fewer of the simulation's galaxies (benchmarks/archival.py, 3x3
+    # kernel: 0.749 of them against 0.762)
     detections, segmentation = detect(image, noise, mask=result.no_data, exptime_s=result.exptime_s,
                                       zeropoint_mag=first.zeropoint_mag, thresh=options.detect_thresh,
-                                      minarea=options.detect_minarea)
+                                      minarea=options.detect_minarea,
+                                      kernel_sigma_px=options.detect_kernel_sigma_px)
     mask, stars = chip_mask(image.shape, bad=result.no_data, saturated=saturated, segmentation=segmentation)
     n = len(detections)
     has_saturated = np.zeros(n, bool)
@@ -249,8 +258,31 @@ def _process_chip(members, chip, options):
         flags |= F.NO_DQ_FILE
     detections["flags"] = flags
     header = _output_header(members, chip, sky, noise, result)
+    header["NDEFECT"] = (int(defects.sum()), "pixels sharper than the PSF, repaired")
     return ChipProduct(chip, image.astype(np.float32), header, sky, noise, detections, mask,
                        int(result.cosmic_rays.sum()), stars)
+
+
+#: Pixels brighter than this many sky sigmas and sharper than any source
+#: (:func:`sharp_defects`) are repaired as defects.
+DEFECT_NSIGMA = 5.0
+
+
+def sharp_defects(image, noise, nsigma=DEFECT_NSIGMA):
+    """Pixels sharper than the PSF: above ``nsigma`` x ``noise`` and holding
+    more than :data:`~.classify.MAX_SHARPNESS` of the sum of the 3 x 3 pixels
+    about them (the WFPC2 PSF puts at most ~0.5 there, a galaxy less; a hot
+    pixel or a cosmic ray left by the rejection ~1).
+
+    Returns
+    -------
+    ndarray of bool
+    """
+    ny, nx = image.shape
+    padded = np.pad(np.asarray(image, float), 1)
+    box = sum(padded[j:j + ny, i:i + nx] for j in range(3) for i in range(3))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return (image > nsigma * noise) & (box > 0) & (image / box > MAX_SHARPNESS)
 
 
 def _fill_bad(image, bad, passes=4):
@@ -289,6 +321,9 @@ def _rejected_core_pixels(result, x, y):
 #: comes mostly from one exposure (at least 5 of 9 core pixels rejected in
 #: another) is taken for the residual of cosmic rays that hit both exposures
 #: at the same place: with two exposures nothing else can tell them apart.
+#: (Only below the locus, "sharper than the PSF", let 38 more non-sources
+#: into the simulated strip's catalogues and saved one of the 16 scored
+#: galaxies flagged COSMIC_RAY: benchmarks/archival.py.)
 CR_RESIDUAL_R50_PX = 0.4
 CR_RESIDUAL_CORE_PIXELS = 5
 
@@ -430,7 +465,8 @@ def _write_field(root, field, index, options):
         entry["sky_sigma_dn"] = float(np.mean([c.noise for c in field.chips]))
         entry["read_noise_e"] = float(np.mean([c.header["RDNOISE"] for c in field.chips]))
     entry["mag_limit"] = float(options.mag_limit)
-    entry["detection"] = (f"ksbcore prepare: sep, {options.detect_thresh} sigma on the 3x3-filtered image, "
+    entry["detection"] = (f"ksbcore prepare: sep, {options.detect_thresh} sigma of the filtered noise on the "
+                          f"image filtered with a Gaussian of sigma {options.detect_kernel_sigma_px} px, "
                           f"{options.detect_minarea} px, deblended")
     return entry, len(cat)
 
