@@ -35,8 +35,9 @@ import param
 from ksbcore.errors import KsbcoreError
 from ksbcore.shapes import rotate_spinor
 
-from . import plots, views
+from . import empty, plots, views
 from .text import literal
+from .feed import PIECES, TAB_PIECES, Feed, same as _same
 from .state import EXPENSIVE, PIPELINE_PARAMETERS, VIEWS, DashboardState
 
 log = logging.getLogger(__name__)
@@ -66,45 +67,17 @@ def _dmap(function, **references):
     return hv.DynamicMap(pn.bind(function, **references))
 
 
+#: Width of a message in a whisker plot's place (its frame and axes), screen px.
+_WHISKER_WIDTH = plots.MOSAIC_FRAME + 110
+
+
+def _no_chip(plot, feed):
+    """``plot``, or a message in its place while no chip is ticked."""
+    return empty.instead(plot, empty.no_chip, width=_WHISKER_WIDTH, chips=feed.param.chips)
+
+
 def _markdown(text, **kwargs):
     return pn.pane.Markdown(text, sizing_mode="stretch_width", **kwargs)
-
-
-def _same(a, b):
-    if a is b:
-        return True
-    if isinstance(a, (str, int, float, bool, tuple, list, type(None))) and type(a) is type(b):
-        return a == b
-    return False
-
-
-class Feed(param.Parameterized):
-    """What one tab's plots see: a copy of the dashboard's result and controls,
-    updated only while the tab is on show, so hidden tabs cost nothing."""
-
-    result = param.Parameter(default=None)
-    inspect = param.Parameter(default=None)
-
-
-#: Result pieces a plot may depend on (feed parameter: Result attribute); the
-#: pipeline caches each on the parameters it needs, so e.g. a new e_max leaves
-#: ``stars`` the same object and the star plots are not redrawn.
-PIECES = {"distortion_grid": "distortion", "stars": "stars", "psf_grid": "psf_grid", "model_psf": "model_psf",
-          "galaxies": "galaxies", "psf_model": "psf_model", "stats": "stats", "shear": "shear"}
-#: The pieces each tab shows: only these are computed while it is on show.
-TAB_PIECES = {
-    "distortion": ("distortion_grid",), "psf": ("stars", "psf_grid", "model_psf", "psf_model"),
-    "psf_qa": ("psf_model",), "profiles": ("stars", "model_psf", "distortion_grid"),
-    "galaxies": ("galaxies", "stars", "distortion_grid"), "corrections": ("galaxies",), "table": ("stats",),
-    "validity": ("psf_model",), "shear": ("shear",), "teaching": (),
-}
-for _name in PIECES:
-    Feed.param.add_parameter(_name, param.Parameter(default=None))
-
-
-for _name, _parameter in DashboardState.param.objects("existing").items():
-    if _name != "name":
-        Feed.param.add_parameter(_name, param.Parameter(default=_parameter.default))
 
 
 class Dashboard(pn.viewable.Viewer):
@@ -354,10 +327,11 @@ class Dashboard(pn.viewable.Viewer):
         selection = hv.streams.Selection1D(source=markers)
         selection.param.watch(lambda event: self._on_select(field, event.new), "index")
         # the overlay of the two DynamicMaps takes its plot options here (its own win over the layers')
-        return (whiskers * markers).opts(hv.opts.Overlay(
+        return _no_chip((whiskers * markers).opts(hv.opts.Overlay(
             hooks=[plots.named(f"stars_{index}")], frame_width=plots.MOSAIC_FRAME, frame_height=plots.MOSAIC_FRAME,
             show_legend=False, xlim=(-900, 900), ylim=(-900, 900), xlabel="mosaic X (WF px)",
-            ylabel="mosaic Y (WF px)", title=f"{figure}: stars {field} (raw, weighted with ω*; grey: all stars)"))
+            ylabel="mosaic Y (WF px)", title=f"{figure}: stars {field} (raw, weighted with ω*; grey: all stars)")),
+            feed)
 
     def _on_select(self, field, index):
         table = self.result.stars.get(field)
@@ -405,8 +379,11 @@ class Dashboard(pn.viewable.Viewer):
         text = ("The ellipticity the WFPC2 camera distortion gives an intrinsically round source "
                 "(eq:epsilon_phi). Chips WF2, WF3, WF4 are upper left, lower left and lower right (PC1, not "
                 "shown, would be upper right). Whiskers are spin 2: angle atan2(e2, e1)/2, length ∝ |e|.")
-        return pn.Column(_markdown(text), _dmap(draw, **self._refs(f, "distortion_grid", "whisker_scale", "chips"),
-                                                distortion_solution=f.param.distortion))
+        plot = _dmap(draw, **self._refs(f, "distortion_grid", "whisker_scale", "chips"),
+                     distortion_solution=f.param.distortion)
+        return pn.Column(_markdown(text), empty.instead(
+            plot, lambda chips, distortion: empty.first(empty.no_distortion(distortion), empty.no_chip(chips)),
+            width=_WHISKER_WIDTH, **self._refs(f, "chips", "distortion")))
 
     def _tab_psf(self):
         f = self.feeds["psf"]
@@ -433,9 +410,13 @@ class Dashboard(pn.viewable.Viewer):
                       "stamps, moments and the fitted PSF there."),
             # the stamps sit inside the FlexBox: a figure after a FlexBox leaves the FlexBox's
             # figures unpainted (Panel 1.9 / Bokeh 3.9)
-            pn.FlexBox(*stars, _dmap(fitted, **self._refs(f, "psf_grid", "whisker_scale", "chips", "fit_order")),
-                       pn.Column(pn.widgets.Select.from_param(self.state.param.focus, width=200),
-                                 _dmap(model, **self._refs(f, "model_psf", "focus", "whisker_scale", "chips"))),
+            pn.FlexBox(*stars, _no_chip(_dmap(fitted, **self._refs(f, "psf_grid", "whisker_scale", "chips",
+                                                                  "fit_order")), f),
+                       empty.instead(
+                           pn.Column(pn.widgets.Select.from_param(self.state.param.focus, width=200),
+                                     _dmap(model, **self._refs(f, "model_psf", "focus", "whisker_scale", "chips"))),
+                           lambda model_psf, chips: empty.first(empty.no_model_psf(model_psf), empty.no_chip(chips)),
+                           width=_WHISKER_WIDTH, **self._refs(f, "model_psf", "chips")),
                        stamps, sizing_mode="stretch_width"),
             table)
 
@@ -447,7 +428,7 @@ class Dashboard(pn.viewable.Viewer):
                 return plots.whiskers(self.residuals(psf_model)[which], e1="de1", e2="de2", chips=chips,
                                       scale=whisker_scale / KEY_PSF, key_e=KEY_PSF, name=name, color=color,
                                       title=title)
-            return _dmap(draw, **self._refs(f, "psf_model", "whisker_scale", "chips"))
+            return _no_chip(_dmap(draw, **self._refs(f, "psf_model", "whisker_scale", "chips")), f)
 
         def against_mag(psf_model):
             held = self.residuals(psf_model)[1]
@@ -476,9 +457,10 @@ class Dashboard(pn.viewable.Viewer):
             _markdown("Rotated ellipticity about each chip centre (e1r > 0 radial, < 0 tangential; e2r > 0 "
                       "anti-clockwise swirl), averaged over the chips: star fields (solid), model PSF per focus "
                       "(dashed), camera distortion (dot-dash). Error bars: standard error of the mean per bin."),
-            pn.FlexBox(*self._profile_pair(curves, "fig:inst", "inst",
-                                           **self._refs(f, "stars", "model_psf", "distortion_grid", "radial_bins",
-                                                        "chips")), sizing_mode="stretch_width"))
+            empty.instead(pn.FlexBox(*self._profile_pair(curves, "fig:inst", "inst",
+                                                         **self._refs(f, "stars", "model_psf", "distortion_grid",
+                                                                      "radial_bins", "chips")),
+                                     sizing_mode="stretch_width"), empty.no_chip, chips=f.param.chips))
 
     _SUBSAMPLE = ("galaxies", "radial_bins", "chips", "small_range", "large_min_figures", "e_max")
 
@@ -498,8 +480,9 @@ class Dashboard(pn.viewable.Viewer):
             "Raw galaxy profiles per size subsample (small: d' in the small range; large: d' above the figures' "
             "bound), with the combined stars (the d → 0 limit), the camera distortion (d → ∞) and the "
             "simplified model eq:comb for the same galaxies."), self._subsample_selector(),
-            pn.FlexBox(*self._profile_pair(curves, title, "er", **self._refs(f, *self._SUBSAMPLE, "subsample")),
-                       sizing_mode="stretch_width"))
+            empty.instead(pn.FlexBox(*self._profile_pair(curves, title, "er",
+                                                         **self._refs(f, *self._SUBSAMPLE, "subsample")),
+                                     sizing_mode="stretch_width"), empty.no_chip, chips=f.param.chips))
 
     def _tab_corrections(self):
         f = self.feeds["corrections"]
@@ -513,9 +496,11 @@ class Dashboard(pn.viewable.Viewer):
         return pn.Column(_markdown(
             "Galaxy profiles at each correction stage (d: camera distortion, a: PSF anisotropy, i: isotropic "
             "PSF). Error bars on the last stage shown; the others are similar."), self._subsample_selector(),
-            pn.FlexBox(*self._profile_pair(curves, title, "corr",
-                                           **self._refs(f, *self._SUBSAMPLE, "stages", "subsample")),
-                       sizing_mode="stretch_width"))
+            empty.instead(pn.FlexBox(*self._profile_pair(curves, title, "corr",
+                                                         **self._refs(f, *self._SUBSAMPLE, "stages", "subsample")),
+                                     sizing_mode="stretch_width"),
+                          lambda chips, stages: empty.first(empty.no_chip(chips), empty.no_stage(stages)),
+                          **self._refs(f, "chips", "stages")))
 
     def _tab_table(self):
         f = self.feeds["table"]
@@ -567,7 +552,7 @@ class Dashboard(pn.viewable.Viewer):
 
         def caption(shear):
             truth = ("Input shear from the simulation's truth table." if "gamma1_true" in shear.colnames
-                     else "This data set has no truth table: the input axis shows 0.")
+                     else "")
             fit = shear.meta.get("truth_fit")  # computed with the shear table (Pipeline.shear_table)
             if fit is not None:
                 truth += (f" χ² = {fit['chi2']:.1f} for {fit['dof']} dof; fit γ_rec = (1 + m) γ_true + c: "
@@ -579,7 +564,9 @@ class Dashboard(pn.viewable.Viewer):
             return _markdown(f"Shear from {sample}; 1σ errors. {truth}")
         table = pn.widgets.Tabulator(pn.bind(lambda shear: shear.to_pandas(), f.param.shear), disabled=True,
                                      show_index=False, sizing_mode="stretch_width", height=300)
-        return pn.Column(pn.bind(caption, f.param.shear), _dmap(draw, shear=f.param.shear), table)
+        return pn.Column(pn.bind(caption, f.param.shear),
+                         empty.instead(_dmap(draw, shear=f.param.shear), empty.no_truth, width=520, shear=f.param.shear),
+                         table)
 
     def _tab_teaching(self):
         f = self.feeds["teaching"]

@@ -384,3 +384,92 @@ def test_validity_is_exact_for_a_gaussian_psf(dash):
     table = views.validity_table("gaussian", omega_star=2.0, omega_min=2.0, method="improved",
                                  psf_model=dash.result.psf_model)
     assert np.nanmax(np.abs(table["de0_1"])) < 2e-3 and np.nanmax(np.abs(table["f"])) < 5e-3, table
+
+
+# --- empty states: a message in the plot's place ---------------------------------------------
+
+def empty_messages(root):
+    """Text of every empty-state message shown (visible) in the document (Panel's
+    Markdown model holds escaped HTML)."""
+    from html import unescape
+
+    return [unescape(unescape(m.text)) for m in root.references() if "empty-state" in (getattr(m, "css_classes", None) or [])
+            and m.visible]
+
+
+def hidden(root, fig):
+    """Is ``fig`` hidden (it, or a layout that holds it)?"""
+    from bokeh.models import LayoutDOM
+
+    return any(isinstance(m, LayoutDOM) and not m.visible and (m is fig or fig in m.references())
+               for m in root.references())
+
+
+def test_no_camera_distortion_is_a_message_not_zero_whiskers(dash):
+    dash.state.view = "distortion"  # the fixture's URL says distortion=none
+    assert [t for t in empty_messages(dash.root) if 'Camera distortion is "none"' in t], empty_messages(dash.root)
+    assert hidden(dash.root, figure(dash, "wf_shear"))
+
+
+@pytest.mark.parametrize("view, names", [("psf", ["stars_0", "stars_1", "psf_fit", "model_psf"]),
+                                         ("psf_qa", ["residual_fit", "residual_heldout"]),
+                                         ("profiles", ["inst_e1r", "inst_e2r"]),
+                                         ("galaxies", ["er_e1r", "er_e2r"]),
+                                         ("corrections", ["corr_e1r", "corr_e2r"])])
+def test_no_chip_ticked_is_a_message_and_the_plots_come_back(dash, view, names):
+    dash.state.view = view
+    figures = [figure(dash, n) for n in names]
+    assert not any(hidden(dash.root, f) for f in figures) and empty_messages(dash.root) == []
+    dash.state.chips = []
+    try:
+        shown = empty_messages(dash.root)
+        assert shown and all("No chip is ticked" in t for t in shown), shown
+        assert all(hidden(dash.root, f) for f in figures)
+    finally:
+        dash.state.chips = [2, 3, 4]
+    assert empty_messages(dash.root) == []
+    assert [figure(dash, n) for n in names] == figures and not any(hidden(dash.root, f) for f in figures), \
+        "the same figures come back (zoom survives)"
+
+
+def test_no_stage_ticked_is_a_message(dash):
+    dash.state.view = "corrections"
+    dash.state.stages = []
+    try:
+        assert [t for t in empty_messages(dash.root) if "No correction stage is ticked" in t]
+        assert hidden(dash.root, figure(dash, "corr_e1r"))
+    finally:
+        dash.state.stages = list(views.STAGE_SUFFIX)
+    assert not hidden(dash.root, figure(dash, "corr_e1r"))
+
+
+@pytest.fixture(scope="module")
+def bare_dataset(tiny_dataset, tmp_path_factory):
+    """The tiny data set without model-PSF fields and without a truth table."""
+    import shutil
+    import tomllib
+
+    from ksbcore.io import write_manifest
+
+    root = tmp_path_factory.mktemp("bare") / "data"
+    shutil.copytree(tiny_dataset, root)
+    manifest = tomllib.loads((root / "dataset.toml").read_text())
+    manifest["fields"] = [f for f in manifest["fields"] if f["kind"] != "model_psf"]
+    del manifest["truth"]
+    (root / "dataset.toml").unlink()
+    write_manifest(root, manifest)
+    return root
+
+
+def test_no_model_psf_and_no_truth_are_messages_not_misleading_axes(bare_dataset):
+    bare = Dashboard(Pipeline(bare_dataset), location=Location(search="?distortion=none&view=psf"))
+    root = bare.__panel__().get_root(Document())
+    shown = empty_messages(root)
+    assert len(shown) == 1 and "no model-PSF fields" in shown[0], shown  # not "model PSF at focus None"
+    model = [m for m in root.references() if isinstance(m, Plot) and m.name == "model_psf"]
+    assert len(model) == 1 and hidden(root, model[0])
+    bare.state.view = "shear"
+    shown = empty_messages(root)
+    assert len(shown) == 1 and "no truth table" in shown[0], shown  # not every point at x = 0 under "truth"
+    shear = [m for m in root.references() if isinstance(m, Plot) and m.name == "shear"]
+    assert len(shear) == 1 and hidden(root, shear[0])
