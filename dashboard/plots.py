@@ -112,12 +112,15 @@ def _chip_outlines(chips):
 #: Hover text of a whisker: what a user knows (chip pixels, ellipticity), not the drawing's columns.
 WHISKER_TOOLTIPS = [("chip", "@chip{0}"), ("x", "@x{0.0} px"), ("y", "@y{0.0} px"), ("e1", "@e1{+0.0000}"),
                     ("e2", "@e2{+0.0000}"), ("|e|", "@e{0.0000}")]
+#: The same for a residual field (star - model): the values are differences, and say so.
+RESIDUAL_TOOLTIPS = [*WHISKER_TOOLTIPS[:3], ("Δe1 (star - model)", "@e1{+0.0000}"),
+                     ("Δe2 (star - model)", "@e2{+0.0000}"), ("|Δe|", "@e{0.0000}")]
 _OUTLINE_COLOR, _OUTLINE_WIDTH = "#999999", 1.0
 _KEY_X, _KEY_Y = 450.0, 420.0  # the scale key sits where PC1 would be (upper right), which is not drawn
 
 
 def whiskers(table, *, scale, key_e, title, name, e1="e1", e2="e2", color=PALETTE[0],
-             chips=wfpc2.WF_CHIPS, label="whiskers"):
+             chips=wfpc2.WF_CHIPS, label="whiskers", tooltips=WHISKER_TOOLTIPS):
     """Whisker plot of an ellipticity field on the WF chevron (fig:wf_shear style).
 
     Parameters
@@ -136,6 +139,9 @@ def whiskers(table, *, scale, key_e, title, name, e1="e1", e2="e2", color=PALETT
         Whisker colour.
     chips : sequence of int
         Chips drawn (outlines always show the three WF chips).
+    tooltips : list of (str, str)
+        Hover text (:data:`WHISKER_TOOLTIPS`, or :data:`RESIDUAL_TOOLTIPS`
+        for residuals).
 
     Returns
     -------
@@ -172,7 +178,7 @@ def whiskers(table, *, scale, key_e, title, name, e1="e1", e2="e2", color=PALETT
     })
     segments = hv.Segments(frame, kdims=[_X, _Y, "X1", "Y1"],
                            vdims=["chip", "x", "y", "e1", "e2", "e", "kind", "color", "width"], label=label).opts(
-        color="color", line_width="width", tools=["hover"], hover_tooltips=WHISKER_TOOLTIPS)
+        color="color", line_width="width", tools=["hover"], hover_tooltips=tooltips)
     text = pd.DataFrame({"X": [v[0] for v in names] + [_KEY_X], "Y": [v[1] for v in names] + [_KEY_Y + 90.0],
                          "text": [v[2] for v in names] + [f"|e| = {key_e:g}"],
                          "tcolor": ["#bbbbbb"] * len(names) + ["#000000"]})
@@ -218,23 +224,27 @@ def profile_data(curves, component):
         One per sample, keys ``label`` (legend), ``table`` (a
         :func:`ksbcore.diagnostics.radial_profile` table: ``r, e1r, e2r,
         e1r_err, e2r_err, n``, or None to draw nothing for that sample),
-        optional ``color``, ``dash`` ("solid" or anything else for dashed:
-        models and limits) and ``errors`` (default True).
+        optional ``color``, ``dash`` (a Bokeh dash pattern: "solid",
+        default, for measurements; "dashed", "dotdash", ... for models and
+        limits) and ``errors`` (default True).
     component : {"e1r", "e2r"}
         Which rotated component to plot.
 
     Returns
     -------
-    solid, dashed, points : dict of arrays
+    solid, dashed, points, keys : dict of arrays
         Segments ``r, v, r1, v1, color``: the solid curves, their 1-sigma
         error bars (standard error of the mean in each radial bin) and the
-        zero line; the dashed curves (models and limits); and markers ``r, v,
-        err, sample, color``, one per bin and sample.  Empty bins (NaN) are
-        not drawn.
+        zero line; the other curves (models and limits, with their ``dash``
+        pattern per segment); markers ``r, v, err, sample, color``, one per
+        bin and sample; and the legend's keys ``sample, color, dash``, one
+        per sample drawn, in the style its curve is drawn.  Empty bins (NaN)
+        are not drawn.
     """
     zero = {"r": [0.0], "v": [0.0], "r1": [CHIP_CORNER], "v1": [0.0], "color": ["#999999"]}
     solid, dashed = [zero], []
     points = {"r": [], "v": [], "err": [], "sample": [], "color": []}
+    keys = {"sample": [], "color": [], "dash": []}
     for index, curve in enumerate(curves):
         table = curve.get("table")
         color = curve.get("color", PALETTE[index % len(PALETTE)])
@@ -244,8 +254,15 @@ def profile_data(curves, component):
         err = np.nan_to_num(_column(table, component + "_err"))
         ok = np.isfinite(v)
         r, v, err = r[ok], v[ok], err[ok]
-        (solid if curve.get("dash", "solid") == "solid" else dashed).append(
-            {"r": r[:-1], "v": v[:-1], "r1": r[1:], "v1": v[1:], "color": [color] * max(len(r) - 1, 0)})
+        dash = curve.get("dash", "solid")
+        segments = {"r": r[:-1], "v": v[:-1], "r1": r[1:], "v1": v[1:], "color": [color] * max(len(r) - 1, 0)}
+        if dash == "solid":
+            solid.append(segments)
+        else:
+            dashed.append({**segments, "dash": [dash] * len(segments["color"])})
+        if len(r):
+            for key, value in (("sample", curve["label"]), ("color", color), ("dash", dash)):
+                keys[key].append(value)
         if curve.get("errors", True):
             solid.append({"r": r, "v": v - err, "r1": r, "v1": v + err, "color": ["#555555"] * len(r)})
         for key, values in (("r", r), ("v", v), ("err", err), ("sample", [curve["label"]] * len(r)),
@@ -258,7 +275,8 @@ def profile_data(curves, component):
         out["color"] = [c for p in parts for c in p["color"]]
         return out
     points = {k: (list(v) if k in ("sample", "color") else np.asarray(v, float)) for k, v in points.items()}
-    return stack(solid), stack(dashed), points
+    dashed_data = {**stack(dashed), "dash": [d for p in dashed for d in p["dash"]]}
+    return stack(solid), dashed_data, points, keys
 
 
 class ProfileFigure:
@@ -292,28 +310,36 @@ class ProfileFigure:
             x_axis_label="radius from chip centre (px)", y_axis_label=label,
             tools="pan,wheel_zoom,box_zoom,reset,save", toolbar_location="right")
         self.solid = ColumnDataSource({"r": [], "v": [], "r1": [], "v1": [], "color": []})
-        self.dashed = ColumnDataSource({"r": [], "v": [], "r1": [], "v1": [], "color": []})
+        self.dashed = ColumnDataSource({"r": [], "v": [], "r1": [], "v1": [], "color": [], "dash": []})
         self.points = ColumnDataSource({"r": [], "v": [], "err": [], "sample": [], "color": []})
+        # the legend's keys: one row per sample, drawn nowhere on the plot (NaN), in the legend as
+        # its curve is drawn (line style and marker)
+        self.keys = ColumnDataSource({"sample": [], "color": [], "dash": [], "r": [], "v": []})
         self.figure.segment("r", "v", "r1", "v1", source=self.solid, line_color="color", line_width=2)
         self.figure.segment("r", "v", "r1", "v1", source=self.dashed, line_color="color", line_width=2,
-                            line_dash="dashed")
+                            line_dash={"field": "dash"})
         markers = self.figure.scatter("r", "v", source=self.points, color="color", size=6)
+        key_lines = self.figure.segment("r", "v", "r", "v", source=self.keys, line_color="color", line_width=2,
+                                        line_dash={"field": "dash"})
+        key_markers = self.figure.scatter("r", "v", source=self.keys, color="color", size=6)
         self.figure.add_tools(HoverTool(renderers=[markers], tooltips=[
             ("sample", "@sample"), ("r", "@r{0} px"), (component, "@v{+0.0000} ± @err{0.0000}")]))
-        legend = Legend(items=[LegendItem(label={"field": "sample"}, renderers=[markers])],
+        legend = Legend(items=[LegendItem(label={"field": "sample"}, renderers=[key_lines, key_markers])],
                         label_text_font_size="8pt", spacing=0, padding=4)
         self.figure.add_layout(legend, "right")
 
     def update(self, curves, title):
         """Draw ``curves`` (see :func:`profile_data`) under ``title``."""
-        solid, dashed, points = profile_data(curves, self.component)
+        solid, dashed, points, keys = profile_data(curves, self.component)
+        nowhere = np.full(len(keys["sample"]), np.nan)
         self.solid.data, self.dashed.data, self.points.data = solid, dashed, points
+        self.keys.data = {**keys, "r": nowhere, "v": nowhere}
         self.figure.title.text = title
 
 
 # --- PSF QA ------------------------------------------------------------------
 
-def residual_scatter(x, de1, de2, *, xlabel, title, name):
+def residual_scatter(x, de1, de2, *, xlabel, title, name, x_tooltip=("magnitude", "@x{0.00} mag")):
     """Residual ellipticity (star - model) of each star against a quantity.
 
     Parameters
@@ -324,6 +350,8 @@ def residual_scatter(x, de1, de2, *, xlabel, title, name):
         Residual ellipticity components.
     xlabel : str
         Axis label, with units.
+    x_tooltip : (str, str)
+        Hover name and value of the abscissa.
 
     Returns
     -------
@@ -334,9 +362,11 @@ def residual_scatter(x, de1, de2, *, xlabel, title, name):
     xdim = hv.Dimension("x", label=xlabel)
     ydim = hv.Dimension("de", label="residual e (star - model)")
     s1 = hv.Scatter(pd.DataFrame({"x": x, "de": np.asarray(de1, float)}), xdim, ydim, label="e1").opts(
-        color=PALETTE[0], size=4, alpha=0.6)
+        color=PALETTE[0], size=4, alpha=0.6, tools=["hover"],
+        hover_tooltips=[x_tooltip, ("Δe1 (star - model)", "@de{+0.0000}")])
     s2 = hv.Scatter(pd.DataFrame({"x": x, "de": np.asarray(de2, float)}), xdim, ydim, label="e2").opts(
-        color=PALETTE[1], size=4, alpha=0.6, marker="triangle")
+        color=PALETTE[1], size=4, alpha=0.6, marker="triangle", tools=["hover"],
+        hover_tooltips=[x_tooltip, ("Δe2 (star - model)", "@de{+0.0000}")])
     return (hv.HLine(0).opts(color="#999999") * s1 * s2).opts(
         hv.opts.Overlay(title=title, width=PROFILE_WIDTH, height=PROFILE_HEIGHT, legend_position="top_right",
                         hooks=[named(name)], show_grid=True, xlabel=xlabel, ylabel="residual e (star - model)"))
@@ -436,7 +466,9 @@ def shear_comparison(shear, *, title, name):
         color = PALETTE[index]
         layers.append(hv.ErrorBars(frame, tdim, [rdim, "err"]).opts(color=color, alpha=0.7))
         layers.append(hv.Scatter(frame, tdim, [rdim, "err", "pointing", "chip"], label=comp).opts(
-            color=color, size=7, marker="circle" if index == 0 else "square", tools=["hover"]))
+            color=color, size=7, marker="circle" if index == 0 else "square", tools=["hover"],
+            hover_tooltips=[("pointing", "@pointing"), ("chip", "@chip{0}"), (f"{comp} input", "@true{+0.0000}"),
+                            (f"{comp} recovered", "@recovered{+0.0000} ± @err{0.0000}")]))
     lim = 1.15 * max(span) or 0.05
     diag = hv.Curve(([-lim, lim], [-lim, lim]), tdim, rdim, label="recovered = input").opts(
         color="#777777", line_dash="dashed")
@@ -561,7 +593,8 @@ def whatif_stages(table, *, title, name):
                                                                                          line_width=2))):
             frame = pd.DataFrame({"stage": stages, "value": np.asarray(table[comp + suffix], float)})
             layers.append(hv.Scatter(frame, sdim, edim, label=f"{comp} {label}").opts(
-                color=color, tools=["hover"], **style))
+                color=color, tools=["hover"], hover_tooltips=[("stage", "@stage"), (f"{comp} {label}",
+                                                                                     "@value{+0.0000}")], **style))
     return hv.Overlay(layers).opts(hv.opts.Overlay(
         title=title, width=620, height=340, legend_position="right", hooks=[named(name)], show_grid=True))
 

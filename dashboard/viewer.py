@@ -427,7 +427,7 @@ class Dashboard(pn.viewable.Viewer):
             def draw(psf_model, whisker_scale, chips):
                 return plots.whiskers(self.residuals(psf_model)[which], e1="de1", e2="de2", chips=chips,
                                       scale=whisker_scale / KEY_PSF, key_e=KEY_PSF, name=name, color=color,
-                                      title=title)
+                                      title=title, tooltips=plots.RESIDUAL_TOOLTIPS)
             return _no_chip(_dmap(draw, **self._refs(f, "psf_model", "whisker_scale", "chips")), f)
 
         def against_mag(psf_model):

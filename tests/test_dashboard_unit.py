@@ -473,3 +473,62 @@ def test_no_model_psf_and_no_truth_are_messages_not_misleading_axes(bare_dataset
     assert len(shown) == 1 and "no truth table" in shown[0], shown  # not every point at x = 0 under "truth"
     shear = [m for m in root.references() if isinstance(m, Plot) and m.name == "shear"]
     assert len(shear) == 1 and hidden(root, shear[0])
+
+
+def test_profile_legends_show_each_curve_in_the_line_style_it_is_drawn_in(dash):
+    from bokeh.models import Segment
+
+    dash.state.view = "profiles"
+    fig = figure(dash, "inst_e1r")
+    (item,) = fig.legend[0].items
+    keys = item.renderers[0].data_source.data
+    key_lines = [r for r in item.renderers if isinstance(r.glyph, Segment)]
+    assert len(key_lines) == 1, "the legend draws a line, not only a marker"
+    assert key_lines[0].glyph.line_dash == {"field": "dash"} or key_lines[0].glyph.line_dash.field == "dash"
+    legend_dash = dict(zip(keys["sample"], keys["dash"]))
+    curves = views.inst_curves(dash.result, bins=dash.state.radial_bins, chips=dash.state.chips)
+    assert legend_dash == {c["label"]: c.get("dash", "solid") for c in curves}, legend_dash
+    assert legend_dash["camera distortion e^phi"] == "dotdash", "the text says dot-dash"
+    # ... and the plot draws it so: the camera distortion's segments (black) are dot-dash
+    drawn = next(r.data_source.data for r in fig.renderers if r not in item.renderers
+                 and isinstance(r.glyph, Segment) and "dash" in r.data_source.data)
+    black = np.asarray(drawn["color"]) == "#000000"
+    assert black.any() and set(np.asarray(drawn["dash"])[black]) == {"dotdash"}
+    assert set(np.asarray(drawn["dash"])[~black]) == {"dashed"}, "the model PSFs are dashed"
+
+
+#: Names a hover tooltip may show: physical quantities a user knows (units in the values).
+HOVER_NAMES = {"chip", "x", "y", "e1", "e2", "|e|", "Δe1 (star - model)", "Δe2 (star - model)", "|Δe|",
+               "magnitude", "sample", "r", "e1r", "e2r", "pointing", "gamma1 input", "gamma1 recovered",
+               "gamma2 input", "gamma2 recovered", "stage",
+               *(f"{c} {what}" for c in ("e1", "e2")
+                 for what in ("measured", "exact (weighted Gaussian)", "eq:comb (unweighted, first order)"))}
+#: Fields of the drawing, never shown.
+INTERNAL_FIELDS = ("X", "Y", "X0", "Y0", "X1", "Y1", "kind", "color", "width", "tcolor", "row")
+
+
+def test_every_hover_shows_physical_names_with_formats(dash):
+    import re
+
+    from bokeh.models import HoverTool
+
+    from dashboard.state import VIEWS
+
+    seen = {}
+    for view in VIEWS:
+        dash.state.view = view
+        for fig in (m for m in dash.root.references() if isinstance(m, Plot)):
+            for tool in (t for t in fig.tools if isinstance(t, HoverTool)):
+                assert isinstance(tool.tooltips, list), f"{view}/{fig.name}: default tooltips {tool.tooltips!r}"
+                for label, value in tool.tooltips:
+                    seen[(view, fig.name, label)] = value
+                    assert label in HOVER_NAMES, f"{view}/{fig.name}: hover name {label!r}"
+                    for field, fmt in re.findall(r"@\{?(\w+)\}?(\{[^}]*\})?", value):
+                        assert field not in INTERNAL_FIELDS, f"{view}/{fig.name}: {label} shows {field}"
+                        assert fmt or field in ("sample", "pointing", "stage"), \
+                            f"{view}/{fig.name}: {label} = {value} has no number format"
+    covered = {label for _, _, label in seen}
+    for needed in ("chip", "x", "y", "e1", "e2", "|e|", "magnitude", "gamma1 input", "gamma2 recovered"):
+        assert needed in covered, f"no hover shows {needed}: {sorted(covered)}"
+    residual = [label for (view, name, label) in seen if name == "residual_fit"]
+    assert "Δe1 (star - model)" in residual and "e1" not in residual, "a residual says it is one"
