@@ -12,6 +12,7 @@ message (``""`` when the plot has something to show) out.  Messages are our
 own text and name controls by their sidebar labels.
 """
 
+import numpy as np
 import panel as pn
 
 from ksbcore.params import DISTORTION_NONE
@@ -54,6 +55,13 @@ def no_truth(shear):
         return ""
     return ("This data set has no truth table (\"truth\" in its dataset.toml): there is no input shear to "
             "plot the recovered shear against; the table below lists the recovered shear.")
+
+
+def no_shear(shear):
+    """Message when no shear could be measured (every chip's estimate NaN)."""
+    if shear is None or not len(shear) or np.isfinite(np.asarray(shear["gamma1"], float)).any():
+        return ""
+    return "No chip has a shear estimate with these settings (too few galaxies pass the cuts)."
 
 
 def first(*messages):

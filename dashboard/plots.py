@@ -48,6 +48,10 @@ def named(name):
     def hook(plot, element):
         plot.state.name = name
         plot.state.output_backend = "canvas"
+        if plot.state.frame_width is not None and plot.state.width is None:
+            # sized by its frame: its outer size follows from the frame and the axes.  Panel's
+            # default "fixed" asks for a width and height too (Bokeh's W-1005 in the server log).
+            plot.state.sizing_mode = None
     return hook
 
 
@@ -396,7 +400,7 @@ def order_curve(table, *, title, name):
             * hv.Scatter(frame_fit, odim, rdim).opts(color=PALETTE[0], size=6)
             * hv.Curve(frame_held, odim, [rdim, "err"], label="held out (cross-validated)").opts(
                 color=PALETTE[1], line_width=2, line_dash="dashed")
-            * hv.ErrorBars(frame_held, odim, [rdim, "err"]).opts(color=PALETTE[1])).opts(
+            * hv.ErrorBars(frame_held[np.isfinite(frame_held["rms"])], odim, [rdim, "err"]).opts(color=PALETTE[1])).opts(
         hv.opts.Overlay(title=title, width=PROFILE_WIDTH, height=PROFILE_HEIGHT, legend_position="top_right",
                         hooks=[named(name)], show_grid=True))
 
@@ -464,7 +468,9 @@ def shear_comparison(shear, *, title, name):
                               "pointing": [str(p) for p in (shear["pointing"] if shear is not None and len(shear) else [])],
                               "chip": _column(shear, "chip")})
         color = PALETTE[index]
-        layers.append(hv.ErrorBars(frame, tdim, [rdim, "err"]).opts(color=color, alpha=0.7))
+        # bars of the measured values only (HoloViews' range of all-NaN bars warns in the server log)
+        measured = np.isfinite(frame["recovered"]) & np.isfinite(frame["err"])
+        layers.append(hv.ErrorBars(frame[measured], tdim, [rdim, "err"]).opts(color=color, alpha=0.7))
         layers.append(hv.Scatter(frame, tdim, [rdim, "err", "pointing", "chip"], label=comp).opts(
             color=color, size=7, marker="circle" if index == 0 else "square", tools=["hover"],
             hover_tooltips=[("pointing", "@pointing"), ("chip", "@chip{0}"), (f"{comp} input", "@true{+0.0000}"),

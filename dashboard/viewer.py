@@ -565,7 +565,9 @@ class Dashboard(pn.viewable.Viewer):
         table = pn.widgets.Tabulator(pn.bind(lambda shear: shear.to_pandas(), f.param.shear), disabled=True,
                                      show_index=False, sizing_mode="stretch_width", height=300)
         return pn.Column(pn.bind(caption, f.param.shear),
-                         empty.instead(_dmap(draw, shear=f.param.shear), empty.no_truth, width=520, shear=f.param.shear),
+                         empty.instead(_dmap(draw, shear=f.param.shear),
+                                       lambda shear: empty.first(empty.no_shear(shear), empty.no_truth(shear)),
+                                       width=520, shear=f.param.shear),
                          table)
 
     def _tab_teaching(self):

@@ -532,3 +532,36 @@ def test_every_hover_shows_physical_names_with_formats(dash):
         assert needed in covered, f"no hover shows {needed}: {sorted(covered)}"
     residual = [label for (view, name, label) in seen if name == "residual_fit"]
     assert "Δe1 (star - model)" in residual and "e1" not in residual, "a residual says it is one"
+
+
+# --- a clean server log ----------------------------------------------------------------------
+
+def test_every_tab_passes_bokehs_validation(dash):
+    """No W-1005 FIXED_SIZING_MODE (or any other warning) in the server log: a frame-sized
+    figure under Panel's default "fixed" sizing mode had no width and height."""
+    from bokeh.core.validation import check_integrity
+
+    from dashboard.state import VIEWS
+
+    for view in VIEWS:
+        dash.state.view = view
+        issues = check_integrity(list(dash.root.references()))
+        assert not issues.error and not issues.warning, (view, issues.error + issues.warning)
+
+
+def test_a_shear_table_of_nan_estimates_draws_without_warnings_and_says_so():
+    import warnings
+
+    shear = Table({"pointing": ["01", "01"], "chip": [2, 3], "n": [0, 0], "G": [np.nan, np.nan],
+                   "gamma1": [np.nan, np.nan], "gamma2": [np.nan, np.nan], "gamma1_err": [np.nan, np.nan],
+                   "gamma2_err": [np.nan, np.nan], "gamma1_true": [0.01, 0.02], "gamma2_true": [0.0, 0.0]})
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)  # HoloViews' range of all-NaN error bars warned
+        hv.render(plots.shear_comparison(shear, title="t", name="shear"))
+        hv.render(plots.order_curve(Table({"order": [1, 2], "rms_fit": [np.nan] * 2, "rms_heldout": [np.nan] * 2,
+                                           "rms_heldout_err": [np.nan] * 2}), title="t", name="o"))
+    from dashboard import empty
+
+    assert "No chip has a shear estimate" in empty.no_shear(shear)
+    shear["gamma1"][0] = 0.01
+    assert empty.no_shear(shear) == ""
