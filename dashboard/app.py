@@ -24,7 +24,7 @@ _ROOT = str(Path(__file__).resolve().parent.parent)
 if sys.path[:1] != [_ROOT]:
     sys.path.insert(0, _ROOT)
 
-from dashboard import data  # noqa: E402
+from dashboard import data, serverlog  # noqa: E402
 from dashboard.text import literal  # noqa: E402
 from dashboard.viewer import Dashboard  # noqa: E402
 from ksbcore.errors import KsbcoreError  # noqa: E402
@@ -100,4 +100,5 @@ def build_page(argv=None, location=None):
 
 
 if pn.state.served:
+    serverlog.install()
     build_page(sys.argv, location=pn.state.location).servable(title=TITLE)

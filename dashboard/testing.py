@@ -71,23 +71,26 @@ def _listening(log_path, port):
     return f"Bokeh app running at: http://127.0.0.1:{port}/" in text
 
 
-def server_environment():
+def server_environment(warnings="ignore"):
     """The server's environment: this checkout's ``dashboard`` and ``ksbcore``
-    first on the path (an installed copy elsewhere must not be served instead)."""
+    first on the path (an installed copy elsewhere must not be served instead);
+    ``warnings`` is its ``PYTHONWARNINGS``."""
     path = [str(REPO), *filter(None, os.environ.get("PYTHONPATH", "").split(os.pathsep))]
-    return {**os.environ, "PYTHONPATH": os.pathsep.join(dict.fromkeys(path)), "PYTHONWARNINGS": "ignore"}
+    return {**os.environ, "PYTHONPATH": os.pathsep.join(dict.fromkeys(path)), "PYTHONWARNINGS": warnings}
 
 
 @contextlib.contextmanager
-def serve(data=None, port=None, timeout=90.0, log=None, attempts=3, extra_args=()):
+def serve(data=None, port=None, timeout=90.0, log=None, attempts=3, extra_args=(), warnings="ignore"):
     """Run ``panel serve dashboard/app.py [--args --data DATA]``; yield ``(url, process)``.
 
     Waits until the server says it listens (its log line, not a probe of the
     port: see :func:`_listening`); a port taken in the meantime gets a new
     free port, up to ``attempts`` times.  The server's output goes to ``log``
-    (a path; a temporary file otherwise).
+    (a path; a temporary file otherwise).  ``warnings`` is the server's
+    ``PYTHONWARNINGS`` (e.g. ``"ignore,default::RuntimeWarning"`` to see the
+    pipeline's RuntimeWarnings in the log).
     """
-    env = server_environment()
+    env = server_environment(warnings)
     with contextlib.ExitStack() as stack:
         if log is None:
             log = Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="ksbcore-serve-"))) / "panel.log"

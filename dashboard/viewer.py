@@ -592,7 +592,7 @@ class Dashboard(pn.viewable.Viewer):
 
         def stages(**values):
             return plots.whatif_stages(self.what_if(**values)["stages"], name="whatif_stages",
-                                       title="Measured e at each stage against the predictions")
+                                       title="e per stage: measured, exact, eq:comb")
         numbers = pn.widgets.Tabulator(pn.bind(lambda **v: self.what_if(**v)["stages"].to_pandas().round(5), **refs),
                                        disabled=True, show_index=False, sizing_mode="stretch_width")
         return pn.Column(

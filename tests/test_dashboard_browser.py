@@ -335,3 +335,58 @@ def test_bad_url_values_are_a_note_and_the_page_stays(page, app_url):
     assert "foo=bar" in page.url and "view=profiles" in page.url, page.url
     assert page.evaluate(INJECTED_JS) == NOTHING_INJECTED
     assert errors == [], errors
+
+
+#: What a server log must not hold after normal use (issue 9 §6).
+LOG_PROBLEMS = ("W-1005", "FIXED_SIZING_MODE", "RuntimeWarning", "Task exception was never retrieved",
+                "WebSocketClosedError", "Traceback", "ERROR")
+
+#: JavaScript: does the title of every figure in the document fit over its frame?  The
+#: width of each title in the font BokehJS draws it with, against the frame's width.
+TITLES_CLIPPED_JS = """() => {
+    const ctx = document.createElement('canvas').getContext('2d');
+    const clipped = [];
+    for (const m of Bokeh.documents[0]._all_models.values()) {
+        const t = m.title;
+        if (!t || !t.text || m.inner_width === undefined || !m.inner_width) continue;
+        ctx.font = `${t.text_font_style} ${t.text_font_size} ${t.text_font}`;
+        const width = ctx.measureText(t.text).width;
+        if (width > m.inner_width) clipped.push([m.name, t.text, Math.round(width), m.inner_width]);
+    }
+    return clipped;
+}"""
+
+
+def test_normal_use_leaves_a_clean_server_log(browser, tiny_dataset, tmp_path):
+    log = tmp_path / "panel.log"
+    with serve(tiny_dataset, log=log, warnings="ignore,default::RuntimeWarning") as (url, _):
+        page = browser.new_page()
+        errors = open_app(page, url)
+        for tab, names in TAB_FIGURES.items():
+            page.locator(".bk-tab", has_text=tab).first.click()
+            wait_for_data(page, names)
+            wait_for_idle(page)
+            assert page.evaluate(TITLES_CLIPPED_JS) == [], f"{tab}: clipped titles"
+        page.locator(".bk-tab", has_text="Profiles (fig:inst)").first.click()
+        wait_for_data(page, ["inst_e1r"])
+        page.locator(".ctl-radial_bins .noUi-handle").first.press("ArrowLeft")
+        wait_for_url(page, "radial_bins=7")
+        for value in (2.5, 1.5):  # omega* re-measures the stars; omega min re-measures the galaxies
+            page.locator(".ctl-omega_star .noUi-handle").first.press("ArrowRight")
+            page.locator(".ctl-omega_min .noUi-handle").first.press("ArrowLeft")
+        wait_for_url(page, "omega_min=1.5")
+        wait_for_idle(page)
+        assert errors == [], errors
+        # close the page in the middle of an expensive update (a re-fit of the PSF)
+        page.locator(".ctl-fit_order .noUi-handle").first.press("ArrowLeft")
+        page.close()
+        # a new session renders: the server has run the closed session's pending work by then
+        again = browser.new_page()
+        open_app(again, url)
+        again.locator(".bk-tab", has_text="PSF fit QA").first.click()
+        wait_for_data(again, TAB_FIGURES["PSF fit QA"])
+        again.close()
+        text = log.read_text(errors="replace")
+    assert "WebSocket connection closed" in text, text[-2000:]
+    problems = [line for line in text.splitlines() if any(p in line for p in LOG_PROBLEMS)]
+    assert problems == [], "\n".join(problems)

@@ -565,3 +565,25 @@ def test_a_shear_table_of_nan_estimates_draws_without_warnings_and_says_so():
     assert "No chip has a shear estimate" in empty.no_shear(shear)
     shear["gamma1"][0] = 0.01
     assert empty.no_shear(shear) == ""
+
+
+def test_a_failed_write_to_a_closed_page_is_not_logged_and_other_errors_are():
+    import asyncio
+
+    from tornado.websocket import WebSocketClosedError
+
+    from dashboard import serverlog
+
+    loop = asyncio.new_event_loop()
+    try:
+        seen = []
+        loop.set_exception_handler(lambda loop, context: seen.append(context["message"]))
+        serverlog.install(loop)
+        serverlog.install(loop)  # once: not wrapped twice
+        loop.call_exception_handler({"message": "Task exception was never retrieved",
+                                     "exception": WebSocketClosedError()})
+        assert seen == [], "a write to a closed page is not an error"
+        loop.call_exception_handler({"message": "a real problem", "exception": ValueError("x")})
+        assert seen == ["a real problem"]
+    finally:
+        loop.close()
