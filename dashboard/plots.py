@@ -6,7 +6,8 @@ whisker starts and ends).  Each function returns an element or an overlay with
 the same layers whatever the data, so that a ``hv.DynamicMap`` built on it
 updates its Bokeh figure in place (zoom survives a control change).  The
 rotated-ellipticity profiles, which every cheap control changes, are plain
-Bokeh figures (:class:`ProfileFigure`) whose data are replaced in place.
+Bokeh figures (:class:`dashboard.profiles.ProfileFigure`) whose data are
+replaced in place.
 
 Conventions are those of :mod:`ksbcore.conventions`: chip pixels are 0-based
 ``(x, y)`` = (column, row); ``e1, e2`` are ellipticities (distortions), never
@@ -212,133 +213,6 @@ def star_points(table, chips=wfpc2.WF_CHIPS):
     return hv.Points(frame, kdims=[_X, _Y], vdims=["row", "chip"]).opts(
         size=5, alpha=0.25, color="#444444", tools=["tap", "box_select"], selection_alpha=1.0,
         selection_color="#D55E00", nonselection_alpha=0.15)
-
-
-# --- profiles ----------------------------------------------------------------
-
-_PROFILE_LABELS = {"e1r": "<e1r> (radial +, tangential -)", "e2r": "<e2r> (anti-clockwise swirl +)"}
-
-
-def profile_data(curves, component):
-    """The columns of a rotated-ellipticity profile figure.
-
-    Parameters
-    ----------
-    curves : sequence of dict
-        One per sample, keys ``label`` (legend), ``table`` (a
-        :func:`ksbcore.diagnostics.radial_profile` table: ``r, e1r, e2r,
-        e1r_err, e2r_err, n``, or None to draw nothing for that sample),
-        optional ``color``, ``dash`` (a Bokeh dash pattern: "solid",
-        default, for measurements; "dashed", "dotdash", ... for models and
-        limits) and ``errors`` (default True).
-    component : {"e1r", "e2r"}
-        Which rotated component to plot.
-
-    Returns
-    -------
-    solid, dashed, points, keys : dict of arrays
-        Segments ``r, v, r1, v1, color``: the solid curves, their 1-sigma
-        error bars (standard error of the mean in each radial bin) and the
-        zero line; the other curves (models and limits, with their ``dash``
-        pattern per segment); markers ``r, v, err, sample, color``, one per
-        bin and sample; and the legend's keys ``sample, color, dash``, one
-        per sample drawn, in the style its curve is drawn.  Empty bins (NaN)
-        are not drawn.
-    """
-    zero = {"r": [0.0], "v": [0.0], "r1": [CHIP_CORNER], "v1": [0.0], "color": ["#999999"]}
-    solid, dashed = [zero], []
-    points = {"r": [], "v": [], "err": [], "sample": [], "color": []}
-    keys = {"sample": [], "color": [], "dash": []}
-    for index, curve in enumerate(curves):
-        table = curve.get("table")
-        color = curve.get("color", PALETTE[index % len(PALETTE)])
-        if table is None or len(table) == 0:
-            continue
-        r, v = _column(table, "r"), _column(table, component)
-        err = np.nan_to_num(_column(table, component + "_err"))
-        ok = np.isfinite(v)
-        r, v, err = r[ok], v[ok], err[ok]
-        dash = curve.get("dash", "solid")
-        segments = {"r": r[:-1], "v": v[:-1], "r1": r[1:], "v1": v[1:], "color": [color] * max(len(r) - 1, 0)}
-        if dash == "solid":
-            solid.append(segments)
-        else:
-            dashed.append({**segments, "dash": [dash] * len(segments["color"])})
-        if len(r):
-            for key, value in (("sample", curve["label"]), ("color", color), ("dash", dash)):
-                keys[key].append(value)
-        if curve.get("errors", True):
-            solid.append({"r": r, "v": v - err, "r1": r, "v1": v + err, "color": ["#555555"] * len(r)})
-        for key, values in (("r", r), ("v", v), ("err", err), ("sample", [curve["label"]] * len(r)),
-                            ("color", [color] * len(r))):
-            points[key].extend(values)
-
-    def stack(parts):
-        out = {k: np.concatenate([np.asarray(p[k], float) for p in parts]) if parts else np.zeros(0)
-               for k in ("r", "v", "r1", "v1")}
-        out["color"] = [c for p in parts for c in p["color"]]
-        return out
-    points = {k: (list(v) if k in ("sample", "color") else np.asarray(v, float)) for k, v in points.items()}
-    dashed_data = {**stack(dashed), "dash": [d for p in dashed for d in p["dash"]]}
-    return stack(solid), dashed_data, points, keys
-
-
-class ProfileFigure:
-    """A rotated-ellipticity profile against radius, drawn with Bokeh directly.
-
-    The profiles change with every cheap control (stages, cuts, bins), and a
-    HoloViews update of one costs ~100 ms of server time whatever its size;
-    replacing the data of three Bokeh sources costs a few.  The figure is
-    built once; :meth:`update` replaces its data and title in place, so zoom
-    and pan survive.
-
-    Parameters
-    ----------
-    component : {"e1r", "e2r"}
-        Which rotated component to plot.
-    name : str
-        Bokeh figure name (tests and benchmarks find it by name).
-    ylim : (float, float), optional
-        Fixed y range; default automatic.
-    """
-
-    def __init__(self, component, name, ylim=None):
-        from bokeh.models import ColumnDataSource, DataRange1d, HoverTool, Legend, LegendItem, Range1d
-        from bokeh.plotting import figure
-
-        self.component = component
-        label = _PROFILE_LABELS[component]
-        self.figure = figure(
-            name=name, frame_width=PROFILE_FRAME[0], frame_height=PROFILE_FRAME[1], output_backend="canvas",
-            x_range=Range1d(0, 580), y_range=Range1d(*ylim) if ylim else DataRange1d(),
-            x_axis_label="radius from chip centre (px)", y_axis_label=label,
-            tools="pan,wheel_zoom,box_zoom,reset,save", toolbar_location="right")
-        self.solid = ColumnDataSource({"r": [], "v": [], "r1": [], "v1": [], "color": []})
-        self.dashed = ColumnDataSource({"r": [], "v": [], "r1": [], "v1": [], "color": [], "dash": []})
-        self.points = ColumnDataSource({"r": [], "v": [], "err": [], "sample": [], "color": []})
-        # the legend's keys: one row per sample, drawn nowhere on the plot (NaN), in the legend as
-        # its curve is drawn (line style and marker)
-        self.keys = ColumnDataSource({"sample": [], "color": [], "dash": [], "r": [], "v": []})
-        self.figure.segment("r", "v", "r1", "v1", source=self.solid, line_color="color", line_width=2)
-        self.figure.segment("r", "v", "r1", "v1", source=self.dashed, line_color="color", line_width=2,
-                            line_dash={"field": "dash"})
-        markers = self.figure.scatter("r", "v", source=self.points, color="color", size=6)
-        key_lines = self.figure.segment("r", "v", "r", "v", source=self.keys, line_color="color", line_width=2,
-                                        line_dash={"field": "dash"})
-        key_markers = self.figure.scatter("r", "v", source=self.keys, color="color", size=6)
-        self.figure.add_tools(HoverTool(renderers=[markers], tooltips=[
-            ("sample", "@sample"), ("r", "@r{0} px"), (component, "@v{+0.0000} ± @err{0.0000}")]))
-        legend = Legend(items=[LegendItem(label={"field": "sample"}, renderers=[key_lines, key_markers])],
-                        label_text_font_size="8pt", spacing=0, padding=4)
-        self.figure.add_layout(legend, "right")
-
-    def update(self, curves, title):
-        """Draw ``curves`` (see :func:`profile_data`) under ``title``."""
-        solid, dashed, points, keys = profile_data(curves, self.component)
-        nowhere = np.full(len(keys["sample"]), np.nan)
-        self.solid.data, self.dashed.data, self.points.data = solid, dashed, points
-        self.keys.data = {**keys, "r": nowhere, "v": nowhere}
-        self.figure.title.text = title
 
 
 # --- PSF QA ------------------------------------------------------------------

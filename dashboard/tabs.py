@@ -16,7 +16,7 @@ import panel as pn
 
 from ksbcore.shapes import rotate_spinor
 
-from . import empty, plots, views
+from . import empty, plots, profiles, views
 from .text import literal
 
 # |e| of the scale key: PSF whiskers and their residuals (star - model: same scale, so comparable), and
@@ -51,7 +51,7 @@ class TabContents:
         """Two profile figures (<e1r>, <e2r>) of the same curves, side by side,
         redrawn in place when a bound value changes.  ``title`` is a string or
         a callable of the bound values."""
-        figures = [plots.ProfileFigure(c, f"{name}_{c}") for c in ("e1r", "e2r")]
+        figures = [profiles.ProfileFigure(c, f"{name}_{c}") for c in ("e1r", "e2r")]
 
         def draw(**values):
             curves = curves_of(**values)

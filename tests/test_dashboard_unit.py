@@ -14,7 +14,7 @@ from bokeh.models import ColumnDataSource, Plot
 from numpy.testing import assert_allclose
 from panel.io.location import Location
 
-from dashboard import data, plots, urlstate, views
+from dashboard import data, plots, profiles, urlstate, views
 from dashboard.app import build_page
 from dashboard.state import DashboardState
 from dashboard.viewer import Dashboard
@@ -54,7 +54,7 @@ def test_nonfinite_ellipticity_is_a_zero_length_whisker():
 def test_profile_figure_draws_its_curves_and_redraws_in_place():
     table = Table({"r": [50.0, 150.0, 250.0], "e1r": [0.01, 0.02, np.nan], "e2r": [0.0, 0.0, 0.0],
                    "e1r_err": [0.001] * 3, "e2r_err": [0.001] * 3, "n": [3, 3, 0]})
-    fig = plots.ProfileFigure("e1r", "p")
+    fig = profiles.ProfileFigure("e1r", "p")
     renderers = list(fig.figure.renderers)
     fig.update([{"label": "a", "table": table}, {"label": "b", "table": table, "dash": "dashed"}], "t")
     assert fig.figure.name == "p" and fig.figure.title.text == "t" and fig.figure.renderers == renderers
