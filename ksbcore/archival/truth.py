@@ -2,9 +2,11 @@
 
 For :func:`ksbcore.simulate.archival.make_archival_exposures` output: every
 input object is in ``truth/objects.ecsv``.  Detections are matched to the
-input that dominates their light (the brightest within ``radius`` px), as
-the sample data's catalogues are (:func:`ksbcore.simulate.fields.match_detections`
-does the same).  Used by the tests and ``benchmarks/archival.py``.
+input that dominates their light (the brightest within
+:data:`MATCH_RADIUS_PX`), as the sample data's catalogues are
+(:func:`ksbcore.simulate.fields.match_detections`, 2.5 px: the 2 px used
+before counted as missed galaxies of I ~ 24 whose barycentre at low S/N
+was 2-2.5 px from the input, 9 of the 1281 scored).  Used by the tests and ``benchmarks/archival.py``.
 """
 
 import numpy as np
@@ -15,16 +17,23 @@ from ..io import load_dataset, read_catalogue
 from ..wfpc2 import VIGNETTED_EDGE_PX
 from .prepare import REJECT_BITS
 
-__all__ = ["match_to_truth", "selection_scores"]
+__all__ = ["match_to_truth", "selection_scores", "MATCH_RADIUS_PX"]
 
+#: Largest detection-input distance of a match, px: that of
+#: :func:`ksbcore.simulate.fields.match_detections`, which made the sample
+#: data's curated catalogues, so both are scored alike.
+MATCH_RADIUS_PX = 2.5
 #: Bits that mean "not used" for a galaxy, apart from being a star.
 _GALAXY_REJECT = REJECT_BITS & ~F.CLASSIFIED_STAR
+#: Rows and columns at the chip edge that ``ksbcore prepare`` masks (:func:`.masks.chip_mask`).
+EDGE_STRIP_PX = 3
 
 
-def match_to_truth(x, y, truth, radius=2.0):
+def match_to_truth(x, y, truth, radius=MATCH_RADIUS_PX):
     """Row of ``truth`` (columns ``x, y, mag``) matched to each position, -1 if none.
 
-    The brightest input within ``radius`` px of the position.
+    The brightest input within ``radius`` px of the position (default
+    :data:`MATCH_RADIUS_PX`).
     """
     x, y = np.asarray(x, float), np.asarray(y, float)
     if x.size == 0 or len(truth) == 0:
@@ -60,14 +69,21 @@ def selection_scores(simulation, prepared, stars_table=None, dprime_min=1.0, mag
         The sample data's ``truth/galaxies.ecsv`` (same scenes: ``pointing,
         chip, x, y, in_catalogue``): ``completeness_vs_curated`` is then the
         fraction kept of the scored, unmasked galaxies that the curated
-        catalogue (one 2800 s image, sep) has.
+        catalogue (one 2800 s image, sep) has.  With an ``area`` column (its
+        catalogue's detection area, px^2), ``completeness_measurable`` is that
+        of the scored, unmasked galaxies whose RRG stamp (``5 omega`` with
+        ``omega = max(2, sqrt(area / pi))``, 2 px for those not in it) and
+        the ``CHIP_EDGE`` strip fit on the chip: ``ksbcore run`` cannot
+        measure the others from any catalogue.
 
     Returns
     -------
     dict
         ``psf_star_purity`` (fraction of PSF stars that are true stars),
         ``n_psf_stars``; ``completeness_unmasked``, ``completeness_all``,
-        ``n_galaxies_scored``; ``galaxy_purity`` (kept galaxies that are true
+        ``n_galaxies_scored``; ``detected_unmasked`` (of the scored unmasked
+        galaxies, those any detection matches, kept or not: the detection's
+        share of the losses); ``galaxy_purity`` (kept galaxies that are true
         galaxies), ``n_galaxies_kept``.
     """
     truth = read_catalogue(f"{simulation}/truth/objects.ecsv", required=("x", "y", "chip", "target", "kind"))
@@ -100,6 +116,9 @@ def selection_scores(simulation, prepared, stars_table=None, dprime_min=1.0, mag
             out["kept_true"] += int(np.sum((idx >= 0) & (kind_true[np.maximum(idx, 0)] == "galaxy")))
             found = np.zeros(len(tc), bool)
             found[idx[idx >= 0]] = True
+            detected = np.zeros(len(tc), bool)  # by any detection, whatever its class and flags
+            any_idx = match_to_truth(dc["x"], dc["y"], tc)
+            detected[any_idx[any_idx >= 0]] = True
             with np.errstate(invalid="ignore"):
                 scored = (kind_true == "galaxy") & (np.asarray(tc["dprime_true"], float) > dprime_min) \
                     & (np.asarray(tc["mag"], float) < mag_max)
@@ -114,6 +133,7 @@ def selection_scores(simulation, prepared, stars_table=None, dprime_min=1.0, mag
             out["found"] += int((scored & found).sum())
             out["scored_unmasked"] += int((scored & inner).sum())
             out["found_unmasked"] += int((scored & inner & found).sum())
+            out["detected_unmasked"] = out.get("detected_unmasked", 0) + int((scored & inner & detected).sum())
             if curated is not None:
                 pointing = spec.name.split("-")[-1]
                 cur = curated[(np.asarray(curated["pointing"]).astype(str) == pointing)
@@ -121,12 +141,25 @@ def selection_scores(simulation, prepared, stars_table=None, dprime_min=1.0, mag
                 d = np.hypot(x[:, None] - np.asarray(cur["x"], float)[None, :],
                              y[:, None] - np.asarray(cur["y"], float)[None, :]) if len(cur) else np.full((x.size, 1), 9.0)
                 in_curated = d.min(axis=1) < 1e-3
+                if "area" in cur.colnames and len(cur):
+                    # the RRG stamp (5 omega, omega = max(2, sqrt(A / pi)) with the curated catalogue's A)
+                    # inside the chip and its CHIP_EDGE strip: ksbcore run cannot measure it otherwise
+                    omega = np.where(in_curated, np.maximum(2.0, np.sqrt(np.asarray(cur["area"], float)[
+                        np.argmin(d, axis=1)] / np.pi)), 2.0)
+                    half = np.ceil(5.0 * omega) + EDGE_STRIP_PX
+                    fits_chip = (x - half >= 0) & (y - half >= 0) & (x + half <= nx - 1) & (y + half <= ny - 1)
+                    out["measurable"] = out.get("measurable", 0) + int((scored & inner & fits_chip).sum())
+                    out["measurable_found"] = out.get("measurable_found", 0) + int(
+                        (scored & inner & fits_chip & found).sum())
                 out["curated"] = out.get("curated", 0) + int((scored & inner & in_curated).sum())
                 out["curated_found"] = out.get("curated_found", 0) + int((scored & inner & in_curated & found).sum())
     ratio = lambda a, b: a / b if b else float("nan")  # noqa: E731
     return {"psf_star_purity": ratio(out["psf_true"], out["n_psf_stars"]), "n_psf_stars": out["n_psf_stars"],
             "completeness_unmasked": ratio(out["found_unmasked"], out["scored_unmasked"]),
             "completeness_all": ratio(out["found"], out["scored"]), "n_galaxies_scored": out["scored_unmasked"],
+            "detected_unmasked": ratio(out.get("detected_unmasked", 0), out["scored_unmasked"]),
             "galaxy_purity": ratio(out["kept_true"], out["kept"]), "n_galaxies_kept": out["kept"],
             "completeness_vs_curated": ratio(out.get("curated_found", 0), out.get("curated", 0)),
-            "n_curated_scored": out.get("curated", 0)}
+            "n_curated_scored": out.get("curated", 0),
+            "completeness_measurable": ratio(out.get("measurable_found", 0), out.get("measurable", 0)),
+            "n_measurable": out.get("measurable", 0)}
