@@ -6,7 +6,8 @@ whisker starts and ends).  Each function returns an element or an overlay with
 the same layers whatever the data, so that a ``hv.DynamicMap`` built on it
 updates its Bokeh figure in place (zoom survives a control change).  The
 rotated-ellipticity profiles, which every cheap control changes, are plain
-Bokeh figures (:class:`ProfileFigure`) whose data are replaced in place.
+Bokeh figures (:class:`dashboard.profiles.ProfileFigure`) whose data are
+replaced in place.
 
 Conventions are those of :mod:`ksbcore.conventions`: chip pixels are 0-based
 ``(x, y)`` = (column, row); ``e1, e2`` are ellipticities (distortions), never
@@ -48,6 +49,10 @@ def named(name):
     def hook(plot, element):
         plot.state.name = name
         plot.state.output_backend = "canvas"
+        if plot.state.frame_width is not None and plot.state.width is None:
+            # sized by its frame: its outer size follows from the frame and the axes.  Panel's
+            # default "fixed" asks for a width and height too (Bokeh's W-1005 in the server log).
+            plot.state.sizing_mode = None
     return hook
 
 
@@ -112,12 +117,15 @@ def _chip_outlines(chips):
 #: Hover text of a whisker: what a user knows (chip pixels, ellipticity), not the drawing's columns.
 WHISKER_TOOLTIPS = [("chip", "@chip{0}"), ("x", "@x{0.0} px"), ("y", "@y{0.0} px"), ("e1", "@e1{+0.0000}"),
                     ("e2", "@e2{+0.0000}"), ("|e|", "@e{0.0000}")]
+#: The same for a residual field (star - model): the values are differences, and say so.
+RESIDUAL_TOOLTIPS = [*WHISKER_TOOLTIPS[:3], ("Δe1 (star - model)", "@e1{+0.0000}"),
+                     ("Δe2 (star - model)", "@e2{+0.0000}"), ("|Δe|", "@e{0.0000}")]
 _OUTLINE_COLOR, _OUTLINE_WIDTH = "#999999", 1.0
 _KEY_X, _KEY_Y = 450.0, 420.0  # the scale key sits where PC1 would be (upper right), which is not drawn
 
 
 def whiskers(table, *, scale, key_e, title, name, e1="e1", e2="e2", color=PALETTE[0],
-             chips=wfpc2.WF_CHIPS, label="whiskers"):
+             chips=wfpc2.WF_CHIPS, label="whiskers", tooltips=WHISKER_TOOLTIPS):
     """Whisker plot of an ellipticity field on the WF chevron (fig:wf_shear style).
 
     Parameters
@@ -136,6 +144,9 @@ def whiskers(table, *, scale, key_e, title, name, e1="e1", e2="e2", color=PALETT
         Whisker colour.
     chips : sequence of int
         Chips drawn (outlines always show the three WF chips).
+    tooltips : list of (str, str)
+        Hover text (:data:`WHISKER_TOOLTIPS`, or :data:`RESIDUAL_TOOLTIPS`
+        for residuals).
 
     Returns
     -------
@@ -172,7 +183,7 @@ def whiskers(table, *, scale, key_e, title, name, e1="e1", e2="e2", color=PALETT
     })
     segments = hv.Segments(frame, kdims=[_X, _Y, "X1", "Y1"],
                            vdims=["chip", "x", "y", "e1", "e2", "e", "kind", "color", "width"], label=label).opts(
-        color="color", line_width="width", tools=["hover"], hover_tooltips=WHISKER_TOOLTIPS)
+        color="color", line_width="width", tools=["hover"], hover_tooltips=tooltips)
     text = pd.DataFrame({"X": [v[0] for v in names] + [_KEY_X], "Y": [v[1] for v in names] + [_KEY_Y + 90.0],
                          "text": [v[2] for v in names] + [f"|e| = {key_e:g}"],
                          "tcolor": ["#bbbbbb"] * len(names) + ["#000000"]})
@@ -204,116 +215,9 @@ def star_points(table, chips=wfpc2.WF_CHIPS):
         selection_color="#D55E00", nonselection_alpha=0.15)
 
 
-# --- profiles ----------------------------------------------------------------
-
-_PROFILE_LABELS = {"e1r": "<e1r> (radial +, tangential -)", "e2r": "<e2r> (anti-clockwise swirl +)"}
-
-
-def profile_data(curves, component):
-    """The columns of a rotated-ellipticity profile figure.
-
-    Parameters
-    ----------
-    curves : sequence of dict
-        One per sample, keys ``label`` (legend), ``table`` (a
-        :func:`ksbcore.diagnostics.radial_profile` table: ``r, e1r, e2r,
-        e1r_err, e2r_err, n``, or None to draw nothing for that sample),
-        optional ``color``, ``dash`` ("solid" or anything else for dashed:
-        models and limits) and ``errors`` (default True).
-    component : {"e1r", "e2r"}
-        Which rotated component to plot.
-
-    Returns
-    -------
-    solid, dashed, points : dict of arrays
-        Segments ``r, v, r1, v1, color``: the solid curves, their 1-sigma
-        error bars (standard error of the mean in each radial bin) and the
-        zero line; the dashed curves (models and limits); and markers ``r, v,
-        err, sample, color``, one per bin and sample.  Empty bins (NaN) are
-        not drawn.
-    """
-    zero = {"r": [0.0], "v": [0.0], "r1": [CHIP_CORNER], "v1": [0.0], "color": ["#999999"]}
-    solid, dashed = [zero], []
-    points = {"r": [], "v": [], "err": [], "sample": [], "color": []}
-    for index, curve in enumerate(curves):
-        table = curve.get("table")
-        color = curve.get("color", PALETTE[index % len(PALETTE)])
-        if table is None or len(table) == 0:
-            continue
-        r, v = _column(table, "r"), _column(table, component)
-        err = np.nan_to_num(_column(table, component + "_err"))
-        ok = np.isfinite(v)
-        r, v, err = r[ok], v[ok], err[ok]
-        (solid if curve.get("dash", "solid") == "solid" else dashed).append(
-            {"r": r[:-1], "v": v[:-1], "r1": r[1:], "v1": v[1:], "color": [color] * max(len(r) - 1, 0)})
-        if curve.get("errors", True):
-            solid.append({"r": r, "v": v - err, "r1": r, "v1": v + err, "color": ["#555555"] * len(r)})
-        for key, values in (("r", r), ("v", v), ("err", err), ("sample", [curve["label"]] * len(r)),
-                            ("color", [color] * len(r))):
-            points[key].extend(values)
-
-    def stack(parts):
-        out = {k: np.concatenate([np.asarray(p[k], float) for p in parts]) if parts else np.zeros(0)
-               for k in ("r", "v", "r1", "v1")}
-        out["color"] = [c for p in parts for c in p["color"]]
-        return out
-    points = {k: (list(v) if k in ("sample", "color") else np.asarray(v, float)) for k, v in points.items()}
-    return stack(solid), stack(dashed), points
-
-
-class ProfileFigure:
-    """A rotated-ellipticity profile against radius, drawn with Bokeh directly.
-
-    The profiles change with every cheap control (stages, cuts, bins), and a
-    HoloViews update of one costs ~100 ms of server time whatever its size;
-    replacing the data of three Bokeh sources costs a few.  The figure is
-    built once; :meth:`update` replaces its data and title in place, so zoom
-    and pan survive.
-
-    Parameters
-    ----------
-    component : {"e1r", "e2r"}
-        Which rotated component to plot.
-    name : str
-        Bokeh figure name (tests and benchmarks find it by name).
-    ylim : (float, float), optional
-        Fixed y range; default automatic.
-    """
-
-    def __init__(self, component, name, ylim=None):
-        from bokeh.models import ColumnDataSource, DataRange1d, HoverTool, Legend, LegendItem, Range1d
-        from bokeh.plotting import figure
-
-        self.component = component
-        label = _PROFILE_LABELS[component]
-        self.figure = figure(
-            name=name, frame_width=PROFILE_FRAME[0], frame_height=PROFILE_FRAME[1], output_backend="canvas",
-            x_range=Range1d(0, 580), y_range=Range1d(*ylim) if ylim else DataRange1d(),
-            x_axis_label="radius from chip centre (px)", y_axis_label=label,
-            tools="pan,wheel_zoom,box_zoom,reset,save", toolbar_location="right")
-        self.solid = ColumnDataSource({"r": [], "v": [], "r1": [], "v1": [], "color": []})
-        self.dashed = ColumnDataSource({"r": [], "v": [], "r1": [], "v1": [], "color": []})
-        self.points = ColumnDataSource({"r": [], "v": [], "err": [], "sample": [], "color": []})
-        self.figure.segment("r", "v", "r1", "v1", source=self.solid, line_color="color", line_width=2)
-        self.figure.segment("r", "v", "r1", "v1", source=self.dashed, line_color="color", line_width=2,
-                            line_dash="dashed")
-        markers = self.figure.scatter("r", "v", source=self.points, color="color", size=6)
-        self.figure.add_tools(HoverTool(renderers=[markers], tooltips=[
-            ("sample", "@sample"), ("r", "@r{0} px"), (component, "@v{+0.0000} ± @err{0.0000}")]))
-        legend = Legend(items=[LegendItem(label={"field": "sample"}, renderers=[markers])],
-                        label_text_font_size="8pt", spacing=0, padding=4)
-        self.figure.add_layout(legend, "right")
-
-    def update(self, curves, title):
-        """Draw ``curves`` (see :func:`profile_data`) under ``title``."""
-        solid, dashed, points = profile_data(curves, self.component)
-        self.solid.data, self.dashed.data, self.points.data = solid, dashed, points
-        self.figure.title.text = title
-
-
 # --- PSF QA ------------------------------------------------------------------
 
-def residual_scatter(x, de1, de2, *, xlabel, title, name):
+def residual_scatter(x, de1, de2, *, xlabel, title, name, x_tooltip=("magnitude", "@x{0.00} mag")):
     """Residual ellipticity (star - model) of each star against a quantity.
 
     Parameters
@@ -324,6 +228,8 @@ def residual_scatter(x, de1, de2, *, xlabel, title, name):
         Residual ellipticity components.
     xlabel : str
         Axis label, with units.
+    x_tooltip : (str, str)
+        Hover name and value of the abscissa.
 
     Returns
     -------
@@ -334,9 +240,11 @@ def residual_scatter(x, de1, de2, *, xlabel, title, name):
     xdim = hv.Dimension("x", label=xlabel)
     ydim = hv.Dimension("de", label="residual e (star - model)")
     s1 = hv.Scatter(pd.DataFrame({"x": x, "de": np.asarray(de1, float)}), xdim, ydim, label="e1").opts(
-        color=PALETTE[0], size=4, alpha=0.6)
+        color=PALETTE[0], size=4, alpha=0.6, tools=["hover"],
+        hover_tooltips=[x_tooltip, ("Δe1 (star - model)", "@de{+0.0000}")])
     s2 = hv.Scatter(pd.DataFrame({"x": x, "de": np.asarray(de2, float)}), xdim, ydim, label="e2").opts(
-        color=PALETTE[1], size=4, alpha=0.6, marker="triangle")
+        color=PALETTE[1], size=4, alpha=0.6, marker="triangle", tools=["hover"],
+        hover_tooltips=[x_tooltip, ("Δe2 (star - model)", "@de{+0.0000}")])
     return (hv.HLine(0).opts(color="#999999") * s1 * s2).opts(
         hv.opts.Overlay(title=title, width=PROFILE_WIDTH, height=PROFILE_HEIGHT, legend_position="top_right",
                         hooks=[named(name)], show_grid=True, xlabel=xlabel, ylabel="residual e (star - model)"))
@@ -366,7 +274,7 @@ def order_curve(table, *, title, name):
             * hv.Scatter(frame_fit, odim, rdim).opts(color=PALETTE[0], size=6)
             * hv.Curve(frame_held, odim, [rdim, "err"], label="held out (cross-validated)").opts(
                 color=PALETTE[1], line_width=2, line_dash="dashed")
-            * hv.ErrorBars(frame_held, odim, [rdim, "err"]).opts(color=PALETTE[1])).opts(
+            * hv.ErrorBars(frame_held[np.isfinite(frame_held["rms"])], odim, [rdim, "err"]).opts(color=PALETTE[1])).opts(
         hv.opts.Overlay(title=title, width=PROFILE_WIDTH, height=PROFILE_HEIGHT, legend_position="top_right",
                         hooks=[named(name)], show_grid=True))
 
@@ -434,9 +342,13 @@ def shear_comparison(shear, *, title, name):
                               "pointing": [str(p) for p in (shear["pointing"] if shear is not None and len(shear) else [])],
                               "chip": _column(shear, "chip")})
         color = PALETTE[index]
-        layers.append(hv.ErrorBars(frame, tdim, [rdim, "err"]).opts(color=color, alpha=0.7))
+        # bars of the measured values only (HoloViews' range of all-NaN bars warns in the server log)
+        measured = np.isfinite(frame["recovered"]) & np.isfinite(frame["err"])
+        layers.append(hv.ErrorBars(frame[measured], tdim, [rdim, "err"]).opts(color=color, alpha=0.7))
         layers.append(hv.Scatter(frame, tdim, [rdim, "err", "pointing", "chip"], label=comp).opts(
-            color=color, size=7, marker="circle" if index == 0 else "square", tools=["hover"]))
+            color=color, size=7, marker="circle" if index == 0 else "square", tools=["hover"],
+            hover_tooltips=[("pointing", "@pointing"), ("chip", "@chip{0}"), (f"{comp} input", "@true{+0.0000}"),
+                            (f"{comp} recovered", "@recovered{+0.0000} ± @err{0.0000}")]))
     lim = 1.15 * max(span) or 0.05
     diag = hv.Curve(([-lim, lim], [-lim, lim]), tdim, rdim, label="recovered = input").opts(
         color="#777777", line_dash="dashed")
@@ -561,7 +473,8 @@ def whatif_stages(table, *, title, name):
                                                                                          line_width=2))):
             frame = pd.DataFrame({"stage": stages, "value": np.asarray(table[comp + suffix], float)})
             layers.append(hv.Scatter(frame, sdim, edim, label=f"{comp} {label}").opts(
-                color=color, tools=["hover"], **style))
+                color=color, tools=["hover"], hover_tooltips=[("stage", "@stage"), (f"{comp} {label}",
+                                                                                     "@value{+0.0000}")], **style))
     return hv.Overlay(layers).opts(hv.opts.Overlay(
         title=title, width=620, height=340, legend_position="right", hooks=[named(name)], show_grid=True))
 

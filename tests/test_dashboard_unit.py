@@ -14,7 +14,7 @@ from bokeh.models import ColumnDataSource, Plot
 from numpy.testing import assert_allclose
 from panel.io.location import Location
 
-from dashboard import data, plots, urlstate, views
+from dashboard import data, plots, profiles, urlstate, views
 from dashboard.app import build_page
 from dashboard.state import DashboardState
 from dashboard.viewer import Dashboard
@@ -54,7 +54,7 @@ def test_nonfinite_ellipticity_is_a_zero_length_whisker():
 def test_profile_figure_draws_its_curves_and_redraws_in_place():
     table = Table({"r": [50.0, 150.0, 250.0], "e1r": [0.01, 0.02, np.nan], "e2r": [0.0, 0.0, 0.0],
                    "e1r_err": [0.001] * 3, "e2r_err": [0.001] * 3, "n": [3, 3, 0]})
-    fig = plots.ProfileFigure("e1r", "p")
+    fig = profiles.ProfileFigure("e1r", "p")
     renderers = list(fig.figure.renderers)
     fig.update([{"label": "a", "table": table}, {"label": "b", "table": table, "dash": "dashed"}], "t")
     assert fig.figure.name == "p" and fig.figure.title.text == "t" and fig.figure.renderers == renderers
@@ -384,3 +384,206 @@ def test_validity_is_exact_for_a_gaussian_psf(dash):
     table = views.validity_table("gaussian", omega_star=2.0, omega_min=2.0, method="improved",
                                  psf_model=dash.result.psf_model)
     assert np.nanmax(np.abs(table["de0_1"])) < 2e-3 and np.nanmax(np.abs(table["f"])) < 5e-3, table
+
+
+# --- empty states: a message in the plot's place ---------------------------------------------
+
+def empty_messages(root):
+    """Text of every empty-state message shown (visible) in the document (Panel's
+    Markdown model holds escaped HTML)."""
+    from html import unescape
+
+    return [unescape(unescape(m.text)) for m in root.references() if "empty-state" in (getattr(m, "css_classes", None) or [])
+            and m.visible]
+
+
+def hidden(root, fig):
+    """Is ``fig`` hidden (it, or a layout that holds it)?"""
+    from bokeh.models import LayoutDOM
+
+    return any(isinstance(m, LayoutDOM) and not m.visible and (m is fig or fig in m.references())
+               for m in root.references())
+
+
+def test_no_camera_distortion_is_a_message_not_zero_whiskers(dash):
+    dash.state.view = "distortion"  # the fixture's URL says distortion=none
+    assert [t for t in empty_messages(dash.root) if 'Camera distortion is "none"' in t], empty_messages(dash.root)
+    assert hidden(dash.root, figure(dash, "wf_shear"))
+
+
+@pytest.mark.parametrize("view, names", [("psf", ["stars_0", "stars_1", "psf_fit", "model_psf"]),
+                                         ("psf_qa", ["residual_fit", "residual_heldout"]),
+                                         ("profiles", ["inst_e1r", "inst_e2r"]),
+                                         ("galaxies", ["er_e1r", "er_e2r"]),
+                                         ("corrections", ["corr_e1r", "corr_e2r"])])
+def test_no_chip_ticked_is_a_message_and_the_plots_come_back(dash, view, names):
+    dash.state.view = view
+    figures = [figure(dash, n) for n in names]
+    assert not any(hidden(dash.root, f) for f in figures) and empty_messages(dash.root) == []
+    dash.state.chips = []
+    try:
+        shown = empty_messages(dash.root)
+        assert shown and all("No chip is ticked" in t for t in shown), shown
+        assert all(hidden(dash.root, f) for f in figures)
+    finally:
+        dash.state.chips = [2, 3, 4]
+    assert empty_messages(dash.root) == []
+    assert [figure(dash, n) for n in names] == figures and not any(hidden(dash.root, f) for f in figures), \
+        "the same figures come back (zoom survives)"
+
+
+def test_no_stage_ticked_is_a_message(dash):
+    dash.state.view = "corrections"
+    dash.state.stages = []
+    try:
+        assert [t for t in empty_messages(dash.root) if "No correction stage is ticked" in t]
+        assert hidden(dash.root, figure(dash, "corr_e1r"))
+    finally:
+        dash.state.stages = list(views.STAGE_SUFFIX)
+    assert not hidden(dash.root, figure(dash, "corr_e1r"))
+
+
+@pytest.fixture(scope="module")
+def bare_dataset(tiny_dataset, tmp_path_factory):
+    """The tiny data set without model-PSF fields and without a truth table."""
+    import shutil
+    import tomllib
+
+    from ksbcore.io import write_manifest
+
+    root = tmp_path_factory.mktemp("bare") / "data"
+    shutil.copytree(tiny_dataset, root)
+    manifest = tomllib.loads((root / "dataset.toml").read_text())
+    manifest["fields"] = [f for f in manifest["fields"] if f["kind"] != "model_psf"]
+    del manifest["truth"]
+    (root / "dataset.toml").unlink()
+    write_manifest(root, manifest)
+    return root
+
+
+def test_no_model_psf_and_no_truth_are_messages_not_misleading_axes(bare_dataset):
+    bare = Dashboard(Pipeline(bare_dataset), location=Location(search="?distortion=none&view=psf"))
+    root = bare.__panel__().get_root(Document())
+    shown = empty_messages(root)
+    assert len(shown) == 1 and "no model-PSF fields" in shown[0], shown  # not "model PSF at focus None"
+    model = [m for m in root.references() if isinstance(m, Plot) and m.name == "model_psf"]
+    assert len(model) == 1 and hidden(root, model[0])
+    bare.state.view = "shear"
+    shown = empty_messages(root)
+    assert len(shown) == 1 and "no truth table" in shown[0], shown  # not every point at x = 0 under "truth"
+    shear = [m for m in root.references() if isinstance(m, Plot) and m.name == "shear"]
+    assert len(shear) == 1 and hidden(root, shear[0])
+
+
+def test_profile_legends_show_each_curve_in_the_line_style_it_is_drawn_in(dash):
+    from bokeh.models import Segment
+
+    dash.state.view = "profiles"
+    fig = figure(dash, "inst_e1r")
+    (item,) = fig.legend[0].items
+    keys = item.renderers[0].data_source.data
+    key_lines = [r for r in item.renderers if isinstance(r.glyph, Segment)]
+    assert len(key_lines) == 1, "the legend draws a line, not only a marker"
+    assert key_lines[0].glyph.line_dash == {"field": "dash"} or key_lines[0].glyph.line_dash.field == "dash"
+    legend_dash = dict(zip(keys["sample"], keys["dash"]))
+    curves = views.inst_curves(dash.result, bins=dash.state.radial_bins, chips=dash.state.chips)
+    assert legend_dash == {c["label"]: c.get("dash", "solid") for c in curves}, legend_dash
+    assert legend_dash["camera distortion e^phi"] == "dotdash", "the text says dot-dash"
+    # ... and the plot draws it so: the camera distortion's segments (black) are dot-dash
+    drawn = next(r.data_source.data for r in fig.renderers if r not in item.renderers
+                 and isinstance(r.glyph, Segment) and "dash" in r.data_source.data)
+    black = np.asarray(drawn["color"]) == "#000000"
+    assert black.any() and set(np.asarray(drawn["dash"])[black]) == {"dotdash"}
+    assert set(np.asarray(drawn["dash"])[~black]) == {"dashed"}, "the model PSFs are dashed"
+
+
+#: Names a hover tooltip may show: physical quantities a user knows (units in the values).
+HOVER_NAMES = {"chip", "x", "y", "e1", "e2", "|e|", "Δe1 (star - model)", "Δe2 (star - model)", "|Δe|",
+               "magnitude", "sample", "r", "e1r", "e2r", "pointing", "gamma1 input", "gamma1 recovered",
+               "gamma2 input", "gamma2 recovered", "stage",
+               *(f"{c} {what}" for c in ("e1", "e2")
+                 for what in ("measured", "exact (weighted Gaussian)", "eq:comb (unweighted, first order)"))}
+#: Fields of the drawing, never shown.
+INTERNAL_FIELDS = ("X", "Y", "X0", "Y0", "X1", "Y1", "kind", "color", "width", "tcolor", "row")
+
+
+def test_every_hover_shows_physical_names_with_formats(dash):
+    import re
+
+    from bokeh.models import HoverTool
+
+    from dashboard.state import VIEWS
+
+    seen = {}
+    for view in VIEWS:
+        dash.state.view = view
+        for fig in (m for m in dash.root.references() if isinstance(m, Plot)):
+            for tool in (t for t in fig.tools if isinstance(t, HoverTool)):
+                assert isinstance(tool.tooltips, list), f"{view}/{fig.name}: default tooltips {tool.tooltips!r}"
+                for label, value in tool.tooltips:
+                    seen[(view, fig.name, label)] = value
+                    assert label in HOVER_NAMES, f"{view}/{fig.name}: hover name {label!r}"
+                    for field, fmt in re.findall(r"@\{?(\w+)\}?(\{[^}]*\})?", value):
+                        assert field not in INTERNAL_FIELDS, f"{view}/{fig.name}: {label} shows {field}"
+                        assert fmt or field in ("sample", "pointing", "stage"), \
+                            f"{view}/{fig.name}: {label} = {value} has no number format"
+    covered = {label for _, _, label in seen}
+    for needed in ("chip", "x", "y", "e1", "e2", "|e|", "magnitude", "gamma1 input", "gamma2 recovered"):
+        assert needed in covered, f"no hover shows {needed}: {sorted(covered)}"
+    residual = [label for (view, name, label) in seen if name == "residual_fit"]
+    assert "Δe1 (star - model)" in residual and "e1" not in residual, "a residual says it is one"
+
+
+# --- a clean server log ----------------------------------------------------------------------
+
+def test_every_tab_passes_bokehs_validation(dash):
+    """No W-1005 FIXED_SIZING_MODE (or any other warning) in the server log: a frame-sized
+    figure under Panel's default "fixed" sizing mode had no width and height."""
+    from bokeh.core.validation import check_integrity
+
+    from dashboard.state import VIEWS
+
+    for view in VIEWS:
+        dash.state.view = view
+        issues = check_integrity(list(dash.root.references()))
+        assert not issues.error and not issues.warning, (view, issues.error + issues.warning)
+
+
+def test_a_shear_table_of_nan_estimates_draws_without_warnings_and_says_so():
+    import warnings
+
+    shear = Table({"pointing": ["01", "01"], "chip": [2, 3], "n": [0, 0], "G": [np.nan, np.nan],
+                   "gamma1": [np.nan, np.nan], "gamma2": [np.nan, np.nan], "gamma1_err": [np.nan, np.nan],
+                   "gamma2_err": [np.nan, np.nan], "gamma1_true": [0.01, 0.02], "gamma2_true": [0.0, 0.0]})
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)  # HoloViews' range of all-NaN error bars warned
+        hv.render(plots.shear_comparison(shear, title="t", name="shear"))
+        hv.render(plots.order_curve(Table({"order": [1, 2], "rms_fit": [np.nan] * 2, "rms_heldout": [np.nan] * 2,
+                                           "rms_heldout_err": [np.nan] * 2}), title="t", name="o"))
+    from dashboard import empty
+
+    assert "No chip has a shear estimate" in empty.no_shear(shear)
+    shear["gamma1"][0] = 0.01
+    assert empty.no_shear(shear) == ""
+
+
+def test_a_failed_write_to_a_closed_page_is_not_logged_and_other_errors_are():
+    import asyncio
+
+    from tornado.websocket import WebSocketClosedError
+
+    from dashboard import serverlog
+
+    loop = asyncio.new_event_loop()
+    try:
+        seen = []
+        loop.set_exception_handler(lambda loop, context: seen.append(context["message"]))
+        serverlog.install(loop)
+        serverlog.install(loop)  # once: not wrapped twice
+        loop.call_exception_handler({"message": "Task exception was never retrieved",
+                                     "exception": WebSocketClosedError()})
+        assert seen == [], "a write to a closed page is not an error"
+        loop.call_exception_handler({"message": "a real problem", "exception": ValueError("x")})
+        assert seen == ["a real problem"]
+    finally:
+        loop.close()
