@@ -287,7 +287,8 @@ class TabContents:
                       "convolved with the PSF at chip 2, pixel (100, 100), 10x oversampled, measured with "
                       "ω = max(ω_min, d), corrected, and compared with the true weighted ellipticity; "
                       "Δe = Δe(0) + f(e) ê (eq:error_model), h = [f' + f/e]/2 (eq:delta_delta_e). "
-                      "The first view of a new setting takes a few seconds." + note),
+                      "The first view of a new setting takes a few seconds. With the exact method (pixels "
+                      "deconvolved, no moment corrections) this view shows the improved moment chain." + note),
             self._busy_link(pn.widgets.RadioButtonGroup.from_param(self.state.param.validity_psf,
                                                                    button_type="primary", button_style="outline"),
                             "validity_psf"),
@@ -357,7 +358,8 @@ class TabContents:
             _markdown("### What if?\nA Gaussian galaxy, lensed by the shear, convolved with a Gaussian PSF, "
                       "distorted by the camera (optional), then measured and corrected by ksbcore at each stage. "
                       "*Exact*: the weighted ellipticity the stage should leave (closed form for Gaussians); "
-                      "*eq:comb*: the paper's simplified unweighted model."),
+                      "*eq:comb*: the paper's simplified unweighted model. The stages are the moment chain's "
+                      "(with the exact method, the improved chain's)."),
             pn.Row(controls, pn.Column(_dmap(image, **refs), _dmap(stages, **refs))), numbers)
 
 

@@ -31,6 +31,7 @@ import panel as pn
 import param
 
 from ksbcore.errors import KsbcoreError
+from ksbcore.vocabulary import moment_chain
 
 from . import views
 from .feed import PIECES, TAB_PIECES, Feed, same as _same
@@ -251,7 +252,8 @@ class Dashboard(TabContents, pn.viewable.Viewer):
         if kind == "optics" and not views.optics_available():
             kind = "gaussian"
         return views.validity_table(kind, omega_star=omega_star,
-                                    omega_min=self.state.omega_min if omega_min is None else omega_min, method=method,
+                                    omega_min=self.state.omega_min if omega_min is None else omega_min,
+                                    method=moment_chain(method),
                                     psf_model=psf_model)
 
     def what_if(self, d, e1, e2, g, pe1, pe2, gamma1, gamma2, camera, omega_star, method):
@@ -263,7 +265,7 @@ class Dashboard(TabContents, pn.viewable.Viewer):
             phi = wfpc2.distortion_matrix(2, [100.0], [100.0])[0] if camera else None
             self._whatif.clear()  # one entry: the image and the stage table share it
             self._whatif[key] = what_if(d, (e1, e2), g, (pe1, pe2), (gamma1, gamma2), phi=phi,
-                                        omega_star=omega_star, method=method)
+                                        omega_star=omega_star, method=moment_chain(method))
         return self._whatif[key]
 
     # -- layout -----------------------------------------------------------------------

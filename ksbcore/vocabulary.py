@@ -32,7 +32,7 @@ Methods
 
 import enum
 
-__all__ = ["Stage", "Method", "MOMENT_METHODS", "STAGE_SUFFIX", "GALAXY_STAGES", "STAR_STAGES"]
+__all__ = ["moment_chain", "Stage", "Method", "MOMENT_METHODS", "STAGE_SUFFIX", "GALAXY_STAGES", "STAR_STAGES"]
 
 
 class Stage(enum.Enum):
@@ -102,6 +102,19 @@ class Method(str, enum.Enum):
 
 #: The methods of the moment-based engine (:mod:`ksbcore.psf`, :mod:`ksbcore.correct`).
 MOMENT_METHODS = (Method.IMPROVED.value, Method.PAPER.value)
+
+
+def moment_chain(method):
+    """The moment-based chain that stands for ``method`` where only a moment
+    chain applies (the what-if galaxy, the validity simulation of eq:error_model):
+    ``method`` itself for "improved" and "paper", "improved" for a method that
+    measures through the PSF's pixels ("exact"), which has no such stages.
+
+    >>> moment_chain("paper"), moment_chain("exact")
+    ('paper', 'improved')
+    """
+    method = str(method)
+    return method if method in MOMENT_METHODS else Method.IMPROVED.value
 #: Stages kept for every galaxy and for the stars corrected as galaxies.
 GALAXY_STAGES = tuple(Stage)
 STAR_STAGES = (Stage.RAW, Stage.DA)

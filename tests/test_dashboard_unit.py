@@ -386,6 +386,18 @@ def test_validity_is_exact_for_a_gaussian_psf(dash):
     assert np.nanmax(np.abs(table["de0_1"])) < 2e-3 and np.nanmax(np.abs(table["f"])) < 5e-3, table
 
 
+
+def test_the_teaching_and_validity_views_take_the_exact_method(dash):
+    """Both are moment-chain views: with the exact method selected they show the
+    improved chain (as their captions say), not an error."""
+    args = (2.0, 0.2, 0.0, dash.state.wi_g, dash.state.wi_pe1, dash.state.wi_pe2, 0.04, 0.0, False, 2.0)
+    exact, improved = dash.what_if(*args, "exact")["stages"], dash.what_if(*args, "improved")["stages"]
+    assert exact.colnames == improved.colnames
+    for name in exact.colnames:
+        assert list(exact[name]) == list(improved[name]), name
+    table = dash.validity(dash.result.psf_model, "gaussian", 2.0, "exact", 2.0)
+    assert np.nanmax(np.abs(table["de0_1"])) < 2e-3, table
+
 # --- empty states: a message in the plot's place ---------------------------------------------
 
 def empty_messages(root):
