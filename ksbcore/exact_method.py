@@ -46,14 +46,14 @@ What the stage columns hold for this method
 """
 
 import numpy as np
-from astropy.table import Table, vstack
+from astropy.table import Table
 
 from . import flags as fl
 from .correct import correct_stages
 from . import instrument as instruments
 from .errors import DataError, FitError
 from .exact import measure_deconvolved
-from .measure import _chip_rows, _image_arrays, sky_and_noise
+from .measure import _image_arrays, measure_field, sky_and_noise
 from .moments import measure_moments
 from .pixelfield import PixelPSFModel
 from .psf import PSF_COLUMNS, correct_psf_distortion, psf_moments
@@ -250,40 +250,24 @@ class ExactStrategy(CorrectionStrategy):
     def measure(self, images, catalogue, omega, name, *, psf_model=None):
         if not isinstance(psf_model, PixelField):
             raise DataError(f"method='exact' measures through the pixel PSF model, got {type(psf_model).__name__}")
-        arrays = _image_arrays(images)
-        omega = np.broadcast_to(np.asarray(omega, float), (len(catalogue),))
-        x_all, y_all = np.asarray(catalogue["x"], float), np.asarray(catalogue["y"], float)
-        pieces, order = [], []
-        for chip, rows in _chip_rows(catalogue, arrays, name).items():
-            sky, sigma = sky_and_noise(arrays[chip])
+
+        def measure_chip(chip, image, x, y, omega, variance):
             field = psf_model.field(chip)
-            if field is None:  # no PSF model on this chip: flagged, never measured with another's
-                table = Table({"x": np.full(rows.size, np.nan), "y": np.full(rows.size, np.nan)})
-                for col in ("flux", "j11", "j12", "j22", "j1111", "j1112", "j1122", "j1222", "j2222", "d2",
-                            "e1", "e2", "lam", "mu1", "mu2", "nu1", "nu2", "flux_err", "e1_err", "e2_err",
-                            "omega_t"):
-                    table[col] = np.full(rows.size, np.nan)
-                table["omega"] = omega[rows]
-                table["x_input"], table["y_input"] = x_all[rows], y_all[rows]
-                table["n_iter"] = np.zeros(rows.size, int)
-                table["stamp"] = np.zeros(rows.size, int)
-                table["flags"] = np.full(rows.size, fl.PSF_INVALID, np.int64)
-            else:
-                table = measure_deconvolved(arrays[chip] - sky, x_all[rows], y_all[rows], omega[rows], field,
-                                            oversampling=field.oversampling, variance=sigma**2)
-            table["chip"] = np.full(rows.size, chip)
-            table["sky"] = np.full(rows.size, sky)
-            table["noise"] = np.full(rows.size, sigma)
-            pieces.append(table)
-            order.append(rows)
-        if not pieces:
-            raise DataError(f"{name}: no objects on any chip")
-        out = vstack(pieces, metadata_conflicts="silent")
-        out = out[np.argsort(np.concatenate(order), kind="stable")]
-        for col in ("id", "mag", "area", "kind"):
-            if col in catalogue.colnames:
-                out[col] = catalogue[col]
-        return out
+            if field is not None:
+                return measure_deconvolved(image, x, y, omega, field, oversampling=field.oversampling,
+                                           variance=variance)
+            # no PSF model on this chip: flagged, never measured with another's
+            table = Table({"x": np.full(x.size, np.nan), "y": np.full(x.size, np.nan)})
+            for col in ("flux", "j11", "j12", "j22", "j1111", "j1112", "j1122", "j1222", "j2222", "d2",
+                        "e1", "e2", "lam", "mu1", "mu2", "nu1", "nu2", "flux_err", "e1_err", "e2_err", "omega_t"):
+                table[col] = np.full(x.size, np.nan)
+            table["omega"] = omega
+            table["x_input"], table["y_input"] = x, y
+            table["n_iter"] = np.zeros(x.size, int)
+            table["stamp"] = np.zeros(x.size, int)
+            table["flags"] = np.full(x.size, fl.PSF_INVALID, np.int64)
+            return table
+        return measure_field(images, catalogue, omega, name, measure_chip=measure_chip)
 
     def star_psf(self, stars, omega_star):
         return psf_moments(stars, omega_star, method=Method.IMPROVED.value)

@@ -50,7 +50,7 @@ def _chip_rows(catalogue, images, name):
     return {c: np.flatnonzero(chips == c) for c in images if np.any(chips == c)}
 
 
-def measure_field(images, catalogue, omega, name="catalogue", *, noise=None):
+def measure_field(images, catalogue, omega, name="catalogue", *, noise=None, measure_chip=None):
     """Moments of every catalogue object on its chip, in catalogue order, after
     subtracting each chip's sky, with pixel-noise errors.
 
@@ -67,6 +67,10 @@ def measure_field(images, catalogue, omega, name="catalogue", *, noise=None):
     noise : float or None
         Pixel-noise rms, image units; None: each chip's robust estimate
         (:func:`sky_and_noise`), which also gives the sky subtracted.
+    measure_chip : callable, optional
+        ``measure_chip(chip, image, x, y, omega, variance) -> Table`` measures
+        one chip's objects on its sky-subtracted image (default
+        :func:`ksbcore.measure_moments`; the exact method deconvolves instead).
 
     Returns
     -------
@@ -74,15 +78,17 @@ def measure_field(images, catalogue, omega, name="catalogue", *, noise=None):
         :func:`ksbcore.measure_moments` columns plus ``chip``, ``sky`` and
         ``noise`` (image units).
     """
+    if measure_chip is None:
+        def measure_chip(chip, image, x, y, omega, variance):
+            return measure_moments(image, x, y, omega, variance=variance)
     arrays = _image_arrays(images)
     omega = np.broadcast_to(np.asarray(omega, float), (len(catalogue),))
     pieces, order = [], []
     for chip, rows in _chip_rows(catalogue, arrays, name).items():
         sky, sigma = sky_and_noise(arrays[chip])
         sigma = sigma if noise is None else float(noise)
-        image = arrays[chip] - sky
-        table = measure_moments(image, np.asarray(catalogue["x"], float)[rows],
-                                np.asarray(catalogue["y"], float)[rows], omega[rows], variance=sigma**2)
+        table = measure_chip(chip, arrays[chip] - sky, np.asarray(catalogue["x"], float)[rows],
+                             np.asarray(catalogue["y"], float)[rows], omega[rows], sigma**2)
         table["chip"] = np.full(rows.size, chip)
         table["sky"] = np.full(rows.size, sky)
         table["noise"] = np.full(rows.size, sigma)
