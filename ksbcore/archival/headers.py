@@ -195,15 +195,19 @@ def _open(path):
             from None
 
 
+def _wfpc2_file_type(primary, path):
+    """``FILETYPE`` ('SCI' or 'SDQ') of a primary header; DataError if not WFPC2."""
+    instrument = str(primary.get("INSTRUME", "")).strip()
+    if instrument != "WFPC2":
+        what = f"INSTRUME = {instrument!r}" if instrument else "no INSTRUME keyword"
+        raise DataError(f"{path}: not a WFPC2 file ({what})")
+    return str(primary.get("FILETYPE", "SCI")).strip().upper()
+
+
 def file_type(path):
     """``FILETYPE`` of a WFPC2 file ('SCI' or 'SDQ'); DataError if not WFPC2."""
     with _open(path) as hdul:
-        primary = hdul[0].header
-        instrument = str(primary.get("INSTRUME", "")).strip()
-        if instrument != "WFPC2":
-            what = f"INSTRUME = {instrument!r}" if instrument else "no INSTRUME keyword"
-            raise DataError(f"{path}: not a WFPC2 file ({what})")
-        return str(primary.get("FILETYPE", "SCI")).strip().upper()
+        return _wfpc2_file_type(hdul[0].header, path)
 
 
 def read_exposure(path, dq_path=None):
@@ -230,11 +234,7 @@ def read_exposure(path, dq_path=None):
     path = str(path)
     with _open(path) as hdul:
         primary = hdul[0].header
-        instrument = str(primary.get("INSTRUME", "")).strip()
-        if instrument != "WFPC2":
-            what = f"INSTRUME = {instrument!r}" if instrument else "no INSTRUME keyword"
-            raise DataError(f"{path}: not a WFPC2 file ({what})")
-        kind = str(primary.get("FILETYPE", "SCI")).strip().upper()
+        kind = _wfpc2_file_type(primary, path)
         if kind == "SDQ":
             raise DataError(f"{path}: a data-quality file (FILETYPE = 'SDQ'), not a science exposure")
         chips = {c: (np.asarray(h.data, dtype=np.float64), header) for c, (h, header) in _chip_hdus(hdul, path).items()}
