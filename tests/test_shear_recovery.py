@@ -78,14 +78,20 @@ def _deconvolved(psf, image, galaxies, omega):
     return deconvolved_moments(image, galaxies["x"], galaxies["y"], kernel)
 
 
-def _recovered(psf, gamma, method, hlr=2.5):
+def _ring_mosaic(psf, gamma, hlr):
+    """A ring of 8 exponential discs (e = 0.3) sheared by ``gamma``, each at every
+    phase of PHASES, through ``psf``: the mosaic image and the positions."""
     profiles, offsets = [], []
     for k in range(8):
         disc = galsim.Exponential(half_light_radius=hlr).shear(e=0.3, beta=k * np.pi / 8 * galsim.radians)
         for phase in PHASES:
             profiles.append(galsim.Convolve(disc.shear(g1=gamma[0], g2=gamma[1]), psf))
             offsets.append(phase)
-    image, x, y = _mosaic(profiles, offsets)
+    return _mosaic(profiles, offsets)
+
+
+def _recovered(psf, gamma, method, hlr=2.5):
+    image, x, y = _ring_mosaic(psf, gamma, hlr)
     # omega = max(2, r_half') of the round galaxy after the PSF, as the benchmark's rule
     round_image, rx, ry = _mosaic([galsim.Convolve(galsim.Exponential(half_light_radius=hlr), psf)], [(0, 0)])
     yy, xx = np.indices(round_image.shape)
@@ -187,13 +193,7 @@ def test_built_psf_and_measure_deconvolved_recover_the_shear():
     from ksbcore.simulate.optics import wfpc2_psf
 
     def recovered(psf, built, gamma, hlr=2.5):
-        profiles, offsets = [], []
-        for k in range(8):
-            disc = galsim.Exponential(half_light_radius=hlr).shear(e=0.3, beta=k * np.pi / 8 * galsim.radians)
-            for phase in PHASES:
-                profiles.append(galsim.Convolve(disc.shear(g1=gamma[0], g2=gamma[1]), psf))
-                offsets.append(phase)
-        image, x, y = _mosaic(profiles, offsets)
+        image, x, y = _ring_mosaic(psf, gamma, hlr)
         galaxies = measure_moments(image, x, y, 2.8)
         out = shear(measure_deconvolved(image, galaxies["x"], galaxies["y"], 2.8, built))
         assert out["n"] == len(galaxies) and out["n_rejected"] == 0
