@@ -110,6 +110,16 @@ class Pipeline:
                 cache = self._caches[kind] = LRUCache(CACHE_PER_KIND)
         return cache.get(key, make)
 
+    def derived(self, kind, key, make):
+        """``make()`` once per (kind, key) in this pipeline's cache: for products
+        computed from its intermediates elsewhere (:mod:`ksbcore.psfqa`,
+        :mod:`ksbcore.method_bias`), which are then cleared with them."""
+        return self._cached(("derived", kind), key, make)
+
+    def field_images(self, name):
+        """The images of a field (chip -> ChipImage), read once and cached (read-only)."""
+        return self._field_inputs(name)[0]
+
     def _field_inputs(self, name):
         def read():
             spec = self.dataset.field(name)

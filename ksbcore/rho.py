@@ -59,9 +59,9 @@ RHO_NAMES = {
     4: "rho4 = <de* (e dT/T)>: ellipticity error x size error",
     5: "rho5 = <e* (e dT/T)>: PSF ellipticity x size error",
 }
-#: Default separation bins: (min_sep, max_sep, nbins), pixels (5 px to the
+#: Default separation bins: (min_sep, max_sep, nbins), pixels (10 px, closer PSF stars are blends, to the
 #: length of a WFPC2 chip's diagonal).
-DEFAULT_BINS = (5.0, 1131.0, 8)
+DEFAULT_BINS = (10.0, 1131.0, 7)
 _CHUNK_PAIRS = 2_000_000  # pair separations held at once
 
 

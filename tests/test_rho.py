@@ -185,4 +185,4 @@ def test_bad_arguments_are_one_line_errors():
 
 def test_default_bins_span_a_wfpc2_chip():
     lo, hi, n = DEFAULT_BINS
-    assert lo < 10 and hi >= np.hypot(799, 799) and n >= 6
+    assert lo <= 10 and hi >= np.hypot(799, 799) and n >= 6
