@@ -1,0 +1,96 @@
+"""PSF QA and the per-method m, c on a data set (ksbcore.psfqa, ksbcore.method_bias),
+through the pipeline and its cache, on the tiny analytic data set of tests/conftest.py."""
+
+import shutil
+
+import numpy as np
+import pytest
+
+from ksbcore import psfqa
+from ksbcore.errors import DataError
+from ksbcore.io import load_dataset
+from ksbcore.method_bias import BIAS_COLUMNS, method_bias
+from ksbcore.params import Params
+from ksbcore.pipeline import Pipeline
+from ksbcore.pointing import camera_phi
+from ksbcore.measure import sky_and_noise
+from ksbcore.rho import rho_statistics
+
+PARAMS = Params(fit_order=2)
+
+
+@pytest.fixture(scope="module")
+def pipe(tiny_dataset):
+    return Pipeline(tiny_dataset)
+
+
+def test_rho_of_both_models_through_the_cache(pipe):
+    table = psfqa.model_rho(pipe, PARAMS)
+    assert set(table["model"]) == {"moment", "pixel"}
+    assert sorted(set(table["rho"])) == [1, 2, 3, 4, 5]
+    fits = pipe.calls["fit_psf"]
+    assert psfqa.model_rho(pipe, PARAMS) is table and pipe.calls["fit_psf"] == fits  # cached
+    # the moment rows are rho_statistics of the moment model, pairs within each star field and chip
+    model = pipe.psf_model(PARAMS)
+    stars = pipe.psf_stars(PARAMS)
+    groups = np.char.add(np.char.add(np.asarray(stars["field"]).astype(str), "/"), np.asarray(stars["chip"]).astype(str))
+    direct = rho_statistics(model, groups=groups)
+    moment = table[table["model"] == "moment"]
+    np.testing.assert_array_equal(moment["xip"], direct["xip"])
+    assert np.nansum(moment["npairs"]) > 0 and table.meta["n_stars"]["moment"] == direct.meta["n_stars"]
+
+
+def test_star_stamps_follow_the_rows_asked(pipe):
+    stars = pipe.star_moments("M4", PARAMS.omega_star)
+    chips = np.asarray(stars["chip"])
+    rows = [int(np.flatnonzero(chips == 3)[2]), int(np.flatnonzero(chips == 2)[5]), int(np.flatnonzero(chips == 3)[0])]
+    for which in psfqa.MODELS:
+        table = psfqa.star_stamps(pipe, PARAMS, "M4", rows, which)
+        assert list(table["row"]) == rows and list(table["chip"]) == [3, 2, 3]
+        # the same as psf_stamps on the chip's image after its sky
+        image = np.asarray(pipe.field_images("M4")[3].data, float)
+        sky, sigma = sky_and_noise(image)
+        p = psfqa.model_params(PARAMS, which)
+        x, y = np.asarray(stars["x"])[rows[0]], np.asarray(stars["y"])[rows[0]]
+        phi = None if which == "pixel" else camera_phi([3], [x], [y], pipe.resolve(p).distortion, pipe.instrument)
+        one = psfqa.psf_stamps(pipe.psf_model(p), image - sky, 3, [x], [y], variance=sigma**2, phi=phi)
+        np.testing.assert_allclose(table["residual"][0], one["residual"][0])
+        assert np.isfinite(table["chi2"]).all()
+    with pytest.raises(DataError, match="rows"):
+        psfqa.star_stamps(pipe, PARAMS, "M4", [len(stars)], "moment")
+    with pytest.raises(DataError, match="must be one of"):
+        psfqa.star_stamps(pipe, PARAMS, "M4", rows, "gaussian")
+
+
+def test_chip_residuals_average_the_stars_the_model_used(pipe):
+    for which in psfqa.MODELS:
+        table = psfqa.chip_residuals(pipe, PARAMS, which)
+        model = pipe.psf_model(psfqa.model_params(PARAMS, which))
+        used = model.stars[np.asarray(model.stars["used"], bool)]
+        for row in table:
+            assert 0 < row["n"] <= int((np.asarray(used["chip"]) == row["chip"]).sum())
+            assert row["residual"].shape == (2 * psfqa.STAMP_HALF + 1,) * 2
+            assert np.isfinite(row["rms"])
+        assert psfqa.chip_residuals(pipe, PARAMS, which) is table
+
+
+def test_method_bias_on_the_same_galaxies(pipe):
+    table = method_bias(pipe, PARAMS)
+    assert tuple(table.colnames) == BIAS_COLUMNS and list(table["method"]) == ["paper", "improved", "exact"]
+    assert len(set(table["n_galaxies"])) == 1 and table["n_galaxies"][0] > 0
+    # each row is compare_to_truth of that method's shear on the common selection: the improved
+    # chain on the tiny data set (Gaussian PSF, the chain's own assumption) recovers the input
+    improved = table[table["method"] == "improved"][0]
+    assert abs(improved["m"]) < 3 * improved["m_err"] + 0.02
+    assert np.all(np.asarray(table["m_err"]) > 0)
+    assert method_bias(pipe, PARAMS) is table
+
+
+def test_method_bias_needs_a_truth(pipe, tmp_path):
+    root = tmp_path / "no_truth"
+    shutil.copytree(pipe.dataset.path, root)
+    text = (root / "dataset.toml").read_text().replace('truth = "truth/shear_truth.ecsv"\n', "")
+    (root / "dataset.toml").write_text(text)
+    assert load_dataset(root).read_truth() is None
+    with pytest.raises(DataError, match="no truth table"):
+        method_bias(Pipeline(root), PARAMS)
