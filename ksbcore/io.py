@@ -52,6 +52,7 @@ from astropy.utils.exceptions import AstropyUserWarning
 
 from . import outputs
 from .errors import DataError
+from .fitstiles import decompress_rows
 from .manifest import FIELD_KINDS, parse_manifest
 
 MANIFEST_NAME = "dataset.toml"
@@ -103,9 +104,9 @@ def _chip_number(header, path, where):
     return None
 
 
-def _image_data(hdu, path, where):
+def _image_data(pixels, path, where):
     try:
-        data = np.asarray(hdu.data, dtype=float)
+        data = np.asarray(pixels, dtype=float)
     except (OSError, ValueError, TypeError) as exc:
         raise DataError(f"{path}: {where} cannot be read ({_first_line(exc)})") from None
     if data.ndim != 2:
@@ -113,11 +114,16 @@ def _image_data(hdu, path, where):
     return data
 
 
-def _has_pixels(hdu, path):
-    """True if an image HDU holds pixels; DataError if they cannot be read
-    (a truncated file: the header promises more data than the file holds)."""
+def _pixels(hdu, path):
+    """An image HDU's pixels, None if it holds none; DataError if they cannot be
+    read (a truncated file: the header promises more data than the file holds).
+    ksbcore's own row-tiled compressed images are decoded by
+    :func:`ksbcore.fitstiles.decompress_rows` (bitwise astropy's, faster)."""
+    fast = decompress_rows(hdu)
+    if fast is not None:
+        return fast
     try:
-        return hdu.data is not None and hdu.data.size > 0
+        return hdu.data if hdu.data is not None and hdu.data.size > 0 else None
     except (OSError, ValueError, TypeError, IndexError) as exc:
         where = f"HDU {hdu.name}" if hdu.name else "an HDU"
         raise DataError(f"{path}: {where} cannot be read, the file is truncated or corrupt "
@@ -158,7 +164,8 @@ def read_chip_images(path, chip=None):
 
 def _read_chip_images(path, chip):
     with _open_fits(path) as hdul:
-        hdus = [h for h in hdul if h.is_image and _has_pixels(h, path)]
+        pixels = {id(h): p for h in hdul if h.is_image and (p := _pixels(h, path)) is not None}
+        hdus = [h for h in hdul if id(h) in pixels]
         sci = [h for h in hdus if h.name == "SCI"]
         hdus = sci or hdus
         if not hdus:
@@ -175,7 +182,7 @@ def _read_chip_images(path, chip):
                 raise DataError(f"{path}: {where} has no {'/'.join(CHIP_KEYWORDS)} keyword to say which chip it is")
             if number in images:
                 raise DataError(f"{path}: chip {number} appears twice")
-            images[number] = ChipImage(number, _image_data(hdu, path, where), hdu.header.copy(), path)
+            images[number] = ChipImage(number, _image_data(pixels[id(hdu)], path, where), hdu.header.copy(), path)
     return images
 
 
