@@ -5,6 +5,7 @@ dashboard's result pieces and controls updated only while the tab is on show
 import param
 
 from .state import DashboardState
+from .tabs import PIECES
 
 
 def same(a, b):
@@ -24,18 +25,6 @@ class Feed(param.Parameterized):
     inspect = param.Parameter(default=None)
 
 
-#: Result pieces a plot may depend on (feed parameter: Result attribute); the
-#: pipeline caches each on the parameters it needs, so e.g. a new e_max leaves
-#: ``stars`` the same object and the star plots are not redrawn.
-PIECES = {"distortion_grid": "distortion", "stars": "stars", "psf_grid": "psf_grid", "model_psf": "model_psf",
-          "galaxies": "galaxies", "psf_model": "psf_model", "stats": "stats", "shear": "shear"}
-#: The pieces each tab shows: only these are computed while it is on show.
-TAB_PIECES = {
-    "distortion": ("distortion_grid",), "psf": ("stars", "psf_grid", "model_psf", "psf_model"),
-    "psf_qa": ("psf_model",), "profiles": ("stars", "model_psf", "distortion_grid"),
-    "galaxies": ("galaxies", "stars", "distortion_grid"), "corrections": ("galaxies",), "table": ("stats",),
-    "validity": ("psf_model",), "shear": ("shear",), "teaching": (),
-}
 for _name in PIECES:
     Feed.param.add_parameter(_name, param.Parameter(default=None))
 

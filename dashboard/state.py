@@ -18,12 +18,12 @@ from ksbcore import params as kp
 from ksbcore import wfpc2
 from ksbcore.vocabulary import Stage
 
-from . import urlstate
+from . import tabs, urlstate
 
 COMBINED = "combined"
 STAGES = tuple(s.title for s in Stage)
-VIEWS = ("distortion", "psf", "psf_qa", "profiles", "galaxies", "corrections", "table", "validity", "shear",
-         "teaching")
+#: The tabs' names in tab-bar order (the registry :data:`dashboard.tabs.TABS`).
+VIEWS = tabs.names()
 
 #: Params fields with a parameter of the same name here: every one but ``star_fields``
 #: (chosen by ``star_field``); those not declared in the class are generated from

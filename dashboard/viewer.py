@@ -11,7 +11,9 @@ of the result's pieces and of the controls).  Only the feed of the tab on
 show follows changes, and only with the values that changed, so a control
 change redraws the plots it affects on the tab in view and nothing else; the
 existing Bokeh figures get new data (zoom survives).  A tab's content is
-built the first time it is shown.
+built the first time it is shown, by its module in the registry
+:mod:`dashboard.tabs` (``TAB.build(context)``); the Dashboard itself keeps the
+state, the feeds, the recomputation and the spinner.
 
 Indicators: a change of a slow control (one that re-measures or re-fits,
 :data:`dashboard.state.EXPENSIVE`, and the validity simulation's PSF) shows
@@ -23,7 +25,6 @@ a bad setting) are shown in the page as an alert; the previous plots stay.
 """
 
 import contextlib
-import dataclasses
 import logging
 import time
 
@@ -31,34 +32,16 @@ import panel as pn
 import param
 
 from ksbcore.errors import KsbcoreError
-from ksbcore.vocabulary import moment_chain
 
-from . import views
-from .feed import PIECES, TAB_PIECES, Feed, same as _same
+from . import controls, tabs, views
+from .feed import Feed, same as _same
 from .state import EXPENSIVE, PIPELINE_PARAMETERS, VIEWS, DashboardState
-from .tabs import TabContents
 from .text import literal
 
 log = logging.getLogger(__name__)
 
-VIEW_TITLES = {
-    "distortion": "Camera distortion", "psf": "PSF", "psf_qa": "PSF fit QA", "profiles": "Profiles (fig:inst)",
-    "galaxies": "Galaxies vs model", "corrections": "Corrections", "table": "Table (tab:stats)",
-    "validity": "Validity (fig:errors)", "shear": "Recovered shear", "teaching": "Teaching",
-}
-ORDER_SCAN = range(0, 8)  # PSF fit orders of the residual-vs-order view
 
-
-#: Controls whose change shows the loading spinner at once (see Dashboard._busy_link):
-#: those that re-measure or re-fit, and the validity simulation's PSF.
-_SPINNER_CONTROLS = (*EXPENSIVE, "validity_psf")
-_SHOW_LOADING_JS = f"""
-const extra = ['pn-loading', 'pn-{pn.config.loading_spinner}'];
-target.css_classes = [...target.css_classes.filter((c) => !extra.includes(c)), ...extra];
-"""
-
-
-class Dashboard(TabContents, pn.viewable.Viewer):
+class Dashboard(pn.viewable.Viewer):
     """Every figure and the table of RRG (2000), live, on one data set.
 
     Parameters
@@ -96,8 +79,11 @@ class Dashboard(TabContents, pn.viewable.Viewer):
             values, notes, pending = sync.read()
             before = {n: getattr(self.state, n) for n in values}
             self.url_notes += notes + self.state.apply(values, sync)
-        self._memo = {}
-        self._whatif = {}
+        #: per-result memo of the tabs' view data (:meth:`dashboard.tabs.Context.memo`)
+        self.memo = {}
+        #: latest-key caches of view data that do not depend on the result (:meth:`~dashboard.tabs.Context.latest`)
+        self.kept = {}
+        self._contexts = {}
         #: (changed parameter names, seconds) of each recomputation, newest last
         self.timings = []
         try:
@@ -124,7 +110,7 @@ class Dashboard(TabContents, pn.viewable.Viewer):
         self.state.param.watch(self._on_pipeline_change, list(PIPELINE_PARAMETERS))
         display = [n for n in self.state.param if n not in PIPELINE_PARAMETERS and n != "name"]
         self.state.param.watch(self._on_display_change, display)
-        self.param.watch(lambda event: self._memo.clear(), "result")
+        self.param.watch(lambda event: self.memo.clear(), "result")
         self.param.watch(lambda event: self._sync_feed(), "inspect")
 
     def _first_result(self):
@@ -153,13 +139,13 @@ class Dashboard(TabContents, pn.viewable.Viewer):
 
     def _on_display_change(self, *events):
         self._sync_feed()
-        if any(e.name in _SPINNER_CONTROLS for e in events):
+        if any(e.name in controls.SPINNER_CONTROLS for e in events):
             self._clear_spinner()
 
     @staticmethod
     def _pieces(result, view):
         """The result pieces ``view`` shows, computed now (errors surface here)."""
-        return {n: getattr(result, PIECES[n]) for n in TAB_PIECES[view]}
+        return {n: getattr(result, attribute) for n, attribute in tabs.pieces_of(view).items()}
 
     def _clear_spinner(self):
         """Clear the indicator the browser showed (see :meth:`_busy_link`): the
@@ -207,116 +193,22 @@ class Dashboard(TabContents, pn.viewable.Viewer):
                 self._clear_spinner()
         pn.state.execute(finish, schedule=True)
 
-    # -- data for views (pure functions of the result and settings, see dashboard.views) --
+    # -- sidebar and tab contexts --------------------------------------------------
 
-    def _cached(self, key, make):
-        """Per-result memo (cleared when the result changes)."""
-        if key not in self._memo:
-            self._memo[key] = make()
-        return self._memo[key]
-
-    def inst_curves(self, bins, chips):
-        return self._cached(("inst", bins, tuple(chips)),
-                            lambda: views.inst_curves(self.result, bins=bins, chips=chips))
-
-    def galaxy_curves(self, sample, bins, chips, small_range, large_min_figures, e_max):
-        key = ("galaxies", sample, bins, tuple(chips), tuple(small_range), large_min_figures, e_max)
-        return self._cached(key, lambda: views.galaxy_curves(
-            self.result, sample, bins=bins, chips=chips, small_range=tuple(small_range),
-            large_min=large_min_figures, e_max=e_max))
-
-    def correction_curves(self, sample, bins, chips, small_range, large_min_figures, e_max, stages):
-        # every stage is computed once per setting; showing or hiding stages only picks among them
-        key = ("corrections", sample, bins, tuple(chips), tuple(small_range), large_min_figures, e_max)
-        every = self._cached(key, lambda: views.correction_curves(
-            self.result, sample, bins=bins, chips=chips, small_range=tuple(small_range),
-            large_min=large_min_figures, e_max=e_max, stages=list(views.STAGE_SUFFIX)))
-        shown = [s for s in views.STAGE_SUFFIX if s in stages]
-        return [{**curve, "table": curve["table"] if stage in shown else None,
-                 "errors": stage == "d,a,i" or (bool(shown) and stage == shown[-1])}
-                for stage, curve in zip(views.STAGE_SUFFIX, every)]
-
-    def residuals(self, psf_model):
-        return views.cached_residuals(psf_model)
-
-    def order_scan(self):
-        params = self.result.params
-
-        def fit(order):
-            return self.pipeline.psf_model(dataclasses.replace(params, fit_order=int(order)))
-        # kept across results: it depends on the PSF parameters only, not on the fit order
-        return views.cached_order_scan(dataclasses.replace(params, fit_order=0, e_max=1.0, radial_bins=1,
-                                                           small_range=(0.0, 1.0), large_min=0.0), fit, ORDER_SCAN)
-
-    def validity(self, psf_model, kind, omega_star, method, omega_min=None):
-        if kind == "optics" and not views.optics_available():
-            kind = "gaussian"
-        return views.validity_table(kind, omega_star=omega_star,
-                                    omega_min=self.state.omega_min if omega_min is None else omega_min,
-                                    method=moment_chain(method),
-                                    psf_model=psf_model)
-
-    def what_if(self, d, e1, e2, g, pe1, pe2, gamma1, gamma2, camera, omega_star, method):
-        from ksbcore import wfpc2
-        from ksbcore.whatif import what_if
-
-        key = ("whatif", d, e1, e2, g, pe1, pe2, gamma1, gamma2, camera, omega_star, method)
-        if key not in self._whatif:
-            phi = wfpc2.distortion_matrix(2, [100.0], [100.0])[0] if camera else None
-            self._whatif.clear()  # one entry: the image and the stage table share it
-            self._whatif[key] = what_if(d, (e1, e2), g, (pe1, pe2), (gamma1, gamma2), phi=phi,
-                                        omega_star=omega_star, method=moment_chain(method))
-        return self._whatif[key]
-
-    # -- layout -----------------------------------------------------------------------
-
-    def _control(self, name, kind):
-        """A widget for one state parameter (css class ``ctl-<name>`` for tests),
-        labelled even when Panel's widget has no title (button groups)."""
-        p = self.state.param[name]
-        kwargs = dict(css_classes=[f"ctl-{name}"], sizing_mode="stretch_width")
-        if "description" in kind.param:  # a tooltip where the widget has one (sliders do not)
-            kwargs["description"] = p.doc
-        if kind in (pn.widgets.RadioButtonGroup, pn.widgets.CheckButtonGroup):
-            widget = self._busy_link(kind.from_param(p, button_type="primary", button_style="outline", **kwargs),
-                                     name)
-            return pn.Column(pn.pane.HTML(f"<span style='font-size: 0.9em'>{p.label}</span>",
-                                          margin=(5, 10, -8, 10)), widget, sizing_mode="stretch_width")
-        widget = kind.from_param(p, **kwargs)
-        return self._busy_link(widget, name)
-
-    def _busy_link(self, widget, name):
-        """Show the loading indicator (a spinner pinned to the top right of the
-        window) the moment the widget changes, in the browser: a server
-        callback cannot show it before its own work is done.  The
-        recomputation clears it when the plots are updated.  (Marking the
-        whole page as loading instead costs BokehJS a re-layout of every plot.)
-
-        Only the slow controls (:data:`_SPINNER_CONTROLS`, by the name of
-        their parameter) get it: the others update the page in ~0.2 s, and
-        showing and clearing the spinner would add ~90 ms of browser work to
-        that."""
-        if name in _SPINNER_CONTROLS:
-            widget.jslink(self._spinner, code={"value": _SHOW_LOADING_JS})
-        return widget
+    def busy_link(self, widget, name):
+        """``widget`` showing the spinner at once if ``name`` is a slow control
+        (:func:`dashboard.controls.busy_link`)."""
+        return controls.busy_link(widget, name, self._spinner)
 
     def controls(self):
-        """The sidebar: the pipeline and display controls, grouped."""
-        # Plain sliders: one Bokeh model each (the "editable" ones are five), so a session is cheaper.
-        slider, buttons = pn.widgets.FloatSlider, pn.widgets.RadioButtonGroup
-        widgets = {"star_field": pn.widgets.Select, "omega_star": slider, "fit_order": pn.widgets.IntSlider,
-                   "method": buttons, "distortion": pn.widgets.Select, "weight_rule": buttons,
-                   "omega_min": slider, "omega_fixed": slider, "small_range": pn.widgets.RangeSlider,
-                   "large_min": slider, "large_min_figures": slider, "e_max": slider,
-                   "stages": pn.widgets.CheckButtonGroup, "chips": pn.widgets.CheckButtonGroup,
-                   "radial_bins": pn.widgets.IntSlider, "whisker_scale": slider}
-        groups = (("PSF from stars", ["star_field", "omega_star", "fit_order", "method", "distortion"]),
-                  ("Galaxies", ["weight_rule", "omega_min", "omega_fixed", "small_range", "large_min",
-                                "large_min_figures", "e_max"]),
-                  ("Display", ["stages", "chips", "radial_bins", "whisker_scale"]))
-        cards = [pn.Card(*[self._control(n, widgets[n]) for n in names], title=title,
-                         sizing_mode="stretch_width", collapsible=True) for title, names in groups]
-        return pn.Column(*cards, sizing_mode="stretch_width")
+        """The sidebar (:func:`dashboard.controls.sidebar`)."""
+        return controls.sidebar(self.state, self._spinner)
+
+    def context(self, view):
+        """The :class:`dashboard.tabs.Context` tab ``view`` is built with (one per tab)."""
+        if view not in self._contexts:
+            self._contexts[view] = tabs.Context(self, view)
+        return self._contexts[view]
 
     def _header(self):
         items = []
@@ -344,7 +236,7 @@ class Dashboard(TabContents, pn.viewable.Viewer):
 
         def build():
             try:
-                holder.objects = [getattr(self, f"_tab_{view}")()]
+                holder.objects = [tabs.get(view).build(self.context(view))]
             finally:
                 holder.loading = False
         doc = pn.state.curdoc
@@ -357,13 +249,13 @@ class Dashboard(TabContents, pn.viewable.Viewer):
     def _build(self):
         self._holders = {v: pn.Column(sizing_mode="stretch_width", min_height=400, name=f"tab_{v}") for v in VIEWS}
         self._ensure_built(self.state.view, defer=False)
-        tabs = pn.Tabs(*[(VIEW_TITLES[v], self._holders[v]) for v in VIEWS], dynamic=True,
-                       sizing_mode="stretch_width", name="views", active=VIEWS.index(self.state.view))
-        tabs.param.watch(lambda event: setattr(self.state, "view", VIEWS[event.new]), "active")
+        bar = pn.Tabs(*[(tabs.get(v).title, self._holders[v]) for v in VIEWS], dynamic=True,
+                      sizing_mode="stretch_width", name="views", active=VIEWS.index(self.state.view))
+        bar.param.watch(lambda event: setattr(self.state, "view", VIEWS[event.new]), "active")
         self.state.param.watch(lambda event: self._ensure_built(event.new), "view")
-        self.state.param.watch(lambda event: setattr(tabs, "active", VIEWS.index(event.new)), "view")
-        self.tabs = tabs
-        return [self._spinner, *self._header(), tabs]
+        self.state.param.watch(lambda event: setattr(bar, "active", VIEWS.index(event.new)), "view")
+        self.tabs = bar
+        return [self._spinner, *self._header(), bar]
 
     def __panel__(self):
         if not self._layout.objects:

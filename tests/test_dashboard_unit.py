@@ -17,6 +17,7 @@ from panel.io.location import Location
 from dashboard import data, plots, profiles, urlstate, views
 from dashboard.app import build_page
 from dashboard.state import DashboardState
+from dashboard.tabs import helpers, teaching, validity
 from dashboard.viewer import Dashboard
 from ksbcore import wfpc2
 from ksbcore.pipeline import Params, Pipeline
@@ -342,7 +343,7 @@ def test_table_shows_the_papers_values_beside_ours():
 
 def test_selecting_stars_shows_stamps_and_the_model(dash):
     dash.state.view = "psf"
-    dash._on_select("M4", [0, 1])
+    helpers.select_stars(dash.context("psf"), "M4", [0, 1])
     field, rows = dash.inspect
     assert field == "M4" and rows == [0, 1]
     image = next(s.data for s in sources(figure(dash, "stamps")) if "image" in s.data)["image"][0]
@@ -350,14 +351,14 @@ def test_selecting_stars_shows_stamps_and_the_model(dash):
     # stamps are 21 px wide, normalised to their peak: the first two are stars, the rest blank (0)
     assert np.nanmax(image[:, :21]) == pytest.approx(1.0) and np.nanmax(image[:, 21:42]) == pytest.approx(1.0)
     assert np.all(image[:, 42:] == 0)
-    frame = dash._selection_frame(dash.inspect, dash.result.stars, dash.result.psf_model)
+    frame = helpers.selection_frame(dash.inspect, dash.result.stars, dash.result.psf_model)
     assert len(frame) == 2 and np.all(np.isfinite(frame["model g"])), frame
 
 
 def test_what_if_matches_the_exact_gaussian(dash):
     dash.state.view = "teaching"
     dash.state.param.update(wi_d=2.0, wi_gamma1=0.04, wi_camera=False)
-    out = dash.what_if(2.0, 0.0, 0.0, dash.state.wi_g, dash.state.wi_pe1, dash.state.wi_pe2, 0.04, 0.0, False,
+    out = teaching.what_if(dash.context("teaching"), 2.0, 0.0, 0.0, dash.state.wi_g, dash.state.wi_pe1, dash.state.wi_pe2, 0.04, 0.0, False,
                        dash.state.omega_star, dash.state.method)
     t = out["stages"]
     assert_allclose(t["e1"], t["e1_ideal"], rtol=0, atol=3e-4, err_msg=str(t))
@@ -391,11 +392,13 @@ def test_the_teaching_and_validity_views_take_the_exact_method(dash):
     """Both are moment-chain views: with the exact method selected they show the
     improved chain (as their captions say), not an error."""
     args = (2.0, 0.2, 0.0, dash.state.wi_g, dash.state.wi_pe1, dash.state.wi_pe2, 0.04, 0.0, False, 2.0)
-    exact, improved = dash.what_if(*args, "exact")["stages"], dash.what_if(*args, "improved")["stages"]
+    context = dash.context("teaching")
+    exact, improved = (teaching.what_if(context, *args, "exact")["stages"],
+                       teaching.what_if(context, *args, "improved")["stages"])
     assert exact.colnames == improved.colnames
     for name in exact.colnames:
         assert list(exact[name]) == list(improved[name]), name
-    table = dash.validity(dash.result.psf_model, "gaussian", 2.0, "exact", 2.0)
+    table = validity.validity(dash.result.psf_model, "gaussian", 2.0, "exact", 2.0)
     assert np.nanmax(np.abs(table["de0_1"])) < 2e-3, table
 
 # --- empty states: a message in the plot's place ---------------------------------------------
@@ -599,3 +602,39 @@ def test_a_failed_write_to_a_closed_page_is_not_logged_and_other_errors_are():
         assert seen == ["a real problem"]
     finally:
         loop.close()
+
+
+# --- the tab registry ----------------------------------------------------------------------------
+
+def test_the_tabs_are_declared_once_in_the_registry():
+    from dashboard import feed, state, tabs
+
+    assert state.VIEWS == tuple(t.name for t in tabs.TABS) == tabs.names()
+    assert list(state.DashboardState.param.view.objects) == list(tabs.names())
+    for tab in tabs.TABS:
+        assert tabs.get(tab.name) is tab and tab.title and callable(tab.build)
+        assert set(tab.pieces) <= set(tabs.PIECES), tab.name
+        unknown = [c for c in tab.controls if c not in state.DashboardState.param]
+        assert not unknown, f"{tab.name}: controls {unknown} are not DashboardState parameters"
+        for piece in tab.pieces:
+            assert piece in feed.Feed.param, piece
+    titles = [t.title for t in tabs.TABS]
+    assert len(set(titles)) == len(titles), titles
+    with pytest.raises(ValueError, match="unknown pieces"):
+        tabs.Tab(name="bad", title="Bad", build=lambda context: None, pieces=("nonsense",))
+    with pytest.raises(ValueError, match="lower-case identifier"):
+        tabs.Tab(name="Bad tab", title="Bad", build=lambda context: None)
+
+
+def test_every_registered_tab_is_built_with_its_title_and_only_its_pieces(dash):
+    from dashboard import tabs
+
+    assert [dash.tabs._names[i] for i in range(len(tabs.TABS))] == [t.title for t in tabs.TABS]
+    for tab in tabs.TABS:
+        dash.state.view = tab.name
+        holder = dash._holders[tab.name]
+        assert holder.objects, f"{tab.name} was not built when shown"
+        feed = dash.feeds[tab.name]
+        for piece, attribute in tabs.pieces_of(tab.name).items():
+            assert getattr(feed, piece) is getattr(dash.result, attribute), (tab.name, piece)
+    dash.state.view = "distortion"

@@ -1,0 +1,71 @@
+"""The sidebar: one widget per control of :class:`dashboard.state.DashboardState`,
+grouped, and the spinner link of the slow ones.
+
+Each widget carries the css class ``ctl-<name>`` (tests find it by that) and
+its parameter's label and help (declared once, in :mod:`ksbcore.params` or
+:mod:`dashboard.state`).
+"""
+
+import panel as pn
+
+from .state import EXPENSIVE
+
+#: Controls whose change shows the loading spinner at once (:func:`busy_link`):
+#: those that re-measure or re-fit, and the validity simulation's PSF.
+SPINNER_CONTROLS = (*EXPENSIVE, "validity_psf")
+_SHOW_LOADING_JS = f"""
+const extra = ['pn-loading', 'pn-{pn.config.loading_spinner}'];
+target.css_classes = [...target.css_classes.filter((c) => !extra.includes(c)), ...extra];
+"""
+
+# Plain sliders: one Bokeh model each (the "editable" ones are five), so a session is cheaper.
+_SLIDER, _BUTTONS = pn.widgets.FloatSlider, pn.widgets.RadioButtonGroup
+#: The widget of each sidebar control.
+WIDGETS = {"star_field": pn.widgets.Select, "omega_star": _SLIDER, "fit_order": pn.widgets.IntSlider,
+           "method": _BUTTONS, "distortion": pn.widgets.Select, "weight_rule": _BUTTONS,
+           "omega_min": _SLIDER, "omega_fixed": _SLIDER, "small_range": pn.widgets.RangeSlider,
+           "large_min": _SLIDER, "large_min_figures": _SLIDER, "e_max": _SLIDER,
+           "stages": pn.widgets.CheckButtonGroup, "chips": pn.widgets.CheckButtonGroup,
+           "radial_bins": pn.widgets.IntSlider, "whisker_scale": _SLIDER}
+#: The sidebar's cards: (title, control names).
+GROUPS = (("PSF from stars", ("star_field", "omega_star", "fit_order", "method", "distortion")),
+          ("Galaxies", ("weight_rule", "omega_min", "omega_fixed", "small_range", "large_min",
+                        "large_min_figures", "e_max")),
+          ("Display", ("stages", "chips", "radial_bins", "whisker_scale")))
+
+
+def busy_link(widget, name, spinner):
+    """Show the loading indicator (``spinner``, pinned to the top right of the
+    window) the moment the widget changes, in the browser: a server
+    callback cannot show it before its own work is done.  The
+    recomputation clears it when the plots are updated.  (Marking the
+    whole page as loading instead costs BokehJS a re-layout of every plot.)
+
+    Only the slow controls (:data:`SPINNER_CONTROLS`, by the name of
+    their parameter) get it: the others update the page in ~0.2 s, and
+    showing and clearing the spinner would add ~90 ms of browser work to
+    that."""
+    if name in SPINNER_CONTROLS:
+        widget.jslink(spinner, code={"value": _SHOW_LOADING_JS})
+    return widget
+
+
+def control(state, name, kind, spinner):
+    """A widget for one state parameter (css class ``ctl-<name>`` for tests),
+    labelled even when Panel's widget has no title (button groups)."""
+    p = state.param[name]
+    kwargs = dict(css_classes=[f"ctl-{name}"], sizing_mode="stretch_width")
+    if "description" in kind.param:  # a tooltip where the widget has one (sliders do not)
+        kwargs["description"] = p.doc
+    if kind in (pn.widgets.RadioButtonGroup, pn.widgets.CheckButtonGroup):
+        widget = busy_link(kind.from_param(p, button_type="primary", button_style="outline", **kwargs), name, spinner)
+        return pn.Column(pn.pane.HTML(f"<span style='font-size: 0.9em'>{p.label}</span>",
+                                      margin=(5, 10, -8, 10)), widget, sizing_mode="stretch_width")
+    return busy_link(kind.from_param(p, **kwargs), name, spinner)
+
+
+def sidebar(state, spinner):
+    """The sidebar: the pipeline and display controls, grouped in cards."""
+    cards = [pn.Card(*[control(state, n, WIDGETS[n], spinner) for n in names], title=title,
+                     sizing_mode="stretch_width", collapsible=True) for title, names in GROUPS]
+    return pn.Column(*cards, sizing_mode="stretch_width")

@@ -1,0 +1,49 @@
+"""PSF: star whiskers per star field (fig:m4ellipt, fig:ngc6572), the fitted PSF (fig:m4sm),
+the model PSF per focus (fig:tt), and the stamps of selected stars."""
+
+import panel as pn
+
+from .. import empty, plots
+from .base import Tab
+from .helpers import (KEY_PSF, WHISKER_WIDTH, dmap, markdown, no_chip, refs, selection_frame, stamps,
+                       star_whiskers)
+
+
+def build(context):
+    f = context.feed
+    fields = [spec.name for spec in context.dataset.of_kind("stars")]
+    stars = [star_whiskers(context, field, i) for i, field in enumerate(fields)]
+
+    def fitted(psf_grid, whisker_scale, chips, fit_order):
+        return plots.whiskers(psf_grid, scale=whisker_scale / KEY_PSF, key_e=KEY_PSF, chips=chips,
+                              title=f"fig:m4sm: fitted PSF ({'+'.join(context.result.params.star_fields)}, "
+                                    f"order {fit_order}; weight- and camera-corrected)",
+                              name="psf_fit", color=plots.PALETTE[2])
+
+    def model(model_psf_by_focus, focus, whisker_scale, chips):
+        return plots.whiskers(model_psf_by_focus.get(focus), scale=whisker_scale / KEY_PSF, key_e=KEY_PSF,
+                              chips=chips, title=f"fig:tt: model PSF at focus {focus} (with camera distortion)",
+                              name="model_psf", color=plots.PALETTE[3])
+    strip = dmap(lambda inspect: stamps(context, inspect), inspect=f.param.inspect)
+    table = pn.widgets.Tabulator(pn.bind(selection_frame, f.param.inspect, f.param.stars, f.param.fitted_psf),
+                                 disabled=True, show_index=False, height=200, sizing_mode="stretch_width")
+    return pn.Column(
+        markdown("Star ellipticities (raw, weighted with ω*), the PSF model fitted to the selected stars "
+                 "and the model PSF per focus. **Tap or box-select stars** on a star plot to see their "
+                 "stamps, moments and the fitted PSF there."),
+        # the stamps sit inside the FlexBox: a figure after a FlexBox leaves the FlexBox's
+        # figures unpainted (Panel 1.9 / Bokeh 3.9)
+        pn.FlexBox(*stars, no_chip(dmap(fitted, **refs(f, "psf_grid", "whisker_scale", "chips", "fit_order")), f),
+                   empty.instead(
+                       pn.Column(pn.widgets.Select.from_param(context.state.param.focus, width=200),
+                                 dmap(model, **refs(f, "model_psf_by_focus", "focus", "whisker_scale", "chips"))),
+                       lambda model_psf_by_focus, chips: empty.first(empty.no_model_psf(model_psf_by_focus),
+                                                                     empty.no_chip(chips)),
+                       width=WHISKER_WIDTH, **refs(f, "model_psf_by_focus", "chips")),
+                   strip, sizing_mode="stretch_width"),
+        table)
+
+
+TAB = Tab(name="psf", title="PSF", build=build, pieces=("stars", "psf_grid", "model_psf_by_focus", "fitted_psf"),
+          controls=("star_field", "omega_star", "fit_order", "method", "distortion", "chips", "whisker_scale",
+                    "focus"))

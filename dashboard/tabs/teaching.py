@@ -1,0 +1,67 @@
+"""Teaching: what e1r and e2r mean (fig:e_rotate), and a what-if galaxy taken through
+every correction stage."""
+
+import numpy as np
+import panel as pn
+
+from ksbcore import wfpc2
+from ksbcore.shapes import rotate_spinor
+from ksbcore.vocabulary import moment_chain
+from ksbcore.whatif import what_if as what_if_galaxy
+
+from .. import plots
+from .base import Tab
+from .helpers import dmap, markdown
+
+#: The what-if controls (state parameters), in the order shown.
+WHAT_IF = ("wi_d", "wi_e1", "wi_e2", "wi_g", "wi_pe1", "wi_pe2", "wi_gamma1", "wi_gamma2", "wi_camera")
+
+
+def what_if(context, d, e1, e2, g, pe1, pe2, gamma1, gamma2, camera, omega_star, method):
+    """:func:`ksbcore.whatif.what_if` of the controls' galaxy (the latest one kept: the image
+    and the stage table share it)."""
+    def make():
+        phi = wfpc2.distortion_matrix(2, [100.0], [100.0])[0] if camera else None
+        return what_if_galaxy(d, (e1, e2), g, (pe1, pe2), (gamma1, gamma2), phi=phi, omega_star=omega_star,
+                              method=moment_chain(method))
+    return context.latest("whatif", (d, e1, e2, g, pe1, pe2, gamma1, gamma2, camera, omega_star, method), make)
+
+
+def build(context):
+    f = context.feed
+
+    def rotate(e1r, e2r, angle):  # chip-frame e from rotated e: e = R(2 phi) e^r
+        return rotate_spinor(e1r, e2r, 2, -np.asarray(angle))
+    patterns = pn.Row(*[pn.pane.HoloViews(plots.e_rotate_pattern(a, b, title=t, rotate=rotate, name=f"e_rotate_{i}"))
+                        for i, (a, b, t) in enumerate(((0.4, 0, "e1r > 0: radial"), (-0.4, 0, "e1r < 0: tangential"),
+                                                       (0, 0.4, "e2r > 0: anti-clockwise"),
+                                                       (0, -0.4, "e2r < 0: clockwise")))])
+    controls = pn.Param(context.state, parameters=list(WHAT_IF), show_name=False, width=300,
+                        widgets={n: pn.widgets.FloatSlider for n in WHAT_IF if n != "wi_camera"})
+    bound = dict(d=f.param.wi_d, e1=f.param.wi_e1, e2=f.param.wi_e2, g=f.param.wi_g, pe1=f.param.wi_pe1,
+                 pe2=f.param.wi_pe2, gamma1=f.param.wi_gamma1, gamma2=f.param.wi_gamma2, camera=f.param.wi_camera,
+                 omega_star=f.param.omega_star, method=f.param.method)
+
+    def image(**values):
+        out = what_if(context, **values)
+        return plots.whatif_image(out["image"], name="whatif_image",
+                                  title=f"Rendered galaxy: d' = {out['dprime']:.2f} px, ω = {out['omega']:.2f} px")
+
+    def stages(**values):
+        return plots.whatif_stages(what_if(context, **values)["stages"], name="whatif_stages",
+                                   title="e per stage: measured, exact, eq:comb")
+    numbers = pn.widgets.Tabulator(pn.bind(lambda **v: what_if(context, **v)["stages"].to_pandas().round(5), **bound),
+                                   disabled=True, show_index=False, sizing_mode="stretch_width")
+    return pn.Column(
+        markdown("### What e1r and e2r mean (fig:e_rotate)\nThe rotated ellipticity is the ellipticity in "
+                 "axes turned to point away from the chip centre."), patterns,
+        markdown("### What if?\nA Gaussian galaxy, lensed by the shear, convolved with a Gaussian PSF, "
+                 "distorted by the camera (optional), then measured and corrected by ksbcore at each stage. "
+                 "*Exact*: the weighted ellipticity the stage should leave (closed form for Gaussians); "
+                 "*eq:comb*: the paper's simplified unweighted model. The stages are the moment chain's "
+                 "(with the exact method, the improved chain's)."),
+        pn.Row(controls, pn.Column(dmap(image, **bound), dmap(stages, **bound))), numbers)
+
+
+TAB = Tab(name="teaching", title="Teaching", build=build, pieces=(),
+          controls=("omega_star", "method", *WHAT_IF))
