@@ -60,17 +60,13 @@ class _Stamps:
         if win is not None:
             # One strided gather for all (edge stamps clipped onto the image),
             # then the few edge stamps redone.
-            out = win[np.clip(y0, 0, rows - m), np.clip(x0, 0, cols - m)]
+            out = win[np.minimum(np.maximum(y0, 0), rows - m), np.minimum(np.maximum(x0, 0), cols - m)]
             if inside.all():
                 return out, inside
         else:
             out = np.empty((cx.size, m, m), dtype=arr.dtype)
         e = np.flatnonzero(~inside)
-        r = y0[e, None] + np.arange(m)
-        c = x0[e, None] + np.arange(m)
-        valid = ((r >= 0) & (r < rows))[:, :, None] & ((c >= 0) & (c < cols))[:, None, :]
-        vals = arr[np.clip(r, 0, rows - 1)[:, :, None], np.clip(c, 0, cols - 1)[:, None, :]]
-        out[e] = np.where(valid, vals, fill)
+        out[e] = _edge_stamps(arr, x0[e], y0[e], m, fill)
         return out, inside
 
     def cut(self, cx, cy):
@@ -104,6 +100,22 @@ class _Stamps:
         if self.mask is not None:
             good &= ~self.gather(self.mask, self._mwin, cx, cy, True)[0]
         return good
+
+
+def _edge_stamps(arr, x0, y0, m, fill):
+    """``(k, m, m)`` stamps with corner ``(x0, y0)`` that cross the edge of
+    ``arr``, ``fill`` off it.
+
+    One block copy per stamp: only stamps that cross the edge come here (a
+    minority: for the large galaxies of an 800-px chip about one in six),
+    and an element-wise gather of their pixels cost four times these copies."""
+    rows, cols = arr.shape
+    out = np.full((x0.size, m, m), fill, dtype=arr.dtype)
+    r0, c0 = np.maximum(y0, 0), np.maximum(x0, 0)
+    r1, c1 = np.minimum(y0 + m, rows), np.minimum(x0 + m, cols)
+    for k in np.flatnonzero((r0 < r1) & (c0 < c1)).tolist():
+        out[k, r0[k] - y0[k]:r1[k] - y0[k], c0[k] - x0[k]:c1[k] - x0[k]] = arr[r0[k]:r1[k], c0[k]:c1[k]]
+    return out
 
 
 # --------------------------------------------------------------------------

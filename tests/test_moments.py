@@ -471,3 +471,20 @@ def test_input_order_does_not_matter(gaussians):
     b = measure_moments(g["image"], g["start"][perm, 0], g["start"][perm, 1], g["omega"][perm], variance=1.0)
     for name in a.colnames:
         np.testing.assert_allclose(b[name], a[name][perm], rtol=1e-13, atol=0, err_msg=name)
+
+
+@pytest.mark.parametrize("fill", [0.0, np.nan, True])
+def test_edge_stamps_are_the_image_padded_with_fill(fill):
+    # stamps crossing any edge (and one off it entirely), as from the image padded with `fill`
+    from ksbcore.moment_kernels import _edge_stamps
+
+    rng = np.random.default_rng(8)
+    image = rng.normal(0, 1, (30, 40)) if fill is not True else rng.uniform(size=(30, 40)) > 0.5
+    m = 11
+    x0 = np.array([-5, 35, 10, -3, 33, -20, 0])
+    y0 = np.array([3, 25, -4, 24, -6, 50, 19])
+    got = _edge_stamps(image, x0, y0, m, fill)
+    padded = np.pad(image.astype(float) if fill is not True else image, m + 25, constant_values=fill)
+    want = np.stack([padded[y + m + 25:y + 2 * m + 25, x + m + 25:x + 2 * m + 25] for x, y in zip(x0, y0)])
+    assert got.dtype == image.dtype
+    np.testing.assert_array_equal(got, want)
