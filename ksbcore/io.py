@@ -65,12 +65,19 @@ COMPRESSION_QUANTIZE_LEVEL = 64
 
 @dataclasses.dataclass(frozen=True)
 class ChipImage:
-    """One chip's pixels: ``data[y, x]`` (float64), its header and origin."""
+    """One chip's pixels: ``data[y, x]`` (float64), its header and origin.
+
+    ``data`` is read, never written, by ksbcore; ``derived`` keeps what is
+    computed from it once per image (the sky and noise of
+    :func:`ksbcore.measure.sky_and_noise`), so a re-measurement with other
+    weights does not recompute them.
+    """
 
     chip: int
     data: np.ndarray
     header: fits.Header
     path: str
+    derived: dict = dataclasses.field(default_factory=dict, repr=False, compare=False)
 
     @property
     def shape(self):

@@ -42,6 +42,17 @@ def sky_and_noise(image):
     return float(sky), float(sigma)
 
 
+def _chip_sky_and_noise(image, array):
+    """:func:`sky_and_noise` of a chip, kept on a :class:`ksbcore.io.ChipImage`
+    (its ``derived``) so that it is computed once per image."""
+    derived = getattr(image, "derived", None)
+    if derived is None:
+        return sky_and_noise(array)
+    if "sky_and_noise" not in derived:
+        derived["sky_and_noise"] = sky_and_noise(array)
+    return derived["sky_and_noise"]
+
+
 def _chip_rows(catalogue, images, name):
     chips = np.asarray(catalogue["chip"], int)
     unknown = sorted(set(np.unique(chips).tolist()) - set(images))
@@ -85,7 +96,7 @@ def measure_field(images, catalogue, omega, name="catalogue", *, noise=None, mea
     omega = np.broadcast_to(np.asarray(omega, float), (len(catalogue),))
     pieces, order = [], []
     for chip, rows in _chip_rows(catalogue, arrays, name).items():
-        sky, sigma = sky_and_noise(arrays[chip])
+        sky, sigma = _chip_sky_and_noise(images[chip], arrays[chip])
         sigma = sigma if noise is None else float(noise)
         table = measure_chip(chip, arrays[chip] - sky, np.asarray(catalogue["x"], float)[rows],
                              np.asarray(catalogue["y"], float)[rows], omega[rows], sigma**2)
