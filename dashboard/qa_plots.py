@@ -39,8 +39,9 @@ def rho_panel(table, rho, *, name):
     Returns
     -------
     hv.Overlay
-        Per model a curve, points (hover: the statistic's physical name, the
-        bin, the value and its error, the pairs) and error bars; a zero line.
+        Per model a curve, points (hover: the model, the statistic's physical
+        name with its value and error, the bin, the star pairs) and error bars;
+        a zero line.
     """
     rdim = hv.Dimension("r", label="separation", unit="px")
     vdim = hv.Dimension("xip", label=f"rho{rho} (xi+)")
@@ -57,18 +58,16 @@ def rho_panel(table, rho, *, name):
             "err": np.nan_to_num(np.asarray(rows["xip_err"], float)) if n else np.zeros(0),
             "r_min": np.asarray(rows["r_min"], float) if n else np.zeros(0),
             "r_max": np.asarray(rows["r_max"], float) if n else np.zeros(0),
-            "npairs": np.asarray(rows["npairs"], float) if n else np.zeros(0),
-            "model": [MODEL_LABELS[which]] * n, "statistic": [RHO_NAMES[rho]] * n})
+            "npairs": np.asarray(rows["npairs"], float) if n else np.zeros(0)})
         frame = frame[np.isfinite(frame["xip"])]
         color = MODEL_COLORS[which]
         layers += [
             hv.Curve(frame, rdim, vdim, label=MODEL_LABELS[which]).opts(color=color, line_width=2),
             hv.ErrorBars(frame, rdim, [vdim, "err"]).opts(color=color),
-            hv.Scatter(frame, rdim, [vdim, "err", "r_min", "r_max", "npairs", "model", "statistic"]).opts(
+            hv.Scatter(frame, rdim, [vdim, "err", "r_min", "r_max", "npairs"]).opts(
                 color=color, size=6, tools=["hover"],
-                hover_tooltips=[("statistic", "@statistic"), ("model", "@model"),
-                                ("separation", "@r_min{0.0} - @r_max{0.0} px"), ("value", "@xip{0.00e0} ± @err{0.0e0}"),
-                                ("star pairs", "@npairs{0}")])]
+                hover_tooltips=[("PSF model", MODEL_LABELS[which]), (RHO_NAMES[rho], "@xip{0.00e0} ± @err{0.0e0}"),
+                                ("separation", "@r_min{0.0} - @r_max{0.0} px"), ("star pairs", "@npairs{0}")])]
     return hv.Overlay(layers).opts(hv.opts.Overlay(
         title=RHO_NAMES[rho], width=430, height=300, logx=True, legend_position="top_right", show_grid=True,
         hooks=[named(name)], fontsize={"title": 9}))
@@ -114,8 +113,7 @@ def stamp_rows(table, *, title, name):
         image = hv.Image(parts[kind][::-1], bounds=bounds, kdims=["column", "row"], vdims=vdim).opts(
             cmap="RdBu_r" if kind == "residual" else "viridis",
             clim=(-spread, spread) if kind == "residual" else (0.0, peak), colorbar=True,
-            frame_width=MAX_STAMPS * _STAMP_PX, frame_height=_STAMP_PX, yaxis=None, xaxis=None,
-            tools=["hover"], title=f"{title}: {label}", hooks=[named(f"{name}_{kind}")], fontsize={"title": 9})
+            frame_width=MAX_STAMPS * _STAMP_PX, frame_height=_STAMP_PX, yaxis=None, xaxis=None, title=f"{title}: {label}", hooks=[named(f"{name}_{kind}")], fontsize={"title": 9})
         images.append(image)
     return hv.Layout(images).cols(1).opts(shared_axes=False)
 
@@ -146,7 +144,7 @@ def chip_residual_strip(table, chips, *, title, name):
     return hv.Image(strip[::-1], bounds=(-0.5, -0.5, strip.shape[1] - 0.5, _SIDE - 0.5), kdims=["column", "row"],
                     vdims=hv.Dimension("r", label="mean (star - model) / flux per pixel")).opts(
         cmap="RdBu_r", clim=(-spread, spread), colorbar=True, frame_width=max(len(chips), 1) * 2 * _STAMP_PX,
-        frame_height=2 * _STAMP_PX, yaxis=None, xlabel=label, tools=["hover"], title=title,
+        frame_height=2 * _STAMP_PX, yaxis=None, xlabel=label, title=title,
         hooks=[named(name)], fontsize={"title": 9, "xlabel": 8})
 
 

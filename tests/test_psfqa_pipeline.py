@@ -1,11 +1,13 @@
 """PSF QA and the per-method m, c on a data set (ksbcore.psfqa, ksbcore.method_bias),
 through the pipeline and its cache, on the tiny analytic data set of tests/conftest.py."""
 
+import dataclasses
 import shutil
 
 import numpy as np
 import pytest
 
+from ksbcore import flags as F
 from ksbcore import psfqa
 from ksbcore.errors import DataError
 from ksbcore.io import load_dataset
@@ -15,6 +17,7 @@ from ksbcore.pipeline import Pipeline
 from ksbcore.pointing import camera_phi
 from ksbcore.measure import sky_and_noise
 from ksbcore.rho import rho_statistics
+from ksbcore.shear import compare_to_truth, shear_table
 
 PARAMS = Params(fit_order=2)
 
@@ -78,12 +81,21 @@ def test_method_bias_on_the_same_galaxies(pipe):
     table = method_bias(pipe, PARAMS)
     assert tuple(table.colnames) == BIAS_COLUMNS and list(table["method"]) == ["paper", "improved", "exact"]
     assert len(set(table["n_galaxies"])) == 1 and table["n_galaxies"][0] > 0
-    # each row is compare_to_truth of that method's shear on the common selection: the improved
-    # chain on the tiny data set (Gaussian PSF, the chain's own assumption) recovers the input
-    improved = table[table["method"] == "improved"][0]
-    assert abs(improved["m"]) < 3 * improved["m_err"] + 0.02
+    # the selection, made here independently: large by the improved chain's d', good in every method
+    runs = {m: pipe.galaxies(dataclasses.replace(PARAMS, method=m)) for m in table["method"]}
+    keep = np.asarray(runs["improved"]["large"], bool)
+    for galaxies in runs.values():
+        keep &= (np.asarray(galaxies["flags"]) & F.BAD_MOMENTS) == 0
+        keep &= np.hypot(np.asarray(galaxies["e1_dai"]), np.asarray(galaxies["e2_dai"])) < PARAMS.e_max
+    assert table["n_galaxies"][0] == keep.sum()
+    for row in table:
+        shear = shear_table(runs[row["method"]][keep], chips=PARAMS.chips, e_max=PARAMS.e_max, sample="all",
+                            truth=pipe.dataset.read_truth())
+        fit = compare_to_truth(shear)
+        for name in ("m", "m_err", "c1", "c2", "chi2"):
+            assert row[name] == pytest.approx(fit[name], rel=1e-12, abs=1e-15), (row["method"], name)
     assert np.all(np.asarray(table["m_err"]) > 0)
-    assert method_bias(pipe, PARAMS) is table
+    assert method_bias(pipe, PARAMS) is table  # cached
 
 
 def test_method_bias_needs_a_truth(pipe, tmp_path):

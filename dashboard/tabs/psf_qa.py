@@ -1,12 +1,19 @@
-"""PSF fit QA: residual whiskers (fitted and held-out stars), held-out residuals against
-magnitude, residuals against fit order."""
+"""PSF fit QA: residual whiskers (fitted and held-out stars; select stars on the fitted
+ones), held-out residuals against magnitude, residuals against fit order; for the moment
+model and the pixel model side by side (ksbcore.psfqa): star, model and residual images of
+the selected stars, the mean residual image per chip, and rho1-rho5 (ksbcore.rho)."""
 
 import dataclasses
 
+import holoviews as hv
 import numpy as np
 import panel as pn
 
-from .. import plots, views
+from ksbcore import psfqa
+
+from .. import empty, plots, qa_plots, views
+from ..deferred import Deferred
+from ..text import literal
 from .base import Tab
 from .helpers import KEY_PSF, dmap, markdown, no_chip, refs
 
@@ -29,6 +36,115 @@ def order_scan(context):
                                                        small_range=(0.0, 1.0), large_min=0.0), fit, ORDER_SCAN)
 
 
+def fit_stars(context, fitted_psf):
+    """The stars the model used (``chip, x, y``) with their star field and row in that field's
+    star table (the model's stars are the star fields' stacked in order)."""
+    stars = fitted_psf.stars
+    fields = np.asarray(context.pipeline.psf_stars(context.result.params)["field"]).astype(str)
+    row = np.zeros(len(fields), int)
+    for name in np.unique(fields):
+        on = fields == name
+        row[on] = np.arange(on.sum())
+    used = np.flatnonzero(np.asarray(stars["used"], bool))
+    table = stars[used]["chip", "x", "y"]
+    table["field"], table["row"] = fields[used], row[used]
+    return table
+
+
+def _selected(context, table, index):
+    """Points ``index`` of the selectable layer (stars of ``table`` on the ticked chips) ->
+    ``context.inspect``: the first selected star's field and the selected rows in it."""
+    on = np.flatnonzero(np.isin(np.asarray(table["chip"]), list(context.state.chips)))
+    picked = [int(on[i]) for i in index if 0 <= i < on.size]
+    if not picked:
+        context.inspect(None, [])
+        return
+    field = str(table["field"][picked[0]])
+    context.inspect(field, [int(table["row"][k]) for k in picked if str(table["field"][k]) == field])
+
+
+def stamp_message(inspect, error):
+    """The stamps' empty state: nothing selected, or why they could not be made."""
+    if error:
+        return f"No images: {literal(error)}"
+    if not inspect or not inspect[1]:
+        return "Select stars (tap or box select) on the fitted-star residual whiskers above to see their images."
+    return ""
+
+
+def rho_message(value, error):
+    """The rho plots' empty state: why there are none (or not yet)."""
+    if error:
+        return f"No rho statistics: {literal(error)}"
+    if value is not None and not np.any(np.asarray(value["rho"]["npairs"]) > 0):
+        return "No pairs of PSF stars in the separation bins: no rho statistics to show."
+    return "Computing the pixel model and the rho statistics..." if value is None else ""
+
+
+def qa_views(context):
+    """The pixel-level QA of both PSF models (:mod:`ksbcore.psfqa`): stamps of the selected
+    stars, mean residual per chip, rho1-rho5; computed behind the spinner."""
+    f = context.feed
+    pipeline = context.pipeline
+
+    def models_qa():
+        params = context.result.params
+        return {"rho": psfqa.model_rho(pipeline, params),
+                "chips": {w: psfqa.chip_residuals(pipeline, params, w) for w in psfqa.MODELS}}
+
+    def stamps_qa():
+        inspect = f.inspect
+        if not inspect or not inspect[1] or inspect[0] is None:
+            return None
+        field, rows = inspect
+        rows = list(rows)[:qa_plots.MAX_STAMPS]
+        return {w: psfqa.star_stamps(pipeline, context.result.params, field, rows, w) for w in psfqa.MODELS}
+
+    qa = Deferred(models_qa)
+    picks = Deferred(stamps_qa)
+
+    def stamps(which):
+        def draw(value):
+            table = None if value is None else value[which]
+            return qa_plots.stamp_rows(table, title=qa_plots.MODEL_LABELS[which], name=f"qa_stamps_{which}")
+        return dmap(draw, value=picks.param.value)
+
+    def chip_strip(which):
+        def draw(value, chips):
+            table = None if value is None else value["chips"][which]
+            return qa_plots.chip_residual_strip(table, chips, title=f"Mean (star - model) / flux per chip, "
+                                                f"{qa_plots.MODEL_LABELS[which]}", name=f"qa_chip_{which}")
+        return dmap(draw, value=qa.param.value, chips=f.param.chips)
+
+    def rho(n):
+        return dmap(lambda value: qa_plots.rho_panel(None if value is None else value["rho"], n, name=f"rho{n}"),
+                    value=qa.param.value)
+
+    stamp_box = pn.Row(stamps("moment"), stamps("pixel"))
+    chip_box = pn.Row(chip_strip("moment"), chip_strip("pixel"))
+    rho_box = pn.FlexBox(*(rho(n) for n in range(1, 6)), sizing_mode="stretch_width")
+    qa.panes, picks.panes = [chip_box, rho_box], [stamp_box]
+    f.param.watch(qa.refresh, "fitted_psf")
+    f.param.watch(picks.refresh, ["inspect", "fitted_psf"])
+    qa.refresh()
+    picks.refresh()
+    return pn.Column(
+        markdown("### Pixel-level QA: the moment model and the pixel model side by side\n"
+                 "Star, model and star - model of the selected stars (flux and sub-pixel position fitted; "
+                 "divided by the star's flux). The moment model is drawn as the elliptical Gaussian of its "
+                 "moments p11, p12, p22 (what the moment chain assumes the PSF is); the pixel model as its "
+                 "effective PSF at the star."),
+        empty.instead(stamp_box, stamp_message, inspect=f.param.inspect, error=picks.param.message),
+        empty.instead(chip_box, lambda error: f"No residual images: {literal(error)}" if error else "",
+                      error=qa.param.message),
+        markdown("**rho statistics** (Rowe 2010; Jarvis et al. 2016) of the PSF stars: correlations of "
+                 "the model ellipticity e, its error de (star - model) and the size error e dT/T "
+                 "(T = p11 + p22) at separations in pixels, pairs within one star field and chip; 1σ shot "
+                 "noise. e is ksbcore's ellipticity (a distortion, about 2× the shear-like one: rho about 4× "
+                 "the shear-convention values). A right model has rho1 = rho3 = rho4 = 0."),
+        empty.instead(rho_box, rho_message, value=qa.param.value, error=qa.param.message))
+
+
 def build(context):
     f = context.feed
 
@@ -37,7 +153,17 @@ def build(context):
             return plots.whiskers(residuals(fitted_psf)[which], e1="de1", e2="de2", chips=chips,
                                   scale=whisker_scale / KEY_PSF, key_e=KEY_PSF, name=name, color=color,
                                   title=title, tooltips=plots.RESIDUAL_TOOLTIPS)
-        return no_chip(dmap(draw, **refs(f, "fitted_psf", "whisker_scale", "chips")), f)
+        if which:
+            return no_chip(dmap(draw, **refs(f, "fitted_psf", "whisker_scale", "chips")), f)
+        # the fitted stars can be selected: their images below
+        points = dmap(lambda fitted_psf, chips: plots.star_points(fit_stars(context, fitted_psf), chips),
+                      **refs(f, "fitted_psf", "chips"))
+        selection = hv.streams.Selection1D(source=points)
+        selection.param.watch(lambda event: _selected(context, fit_stars(context, f.fitted_psf), event.new), "index")
+        return no_chip((dmap(draw, **refs(f, "fitted_psf", "whisker_scale", "chips")) * points).opts(
+            hv.opts.Overlay(hooks=[plots.named(name)], frame_width=plots.MOSAIC_FRAME,
+                            frame_height=plots.MOSAIC_FRAME, show_legend=False, xlim=(-900, 900),
+                            ylim=(-900, 900), title=title + " (tap or box-select stars)")), f)
 
     def against_mag(fitted_psf):
         held = residuals(fitted_psf)[1]
@@ -55,7 +181,8 @@ def build(context):
                    residual_whiskers(1, "residual_heldout", "Residuals star - model, held out (5-fold)",
                                      plots.PALETTE[4]),
                    dmap(against_mag, fitted_psf=f.param.fitted_psf),
-                   dmap(against_order, fitted_psf=f.param.fitted_psf), sizing_mode="stretch_width"))
+                   dmap(against_order, fitted_psf=f.param.fitted_psf), sizing_mode="stretch_width"),
+        qa_views(context))
 
 
 TAB = Tab(name="psf_qa", title="PSF fit QA", build=build, pieces=("fitted_psf",),

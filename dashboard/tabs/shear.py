@@ -1,8 +1,12 @@
-"""Recovered shear: the shear per pointing and chip against the simulation's input shear."""
+"""Recovered shear: the shear per pointing and chip against the simulation's input shear,
+and m, c of every correction method on the same galaxies (ksbcore.method_bias)."""
 
 import panel as pn
 
-from .. import empty, plots
+from ksbcore.method_bias import method_bias
+
+from .. import empty, plots, qa_plots
+from ..deferred import Deferred
 from .base import Tab
 from .helpers import dmap, markdown
 from ..text import literal
@@ -22,6 +26,33 @@ def caption(shear):
     return markdown(f"Shear from {sample}; 1σ errors. {truth}")
 
 
+def bias_message(value, error):
+    """The m, c table's empty state."""
+    if error:
+        return f"No m and c per method: {literal(error)}"
+    return "Running every method on these galaxies (the exact one takes a while the first time)..." \
+        if value is None else ""
+
+
+def bias_caption(value):
+    selection = literal(value.meta.get("selection", "")) if value is not None else "the same galaxies"
+    return markdown("**m and c of each correction method on the same galaxies** (γ_rec = (1 + m) γ_true + c, "
+                    f"per pointing and chip; 1σ from the quoted errors): {selection}.")
+
+
+def bias_view(context):
+    """m, c per method, computed once per setting behind the spinner (cached in the pipeline)."""
+    f = context.feed
+    table = pn.widgets.Tabulator(qa_plots.bias_frame(None), disabled=True, show_index=False,
+                                 sizing_mode="stretch_width", height=150, name="method_bias")
+    bias = Deferred(lambda: method_bias(context.pipeline, context.result.params), panes=[table])
+    bias.param.watch(lambda event: setattr(table, "value", qa_plots.bias_frame(event.new)), "value")
+    f.param.watch(bias.refresh, "shear")
+    bias.refresh()
+    return pn.Column(pn.bind(bias_caption, bias.param.value),
+                     empty.instead(table, bias_message, value=bias.param.value, error=bias.param.message))
+
+
 def build(context):
     f = context.feed
 
@@ -33,7 +64,7 @@ def build(context):
                      empty.instead(dmap(draw, shear=f.param.shear),
                                    lambda shear: empty.first(empty.no_shear(shear), empty.no_truth(shear)),
                                    width=520, shear=f.param.shear),
-                     table)
+                     table, bias_view(context))
 
 
 TAB = Tab(name="shear", title="Recovered shear", build=build, pieces=("shear",),
