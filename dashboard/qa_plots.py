@@ -73,8 +73,8 @@ def rho_panel(table, rho, *, name):
         hooks=[named(name)], fontsize={"title": 9}))
 
 
-def _strip(stamps, scale):
-    """Stamps side by side (at most MAX_STAMPS, each divided by its scale), 0 where none."""
+def stamp_strip(stamps, scale):
+    """Stamps side by side (``data[y, x]``, y up; at most MAX_STAMPS, each divided by its scale), 0 where none."""
     strip = np.zeros((_SIDE, MAX_STAMPS * _SIDE))
     for k, (stamp, s) in enumerate(list(zip(stamps, scale))[:MAX_STAMPS]):
         stamp = np.asarray(stamp, float)
@@ -102,7 +102,7 @@ def stamp_rows(table, *, title, name):
     """
     n = 0 if table is None else len(table)
     flux = np.asarray(table["flux"], float) if n else np.zeros(0)
-    parts = {kind: _strip(np.asarray(table[kind]) if n else [], flux) for kind in ("star", "model", "residual")}
+    parts = {kind: stamp_strip(np.asarray(table[kind]) if n else [], flux) for kind in ("star", "model", "residual")}
     peak = max(float(np.max(parts["star"])), float(np.max(parts["model"])), 1e-12)
     spread = max(float(np.max(np.abs(parts["residual"]))), 1e-12)
     bounds = (-0.5, -0.5, MAX_STAMPS * _SIDE - 0.5, _SIDE - 0.5)
@@ -116,6 +116,16 @@ def stamp_rows(table, *, title, name):
             frame_width=MAX_STAMPS * _STAMP_PX, frame_height=_STAMP_PX, yaxis=None, xaxis=None, title=f"{title}: {label}", hooks=[named(f"{name}_{kind}")], fontsize={"title": 9})
         images.append(image)
     return hv.Layout(images).cols(1).opts(shared_axes=False)
+
+
+def chip_strip(table, chips):
+    """The chips' mean residual stamps side by side (``data[y, x]``, y up), 0 for a chip without one."""
+    strip = np.zeros((_SIDE, max(len(chips), 1) * _SIDE))
+    rows = {} if table is None else {int(r["chip"]): r for r in table}
+    for k, c in enumerate(chips):
+        if c in rows:
+            strip[:, k * _SIDE:(k + 1) * _SIDE] = np.nan_to_num(np.asarray(rows[c]["residual"], float))
+    return strip
 
 
 def chip_residual_strip(table, chips, *, title, name):
@@ -134,11 +144,8 @@ def chip_residual_strip(table, chips, *, title, name):
         ``2 STAMP_HALF + 1`` rows, one stamp per chip (Bokeh name ``name``).
     """
     chips = list(chips)
-    strip = np.zeros((_SIDE, max(len(chips), 1) * _SIDE))
+    strip = chip_strip(table, chips)
     rows = {} if table is None else {int(r["chip"]): r for r in table}
-    for k, c in enumerate(chips):
-        if c in rows:
-            strip[:, k * _SIDE:(k + 1) * _SIDE] = np.nan_to_num(np.asarray(rows[c]["residual"], float))
     spread = max(float(np.max(np.abs(strip))), 1e-12)
     label = ", ".join(f"chip {c} ({int(rows[c]['n'])} stars)" if c in rows else f"chip {c} (none)" for c in chips)
     return hv.Image(strip[::-1], bounds=(-0.5, -0.5, strip.shape[1] - 0.5, _SIDE - 0.5), kdims=["column", "row"],

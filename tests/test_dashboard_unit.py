@@ -639,3 +639,34 @@ def test_every_registered_tab_is_built_with_its_title_and_only_its_pieces(dash):
         for piece, attribute in tabs.pieces_of(tab.name).items():
             assert getattr(feed, piece) is getattr(dash.result, attribute), (tab.name, piece)
     dash.state.view = "distortion"
+
+
+def test_psf_qa_shows_both_models_and_the_selected_stars(dash):
+    """The PSF QA tab's pixel-level views hold ksbcore.psfqa's values (no server: computed at once)."""
+    from dashboard import qa_plots
+    from dashboard.tabs import psf_qa
+    from ksbcore import psfqa
+
+    dash.state.view = "psf_qa"
+    params = dash.result.params
+    rho = psfqa.model_rho(dash.pipeline, params)
+    for n in (1, 3):
+        points = [s.data for s in sources(figure(dash, f"rho{n}")) if "npairs" in s.data]
+        assert len(points) == 2
+        for which, data in zip(psfqa.MODELS, points):
+            rows = rho[(rho["model"] == which) & (rho["rho"] == n)]
+            finite = np.isfinite(np.asarray(rows["xip"], float))
+            assert_allclose(data["xip"], np.asarray(rows["xip"])[finite])
+    context = dash.context("psf_qa")
+    stars = psf_qa.fit_stars(context, dash.result.psf_model)
+    psf_qa._selected(context, stars, [3, 4])
+    field, rows = dash.inspect
+    assert field == str(stars["field"][3]) and rows == [int(stars["row"][3]), int(stars["row"][4])]
+    for which in psfqa.MODELS:
+        want = psfqa.star_stamps(dash.pipeline, params, field, rows, which)
+        got = next(s.data for s in sources(figure(dash, f"qa_stamps_{which}_residual")) if "image" in s.data)
+        assert_allclose(got["image"][0], qa_plots.stamp_strip(np.asarray(want["residual"]),
+                                                              np.asarray(want["flux"], float)), atol=1e-12)
+        assert np.abs(got["image"][0]).max() > 0
+    psf_qa._selected(context, stars, [])
+    assert dash.inspect == (None, [])
