@@ -85,7 +85,7 @@ def open_app(page, url, query):
 
 
 #: JavaScript: the rho points (Scatter renderers with an err column) of a figure have values.
-RHO_READY_JS = """(names) => names.every((n) => {
+RHO_READY_JS = """(names) => !!(window.Bokeh && Bokeh.documents.length) && names.every((n) => {
     const fig = Bokeh.documents[0].get_model_by_name(n);
     if (!fig) return false;
     const pts = fig.renderers.filter((r) => r.data_source && r.glyph && r.glyph.type === 'Scatter'
@@ -95,6 +95,7 @@ RHO_READY_JS = """(names) => names.every((n) => {
 
 #: JavaScript: the largest |value| of the first image of a figure exceeds a threshold.
 IMAGE_ABOVE_JS = """([name, level]) => {
+    if (!window.Bokeh || !Bokeh.documents.length) return false;
     const fig = Bokeh.documents[0].get_model_by_name(name);
     if (!fig) return false;
     const image = fig.renderers[0].data_source.data.get('image')[0];
@@ -153,6 +154,7 @@ def test_psf_qa_shows_rho_stamps_and_chip_residuals_of_both_models(page, app_url
 
 #: JavaScript: the method-bias table (a Tabulator named method_bias) holds three rows.
 BIAS_READY_JS = """() => {
+    if (!window.Bokeh || !Bokeh.documents.length) return false;
     for (const m of Bokeh.documents[0]._all_models.values()) {
         if (m.name === 'method_bias' && m.source) {
             const method = m.source.data.get('method');
