@@ -11,8 +11,10 @@
 3. ``ksbcore run`` on the prepared data set and on the shipped sample data
    (the curated catalogues of one 2800 s image per pointing), timed;
 4. the figures: the shear of both runs against the input (m, c, chi2), the
-   two runs' per-chip shears against each other, and the completeness and
-   purity of the star and galaxy selection against the simulation's truth.
+   two runs' per-chip shears against each other, the completeness and
+   purity of the star and galaxy selection against the simulation's truth,
+   and the table of where the scored galaxies are lost
+   (:func:`ksbcore.archival.truth.selection_losses`).
 
 Timings are wall-clock on a shared machine: other processes' load inflates them.
 """
@@ -31,7 +33,7 @@ sys.path.insert(0, str(ROOT))
 
 from ksbcore.archival import PrepareOptions, prepare  # noqa: E402
 from ksbcore.archival.detect import detect, sky_and_noise  # noqa: E402
-from ksbcore.archival.truth import match_to_truth, selection_scores  # noqa: E402
+from ksbcore.archival.truth import loss_table_lines, match_to_truth, selection_losses, selection_scores  # noqa: E402
 from ksbcore.io import load_dataset  # noqa: E402
 from ksbcore.pipeline import Params, run_to_directory  # noqa: E402
 from ksbcore.simulate.archival import make_archival_exposures  # noqa: E402
@@ -147,6 +149,9 @@ def main(argv=None):
           f"detection on the shipped one-exposure 2800 s images (no cosmic rays): "
           f"{_one_image_detection(sim, ROOT / 'sample_data'):.3f}")
     print(f"  kept galaxies that are true galaxies: {scores['galaxy_purity']:.3f} of {scores['n_galaxies_kept']}")
+    print("where the scored galaxies are lost (first reason of each; alone: lost to that reason only):")
+    for line in loss_table_lines(selection_losses(sim, work / "prepared")):
+        print(line)
     return 0
 
 

@@ -107,8 +107,7 @@ def test_saturated_star_masks_halo_bleed_and_diagonal_spikes():
     saturated = np.zeros(shape, bool)
     saturated[140:171, 150] = True  # a bleed run along column 150
     saturated[153:158, 148:153] = True  # the core
-    segmentation = np.where(saturated, 7, 0)
-    mask, stars = chip_mask(shape, saturated=saturated, segmentation=segmentation, edge_px=3, vignetted_px=50)
+    mask, stars = chip_mask(shape, saturated=saturated, edge_px=3, vignetted_px=50)
     assert len(stars) == 1
     x0, y0, n = stars[0]
     assert n == saturated.sum()

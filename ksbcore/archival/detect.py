@@ -2,23 +2,35 @@
 
 ``sep`` is SExtractor's detection and photometry as a library (Barbary
 2016); the paper's catalogue came from FOCAS with "two contiguous pixels
-more than 3 sigma above the sky" (section "Survey Strip").  Here: the image
-convolved with a circular Gaussian of :data:`DETECT_KERNEL_SIGMA_PX` (a
-filter matched to the WFPC2 PSF, the smallest source; FWHM 2.4 WF px), then
-pixels of the filtered image above ``thresh`` times *its* noise (the pixel
-noise times ``sqrt(sum k^2)`` of the unit-sum kernel ``k``), at least
-``minarea`` of them, multi-threshold deblending (32 levels, contrast 0.005)
-and cleaning.  The simulated sample data's curated catalogues used sep's
-3x3 kernel at 1.5 pixel sigma, i.e. 4.0 sigma of its filtered noise: the
-wider kernel at 3.5 sigma finds more of the faint galaxies of a CR-split
-pair (whose noise is higher than one long exposure's) at the same purity
-(``python benchmarks/archival.py``).  The detection area ``area`` (pixels
-above the threshold) is the ``A`` of the weight rule ``omega = max(2,
-sqrt(A / pi))`` (section "w_choice").
+more than 3 sigma above the sky" (section "Survey Strip").  Here:
+
+- the matched-filter S/N map (:func:`snr_map`) of the image through a
+  circular Gaussian of :data:`DETECT_KERNEL_SIGMA_PX` (matched to the WFPC2
+  PSF, the smallest source; FWHM 2.4 WF px), each pixel weighted by its own
+  inverse variance: where cosmic-ray rejection left one exposure of a pair
+  the noise is sqrt(2) higher, and with one noise for the whole chip its
+  fluctuations there passed for sources;
+- pixels of that map above ``thresh`` (:data:`DETECT_THRESH`), at least
+  ``minarea`` of them, multi-threshold deblending (32 levels, contrast
+  :data:`DEBLEND_CONTRAST`) and cleaning;
+- the weight rule's area ``A`` of ``omega = max(2, sqrt(A / pi))`` (section
+  "w_choice") at a fixed isophote, :func:`isophotal_area`: the isophote of
+  SExtractor's defaults, which the curated sample-data catalogues used, so
+  that the detection filter and threshold chosen to find faint galaxies do
+  not widen the bright ones' weights (and stamps: a 5 omega stamp of a
+  galaxy's detection isophote at ~1 pixel sigma crossed the chip edge or a
+  saturated star's masks for 17 more of the simulated strip's galaxies,
+  ``python benchmarks/archival.py``).
+
+The simulated sample data's curated catalogues used sep's 3x3 kernel at 1.5
+pixel sigma (4.0 sigma of its filtered noise) on one 2800 s image; a
+CR-split pair is noisier (read noise twice, the rejected pixels), which the
+PSF-matched filter makes up for.
 """
 
 import numpy as np
 from astropy.table import Table
+from scipy.ndimage import convolve
 
 from ..errors import KsbcoreError
 
@@ -27,16 +39,40 @@ try:
 except ImportError:  # pragma: no cover - sep is a dependency; say so plainly if it is missing
     sep = None
 
-__all__ = ["sky_and_noise", "detect", "detection_kernel", "DETECT_THRESH", "DETECT_MINAREA",
-           "DETECT_KERNEL_SIGMA_PX"]
+__all__ = ["sky_and_noise", "detect", "detection_kernel", "snr_map", "isophotal_area", "DEBLEND_CONTRAST",
+           "DETECT_THRESH", "DETECT_MINAREA", "DETECT_KERNEL_SIGMA_PX", "DETECT_WIDE_KERNEL_SIGMA_PX",
+           "DETECT_WIDE_THRESH", "AREA_ISOPHOTE_SIGMA", "AREA_KERNEL"]
 
-#: Detection threshold, sigmas of the noise of the filtered image.
+#: Detection threshold, sigmas of the S/N map (:func:`snr_map`).
 DETECT_THRESH = 3.5
+#: Sigma of the second detection filter, px: matched to the faint galaxies
+#: the lensing sample needs (d' > 1 px, half-light radii 2-4 px), which the
+#: PSF-matched filter finds at lower S/N than their own size would give.
+DETECT_WIDE_KERNEL_SIGMA_PX = 2.0
+#: Its threshold, sigmas of its S/N map: the same false-detection rate in
+#: pure noise as :data:`DETECT_THRESH` in the PSF-matched map (a smoother
+#: map has fewer but larger noise peaks, which ``minarea`` no longer
+#: removes: ~2 per 800 x 800 chip each, tests/test_archival_units.py).
+DETECT_WIDE_THRESH = 4.0
 #: Fewest pixels above the threshold.
 DETECT_MINAREA = 5
 #: Sigma of the Gaussian detection filter, px (the WF PSF core after charge
 #: diffusion has sigma ~0.8-1 px).
 DETECT_KERNEL_SIGMA_PX = 1.0
+#: sep's deblending contrast: the faintest fraction of a composite's flux
+#: split off as its own object.  The galaxy catalogue spans I ~ 18.5 to the
+#: magnitude limit 26 (:data:`ksbcore.archival.prepare.MAG_LIMIT`), 7.5 mag:
+#: a galaxy at the limit beside the brightest holds 10^(-0.4 x 7.5) = 0.001
+#: of their flux.  (SExtractor's default 0.005 merged galaxies 5.75 mag
+#: fainter than a neighbour into it.)
+DEBLEND_CONTRAST = 0.001
+#: The isophote of the weight rule's area: pixels whose image filtered with
+#: :data:`AREA_KERNEL` is above this many *pixel* sigmas (SExtractor's and
+#: sep's defaults, ``DETECT_THRESH = 1.5`` with ``default.conv``: the
+#: curated catalogues' areas).
+AREA_ISOPHOTE_SIGMA = 1.5
+#: SExtractor's ``default.conv`` (3 x 3 pyramid), normalised to unit sum.
+AREA_KERNEL = np.array([[1.0, 2.0, 1.0], [2.0, 4.0, 2.0], [1.0, 2.0, 1.0]]) / 16.0
 
 
 def detection_kernel(sigma_px=DETECT_KERNEL_SIGMA_PX):
@@ -86,24 +122,41 @@ def sky_and_noise(image, mask=None, iterations=3, clip=3.0):
 
 
 def detect(image, noise, mask=None, exptime_s=1.0, zeropoint_mag=np.nan, thresh=DETECT_THRESH,
-           minarea=DETECT_MINAREA, kernel_sigma_px=DETECT_KERNEL_SIGMA_PX):
+           minarea=DETECT_MINAREA, kernel_sigma_px=DETECT_KERNEL_SIGMA_PX, deblend_cont=DEBLEND_CONTRAST,
+           isophote_noise=None, wide_kernel_sigma_px=DETECT_WIDE_KERNEL_SIGMA_PX, wide_thresh=DETECT_WIDE_THRESH):
     """Detect and measure sources on a sky-subtracted chip.
+
+    Detection is on the matched-filter S/N map (:func:`snr_map`) of the
+    image through :func:`detection_kernel`, with the noise of each pixel:
+    pixels where a cosmic ray left one exposure of a CR-split pair count
+    half, bad ones not at all, so that ``thresh`` is the same false-detection
+    rate everywhere.  Measurements (fluxes, radii, sharpness, the weight
+    rule's area) are on the image itself.
 
     Parameters
     ----------
     image : ndarray
         Sky-subtracted DN, ``image[y, x]``; masked pixels may hold anything.
     noise : float or ndarray
-        Pixel noise rms, DN: one value, or one per pixel (the threshold of
-        each filtered pixel is then ``thresh`` times the filtered noise of its
-        own pixel).
+        Pixel noise rms, DN: one value, or one per pixel.
     mask : ndarray of bool, optional
-        Pixels not to detect on (bad, no data).
+        Pixels not to detect on (bad, no data): no weight in the filter.
     thresh : float
-        Threshold, sigmas of the filtered image's noise.
+        Threshold, sigmas of the S/N map.
     minarea : int
+        Fewest pixels above it.
     kernel_sigma_px : float
         Sigma of the Gaussian filter (:func:`detection_kernel`), px.
+    wide_kernel_sigma_px, wide_thresh : float
+        The second S/N map, matched to faint galaxies larger than the PSF,
+        and its threshold: its sources outside every detection of the first
+        are added (None: one map).
+    deblend_cont : float
+        sep's deblending contrast (:data:`DEBLEND_CONTRAST`).
+    isophote_noise : float, optional
+        Pixel noise of the weight rule's isophote (:func:`isophotal_area`),
+        DN: the sky noise where every exposure counts.  Default: ``noise``,
+        or its median for a map.
     exptime_s, zeropoint_mag : float
         For ``mag = zeropoint - 2.5 log10(flux / exptime)`` (NaN zero point:
         instrumental magnitude with zero point 0).
@@ -112,12 +165,13 @@ def detect(image, noise, mask=None, exptime_s=1.0, zeropoint_mag=np.nan, thresh=
     -------
     catalogue : Table
         One row per detection: ``x, y`` (0-based pixels, centres on
-        integers), ``area`` (detection area, px^2), ``flux`` and ``flux_err``
-        (Kron, 2.5 Kron radii, DN), ``snr``, ``mag``, ``r50`` (half-light
-        radius, px), ``peak`` (DN), ``sharp`` (:func:`_sharpness`), ``xpeak, ypeak`` (its
-        brightest pixel),
-        ``a, b, theta`` (isophotal shape),
-        ``sep_flag``.
+        integers; barycentres of the S/N map over the object's pixels),
+        ``area`` (the weight rule's isophotal area, :func:`isophotal_area`,
+        px^2), ``npix`` (pixels above the detection threshold), ``flux`` and
+        ``flux_err`` (Kron, 2.5 Kron radii, DN), ``snr``, ``mag``, ``r50``
+        (half-light radius, px), ``peak`` (DN at ``xpeak, ypeak``, the
+        S/N map's peak), ``sharp`` (:func:`_sharpness`), ``a, b, theta``
+        (isophotal shape of the S/N map), ``sep_flag``.
     segmentation : ndarray of int
         sep's segmentation map (0 = sky; object ``k`` is row ``k - 1``).
     """
@@ -128,16 +182,22 @@ def detect(image, noise, mask=None, exptime_s=1.0, zeropoint_mag=np.nan, thresh=
         if not (noise > 0):
             return _empty(), np.zeros(data.shape, np.int32)
         err = float(noise)
+        sigma = np.full(data.shape, err)
     else:
-        err = np.ascontiguousarray(np.where(np.isfinite(noise) & (noise > 0), noise, np.nanmax(noise)),
-                                   dtype=np.float64)
-    kernel = detection_kernel(kernel_sigma_px)
-    # sep compares the filtered image with thresh x the *pixel* noise ("conv" filter): the filtered noise
-    # is sqrt(sum k^2) of it
-    pixel_thresh = float(thresh) * float(np.sqrt(np.sum(kernel ** 2)))
-    objects, segmap = sep.extract(data, pixel_thresh, err=err, mask=m, minarea=minarea, filter_kernel=kernel,
-                                  filter_type="conv", deblend_nthresh=32, deblend_cont=0.005, clean=True,
-                                  segmentation_map=True)
+        good = np.isfinite(noise) & (noise > 0)
+        if not good.any():
+            return _empty(), np.zeros(data.shape, np.int32)
+        sigma = np.where(good, noise, np.inf)
+        err = np.ascontiguousarray(np.where(good, noise, np.max(np.asarray(noise)[good])), dtype=np.float64)
+    if isophote_noise is None:
+        isophote_noise = float(np.median(err)) if np.ndim(err) else err
+    weight = 1.0 / sigma ** 2
+    if m is not None:
+        weight[m] = 0.0
+    objects, segmap = _extract(data, weight, m, kernel_sigma_px, thresh, minarea, deblend_cont)
+    if wide_kernel_sigma_px is not None:
+        wide, wide_segmap = _extract(data, weight, m, wide_kernel_sigma_px, wide_thresh, minarea, deblend_cont)
+        objects, segmap = _add_outside(objects, segmap, wide, wide_segmap)
     if len(objects) == 0:
         return _empty(), segmap
     x, y, theta = (objects[k].astype(float) for k in ("x", "y", "theta"))
@@ -149,18 +209,94 @@ def detect(image, noise, mask=None, exptime_s=1.0, zeropoint_mag=np.nan, thresh=
     flux, flux_err, fflag = sep.sum_ellipse(data, x, y, a, b, theta, 2.5 * np.maximum(kron, 1.4), err=err,
                                             mask=m, subpix=1)
     r50, rflag = sep.flux_radius(data, x, y, 6.0 * a, 0.5, normflux=np.where(flux > 0, flux, 1.0), mask=m, subpix=5)
-    sharp = _sharpness(data, objects["xpeak"], objects["ypeak"])
+    xpeak, ypeak = objects["xpeak"].astype(int), objects["ypeak"].astype(int)
+    sharp = _sharpness(data, xpeak, ypeak)
     with np.errstate(invalid="ignore", divide="ignore"):
         zp = zeropoint_mag if np.isfinite(zeropoint_mag) else 0.0
         mag = np.where(flux > 0, zp - 2.5 * np.log10(flux / exptime_s), np.nan)
-        snr = np.where(flux_err > 0, flux / flux_err, np.nan)
-    catalogue = Table({"x": x, "y": y, "area": objects["npix"].astype(int), "flux": flux, "flux_err": flux_err,
-                       "snr": snr, "mag": mag, "r50": np.asarray(r50, float), "peak": objects["peak"].astype(float),
-                       "sharp": sharp, "xpeak": objects["xpeak"].astype(int), "ypeak": objects["ypeak"].astype(int),
+        snr_kron = np.where(flux_err > 0, flux / flux_err, np.nan)
+    area = isophotal_area(data, segmap, isophote_noise, len(objects), mask=m)
+    catalogue = Table({"x": x, "y": y, "area": area, "npix": objects["npix"].astype(int), "flux": flux,
+                       "flux_err": flux_err, "snr": snr_kron, "mag": mag, "r50": np.asarray(r50, float),
+                       "peak": data[ypeak, xpeak], "sharp": sharp, "xpeak": xpeak, "ypeak": ypeak,
                        "a": a, "b": b, "theta": theta,
                        "sep_flag": (objects["flag"] | kflag | fflag | rflag).astype(int)})
     catalogue["x"].unit = catalogue["y"].unit = catalogue["r50"].unit = "pix"
     return catalogue, segmap
+
+
+def _extract(data, weight, mask, kernel_sigma_px, thresh, minarea, deblend_cont):
+    snr = np.ascontiguousarray(snr_map(data, weight, detection_kernel(kernel_sigma_px)))
+    return sep.extract(snr, float(thresh), err=1.0, mask=mask, minarea=minarea, filter_kernel=None,
+                       deblend_nthresh=32, deblend_cont=deblend_cont, clean=True, segmentation_map=True)
+
+
+def _add_outside(objects, segmap, extra, extra_segmap):
+    """``objects`` and the ``extra`` objects whose barycentre pixel is in no
+    segment of ``objects``; the segmentation map with the added objects'
+    pixels that no object of ``objects`` holds."""
+    ny, nx = segmap.shape
+    ix = np.clip(np.rint(extra["x"]).astype(int), 0, nx - 1)
+    iy = np.clip(np.rint(extra["y"]).astype(int), 0, ny - 1)
+    added = segmap[iy, ix] == 0
+    if not added.any():
+        return objects, segmap
+    label = np.zeros(len(extra) + 1, segmap.dtype)
+    label[1:][added] = len(objects) + 1 + np.arange(int(added.sum()))
+    combined = np.where((segmap == 0) & (extra_segmap > 0), label[extra_segmap], segmap)
+    return np.concatenate([objects, extra[added]]), combined
+
+
+def snr_map(image, weight, kernel):
+    """Matched-filter S/N of a source of profile ``kernel`` at each pixel.
+
+    ``sum k I w / sqrt(sum k^2 w)`` over the kernel's footprint, with ``w``
+    the inverse variance of each pixel (0: not used): in pure noise a
+    unit-variance Gaussian field whatever the weights, so one threshold is
+    one false-detection rate over the whole chip (SExtractor's and sep's
+    "matched" filter, Bertin 2001; outside the image nothing).
+
+    Parameters
+    ----------
+    image, weight : ndarray
+        DN and 1/DN^2.
+    kernel : ndarray
+        Unit-sum, odd-sided.
+
+    Returns
+    -------
+    ndarray
+        0 where no weighted pixel is within the kernel.
+    """
+    num = convolve(np.asarray(image, float) * weight, kernel, mode="constant")
+    den = convolve(weight, kernel ** 2, mode="constant")
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(den > 0, num / np.sqrt(den), 0.0)
+
+
+def isophotal_area(image, segmentation, noise, n, mask=None):
+    """Pixels of each object's segment above the weight rule's isophote, px^2.
+
+    The image filtered with :data:`AREA_KERNEL` above
+    :data:`AREA_ISOPHOTE_SIGMA` times the pixel noise, counted in the
+    segment of object ``k`` (``segmentation == k + 1``).  This is the
+    isophote of SExtractor's defaults, not of the detection: a detection
+    filter or threshold chosen to find faint sources must not change the
+    weight width ``omega = max(2, sqrt(A / pi))`` (section "w_choice") of
+    the sources it finds.
+
+    Returns
+    -------
+    ndarray of int, shape (n,)
+    """
+    ny, nx = image.shape
+    padded = np.pad(np.asarray(image, float), 1)
+    filtered = sum(AREA_KERNEL[j, i] * padded[j:j + ny, i:i + nx] for j in range(3) for i in range(3))
+    above = filtered > AREA_ISOPHOTE_SIGMA * np.asarray(noise, float)
+    if mask is not None:
+        above &= ~np.asarray(mask, bool)
+    labels = np.asarray(segmentation)[above & (np.asarray(segmentation) > 0)]
+    return np.bincount(labels, minlength=n + 1)[1:n + 1].astype(int)
 
 
 def _sharpness(data, xpeak, ypeak):
@@ -178,7 +314,7 @@ def _sharpness(data, xpeak, ypeak):
 
 
 def _empty():
-    return Table(names=("x", "y", "area", "flux", "flux_err", "snr", "mag", "r50", "peak", "sharp", "xpeak", "ypeak",
+    return Table(names=("x", "y", "area", "npix", "flux", "flux_err", "snr", "mag", "r50", "peak", "sharp", "xpeak", "ypeak",
                         "a", "b", "theta", "sep_flag"),
-                 dtype=(float, float, int, float, float, float, float, float, float, float, int, int, float, float,
+                 dtype=(float, float, int, int, float, float, float, float, float, float, float, int, int, float, float,
                         float, int))

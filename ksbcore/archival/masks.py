@@ -21,6 +21,7 @@ its measurement stamp:
 """
 
 import numpy as np
+from scipy.ndimage import label
 
 from .. import flags as F
 from ..wfpc2 import VIGNETTED_EDGE_PX
@@ -33,7 +34,7 @@ MASK_BITS = (F.DQ_BAD_PIXEL, F.SATURATED, F.NEAR_SATURATED_STAR, F.BLEED_COLUMN,
 REJECT_BITS = int(np.bitwise_or.reduce(MASK_BITS))
 
 
-def chip_mask(shape, bad=None, saturated=None, segmentation=None, edge_px=3, vignetted_px=VIGNETTED_EDGE_PX):
+def chip_mask(shape, bad=None, saturated=None, edge_px=3, vignetted_px=VIGNETTED_EDGE_PX):
     """The mask of one chip.
 
     Parameters
@@ -42,11 +43,13 @@ def chip_mask(shape, bad=None, saturated=None, segmentation=None, edge_px=3, vig
     bad : ndarray of bool, optional
         Bad or empty pixels.
     saturated : ndarray of bool, optional
-        Saturated pixels of the combined image.
-    segmentation : ndarray of int, optional
-        sep's segmentation map: each saturated star is the object whose
-        pixels hold saturated ones (else each saturated pixel's 8-connected
-        neighbourhood is its own star).
+        Saturated pixels of the combined image.  Each 8-connected region of
+        them is one saturated star: its core and the bleed trail running from
+        it along the columns (sep's deblending cuts a trail into several
+        objects; each piece taken for a star put a halo and spikes on every
+        piece).  Its centre weights each pixel by the width of its row of the
+        region, so that the core, wider than the one- to three-column trail,
+        dominates.
     edge_px, vignetted_px : int
         Widths of the chip-edge and vignetted strips.
 
@@ -71,22 +74,21 @@ def chip_mask(shape, bad=None, saturated=None, segmentation=None, edge_px=3, vig
         return mask, stars
     saturated = np.asarray(saturated, bool)
     mask[saturated] |= F.SATURATED
-    if segmentation is not None:
-        labels = np.where(saturated, segmentation, 0)
-    else:
-        labels = np.where(saturated, 1, 0)
+    labels, _ = label(saturated, structure=np.ones((3, 3), int))
     yy, xx = np.nonzero(saturated)
     ids = labels[yy, xx]
-    for label in np.unique(ids):
-        sel = ids == label
+    for star in np.unique(ids):
+        sel = ids == star
         xs, ys = xx[sel], yy[sel]
         n = xs.size
-        x0, y0 = float(np.mean(xs)), float(np.mean(ys))
+        rows, width = np.unique(ys, return_counts=True)
+        w = width[np.searchsorted(rows, ys)].astype(float)
+        x0, y0 = float(np.sum(w * xs) / w.sum()), float(np.sum(w * ys) / w.sum())
         stars.append((x0, y0, n))
         _disc(mask, x0, y0, 4.0 + 1.5 * np.sqrt(n), F.NEAR_SATURATED_STAR)
         for column in np.unique(xs):
-            rows = ys[xs == column]
-            lo, hi = max(rows.min() - 5, 0), min(rows.max() + 6, ny)
+            run = ys[xs == column]
+            lo, hi = max(run.min() - 5, 0), min(run.max() + 6, ny)
             mask[lo:hi, max(column - 1, 0):min(column + 2, nx)] |= F.BLEED_COLUMN
         _spikes(mask, x0, y0, min(10.0 + 4.0 * np.sqrt(n), 200.0), 2.5, F.DIFFRACTION_SPIKE)
     return mask, stars

@@ -33,7 +33,8 @@ from ..io import load_dataset, write_manifest, write_table
 from ..outputs import ResultSet
 from .classify import MAX_SHARPNESS, classify, stellar_locus
 from .crreject import combine_exposures
-from .detect import DETECT_KERNEL_SIGMA_PX, DETECT_MINAREA, DETECT_THRESH, detect, sky_and_noise
+from .detect import (DETECT_KERNEL_SIGMA_PX, DETECT_MINAREA, DETECT_THRESH, DETECT_WIDE_KERNEL_SIGMA_PX,
+                     DETECT_WIDE_THRESH, detect, sky_and_noise)
 from .headers import DQ_BAD, DQ_SATURATED, file_type, read_exposure
 from .masks import MASK_BITS, chip_mask, masked_fraction, object_flags
 
@@ -66,6 +67,8 @@ class PrepareOptions:
     detect_thresh: float = DETECT_THRESH
     detect_minarea: int = DETECT_MINAREA
     detect_kernel_sigma_px: float = DETECT_KERNEL_SIGMA_PX
+    detect_wide_kernel_sigma_px: float | None = DETECT_WIDE_KERNEL_SIGMA_PX
+    detect_wide_thresh: float = DETECT_WIDE_THRESH
     mag_limit: float = MAG_LIMIT
     pointing_tolerance_arcsec: float = POINTING_TOLERANCE_ARCSEC
 
@@ -221,15 +224,17 @@ def _process_chip(members, chip, options):
     # double-hit cosmic-ray residuals, repaired before detection: on a galaxy they made it an "artefact"
     defects = sharp_defects(image, noise)
     image = _fill_bad(image, defects)
-    # the threshold is in units of the noise where every exposure counts: a per-pixel noise map
-    # (sqrt(2) higher where a cosmic ray took one exposure) broke faint galaxies into fragments at the
-    # rejected pixels and detected fewer of the simulation's galaxies (benchmarks/archival.py, 3x3
-    # kernel: 0.749 of them against 0.762)
-    detections, segmentation = detect(image, noise, mask=result.no_data, exptime_s=result.exptime_s,
+    # each pixel's noise: where cosmic rays took k of the n exposures, the sum is scaled up from the other
+    # n - k and its variance by n / (n - k).  Detection weights them so (ksbcore.archival.detect.snr_map):
+    # with one noise for all, noise fluctuations of the rejected pixels passed for sources
+    pixel_noise = noise * np.sqrt(n_exp / np.maximum(result.n_used, 1))
+    detections, segmentation = detect(image, pixel_noise, mask=result.no_data, exptime_s=result.exptime_s,
                                       zeropoint_mag=first.zeropoint_mag, thresh=options.detect_thresh,
                                       minarea=options.detect_minarea,
-                                      kernel_sigma_px=options.detect_kernel_sigma_px)
-    mask, stars = chip_mask(image.shape, bad=result.no_data, saturated=saturated, segmentation=segmentation)
+                                      kernel_sigma_px=options.detect_kernel_sigma_px, isophote_noise=noise,
+                                      wide_kernel_sigma_px=options.detect_wide_kernel_sigma_px,
+                                      wide_thresh=options.detect_wide_thresh)
+    mask, stars = chip_mask(image.shape, bad=result.no_data, saturated=saturated)
     n = len(detections)
     has_saturated = np.zeros(n, bool)
     ids = np.unique(segmentation[saturated & (segmentation > 0)])
@@ -465,9 +470,11 @@ def _write_field(root, field, index, options):
         entry["sky_sigma_dn"] = float(np.mean([c.noise for c in field.chips]))
         entry["read_noise_e"] = float(np.mean([c.header["RDNOISE"] for c in field.chips]))
     entry["mag_limit"] = float(options.mag_limit)
-    entry["detection"] = (f"ksbcore prepare: sep, {options.detect_thresh} sigma of the filtered noise on the "
-                          f"image filtered with a Gaussian of sigma {options.detect_kernel_sigma_px} px, "
-                          f"{options.detect_minarea} px, deblended")
+    wide = (f" plus {options.detect_wide_thresh} sigma of that through a Gaussian of sigma "
+            f"{options.detect_wide_kernel_sigma_px} px outside those" if options.detect_wide_kernel_sigma_px else "")
+    entry["detection"] = (f"ksbcore prepare: sep, {options.detect_thresh} sigma of the matched-filter S/N map through "
+                          f"a Gaussian of sigma {options.detect_kernel_sigma_px} px{wide}, "
+                          f"{options.detect_minarea} px, deblended; area at the 1.5 sigma isophote")
     return entry, len(cat)
 
 

@@ -17,7 +17,7 @@ from ..io import load_dataset, read_catalogue
 from ..wfpc2 import VIGNETTED_EDGE_PX
 from .prepare import REJECT_BITS
 
-__all__ = ["match_to_truth", "selection_scores", "MATCH_RADIUS_PX"]
+__all__ = ["match_to_truth", "selection_scores", "selection_losses", "loss_table_lines", "LOSS_CAUSES", "MATCH_RADIUS_PX"]
 
 #: Largest detection-input distance of a match, px: that of
 #: :func:`ksbcore.simulate.fields.match_detections`, which made the sample
@@ -163,3 +163,118 @@ def selection_scores(simulation, prepared, stars_table=None, dprime_min=1.0, mag
             "n_curated_scored": out.get("curated", 0),
             "completeness_measurable": ratio(out.get("measurable_found", 0), out.get("measurable", 0)),
             "n_measurable": out.get("measurable", 0)}
+
+
+#: Why a scored galaxy is not in the galaxy catalogue, in the order a
+#: detection's reasons are attributed (its first reason is its cause), then
+#: the reasons without a detection of its own.
+LOSS_CAUSES = (
+    ("kept", None),
+    ("classified a star", None),
+    ("classified an artefact", None),
+    ("stamp crosses the chip edge (CHIP_EDGE)", F.CHIP_EDGE),
+    ("vignetted strip (VIGNETTED)", F.VIGNETTED),
+    ("bad pixel in the core (DQ_BAD_PIXEL)", F.DQ_BAD_PIXEL),
+    ("saturated-star halo, bleed column, spikes", F.SATURATED | F.NEAR_SATURATED_STAR | F.BLEED_COLUMN
+     | F.DIFFRACTION_SPIKE),
+    ("cosmic ray at the core (COSMIC_RAY)", F.COSMIC_RAY),
+    ("fainter than the magnitude limit (FAINT)", F.FAINT),
+    ("blended: inside a neighbour's detection (deblending)", None),
+    ("detected 2.5-5 px away (matching)", None),
+    ("not detected", None),
+)
+
+
+def selection_losses(simulation, prepared, dprime_min=1.0, mag_max=25.0, margin_px=20):
+    """Where the scored galaxies of :func:`selection_scores` (the
+    ``completeness_unmasked`` sample) are lost, one cause each.
+
+    A galaxy matched by a detection (:func:`match_to_truth`) is kept, or lost
+    to the first of :data:`LOSS_CAUSES` its detection carries; one that no
+    detection matches is "blended" when it lies within 3 isophotal radii
+    (sep's ``a, b, theta``) of a detection matched to another input, "detected
+    2.5-5 px away" when an unmatched detection is that close, else "not
+    detected".
+
+    Returns
+    -------
+    dict
+        ``n`` (scored galaxies), ``first`` (cause -> galaxies), ``alone``
+        (cause -> galaxies lost to that cause only: what removing it alone
+        would gain).
+    """
+    truth = read_catalogue(f"{simulation}/truth/objects.ecsv", required=("x", "y", "chip", "target", "kind"))
+    ds = load_dataset(prepared)
+    first = {name: 0 for name, _ in LOSS_CAUSES}
+    alone = {name: 0 for name, _ in LOSS_CAUSES}
+    n = 0
+    for spec in ds.fields:
+        if spec.kind != "galaxies":
+            continue
+        det = read_catalogue(ds.path / spec.meta["detections"], required=("x", "y", "chip", "kind", "flags"))
+        tf = truth[np.asarray(truth["target"]).astype(str) == spec.name]
+        images = spec.read_images()
+        for chip in sorted(set(np.asarray(det["chip"]).tolist())):
+            dc, tc = det[np.asarray(det["chip"]) == chip], tf[np.asarray(tf["chip"]) == chip]
+            ny, nx = images[chip].data.shape if chip in images else (800, 800)
+            x, y = np.asarray(tc["x"], float), np.asarray(tc["y"], float)
+            with np.errstate(invalid="ignore"):
+                scored = (np.asarray(tc["kind"]).astype(str) == "galaxy") \
+                    & (np.asarray(tc["dprime_true"], float) > dprime_min) & (np.asarray(tc["mag"], float) < mag_max) \
+                    & (x >= max(VIGNETTED_EDGE_PX, margin_px)) & (y >= max(VIGNETTED_EDGE_PX, margin_px)) \
+                    & (x < nx - margin_px) & (y < ny - margin_px)
+            kind = np.asarray(dc["kind"]).astype(str)
+            flags = np.asarray(dc["flags"], np.int64)
+            kept = (kind == "galaxy") & ((flags & _GALAXY_REJECT) == 0)
+            idx = match_to_truth(dc["x"], dc["y"], tc)
+            dx, dy = np.asarray(dc["x"], float), np.asarray(dc["y"], float)
+            for i in np.flatnonzero(scored):
+                n += 1
+                owned = np.flatnonzero(idx == i)
+                if owned.size and kept[owned].any():
+                    first["kept"] += 1
+                    continue
+                if owned.size:
+                    k = owned[np.argmax(np.asarray(dc["flux"], float)[owned])] if "flux" in dc.colnames else owned[0]
+                    causes = [name for name, bit in LOSS_CAUSES[1:9]
+                              if (name == "classified a star" and kind[k] == "star")
+                              or (name == "classified an artefact" and kind[k] == "artefact")
+                              or (bit is not None and flags[k] & bit)]
+                    if causes:
+                        first[causes[0]] += 1
+                        if len(causes) == 1:
+                            alone[causes[0]] += 1
+                    continue
+                first[_undetected_cause(x[i], y[i], dx, dy, dc, idx)] += 1
+    return {"n": n, "first": first, "alone": alone}
+
+
+def _undetected_cause(x, y, dx, dy, dc, idx):
+    ux, uy = x - dx, y - dy
+    d = np.hypot(ux, uy)
+    if d.size and d.min() < 5.0 and idx[np.argmin(d)] < 0:
+        return "detected 2.5-5 px away (matching)"
+    if d.size and {"a", "b", "theta"} <= set(dc.colnames):
+        c, s = np.cos(np.asarray(dc["theta"], float)), np.sin(np.asarray(dc["theta"], float))
+        r2 = ((ux * c + uy * s) / np.asarray(dc["a"], float)) ** 2 \
+            + ((-ux * s + uy * c) / np.asarray(dc["b"], float)) ** 2
+        if np.any(r2 < 9.0):
+            return "blended: inside a neighbour's detection (deblending)"
+    return "not detected"
+
+
+def loss_table_lines(losses):
+    """The loss table of :func:`selection_losses` as text lines."""
+    n = losses["n"]
+    lines = [f"  {'of ' + str(n) + ' scored galaxies':58s} {'first':>6s} {'share':>6s} {'alone':>6s}"]
+    for name, _ in LOSS_CAUSES:
+        count = losses["first"][name]
+        if count or name == "kept":
+            share = count / n if n else float("nan")
+            lone = "" if name == "kept" or name in _UNDETECTED else str(losses["alone"][name])
+            lines.append(f"  {name:58s} {count:6d} {share:6.3f} {lone:>6s}")
+    return lines
+
+
+_UNDETECTED = {"blended: inside a neighbour's detection (deblending)", "detected 2.5-5 px away (matching)",
+               "not detected"}
