@@ -30,7 +30,7 @@ PSF-matched filter makes up for.
 
 import numpy as np
 from astropy.table import Table
-from scipy.ndimage import convolve
+from scipy.ndimage import convolve, convolve1d
 
 from ..errors import KsbcoreError
 
@@ -268,10 +268,22 @@ def snr_map(image, weight, kernel):
     ndarray
         0 where no weighted pixel is within the kernel.
     """
-    num = convolve(np.asarray(image, float) * weight, kernel, mode="constant")
-    den = convolve(weight, kernel ** 2, mode="constant")
+    num = _convolve(np.asarray(image, float) * weight, kernel)
+    den = _convolve(np.asarray(weight, float), kernel ** 2)
     with np.errstate(invalid="ignore", divide="ignore"):
         return np.where(den > 0, num / np.sqrt(den), 0.0)
+
+
+def _convolve(image, kernel):
+    """``image`` convolved with ``kernel`` (zero outside), as two 1-D passes
+    when the kernel is an outer product (a Gaussian: 2 x 13 instead of 13^2
+    operations a pixel for the 2 px kernel)."""
+    rows, columns = kernel.sum(axis=1), kernel.sum(axis=0)
+    total = kernel.sum()
+    if total != 0 and np.allclose(kernel, np.outer(rows, columns) / total, rtol=1e-10, atol=1e-15):
+        out = convolve1d(image, rows / total, axis=0, mode="constant")
+        return convolve1d(out, columns, axis=1, mode="constant")
+    return convolve(image, kernel, mode="constant")
 
 
 def isophotal_area(image, segmentation, noise, n, mask=None):

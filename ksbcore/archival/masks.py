@@ -47,9 +47,9 @@ def chip_mask(shape, bad=None, saturated=None, edge_px=3, vignetted_px=VIGNETTED
         them is one saturated star: its core and the bleed trail running from
         it along the columns (sep's deblending cuts a trail into several
         objects; each piece taken for a star put a halo and spikes on every
-        piece).  Its centre weights each pixel by the width of its row of the
-        region, so that the core, wider than the one- to three-column trail,
-        dominates.
+        piece).  Its centre weights each pixel by the square of the width of
+        its row of the region, so that the core, wider than the one- to
+        three-column trail, dominates.
     edge_px, vignetted_px : int
         Widths of the chip-edge and vignetted strips.
 
@@ -82,7 +82,7 @@ def chip_mask(shape, bad=None, saturated=None, edge_px=3, vignetted_px=VIGNETTED
         xs, ys = xx[sel], yy[sel]
         n = xs.size
         rows, width = np.unique(ys, return_counts=True)
-        w = width[np.searchsorted(rows, ys)].astype(float)
+        w = width[np.searchsorted(rows, ys)].astype(float) ** 2
         x0, y0 = float(np.sum(w * xs) / w.sum()), float(np.sum(w * ys) / w.sum())
         stars.append((x0, y0, n))
         _disc(mask, x0, y0, 4.0 + 1.5 * np.sqrt(n), F.NEAR_SATURATED_STAR)
