@@ -24,6 +24,7 @@ CORRECTION_FAILED = 1 << 9
 STAR_REJECTED = 1 << 10
 WEIGHT_TOO_LARGE = 1 << 11
 DECONVOLUTION_UNRESOLVED = 1 << 12
+MOMENT_BREAKDOWN = 1 << 13
 # Reasons ``ksbcore prepare`` gives for masking or rejecting a detection
 # (ksbcore.archival); high bits, so the chain's own list can grow below them.
 DQ_BAD_PIXEL = 1 << 20
@@ -56,6 +57,9 @@ FLAG_BITS = {
                          "not measured"),
     "DECONVOLUTION_UNRESOLVED": (DECONVOLUTION_UNRESOLVED, "exact PSF correction not exact here: weight out of "
                                  "the pixel band or stamp narrower than 15 omega_t (ksbcore.exact)"),
+    "MOMENT_BREAKDOWN": (MOMENT_BREAKDOWN, "too small against its PSF for the moment corrections: the isotropic "
+                         "correction amplifies the anisotropic one's residual beyond |Delta e| = 0.01 "
+                         "(ksbcore.resolution)"),
     "DQ_BAD_PIXEL": (DQ_BAD_PIXEL, "a pixel near the object is bad in the data-quality file or in every exposure"),
     "NO_CR_REJECTION": (NO_CR_REJECTION, "a single exposure: cosmic rays could not be rejected"),
     "SATURATED": (SATURATED, "the object has saturated pixels"),

@@ -30,14 +30,20 @@ Conventions: :mod:`ksbcore.conventions`.
 import numpy as np
 from astropy.table import Table
 
+from . import flags as F
 from .correct import correct_stages
 from .diagnostics import comb_model
 from .moments import measure_moments
 from .psf import correct_psf_distortion, psf_moments
+from .resolution import breakdown_explanation, table_breakdown
+from .shapes import component_shape_columns
+from .shear import shear
 from .vocabulary import Stage
 
-__all__ = ["what_if", "weighted_ellipticity"]
+__all__ = ["what_if", "weighted_ellipticity", "RING"]
 FLUX = 1.0e4  # counts of the rendered galaxy and star (noiseless)
+#: Orientations of the galaxy measured together (k 180 / RING degrees) for the shear estimate.
+RING = 4
 
 
 def _ellipticity(S):
@@ -75,9 +81,51 @@ def _render(S, half):
     return FLUX * np.exp(-0.5 * quad) / (2 * np.pi * np.sqrt(np.linalg.det(S)))
 
 
+def _rotate_spinor(e, angle):
+    """A spin-2 quantity ``(e1, e2)`` turned by the position angle ``angle`` (radians)."""
+    c, s = np.cos(2 * angle), np.sin(2 * angle)
+    return np.array([c * e[0] - s * e[1], s * e[0] + c * e[1]])
+
+
+def _render_row(covariances, half):
+    """Gaussians of the given covariances side by side, one ``(2 half + 1)``-px
+    stamp each (``12 sigma`` apart: no light crosses between them)."""
+    return np.hstack([_render(C, half) for C in covariances])
+
+
+def _exact_spinors(C_lensed, omega_g):
+    """``e, lambda, mu`` of the exact ``omega_g``-weighted moments of Gaussians of
+    covariance ``C_lensed`` (closed form: the weighted Gaussian has covariance
+    ``S = (C^-1 + omega_g^-2 I)^-1`` and fourth moments ``3 S_(ij S_kl)``)."""
+    S = np.linalg.inv(np.linalg.inv(C_lensed) + np.eye(2) / omega_g[:, None, None] ** 2)
+    s11, s12, s22 = S[:, 0, 0], S[:, 0, 1], S[:, 1, 1]
+    j4 = (3 * s11**2, 3 * s11 * s12, s11 * s22 + 2 * s12**2, 3 * s12 * s22, 3 * s22**2)
+    return component_shape_columns((s11, s12, s22), j4, omega_g)
+
+
+def _shear_rows(corrected, exact, gamma):
+    """The shear estimates of :func:`what_if` (eq:epsilon_gamma, eq:gamma_epsilon)."""
+    estimates = (("this galaxy", shear(corrected[:1])),
+                 (f"ring of {RING}", shear(corrected)),
+                 (f"ring of {RING}, exact moments", shear(exact)))
+    rows = []
+    for name, est in estimates:
+        g1, g2 = est["gamma1"], est["gamma2"]
+        rows.append((name, est["G"], g1, g2, gamma[0], gamma[1], g1 - gamma[0], g2 - gamma[1]))
+    return Table(rows=rows, names=("estimate", "G", "gamma1", "gamma2", "gamma1_input", "gamma2_input",
+                                   "gamma1_error", "gamma2_error"))
+
+
 def what_if(d, e_gal=(0.0, 0.0), g=0.9, e_psf=(0.05, 0.0), gamma=(0.05, 0.0), *, phi=None,
             omega_star=2.0, omega_min=2.0, method="improved"):
     """Render, measure and correct one Gaussian galaxy; compare with closed forms.
+
+    The galaxy is measured with the ``RING - 1`` copies of itself turned by
+    ``k 180 / RING`` degrees (a ring: their intrinsic ellipticities average
+    to zero), all in one image and one batched measurement, so that the shear
+    can be estimated as the paper does, ``gamma = <e> / G`` (eq:gamma_epsilon
+    with the susceptibility ``G`` of eq:epsilon_gamma), free of this
+    galaxy's own shape.
 
     Parameters
     ----------
@@ -109,56 +157,81 @@ def what_if(d, e_gal=(0.0, 0.0), g=0.9, e_psf=(0.05, 0.0), gamma=(0.05, 0.0), *,
         ``image`` (the rendered galaxy, ``image[y, x]``, counts), ``star``
         (the rendered star), ``omega`` (pixels), ``dprime`` (observed
         unweighted radius, pixels), ``psf`` (the camera-corrected PSF
-        moments table of the star), and ``stages``: a Table with one row per
-        stage (``stage`` in "raw", "d", "d,a", "d,a,i"), columns ``e1, e2``
-        (measured), ``e1_ideal, e2_ideal``, ``e1_comb, e2_comb`` (see the
-        module docstring), ``omega_g`` (pixels) and ``flags``.
+        moments table of the star), ``omega_g`` (pixels);
+        ``stages``: a Table with one row per stage (``stage`` in "raw", "d",
+        "d,a", "d,a,i"), columns ``e1, e2`` (measured), ``e1_ideal,
+        e2_ideal``, ``e1_comb, e2_comb`` (see the module docstring),
+        ``omega_g`` (pixels) and ``flags`` (the last stage's carries
+        ``MOMENT_BREAKDOWN`` where :mod:`ksbcore.resolution` says so);
+        ``resolution`` (``R``), ``predicted_error`` (the error on ``e`` the
+        chain is expected to leave), ``breakdown`` (bool: that error exceeds
+        the tolerance) and ``explanation`` (one sentence) of
+        :mod:`ksbcore.resolution`;
+        ``shear``: a Table with rows ``this galaxy`` (its ``e / G``, which
+        holds its intrinsic shape), ``ring of 4`` (``<e> / <G>`` of the
+        ring: the chain's estimate of the input shear) and ``ring of 4, exact
+        moments`` (the same estimator on the exact weighted moments: what
+        the estimator gives when every correction is perfect), columns
+        ``estimate, G, gamma1, gamma2, gamma1_input, gamma2_input,
+        gamma1_error, gamma2_error`` (estimate minus input).
     """
     A = np.eye(2) + (np.zeros((2, 2)) if phi is None else np.asarray(phi, float))
     L = np.array([[1 + gamma[0], gamma[1]], [gamma[1], 1 - gamma[0]]], float)
-    C_lensed = L @ _covariance(d, *e_gal) @ L.T
+    turns = np.pi * np.arange(RING) / RING
+    C_lensed = np.array([L @ _covariance(d, *_rotate_spinor(e_gal, t)) @ L.T for t in turns])
     P = _covariance(g, *e_psf)
     C_seen = C_lensed + P
     C_obs = A @ C_seen @ A.T
     P_obs = A @ P @ A.T
-    dprime = float(np.sqrt(0.5 * np.trace(C_obs)))
-    omega = max(float(omega_min), dprime)
+    dprime = np.sqrt(0.5 * np.trace(C_obs, axis1=1, axis2=2))
+    omega = np.maximum(float(omega_min), dprime)
 
-    half = int(np.ceil(6 * max(omega, np.sqrt(np.linalg.eigvalsh(C_obs).max()))))
-    image = _render(C_obs, half)
+    half = int(np.ceil(6 * max(omega.max(), np.sqrt(np.linalg.eigvalsh(C_obs).max()))))
+    images = _render_row(C_obs, half)
     star_half = int(np.ceil(6 * max(omega_star, np.sqrt(np.linalg.eigvalsh(P_obs).max()))))
     star = _render(P_obs, star_half)
 
     star_moments = measure_moments(star, [star_half], [star_half], omega_star)
     psf = psf_moments(star_moments, omega_star, method=method)
-    phi_rows = None if phi is None else np.asarray(phi, float)[None]
+    phi_rows = None if phi is None else np.repeat(np.asarray(phi, float)[None], RING, axis=0)
     if phi_rows is not None:
-        psf = correct_psf_distortion(psf, phi_rows)
-    galaxy = measure_moments(image, [half], [half], omega)
-    stages = correct_stages(galaxy, psf, phi=phi_rows, stages="dai", method=method)
+        psf = correct_psf_distortion(psf, phi_rows[:1])
+    centres = half + (2 * half + 1) * np.arange(RING)
+    galaxies = measure_moments(images, centres, np.full(RING, half), omega)
+    stages = correct_stages(galaxies, psf[np.zeros(RING, int)], phi=phi_rows, stages="dai", method=method)
+    final = stages["dai"]
+    omega_g = np.asarray(final["omega_g"], float)
+    exact = Table(_exact_spinors(C_lensed, omega_g))
+    exact["flags"] = np.zeros(RING, int)
+    shear_table = _shear_rows(final, exact, gamma)
+
+    R, predicted, bits = (float(v[0]) for v in table_breakdown(final[:1]))
+    broken = bits != 0
 
     g2 = 0.5 * np.trace(P)
-    omega_g = float(np.asarray(stages["dai"]["omega_g"])[0])
-    ideal = {"raw": weighted_ellipticity(C_obs, omega), "d": weighted_ellipticity(C_seen, omega),
-             "da": weighted_ellipticity(C_lensed + g2 * np.eye(2), omega),
-             "dai": weighted_ellipticity(C_lensed, omega_g)}
+    ideal = {"raw": weighted_ellipticity(C_obs[0], omega[0]), "d": weighted_ellipticity(C_seen[0], omega[0]),
+             "da": weighted_ellipticity(C_lensed[0] + g2 * np.eye(2), omega[0]),
+             "dai": weighted_ellipticity(C_lensed[0], omega_g[0])}
     # eq:comb: e' = [1 - (g/d')^2] 2 gamma + (g/d')^2 e*, with 2 gamma -> e_L (+ e^phi for the
     # camera) and e* the observed star (PSF + camera); each stage removes one term.
-    e_lensed = np.array(_ellipticity(C_lensed))
+    e_lensed = np.array(_ellipticity(C_lensed[0]))
     e_phi = np.array(_ellipticity(A @ A.T))
     e_p = np.array(_ellipticity(P))
     g_model = np.sqrt(g2)
-    comb = {"raw": comb_model(dprime, g_model, e_p + e_phi, 0.5 * (e_lensed + e_phi)),
-            "d": comb_model(dprime, g_model, e_p, 0.5 * e_lensed),
-            "da": comb_model(dprime, g_model, 0.0, 0.5 * e_lensed),
+    comb = {"raw": comb_model(dprime[0], g_model, e_p + e_phi, 0.5 * (e_lensed + e_phi)),
+            "d": comb_model(dprime[0], g_model, e_p, 0.5 * e_lensed),
+            "da": comb_model(dprime[0], g_model, 0.0, 0.5 * e_lensed),
             "dai": e_lensed}
     rows = []
     for stage in Stage:
         key = stage.key
         tab = stages[key]
+        flags = int(tab["flags"][0]) | (F.MOMENT_BREAKDOWN if broken and stage is Stage.DAI else 0)
         rows.append((stage.title, float(tab["e1"][0]), float(tab["e2"][0]), *map(float, ideal[key]),
-                     *map(float, comb[key]), float(tab["omega_g"][0]), int(tab["flags"][0])))
+                     *map(float, comb[key]), float(tab["omega_g"][0]), flags))
     table = Table(rows=rows, names=("stage", "e1", "e2", "e1_ideal", "e2_ideal", "e1_comb", "e2_comb",
                                     "omega_g", "flags"))
-    return {"image": image, "star": star, "omega": omega, "dprime": dprime, "psf": psf, "stages": table,
-            "omega_g": omega_g}
+    return {"image": images[:, :2 * half + 1], "star": star, "omega": float(omega[0]),
+            "dprime": float(dprime[0]), "psf": psf, "stages": table, "omega_g": float(omega_g[0]),
+            "resolution": R, "predicted_error": predicted, "breakdown": broken,
+            "explanation": breakdown_explanation(R, predicted), "shear": shear_table}
