@@ -25,16 +25,20 @@ errors are left in ``J'``, and both come out amplified by ``1/R - 1``:
   ``|e|`` the corrected ellipticity).  For a round Gaussian PSF stage ``a``
   does nothing and stage ``i`` is exact, so the chain stays right down to
   ``R`` of 0.005: ``R`` alone does not say where the chain fails;
-- the PSF radius measured from a star sampled at pixel centres is too small by
-  the fraction ``b(g) = B0 exp(-B1 g^2)`` (``g`` in pixels: 2% at 0.6 px,
-  5e-4 at 0.8 px, 5e-5 at 0.9 px), which moves ``R`` by ``2 (1 - R) b`` and
-  ``e`` by ``2 |e| b (1/R - 1)``.
+- the PSF measured from a star sampled at pixel centres: its radius comes out
+  too small by the fraction ``b(g) = B0 exp(-B1 g^2)`` (``g`` in pixels: 2% at
+  0.6 px, 5e-4 at 0.8 px, 5e-5 at 0.9 px), which moves ``R`` by
+  ``2 (1 - R) b`` and so ``e`` by ``2 |e| b (1/R - 1)``; and its ellipticity
+  ``|e^p|`` too large by ``6 b`` to ``15 b`` (relative) for g of 0.4 to 0.7 px,
+  where ``b`` matters (``C = 10``), which the anisotropic correction passes on
+  as ``C |e^p| b (1/R - 1)``.
 
 :func:`predicted_error` is the sum, and a galaxy is flagged
 ``MOMENT_BREAKDOWN`` where it exceeds :data:`TOLERANCE` (or ``R <= 0``: the PSF
-correction removed the whole size).  ``A0, A1`` are the smallest round
-values for which no galaxy of the grid with ``|Delta e| > TOLERANCE`` goes
-unflagged; ``B0, B1`` are a least-squares fit of ``ln b`` against ``g^2``;
+correction removed the whole size).  ``B0, B1`` are a least-squares fit of
+``ln b`` against ``g^2`` and ``C`` a round value of the measured ratio of the
+two biases (the star alone); ``A0, A1`` are round values for which no galaxy of the grid
+with ``|Delta e| > TOLERANCE`` goes unflagged;
 the study prints how well the flag separates the galaxies beyond the
 tolerance from those within it (and, for comparison, thresholds on ``R``
 alone).
@@ -50,16 +54,17 @@ import numpy as np
 
 from . import flags as fl
 
-__all__ = ["TOLERANCE", "A0", "A1", "B0", "B1", "resolution", "sampling_bias", "predicted_error",
+__all__ = ["TOLERANCE", "A0", "A1", "B0", "B1", "C", "resolution", "sampling_bias", "predicted_error",
            "breakdown_mask", "table_breakdown", "breakdown_explanation"]
 
 #: Error of the corrected ellipticity against the exact one, ``|Delta e|``,
 #: above which the moment chain is said to break down (dimensionless).
 TOLERANCE = 0.01
 #: The anisotropic residual's envelope ``|e^p|^2 (A0 + A1 |e|)`` (module docstring).
-A0, A1 = 0.04, 0.2
-#: The sampled PSF's relative radius bias ``B0 exp(-B1 g^2)``, ``g`` in pixels.
-B0, B1 = 2.48, 13.2
+A0, A1 = 0.03, 0.2
+#: The sampled PSF's relative radius bias ``B0 exp(-B1 g^2)``, ``g`` in pixels, and its
+#: relative ellipticity bias ``C`` times that.
+B0, B1, C = 2.48, 13.2, 10.0
 
 
 def _column(table, name):
@@ -115,7 +120,7 @@ def predicted_error(R, e_psf, e, g):
     ellipticity, an upper envelope of ``|Delta e|`` (module docstring).
 
     .. math::
-        \\left(\\frac1R - 1\\right) \\left[|e^p|^2 (A_0 + A_1 |e|) + 2 |e|\\, b(g)\\right]
+        \\left(\\frac1R - 1\\right) \\left[|e^p|^2 (A_0 + A_1 |e|) + (2 |e| + C |e^p|)\\, b(g)\\right]
 
     Parameters
     ----------
@@ -134,7 +139,7 @@ def predicted_error(R, e_psf, e, g):
     R, e_psf, e = (np.asarray(v, dtype=float) for v in (R, e_psf, e))
     with np.errstate(invalid="ignore", divide="ignore"):
         growth = 1.0 / R - 1.0
-        error = growth * (e_psf**2 * (A0 + A1 * e) + 2 * e * sampling_bias(g))
+        error = growth * (e_psf**2 * (A0 + A1 * e) + (2 * e + C * e_psf) * sampling_bias(g))
         return np.where(R <= 0, np.inf, error)
 
 

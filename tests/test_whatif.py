@@ -190,3 +190,12 @@ def test_the_ring_removes_the_galaxy_s_own_shape():
         assert abs(s["gamma1_error"][row]) < 3e-3 and abs(s["gamma2_error"][row]) < 3e-3, s
     # the chain against perfect corrections: well inside the regime they agree closely
     assert abs(s["gamma1"][1] - s["gamma1"][2]) < 1e-3 and abs(s["gamma2"][1] - s["gamma2"][2]) < 1e-3
+
+
+def test_an_undersampled_psf_is_flagged():
+    # A star of g = 0.6 px sampled at pixel centres: its measured radius is 2% small and its
+    # ellipticity 20% large, and the corrections pass that on; at g = 0.9 px the same galaxy is fine.
+    coarse = what_if(0.6, (0.0, 0.0), 0.6, (0.2, 0.0), (0.05, 0.0))
+    assert _delta_e(coarse) > TOLERANCE and coarse["breakdown"], (_delta_e(coarse), coarse["explanation"])
+    fine = what_if(0.9, (0.0, 0.0), 0.9, (0.2, 0.0), (0.05, 0.0))
+    assert _delta_e(fine) < TOLERANCE and not fine["breakdown"], (_delta_e(fine), fine["explanation"])

@@ -7,7 +7,7 @@ Elliptical Gaussian galaxies, lensed by gamma = (0.05, 0), in elliptical
 Gaussian PSFs, rendered at pixel centres without noise and corrected by the
 improved moment chain (:func:`ksbcore.whatif.what_if`, the teaching view's
 galaxy), over PSF size g (px), galaxy size d / g, galaxy ellipticity |e| and
-position angle (0, 45, 90 deg from the PSF's major axis), PSF ellipticity
+position angle (0, 45, 90 deg from the PSF's major axis; 2700 galaxies, some 10 minutes), PSF ellipticity
 |e^p|.  For each: ``|Delta e|``, the error of the corrected ellipticity
 against the closed form (``e_true`` of section "validity": the exact
 ``omega_g``-weighted ellipticity), the resolution ``R``, the error
@@ -15,11 +15,12 @@ against the closed form (``e_true`` of section "validity": the exact
 flagged ``MOMENT_BREAKDOWN``, and the error of the ring-of-4 shear estimate
 ``<e>/G`` (eq:gamma_epsilon) against the input shear.
 
-Prints the fit of the sampled PSF's radius bias ``b(g)`` (the star alone),
+Prints the fit of the sampled PSF's radius bias ``b(g)`` and its ellipticity
+bias in units of ``b`` (the star alone),
 then, for the tolerance ``|Delta e| > ksbcore.resolution.TOLERANCE``, how well
 the flag separates the galaxies beyond it from those within it (flagged and
 beyond / flagged and within / missed / passed), the same for a scan of the
-envelope constants ``A0, A1``, for thresholds on ``X = |e^p|^2 (1/R - 1)``
+constants ``A0, A1, C``, for thresholds on ``X = |e^p|^2 (1/R - 1)``
 alone and on ``R`` alone; writes every galaxy to ``results/breakdown.ecsv``
 with those tables in its metadata.
 
@@ -45,8 +46,8 @@ GAMMA = (0.05, 0.0)
 def grid(quick):
     if quick:
         return (0.7, 0.9, 3.0), (0.1, 0.3, 1.0, 2.0), (0.0, 0.4, 0.8), (0.0, 0.1), (0.0, 45.0)
-    return ((0.6, 0.7, 0.8, 0.9, 1.5, 3.0), (0.1, 0.2, 0.3, 0.5, 0.7, 1.0, 1.5, 2.0, 3.0, 5.0),
-            (0.0, 0.2, 0.4, 0.6, 0.8), (0.0, 0.05, 0.1, 0.2, 0.3), (0.0, 45.0, 90.0))
+    return ((0.6, 0.7, 0.8, 0.9, 1.5, 3.0), (0.1, 0.2, 0.3, 0.5, 0.7, 1.0, 1.5, 2.0, 3.0),
+            (0.0, 0.3, 0.6, 0.8), (0.0, 0.05, 0.1, 0.2, 0.3), (0.0, 45.0, 90.0))
 
 
 def run(quick):
@@ -85,12 +86,15 @@ def show(name, rows):
 
 
 def sampling_fit():
-    """The star's measured radius against the true one: ``b = 1 - g_measured / g``
-    and the least-squares line of ``ln b`` against ``g^2``."""
+    """The star's measured radius and ellipticity against the true ones: ``b = 1 -
+    g_measured / g`` (round star), the least-squares line of ``ln b`` against ``g^2``,
+    and the relative ellipticity bias ``|e^p|_measured / |e^p| - 1`` at ``|e^p| = 0.1``
+    in units of ``b``."""
     gs = np.round(np.arange(0.4, 1.01, 0.05), 2)
     b = np.array([1 - float(what_if(g, (0.0, 0.0), g, (0.0, 0.0), (0.0, 0.0))["psf"]["g"][0]) / g for g in gs])
     slope, intercept = np.polyfit(gs**2, np.log(b), 1)
-    return gs, b, float(np.exp(intercept)), float(-slope)
+    be = np.array([float(what_if(g, (0.0, 0.0), g, (0.1, 0.0), (0.0, 0.0))["psf"]["e1"][0]) / 0.1 - 1 for g in gs])
+    return gs, b, float(np.exp(intercept)), float(-slope), be
 
 
 def sample_data():
@@ -131,12 +135,15 @@ def main():
     if args.sample_data:
         sample_data()
         return
-    gs, b, b0, b1 = sampling_fit()
+    gs, b, b0, b1, be = sampling_fit()
     print(f"PSF radius bias of a star sampled at pixel centres, b = 1 - g_measured / g: fit "
-          f"b = {b0:.3g} exp(-{b1:.3g} g^2) (ksbcore.resolution: B0 = {res.B0}, B1 = {res.B1})")
-    print("  g    " + " ".join(f"{v:>8.2f}" for v in gs))
-    print("  b    " + " ".join(f"{v:8.1e}" for v in b))
-    print("  fit  " + " ".join(f"{v:8.1e}" for v in res.sampling_bias(gs)))
+          f"b = {b0:.3g} exp(-{b1:.3g} g^2) (ksbcore.resolution: B0 = {res.B0}, B1 = {res.B1}); "
+          f"its |e^p| comes out too large by {(be / b)[gs <= 0.7].min():.1f} b to {(be / b)[gs <= 0.7].max():.1f} b "
+          f"for g <= 0.7 px (ksbcore.resolution: C = {res.C})")
+    print("  g        " + " ".join(f"{v:>8.2f}" for v in gs))
+    print("  b        " + " ".join(f"{v:8.1e}" for v in b))
+    print("  fit      " + " ".join(f"{v:8.1e}" for v in res.sampling_bias(gs)))
+    print("  e bias/b " + " ".join(f"{v:8.2f}" for v in be / b))
 
     rows = run(args.quick)
     col = {k: np.array([r[k] for r in rows]) for k in rows[0]}
@@ -151,15 +158,15 @@ def main():
           f"median {np.median(de[flagged & ~beyond]) if (flagged & ~beyond).any() else np.nan:.4f}")
     ep, e, g = col["e_psf"], col["e_corrected"], col["g_star"]  # what the flag sees
     scan = []
-    for a0, a1 in itertools.product((0.02, 0.03, 0.04, 0.05), (0.1, 0.2, 0.3)):
+    for a0, a1, c in itertools.product((0.02, 0.03, 0.04), (0.1, 0.2, 0.3), (0.0, 5.0, 10.0)):
         growth = 1 / R - 1
-        pred = growth * (ep**2 * (a0 + a1 * e) + 2 * e * res.sampling_bias(g))
+        pred = growth * (ep**2 * (a0 + a1 * e) + (2 * e + c * ep) * res.sampling_bias(g))
         f = pred > res.TOLERANCE
-        scan.append((a0, a1, int((f & beyond).sum()), int((f & ~beyond).sum()), int((~f & beyond).sum()),
+        scan.append((a0, a1, c, int((f & beyond).sum()), int((f & ~beyond).sum()), int((~f & beyond).sum()),
                      int((~f & ~beyond).sum())))
-    print("\n  A0    A1  flagged&beyond  flagged&within  missed  passed")
-    for a0, a1, fb, fw, miss, ok in scan:
-        print(f"{a0:4.2f}  {a1:4.2f}  {fb:>14d}  {fw:>14d}  {miss:>6d}  {ok:>6d}")
+    print("\n  A0    A1     C  flagged&beyond  flagged&within  missed  passed")
+    for a0, a1, c, fb, fw, miss, ok in scan:
+        print(f"{a0:4.2f}  {a1:4.2f}  {c:4.1f}  {fb:>14d}  {fw:>14d}  {miss:>6d}  {ok:>6d}")
     X = ep**2 * (1 / R - 1)
     by_x = separation(X, beyond, True, (0.02, 0.05, 0.1, 0.2, 0.5))
     by_r = separation(R, beyond, False, (0.02, 0.05, 0.1, 0.2, 0.3))
@@ -175,10 +182,11 @@ def main():
         sel = g0 & (col["d_over_g"] == q)
         print(f"{q:5.1f}  " + " ".join(f"{de[sel & (ep == v)].max():8.4f}" for v in eps))
     write("breakdown" + ("_quick" if args.quick else ""), rows, tolerance=res.TOLERANCE, A0=res.A0, A1=res.A1,
-          B0=res.B0, B1=res.B1, sampling_fit=dict(g=gs.tolist(), b=b.tolist(), B0=b0, B1=b1),
+          B0=res.B0, B1=res.B1, C=res.C,
+          sampling_fit=dict(g=gs.tolist(), b=b.tolist(), B0=b0, B1=b1, e_bias=be.tolist()),
           separation_by_A=[list(r) for r in scan], separation_by_X=[list(r) for r in by_x],
           separation_by_R=[list(r) for r in by_r],
-          separation_columns=["threshold(s)", "flagged_beyond", "flagged_within", "missed", "passed"],
+          separation_columns=["threshold(s) (A0, A1, C for separation_by_A)", "flagged_beyond", "flagged_within", "missed", "passed"],
           gamma=list(GAMMA))
 
 
