@@ -326,7 +326,7 @@ def _sharpness(data, xpeak, ypeak):
 
 
 def _empty():
-    return Table(names=("x", "y", "area", "npix", "flux", "flux_err", "snr", "mag", "r50", "peak", "sharp", "xpeak", "ypeak",
-                        "a", "b", "theta", "sep_flag"),
+    return Table(names=("x", "y", "area", "npix", "flux", "flux_err", "snr", "mag", "r50", "peak", "sharp", "xpeak",
+                        "ypeak", "a", "b", "theta", "sep_flag"),
                  dtype=(float, float, int, int, float, float, float, float, float, float, float, int, int, float, float,
                         float, int))

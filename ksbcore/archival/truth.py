@@ -17,7 +17,8 @@ from ..io import load_dataset, read_catalogue
 from ..wfpc2 import VIGNETTED_EDGE_PX
 from .prepare import REJECT_BITS
 
-__all__ = ["match_to_truth", "selection_scores", "selection_losses", "loss_table_lines", "LOSS_CAUSES", "MATCH_RADIUS_PX"]
+__all__ = ["match_to_truth", "selection_scores", "selection_losses", "loss_table_lines", "LOSS_CAUSES",
+           "MATCH_RADIUS_PX"]
 
 #: Largest detection-input distance of a match, px: that of
 #: :func:`ksbcore.simulate.fields.match_detections`, which made the sample
