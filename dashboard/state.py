@@ -102,6 +102,9 @@ class DashboardState(param.Parameterized):
                                       "fitted PSF moments there (the method is exact for it).")
     view = param.Selector(default=VIEWS[0], objects=list(VIEWS), label="View",
                           doc="The tab on show (kept in the URL).")
+    # --- the story: the paper step by step ---------------------------------------------
+    story_step = param.Integer(default=1, bounds=(1, 6), label="Story step",
+                               doc="Which screen of the paper's story the Story tab shows (1 to 6).")
     # --- teaching: what-if ----------------------------------------------------------
     wi_d = param.Number(default=1.5, bounds=(0.3, 5.0), step=0.1, label="Galaxy size d (px)",
                         doc="Intrinsic unweighted radius d of the what-if galaxy (eq:d_def), pixels.")

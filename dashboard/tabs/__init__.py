@@ -40,7 +40,7 @@ every registered tab (it builds, its pieces and controls exist, its figures
 pass Bokeh's validation) and ``tests/test_dashboard_browser.py`` renders them.
 """
 
-from . import corrections, distortion, galaxies, profiles, psf, psf_qa, shear, table, teaching, validity
+from . import corrections, distortion, galaxies, profiles, psf, psf_qa, shear, story, table, teaching, validity
 from .base import PIECES, Context, Tab
 
 __all__ = ["TABS", "Tab", "Context", "PIECES", "names", "get", "pieces_of"]
@@ -57,6 +57,7 @@ TABS = (
     validity.TAB,
     shear.TAB,
     teaching.TAB,
+    story.TAB,
 )
 
 _BY_NAME = {tab.name: tab for tab in TABS}

@@ -27,6 +27,31 @@ def what_if(context, d, e1, e2, g, pe1, pe2, gamma1, gamma2, camera, omega_star,
     return context.latest("whatif", (d, e1, e2, g, pe1, pe2, gamma1, gamma2, camera, omega_star, method), make)
 
 
+def shear_summary(out):
+    """The what-if galaxy's final shear estimate against the input, in words (Markdown)."""
+    alone, ring, exact = out["shear"]
+    ring_name = ring["estimate"]
+    return (f"**Final shear estimate** γ = ⟨e⟩ / G (eq:gamma_epsilon; G, the shear susceptibility of "
+            f"eq:epsilon_gamma, is {ring['G']:.3f}), from this galaxy and the same galaxy turned through a "
+            f"{ring_name} (their intrinsic shapes average out): "
+            f"**γ = ({ring['gamma1']:+.4f}, {ring['gamma2']:+.4f})** against the input "
+            f"({ring['gamma1_input']:+.4f}, {ring['gamma2_input']:+.4f}): error "
+            f"({ring['gamma1_error']:+.4f}, {ring['gamma2_error']:+.4f}). "
+            f"With perfect corrections (the exact moments) the same estimator gives "
+            f"({exact['gamma1']:+.4f}, {exact['gamma2']:+.4f}): the rest of the error is the estimator's, first "
+            f"order in the shear. This galaxy alone gives e / G = ({alone['gamma1']:+.4f}, {alone['gamma2']:+.4f}), "
+            f"which holds its own intrinsic shape: one galaxy does not measure a shear.")
+
+
+def breakdown_alert(out):
+    """The breakdown flag (``MOMENT_BREAKDOWN``, :mod:`ksbcore.resolution`) in words: a warning
+    where the moment corrections break down, a note that they hold otherwise."""
+    kind = "danger" if out["breakdown"] else "success"
+    head = "MOMENT_BREAKDOWN: " if out["breakdown"] else ""
+    return pn.pane.Alert(f"{head}{out['explanation']} (resolution R = {out['resolution']:.3f})",
+                         alert_type=kind, sizing_mode="stretch_width", css_classes=["whatif-breakdown"])
+
+
 def build(context):
     f = context.feed
 
@@ -50,6 +75,10 @@ def build(context):
     def stages(**values):
         return plots.whatif_stages(what_if(context, **values)["stages"], name="whatif_stages",
                                    title="e per stage: measured, exact, eq:comb")
+    summary = pn.Column(pn.bind(lambda **v: breakdown_alert(what_if(context, **v)), **bound),
+                        pn.bind(lambda **v: markdown(shear_summary(what_if(context, **v)),
+                                                     css_classes=["whatif-shear"]), **bound),
+                        sizing_mode="stretch_width")
     numbers = pn.widgets.Tabulator(pn.bind(lambda **v: what_if(context, **v)["stages"].to_pandas().round(5), **bound),
                                    disabled=True, show_index=False, sizing_mode="stretch_width")
     return pn.Column(
@@ -60,7 +89,7 @@ def build(context):
                  "*Exact*: the weighted ellipticity the stage should leave (closed form for Gaussians); "
                  "*eq:comb*: the paper's simplified unweighted model. The stages are the moment chain's "
                  "(with the exact method, the improved chain's)."),
-        pn.Row(controls, pn.Column(dmap(image, **bound), dmap(stages, **bound))), numbers)
+        pn.Row(controls, pn.Column(dmap(image, **bound), dmap(stages, **bound))), summary, numbers)
 
 
 TAB = Tab(name="teaching", title="Teaching", build=build, pieces=(),
