@@ -28,6 +28,7 @@ TAB_FIGURES = {
     "Validity (fig:errors)": ["errors_a", "errors_b", "errors_c"],
     "Recovered shear": ["shear"],
     "Teaching": ["whatif_image", "whatif_stages"],
+    "Story": ["story_wf_shear"],
 }
 
 

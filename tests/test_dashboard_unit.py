@@ -638,3 +638,61 @@ def test_every_registered_tab_is_built_with_its_title_and_only_its_pieces(dash):
         for piece, attribute in tabs.pieces_of(tab.name).items():
             assert getattr(feed, piece) is getattr(dash.result, attribute), (tab.name, piece)
     dash.state.view = "distortion"
+
+
+# --- teaching: the what-if galaxy's shear and breakdown; the story -----------------------------
+
+def page_texts(dash):
+    return [str(m.text) for m in dash.root.references() if isinstance(getattr(m, "text", None), str)]
+
+
+def test_the_teaching_tab_says_where_the_moment_corrections_break_down(dash):
+    dash.state.view = "teaching"
+    dash.state.param.update(wi_d=0.3, wi_g=3.0, wi_e1=0.4, wi_camera=True)
+    broken = [t for t in page_texts(dash) if "MOMENT_BREAKDOWN" in t]
+    assert len(broken) == 1 and "The moment corrections break down here" in broken[0], broken
+    out = teaching.what_if(dash.context("teaching"), 0.3, 0.4, 0.0, 3.0, dash.state.wi_pe1, dash.state.wi_pe2,
+                           dash.state.wi_gamma1, dash.state.wi_gamma2, True, dash.state.omega_star, dash.state.method)
+    ring = out["shear"][1]
+    summary = [t for t in page_texts(dash) if "Final shear estimate" in t]
+    assert len(summary) == 1 and f"γ = ({ring['gamma1']:+.4f}, {ring['gamma2']:+.4f})" in summary[0], summary
+    assert f"({ring['gamma1_error']:+.4f}, {ring['gamma2_error']:+.4f})" in summary[0]
+    dash.state.param.update(wi_d=2.0, wi_g=0.9)
+    texts = page_texts(dash)
+    assert not any("MOMENT_BREAKDOWN" in t for t in texts)
+    assert sum("Inside the moment chain&#x27;s regime" in t or "Inside the moment chain's regime" in t
+               for t in texts) == 1
+    dash.state.param.update(wi_d=1.5, wi_e1=0.0, wi_camera=False)
+
+
+def plotted_values(fig):
+    """The values a figure plots: whisker e1 (not the chip outlines), profile points, shear points."""
+    for data in (s.data for s in sources(fig)):
+        if "kind" in data:
+            return whisker_data(fig)["e1"]
+        if "err" in data and "v" in data:
+            return np.asarray(data["v"], float)
+        if "pointing" in data and "recovered" in data:
+            return np.asarray(data["recovered"], float)
+    return np.zeros(0)
+
+
+def test_the_story_shows_one_step_a_screen_with_its_figure_and_text(dash):
+    from dashboard.tabs import story
+
+    dash.state.view = "story"
+    for number, step in enumerate(story.STEPS, start=1):
+        dash.state.story_step = number
+        texts = page_texts(dash)
+        assert sum(f"Step {number} of {len(story.STEPS)}: {step.title}" in t for t in texts) == 1
+        assert sum(step.text[:40] in t for t in texts) == 1, step.title
+        if step.figure == "story_wf_shear":  # this fixture's link says distortion=none: a message instead
+            assert any("no distortion field to draw" in t for t in texts)
+            continue
+        if step.figure == "story_corr_e1r":  # the tiny data set has no small galaxies: a message, then large
+            assert any("No small galaxies pass the cuts" in t for t in texts) and dash.state.subsample == "small"
+            dash.state.subsample = "large"
+            assert not any("No large galaxies" in t for t in page_texts(dash))
+        values = plotted_values(figure(dash, step.figure))
+        assert np.isfinite(values).any() and np.nanmax(np.abs(values)) > 0, (step.figure, values)
+    dash.state.param.update(story_step=1, subsample="small")

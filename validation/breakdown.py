@@ -60,12 +60,12 @@ def run(quick):
         last = out["stages"][-1]
         de = float(np.hypot(last["e1"] - last["e1_ideal"], last["e2"] - last["e2_ideal"]))
         ring = out["shear"][1]
-        rows.append(dict(g=g, d_over_g=ratio, d=ratio * g, e=e, angle=angle, e_psf=ep, omega=out["omega"],
-                         e_corrected=float(np.hypot(last["e1"], last["e2"])),
-                         g_star=float(out["psf"]["g"][0]), R=out["resolution"],
-                         predicted=out["predicted_error"], de=de,
-                         dgamma1=float(ring["gamma1_error"]), dgamma2=float(ring["gamma2_error"]),
-                         flagged=out["breakdown"]))
+        values = dict(g=g, d_over_g=ratio, e=e, angle=angle, e_psf=ep, omega=out["omega"],
+                      e_corrected=float(np.hypot(last["e1"], last["e2"])), g_star=float(out["psf"]["g"][0]),
+                      R=out["resolution"], predicted=out["predicted_error"], de=de,
+                      dgamma1=float(ring["gamma1_error"]))
+        # four significant digits are plenty for these figures and keep the file small
+        rows.append({k: float(f"{v:.4g}") for k, v in values.items()} | {"flagged": out["breakdown"]})
     return rows
 
 

@@ -20,7 +20,7 @@ from .base import Tab
 from .corrections import curves as correction_curves
 from .galaxies import SUBSAMPLE, SUBSAMPLE_CONTROLS
 from .galaxies import curves as galaxy_curves
-from .helpers import KEY_PSF, KEY_SMALL, WHISKER_WIDTH, dmap, markdown, profile_pair, refs
+from .helpers import KEY_PSF, KEY_SMALL, WHISKER_WIDTH, dmap, markdown, profile_pair, refs, subsample_selector
 
 
 @dataclasses.dataclass(frozen=True)
@@ -97,7 +97,19 @@ def _corrections(context):
     def title(subsample, **values):
         return f"{subsample.capitalize()} galaxies at each correction stage (fig:correction_{subsample})"
     figure = profile_pair(draw, title, "story_corr", **refs(f, *SUBSAMPLE, "subsample"))[0]
-    return empty.instead(figure, empty.no_chip, chips=f.param.chips)
+
+    def message(chips, **values):
+        return empty.first(empty.no_chip(chips), no_galaxies(**values))
+    return pn.Column(subsample_selector(context), empty.instead(
+        figure, message, **refs(f, "chips", "galaxies", "subsample", "small_range", "large_min_figures", "e_max")))
+
+
+def no_galaxies(galaxies, subsample, small_range, large_min_figures, e_max):
+    """Message when the subsample shown has no galaxy (e.g. no small ones in a data set)."""
+    masks = views.galaxy_masks(galaxies, small_range=small_range, large_min=large_min_figures, e_max=e_max)
+    if masks[subsample].any():
+        return ""
+    return f"No {subsample} galaxies pass the cuts in this data set: choose the other subsample above."
 
 
 def _shear(context):
@@ -144,7 +156,7 @@ STEPS = (
          "(a: eq:jij_acorrection) and its isotropic part (i: eq:jij_icorrection), §4.2 and §5.2-5.4. The "
          "camera's correction makes the profile more tangential, the PSF's removes the tangential pattern, "
          "and the corrected profile is consistent with zero (§8.3, Figures 13 and 14 = "
-         "fig:correction_small, fig:correction_large). The sidebar's galaxy subsample chooses which.",
+         "fig:correction_small, fig:correction_large). The buttons above the figure choose the subsample.",
          "story_corr_e1r", _corrections),
     Step("The shear",
          "The shear is the mean corrected ellipticity divided by the shear susceptibility G "
@@ -158,11 +170,13 @@ STEPS = (
 def build(context):
     state, f = context.state, context.feed
     count = len(STEPS)
-    screens = {}  # a step's screen is built the first time it is shown, then kept (its figure stays live)
+    # a step's screen is built the first time it is shown and then kept, hidden while another
+    # is on show: its figure stays the same Bokeh model (re-adding a screen would draw a second)
+    screens = {}
     heading = pn.pane.Markdown("", sizing_mode="stretch_width", css_classes=["story-heading"])
-    previous = pn.widgets.Button(name="◀ Previous", button_type="primary", button_style="outline",
+    previous = pn.widgets.Button(label="◀ Previous", color="primary", variant="outline",
                                  css_classes=["story-previous"], width=140)
-    following = pn.widgets.Button(name="Next ▶", button_type="primary", css_classes=["story-next"], width=140)
+    following = pn.widgets.Button(label="Next ▶", color="primary", css_classes=["story-next"], width=140)
     body = pn.Column(sizing_mode="stretch_width")
 
     def show(number):
@@ -170,9 +184,11 @@ def build(context):
         if number not in screens:
             screens[number] = pn.Column(markdown(step.text, css_classes=["story-text"]), step.build(context),
                                         sizing_mode="stretch_width")
+            body.append(screens[number])
+        for shown, screen in screens.items():
+            screen.visible = shown == number
         heading.object = f"### Step {number} of {count}: {step.title}"
         previous.disabled, following.disabled = number == 1, number == count
-        body.objects = [screens[number]]
 
     previous.on_click(lambda event: setattr(state, "story_step", max(1, state.story_step - 1)))
     following.on_click(lambda event: setattr(state, "story_step", min(count, state.story_step + 1)))
