@@ -63,13 +63,11 @@ def _chip(n_gal, rng):
             charge_diffusion(psf_stamp.array))
 
 
-def _best(fn, repeat=3):
-    times = []
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        out = fn()
-        times.append(time.perf_counter() - t0)
-    return min(times), out
+def _timed(fn):
+    """(wall, CPU) seconds of one call, and its result."""
+    t0, c0 = time.perf_counter(), time.process_time()
+    out = fn()
+    return time.perf_counter() - t0, time.process_time() - c0, out
 
 
 def main():
@@ -77,10 +75,14 @@ def main():
 
     from ksbcore import build_psf_image, measure_deconvolved, measure_moments
     from ksbcore.epsf import PixelPSFField
+    from ksbcore.exact_kernels import field_cache
+    from ksbcore.pixelfield import select_pixel_order
 
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--galaxies", type=int, default=361)
     ap.add_argument("--order", type=int, default=1)
+    ap.add_argument("--rounds", type=int, default=5, help="interleaved timing rounds (best of)")
+    ap.add_argument("--cv", action="store_true", help="also time the cross-validation of the order (0, 1, 2)")
     ap.add_argument("--seed", type=int, default=1)
     args = ap.parse_args()
     rng = np.random.default_rng(args.seed)
@@ -88,16 +90,19 @@ def main():
     n = x.size
     omega = np.maximum(2.0, 1.2 * hlr)
     print(__doc__.split("\n")[0])
-    print(f"{n} galaxies, {sx.size} stars, OMP/OPENBLAS threads = 1; best of 3")
+    print(f"{n} galaxies, {sx.size} stars, OMP/OPENBLAS threads = 1, scipy.fft workers = 1; "
+          f"best of {args.rounds} interleaved rounds")
 
-    t_build, psf = _best(lambda: build_psf_image(stars, sx, sy), repeat=1)
-    t_field, field = _best(lambda: PixelPSFField.fit(stars, sx, sy, order=args.order), repeat=1)
-    print(f"PSF build (once per chip): constant {t_build:.1f} s; order-{args.order} field {t_field:.1f} s")
+    t_build, c_build, psf = _timed(lambda: build_psf_image(stars, sx, sy))
+    t_field, c_field, field = _timed(lambda: PixelPSFField.fit(stars, sx, sy, order=args.order))
+    print(f"PSF build (once per chip), wall / CPU s: constant {t_build:.1f} / {c_build:.1f}; "
+          f"order-{args.order} field {t_field:.1f} / {c_field:.1f}")
+    if args.cv:
+        t_cv, c_cv, (best, scores) = _timed(lambda: select_pixel_order(stars, sx, sy, (0, 1, 2)))
+        print(f"cross-validated order (0, 1, 2; 5 folds): {best} in {t_cv:.1f} / {c_cv:.1f} s; "
+              f"scores {[round(float(s), 4) for s in scores['score']]}")
 
-    t_mm, raw = _best(lambda: measure_moments(image, x, y, omega))
-    t_one, out_one = _best(lambda: measure_deconvolved(image, raw["x"], raw["y"], omega, psf))
-    t_fld, out_fld = _best(lambda: measure_deconvolved(image, raw["x"], raw["y"], omega, field))
-
+    raw = measure_moments(image, x, y, omega)
     psf_img = galsim.ImageD(psf_stamp, scale=1.0)
 
     def ksb():
@@ -108,16 +113,36 @@ def main():
             res.append(galsim.hsm.EstimateShear(stamp, psf_img, shear_est="KSB", strict=False).corrected_g1)
         return res
 
-    t_ksb, _ = _best(ksb)
-    rows = [("measure_moments", t_mm), ("exact, one PSF image", t_one),
-            (f"exact, order-{args.order} field", t_fld), ("GalSim KSB", t_ksb)]
-    print(f"\n{'step':<26} {'ms/galaxy':>10} {'/ KSB':>8}")
-    for name, t in rows:
-        print(f"{name:<26} {1e3 * t / n:10.3f} {t / t_ksb:8.3f}")
-    ok = (out_fld["flags"] == 0).sum()
-    print(f"\nexact (field) unflagged: {ok}/{n}; stamp sides used: {sorted(set(out_fld['stamp']))} px")
-    print(f"goal: exact <= 0.1 ms/galaxy including kernel construction -> "
-          f"{'met' if 1e3 * t_fld / n <= 0.1 else 'NOT met'} ({1e3 * t_fld / n:.3f} ms)")
+    def cold(variance=None):
+        # a chip seen for the first time: transfer functions, g^2 and the band limit built in the call
+        field_cache(field).clear()
+        return measure_deconvolved(image, raw["x"], raw["y"], omega, field, variance=variance)
+
+    steps = {
+        "measure_moments": lambda: measure_moments(image, x, y, omega),
+        "exact, one PSF image": lambda: measure_deconvolved(image, raw["x"], raw["y"], omega, psf),
+        f"exact, order-{args.order} field": cold,
+        "  + e1_err, e2_err": lambda: cold(variance=1.0),
+        "  field cached (2nd call)": lambda: measure_deconvolved(image, raw["x"], raw["y"], omega, field),
+        "GalSim KSB": ksb,
+    }
+    best = {name: [np.inf, np.inf] for name in steps}
+    outputs = {}
+    for _ in range(args.rounds):  # interleaved: a burst of load hits every step alike
+        for name, fn in steps.items():
+            wall, cpu, outputs[name] = _timed(fn)
+            best[name] = [min(best[name][0], wall), min(best[name][1], cpu)]
+    t_ksb = best["GalSim KSB"]
+    print(f"\n{'step':<28} {'ms/galaxy':>10} {'CPU ms':>8} {'/ KSB':>7} {'CPU / KSB':>9}")
+    for name, (wall, cpu) in best.items():
+        print(f"{name:<28} {1e3 * wall / n:10.3f} {1e3 * cpu / n:8.3f} {wall / t_ksb[0]:7.3f} {cpu / t_ksb[1]:9.3f}")
+    out = outputs[f"exact, order-{args.order} field"]
+    ok = (out["flags"] == 0).sum()
+    per = 1e3 * best[f"exact, order-{args.order} field"][1] / n
+    print(f"\nexact (field) unflagged: {ok}/{n}; stamp sides used: {sorted(set(int(s) for s in out['stamp']))} px")
+    print(f"goal: exact <= 0.1 ms/galaxy on one core including kernel construction -> "
+          f"{'met' if per <= 0.1 else 'NOT met'} ({per:.3f} CPU ms; the machine is shared: "
+          f"the ratio to KSB is the robust figure)")
 
 
 if __name__ == "__main__":

@@ -16,13 +16,23 @@ Why and what
     (eq:iij_def, eq:jij_def, centroid eq:centroid) of the *deconvolved* stamp
     ``i~`` -- exactly, as long as ``(f w)^`` vanishes beyond the stamp's band
     ``|nu| < 1/2`` cycle/px (then the pixel samples of ``f w`` carry it
-    whole).  So each galaxy costs one FFT of its stamp, a division by the
-    PSF's transfer function on the pixel band, one inverse FFT, and then
-    :func:`ksbcore.measure_moments` with ``omega_t`` on the deconvolved stamps
-    (its centroid iteration, separable weights and flags).  The result is a
-    ``measure_moments`` table at ``omega = omega_t``, already corrected for
-    the PSF: :func:`ksbcore.correct` with ``stages="d"`` (camera) and
-    :func:`ksbcore.shear` take it unchanged.
+    whole).  So each galaxy costs one real FFT of its stamp and a product
+    with the inverse of the PSF's transfer function at its position; the
+    centroid (the Newton steps of :func:`ksbcore.measure_moments`) and the
+    moments are then summed in Fourier space against the analytic transforms
+    of the weighted monomials, two small separable matrix products per step
+    (:mod:`ksbcore.exact_kernels`; no inverse FFT, no weight truncation).  The
+    result is a ``measure_moments`` table at ``omega = omega_t``, already
+    corrected for the PSF: :func:`ksbcore.correct` with ``stages="d"``
+    (camera) and :func:`ksbcore.shear` take it unchanged.
+
+Speed (``python benchmarks/exact_speed.py``)
+    A PSF field's transfer functions are linear in its polynomial terms, so
+    at each galaxy they are the basis values times the terms' transforms on
+    the stamp's band (exact: no interpolation between grid nodes), computed
+    once per chip and stamp side and kept with the field; the FFTs and
+    products run in single precision (:data:`ksbcore.exact_kernels.FFT_DTYPE`,
+    proven against the closed forms of ``tests/test_exact.py``).
 
 When it cannot be exact (flag ``DECONVOLUTION_UNRESOLVED``)
     * Out of band: ``(x^4 w)^ / p^`` has more than :data:`OUT_OF_BAND_TOLERANCE`
@@ -53,13 +63,15 @@ Conventions: :mod:`ksbcore.conventions`; flags :mod:`ksbcore.flags`.
 """
 
 import numpy as np
-import scipy.fft as sfft
 
 from . import arguments
 from . import flags as fl
 from .epsf import PixelPSFField
 from .errors import DataError
-from .moments import _as_image, _as_mask, _as_omega, _as_positions, _as_variance, measure_moments
+from .exact_kernels import (FFT_DTYPE, ORDER, Band, coarse_spectra, cut_stamps, deconvolved_spectra, field_cache,
+                            fourier_moments, stamp_image)
+from .moments import (DEFAULT_CENTROID_TOL, DEFAULT_MAX_ITER, _as_image, _as_mask, _as_omega, _as_positions,
+                      _as_variance, _table, measure_moments)
 
 __all__ = ["measure_deconvolved", "psf_radius2", "MIN_STAMP_OMEGA", "AUTO_STAMP_OMEGA", "OUT_OF_BAND_TOLERANCE"]
 
@@ -74,6 +86,7 @@ OTF_FLOOR = 1e-8
 #: Stellar weight width (pixels) of the PSF radius g that sets omega_t (the paper's omega*).
 OMEGA_STAR = 2.0
 _PIXEL_FLAGS = fl.EDGE | fl.MASKED | fl.NONFINITE | fl.OFF_IMAGE
+_CHUNK = 512  # galaxies per batch of FFTs (bounds the memory: ~2 (S, S) arrays each)
 
 
 def psf_radius2(psf_image, oversampling):
@@ -89,38 +102,22 @@ def psf_radius2(psf_image, oversampling):
     return 0.5 * (P[0, 0] + P[1, 1])
 
 
-def _weighted_monomial_ft(nu_x, nu_y, omega, powers):
-    """Fourier transforms of ``x^a y^b w_omega`` (eq:w_Gaussian), unit-integral ``w``:
-    ``(i/2 pi)^(a+b) d^a/dnu_x^a d^b/dnu_y^b exp(-2 pi^2 omega^2 nu^2)``."""
-    c = 2 * np.pi**2 * omega**2
-
-    def axis(nu, n):
-        # n-th derivative of exp(-c nu^2) over exp(-c nu^2): Hermite polynomials
-        if n == 0:
-            return 1.0
-        if n == 1:
-            h = -2 * c * nu
-        elif n == 2:
-            h = 4 * c**2 * nu**2 - 2 * c
-        else:  # n == 4
-            nu2 = nu**2
-            h = 16 * c**4 * nu2**2 - 48 * c**3 * nu2 + 12 * c**2
-        return h * (1j / (2 * np.pi)) ** n
-
-    g = np.exp(-c * (nu_x**2 + nu_y**2))
-    return [axis(nu_x, a) * axis(nu_y, b) * g for a, b in powers]
-
-
 class _Transfer:
-    """A PSF's transfer function on stamps of side S: coarse band per position, out-of-band limit."""
+    """A PSF's transfer function on stamps of side S: per position, and its out-of-band limit.
+
+    Transfer functions, ``g^2`` and the out-of-band limit of a PSF field are
+    cached on the field (:func:`ksbcore.exact_kernels.field_cache`): a chip's
+    galaxies measured in several calls pay for them once.
+    """
 
     def __init__(self, psf, oversampling):
         self.N = int(oversampling)
         if isinstance(psf, PixelPSFField):
-            self.field = psf
             if psf.oversampling != self.N:
                 raise DataError(f"oversampling={self.N} but the PSF model has {psf.oversampling}")
+            self.field = psf
             self.images = psf.terms_images
+            self.cache = field_cache(psf)
         else:
             self.field = None
             arr = np.asarray(psf, dtype=float)
@@ -130,59 +127,84 @@ class _Transfer:
             if not (np.all(np.isfinite(arr)) and arr.sum() > 0):
                 raise DataError("psf_image: must be finite with a positive sum")
             self.images = arr[None]
+            self.cache = {}
         self.side = self.images.shape[-1] // self.N  # pixels
-        self._cache = {}
-        centre = self.images.sum(0)
-        self.g2 = psf_radius2(centre / centre.sum(), self.N) if self.field is None else None
+        # a field of order 0 is one PSF: its transfer function is shared by every position
+        self.constant = self.field is None or self.images.shape[0] == 1
 
-    def spectra(self, S):
-        """(T, S, S) coarse-band transforms of the term images padded to S px, and the fine ones."""
-        if S not in self._cache:
-            pad = (self.N * S - self.images.shape[-1]) // 2
-            fine = np.fft.fft2(np.fft.ifftshift(np.pad(self.images, ((0, 0), (pad, pad), (pad, pad))),
-                                                axes=(-2, -1)))
-            band = np.r_[0:S // 2, self.N * S - S // 2:self.N * S]
-            self._cache[S] = (fine[:, band][:, :, band], fine)
-        return self._cache[S]
+    @property
+    def g2(self):
+        """``g^2`` (pixels^2) of the PSF at the chip centre (:func:`psf_radius2`)."""
+        if "g2" not in self.cache:
+            if self.field is None:
+                centre = self.images[0]
+            else:
+                ny, nx = self.field.shape
+                centre = self.field.evaluate([(nx - 1) / 2], [(ny - 1) / 2])[0]
+            self.cache["g2"] = psf_radius2(centre / centre.sum(), self.N)
+        return self.cache["g2"]
 
-    def coarse(self, S, x, y):
-        """Normalised transfer function ``p^`` on the half pixel band of real FFTs,
-        ``(n, S, S//2 + 1)`` at the positions (``(1, S, S//2 + 1)`` for one PSF image)."""
-        coarse, _ = self.spectra(S)
-        coarse = coarse[..., : S // 2 + 1]
-        if self.field is None:
-            return coarse[:1] / coarse[0, 0, 0].real
-        L = self.field._basis(x, y)
-        otf = np.einsum("kt,tyx->kyx", L, coarse, optimize=True)
-        return otf / otf[:, :1, :1].real
+    def inverse(self, band, x, y, power=False):
+        """``1 / p^`` of the normalised transfer function on a stamp's
+        :class:`~ksbcore.exact_kernels.Band`, ``(n, rows, cols)`` at the positions
+        (``(1, rows, cols)`` for one PSF), zero
+        where ``|p^| <=`` :data:`OTF_FLOOR`; with ``power`` also ``|p^|^-2`` (double
+        precision, for the noise sums)."""
+        S = band.S
+        key = ("band", S, band.rows.size, band.cols)
+        if key not in self.cache:
+            self.cache[key] = band.take(coarse_spectra(self.images, self.N, S, cache=self.cache))
+        coarse = self.cache[key]
+        if self.constant:
+            otf = coarse.sum(0, keepdims=True)
+            otf = (otf / otf[:, :1, :1].real).astype(FFT_DTYPE)
+        else:
+            # normalised through the basis values: p^(0) = sum_t L_t c_t(0) = 1 at every position
+            L = self.field._basis(x, y)
+            L = L / (L @ coarse[:, 0, 0].real)[:, None]
+            terms = self.cache.setdefault(key + ("terms",), coarse.astype(FFT_DTYPE).reshape(len(coarse), -1))
+            otf = np.matmul(L.astype(FFT_DTYPE), terms).reshape((len(L),) + coarse.shape[1:])
+        abs2 = otf.real**2 + otf.imag**2
+        good = abs2 > OTF_FLOOR**2
+        inverse_abs2 = np.where(good, 1.0 / np.where(good, abs2, 1.0), 0.0)
+        inverse = np.conj(otf)
+        inverse *= inverse_abs2
+        if power:
+            return inverse, inverse_abs2.astype(float)
+        return inverse, None
 
     def min_omega(self):
         """Smallest omega_t whose fourth-order kernel ``(x^4 w)^ / p^`` keeps all but
         :data:`OUT_OF_BAND_TOLERANCE` of its weight inside the pixel band (the PSF at
         the chip centre, on its own grid; bisection, to 0.01 px)."""
-        if "min_omega" not in self._cache:
-            _, fine = self.spectra(self.side)
+        if "min_omega" not in self.cache:
+            M = self.N * self.side
+            fine = np.fft.fft2(np.fft.ifftshift(self.images, axes=(-2, -1)))
             otf = fine.sum(0)
             otf = otf / otf[0, 0].real
-            nu = np.fft.fftfreq(self.N * self.side, d=1.0 / self.N)
+            nu = np.fft.fftfreq(M, d=1.0 / self.N)
             NX, NY = np.meshgrid(nu, nu)
             good = np.abs(otf) > OTF_FLOOR
             inv = np.where(good, 1.0 / np.where(good, np.abs(otf), 1.0), 0.0)
             out = (np.abs(NX) >= 0.5) | (np.abs(NY) >= 0.5)
 
-            def leaks(w):
-                k = np.abs(_weighted_monomial_ft(NX, NY, w, [(4, 0)])[0]) * inv
+            X2, R2 = NX**2, NX**2 + NY**2
+            X4 = X2 * X2
+
+            def leaks(w):  # |(x^4 w)^| / |p^|, up to a constant (eq:w_Gaussian's transform, 4th derivative)
+                c = 2 * np.pi**2 * w**2
+                k = np.abs(16 * c**4 * X4 - 48 * c**3 * X2 + 12 * c**2) * np.exp(-c * R2) * inv
                 return k[out].sum() > OUT_OF_BAND_TOLERANCE * k.sum()
 
             lo, hi = 0.3, 20.0
             if leaks(hi):
-                self._cache["min_omega"] = np.inf
+                self.cache["min_omega"] = np.inf
             else:
                 while hi - lo > 0.01:
                     mid = 0.5 * (lo + hi)
                     lo, hi = (mid, hi) if leaks(mid) else (lo, mid)
-                self._cache["min_omega"] = hi
-        return self._cache["min_omega"]
+                self.cache["min_omega"] = hi
+        return self.cache["min_omega"]
 
 
 def measure_deconvolved(image, x, y, omega, psf_image, *, oversampling=4, variance=None, mask=None,
@@ -250,12 +272,7 @@ def measure_deconvolved(image, x, y, omega, psf_image, *, oversampling=4, varian
     mask = _as_mask(mask, image.shape)
     transfer = _Transfer(psf_image, oversampling)
     if omega_t is None:
-        omega = _as_omega(omega, G)
-        g2 = transfer.g2
-        if g2 is None:
-            ny, nx = transfer.field.shape
-            g2 = psf_radius2(transfer.field.evaluate([(nx - 1) / 2], [(ny - 1) / 2])[0], transfer.N)
-        w_t = np.sqrt(omega**2 + g2)
+        w_t = np.sqrt(_as_omega(omega, G) ** 2 + transfer.g2)
     else:
         w_t = _as_omega(omega_t, G)
     if stamp_size is None:
@@ -265,84 +282,66 @@ def measure_deconvolved(image, x, y, omega, psf_image, *, oversampling=4, varian
         if S_all[0] < transfer.side or S_all[0] % 2:
             raise DataError(f"stamp_size: must be even and at least the PSF's side ({transfer.side} px), "
                             f"got {stamp_size}")
-    # Deconvolve per stamp side; measure every deconvolved stamp in one mosaic of
-    # tiles of the largest side (zero-padded: the weight is cut at 5 omega_t anyway).
-    T = int(S_all.max())
-    cols = int(np.ceil(np.sqrt(G)))
-    rows = int(np.ceil(G / cols))
-    tiles = np.zeros((rows * cols, T, T))
+    # Per stamp side, in chunks: one batched real FFT of the stamps, a product with
+    # the inverse transfer function at each position, the centroid and moments summed
+    # in Fourier space (ksbcore.exact_kernels).
     flags = np.zeros(G, dtype=np.int64)
-    base = np.zeros((G, 2), dtype=int)
-    groups = []
+    x0, y0 = np.full(G, np.nan), np.full(G, np.nan)
+    M = np.full((G, ORDER + 1, ORDER + 1), np.nan)
+    V = None if variance is None else np.full((G, 4, 4), np.nan)
+    n_iter = np.zeros(G, dtype=np.int64)
+    pixels = stamp_image(image)
     for S in np.unique(S_all):
-        idx = np.flatnonzero(S_all == S)
         S = int(S)
-        stamps, flags[idx], base[idx], yi, xi = _cut_stamps(image, mask, x[idx], y[idx], S)
-        off = flags[idx] & fl.OFF_IMAGE
-        otf = transfer.coarse(S, np.where(off, 0.0, x[idx]), np.where(off, 0.0, y[idx]))
-        good = np.abs(otf) > OTF_FLOOR
-        inv = np.where(good, 1.0 / np.where(good, otf, 1.0), 0.0)
-        lo = (T - S) // 2
-        tiles[idx, lo:lo + S, lo:lo + S] = np.fft.fftshift(sfft.irfft2(sfft.rfft2(stamps) * inv, s=(S, S)),
-                                                           axes=(-2, -1))
-        sigma2 = None
-        if variance is not None:
-            sigma2 = np.full(idx.size, float(variance)) if np.ndim(variance) == 0 else variance[yi, xi].mean((1, 2))
-        groups.append((idx, S, otf, sigma2))
-    mosaic = tiles.reshape(rows, cols, T, T).transpose(0, 2, 1, 3).reshape(rows * T, cols * T)
-    tx, ty = (np.arange(G) % cols) * T + T // 2, (np.arange(G) // cols) * T + T // 2
-    dx, dy = np.where(np.isfinite(x), x - base[:, 0], 0.0), np.where(np.isfinite(y), y - base[:, 1], 0.0)
-    table = measure_moments(mosaic, tx + dx, ty + dy, w_t)
-    table["x"] = table["x"] - tx + base[:, 0]
-    table["y"] = table["y"] - ty + base[:, 1]
-    # the mosaic's tiles are whole (no EDGE); a stamp that could not be cut has no moments to flag
-    flags |= np.where(flags & _PIXEL_FLAGS, 0, np.asarray(table["flags"]) & ~fl.EDGE)
+        group = np.flatnonzero(S_all == S)
+        for start in range(0, group.size, _CHUNK):
+            idx = group[start:start + _CHUNK]
+            stamps, flags[idx], base, sigma2 = cut_stamps(pixels, mask, variance, x[idx], y[idx], S)
+            cut = (flags[idx] & _PIXEL_FLAGS) == 0
+            band = Band(S, w_t[idx].min())
+            inverse, inverse_power = transfer.inverse(band, base[:, 0], base[:, 1], power=V is not None)
+            k = idx[cut]
+            origin = base[cut] - S // 2  # image pixel of stamp index (0, 0)
+            spectra = deconvolved_spectra(stamps[cut], inverse if transfer.constant else inverse[cut], band)
+            u, v, M[k], f, n_iter[k] = fourier_moments(spectra, band, x[k] - origin[:, 0], y[k] - origin[:, 1],
+                                                        w_t[k], max_iter=DEFAULT_MAX_ITER,
+                                                        tol=DEFAULT_CENTROID_TOL)
+            x0[k], y0[k] = u + origin[:, 0], v + origin[:, 1]
+            flags[k] |= f
+            if V is not None:
+                V[idx] = _noise_sums(inverse_power, w_t[idx], sigma2, band)
+    with np.errstate(over="ignore", invalid="ignore"):
+        table = _table(x, y, w_t, x0, y0, M, None, flags, n_iter, True)
     unresolved = (S_all < MIN_STAMP_OMEGA * w_t) | (w_t < transfer.min_omega())
-    table["flags"] = flags | np.where(unresolved, fl.DECONVOLUTION_UNRESOLVED, 0)
-    if variance is not None:
-        V = np.empty((G, 4, 4))
-        for idx, S, otf, sigma2 in groups:
-            V[idx] = _noise_sums(otf, w_t[idx], sigma2, S)
+    table["flags"] = np.asarray(table["flags"], np.int64) | np.where(unresolved, fl.DECONVOLUTION_UNRESOLVED, 0)
+    if V is not None:
         _errors(table, V)
     return _assemble(table, x, y, w_t, S_all)
 
 
+def _noise_sums(inverse_power, w_t, sigma2, band):
+    """cov(I_f, I_g) of the weighted sums of 1, x^2, xy, y^2 through the deconvolved kernels (Parseval):
+    ``sigma^2 S^-2 sum_nu (f w)^ conj((g w)^) / |p^|^2``, the transforms of eq:w_Gaussian's
+    weighted monomials separable, ``i^(a+b) r_a(nu_x) r_b(nu_y)`` with real ``r``, so each
+    pair of monomials is two small products with ``|p^|^-2`` (``inverse_power``, (n or 1,
+    rows, cols), the stamp's :class:`~ksbcore.exact_kernels.Band` of the real-FFT half plane)."""
+    c = (2 * np.pi**2 * w_t**2)[:, None]
 
-def _cut_stamps(image, mask, x, y, S):
-    """S x S stamps in wrapped offset order about the nearest pixels, and pixel flags."""
-    ny, nx = image.shape
-    flags = np.zeros(x.size, dtype=np.int64)
-    with np.errstate(invalid="ignore"):
-        on = np.isfinite(x) & np.isfinite(y) & (x >= -0.5) & (x < nx - 0.5) & (y >= -0.5) & (y < ny - 0.5)
-    flags[~on] |= fl.OFF_IMAGE
-    base = np.floor(np.stack([np.where(on, x, 0.0), np.where(on, y, 0.0)], -1) + 0.5).astype(int)
-    offs = np.fft.fftfreq(S, d=1.0 / S).astype(int)
-    xs, ys = base[:, 0, None] + offs, base[:, 1, None] + offs
-    inside = (xs.min(1) >= 0) & (xs.max(1) < nx) & (ys.min(1) >= 0) & (ys.max(1) < ny)
-    flags[on & ~inside] |= fl.EDGE
-    yi, xi = np.clip(ys, 0, ny - 1)[:, :, None], np.clip(xs, 0, nx - 1)[:, None, :]
-    stamps = image[yi, xi].astype(float)
-    finite = np.isfinite(stamps)
-    flags[on & ~finite.all((1, 2))] |= fl.NONFINITE
-    if mask is not None:
-        flags[on & mask[yi, xi].any((1, 2))] |= fl.MASKED
-    return np.where(finite, stamps, 0.0), flags, base, yi, xi
+    def real_factors(nu):  # r_p(nu) = (2 pi)^-p d^p/dnu^p exp(-c nu^2), p = 0, 1, 2
+        g = np.exp(-c * nu**2)
+        return np.stack([g, -2 * c * nu * g, (4 * c**2 * nu**2 - 2 * c) * g], 1) / (2 * np.pi) ** np.arange(3)[:, None]
 
-
-def _noise_sums(otf, w_t, sigma2, S):
-    """cov(I_f, I_g) of the weighted sums of 1, x^2, xy, y^2 through the deconvolved kernels (Parseval)."""
-    NX, NY = np.meshgrid(np.fft.rfftfreq(S), np.fft.fftfreq(S))  # the half plane of real FFTs
-    # the transforms of even monomials are even: the other half counts twice, but for nu_x = 0 and 1/2
-    twice = np.r_[1.0, np.full(S // 2 - 1, 2.0), 1.0]
-    inv2 = np.where(np.abs(otf) > OTF_FLOOR, 1.0 / np.maximum(np.abs(otf), OTF_FLOOR) ** 2, 0.0) * twice
-    inv2 = np.broadcast_to(inv2, (len(w_t),) + inv2.shape[1:])
+    rx, ry = real_factors(band.nu_x), real_factors(band.nu_y)
+    powers = ((0, 0), (2, 0), (1, 1), (0, 2))
+    sign = np.array([1.0, -1.0, -1.0, -1.0])  # i^(a + b)
+    pairs = [(i, j) for i in range(4) for j in range(i, 4)]
+    # the transforms of even monomials are even: the half plane's columns count twice, but nu_x = 0 and 1/2
+    X = np.stack([rx[:, powers[i][0]] * rx[:, powers[j][0]] for i, j in pairs], 2) * band.twice[:, None]
+    Y = np.stack([ry[:, powers[i][1]] * ry[:, powers[j][1]] for i, j in pairs], 1)
+    sums = np.einsum("gpy,gyp->gp", Y, np.matmul(inverse_power, X))
     V = np.empty((len(w_t), 4, 4))
-    for start in range(0, len(w_t), 64):  # chunks bound the memory: 4 (S, S) transforms per galaxy
-        k = slice(start, start + 64)
-        w = w_t[k, None, None]
-        F = np.stack(_weighted_monomial_ft(NX[None], NY[None], w, [(0, 0), (2, 0), (1, 1), (0, 2)]), 1)
-        V[k] = sigma2[k, None, None] * np.einsum("kayx,kbyx,kyx->kab", F, F.conj(), inv2[k],
-                                                 optimize=True).real / S**2
+    for p, (i, j) in enumerate(pairs):
+        V[:, i, j] = V[:, j, i] = sign[i] * sign[j] * sigma2 * sums[:, p] / band.S**2
     return V
 
 
@@ -365,9 +364,10 @@ def _assemble(table, x, y, w_t, S_all):
     table["omega_t"] = w_t
     table["stamp"] = S_all
     bad = (np.asarray(table["flags"]) & _PIXEL_FLAGS) != 0
-    keep = {"x_input", "y_input", "omega", "omega_t", "stamp", "flags", "n_iter"}
-    for c in table.colnames:
-        if c not in keep and table[c].dtype.kind == "f":
-            table[c] = np.where(bad, np.nan, table[c])
+    if bad.any():
+        keep = {"x_input", "y_input", "omega", "omega_t", "stamp", "flags", "n_iter"}
+        for c in table.colnames:
+            if c not in keep and table[c].dtype.kind == "f":
+                table[c][bad] = np.nan
     table["flags"] = np.asarray(table["flags"], dtype=np.int64)
     return table
