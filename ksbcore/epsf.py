@@ -157,7 +157,7 @@ def _weighted_centroid(images, N, omega=CENTROID_OMEGA, n_iter=4):
         # separable weight: sums of dy^q dx^p w I as two contractions
         Ax = np.stack([wx, wx * dx, wx * dx**2], 1)  # (K, 3, M)
         Ay = np.stack([wy, wy * dy, wy * dy**2], 1)
-        s = np.einsum("kqy,kyx,kpx->kqp", Ay, images, Ax)
+        s = np.matmul(np.matmul(Ay, images), np.swapaxes(Ax, 1, 2))  # (K, q, p)
         f = s[:, 0, 0]
         mx, my = s[:, 0, 1] / f, s[:, 1, 0] / f
         cxx = s[:, 0, 2] / f - mx**2
@@ -302,7 +302,7 @@ class PixelPSFField:
         for it in range(n_iter + 1):
             model._solve(spec[fitted], delta[fitted], flux[fitted], weight[fitted], L[fitted])
             # fluxes in the convention of the unit-integral PSF at each star
-            dc = model._star_spectra(L, normalise=False)[:, 0, 0].real / N**2
+            dc = (L @ model._spectra[:, 0, 0]).real / N**2
             flux[fitted] *= dc[fitted]
             held = live & ~fitted
             for _ in range(2 if held.any() else 0):
@@ -408,7 +408,7 @@ class PixelPSFField:
         N, S = self.oversampling, self.size
         K, T = L.shape
         sw = np.sqrt(weight)
-        t, tx, ty = self._coarse_model(self._star_spectra(L, normalise=False), delta)
+        t, tx, ty = self._coarse_model(L, delta, normalise=False)
         r = (spec - flux[:, None, None] * t) * sw[:, None, None]
         D = np.stack([t, flux[:, None, None] * tx, flux[:, None, None] * ty], 1) * sw[:, None, None, None]
         A = np.einsum("kpij,kqij->kpq", D.conj(), D, optimize=True).real
@@ -441,32 +441,55 @@ class PixelPSFField:
         return spectra * (self.oversampling**2 / spectra[:, :1, :1].real) if normalise else spectra
 
     def _images(self, L):
-        return np.fft.fftshift(np.fft.ifft2(self._star_spectra(L)).real, axes=(-2, -1))
+        """The PSF images at the stars (K, M, M), samples summing to ``N^2``: the basis values
+        times the term images (linear: no FFT per star)."""
+        scale = self.oversampling**2 / (L @ self._spectra[:, 0, 0]).real
+        return np.matmul(L * scale[:, None], self.terms_images.reshape(len(self.terms_images), -1)).reshape(
+            (len(L),) + self.terms_images.shape[1:])
 
-    def _coarse_model(self, spectra, delta):
-        """Unit-flux coarse spectra of the stars, and their derivatives in (dx, dy)."""
+    def _coarse_model(self, L, delta, normalise=True, derivatives=True):
+        """Coarse spectra of the stars (basis values ``L``, sub-pixel offsets ``delta``), unit
+        flux when ``normalise`` (else the raw sum of the terms), and their derivatives in
+        (dx, dy).
+
+        The aliases of the terms' spectra are gathered once, ``C[t, a_y, j_y, a_x, j_x]``
+        (``T N^2 S^2`` values), and contracted with each star's shift phases and basis
+        values in turn -- never one full ``M x M`` spectrum per star.
+        """
         N, S = self.oversampling, self.size
+        K, T = L.shape
         q, nu = _alias_indices(N, S)
-        g = spectra[:, q[:, :, None, None], q[None, None, :, :]]  # (K, ay, jy, ax, jx)
+        C = self._spectra[:, q[:, :, None, None], q[None, None, :, :]]  # (T, ay, jy, ax, jx)
+        scale = N**2 / (L @ self._spectra[:, 0, 0]).real if normalise else np.ones(K)
+        Lk = L * scale[:, None]
         gy = np.exp(-2j * np.pi * nu[None] * delta[:, 1, None, None])  # (K, a, j)
         gx = np.exp(-2j * np.pi * nu[None] * delta[:, 0, None, None])
         dnu = -2j * np.pi * nu[None]
-        hx = np.einsum("kaibj,kbj->kaij", g, gx, optimize=True)  # x aliases summed
-        hdx = np.einsum("kaibj,kbj->kaij", g, gx * dnu, optimize=True)
-        t = np.einsum("kaij,kai->kij", hx, gy, optimize=True) / N**2
-        tx = np.einsum("kaij,kai->kij", hdx, gy, optimize=True) / N**2
-        ty = np.einsum("kaij,kai->kij", hx, gy * dnu, optimize=True) / N**2
+        # x aliases: one batched product per coarse x frequency, (jx, t ay jy, ax) @ (jx, ax, K)
+        Cj = C.transpose(4, 0, 1, 2, 3).reshape(S, T * N * S, N)
+        hx = np.matmul(Cj, gx.transpose(2, 1, 0)).reshape(S, T, N, S, K)
+        weights = Lk.T[None, :, None, None, :]  # (1, T, 1, 1, K)
+        hx = (hx * weights).sum(1) if T > 1 else hx[:, 0] * weights[:, 0]  # (jx, ay, jy, K)
+        gyt = gy.transpose(1, 2, 0)[None] / N**2  # (1, ay, jy, K)
+        t = (hx * gyt).sum(1).transpose(2, 1, 0)
+        if not derivatives:
+            return t, None, None
+        hdx = np.matmul(Cj, (gx * dnu).transpose(2, 1, 0)).reshape(S, T, N, S, K)
+        # the terms, then the y aliases: elementwise products summed (no copies for BLAS)
+        hdx = (hdx * weights).sum(1) if T > 1 else hdx[:, 0] * weights[:, 0]
+        tx = (hdx * gyt).sum(1).transpose(2, 1, 0)
+        ty = (hx * (gyt * dnu[0][None, :, :, None])).sum(1).transpose(2, 1, 0)
         return t, tx, ty
 
     def _rss(self, spec, delta, flux, L):
         """Residual power of each star (pixel units, Parseval), unit-integral PSF convention."""
-        t, _, _ = self._coarse_model(self._star_spectra(L), delta)
+        t, _, _ = self._coarse_model(L, delta, derivatives=False)
         return np.sum(np.abs(spec - flux[:, None, None] * t) ** 2, axis=(1, 2)) / self.size**2
 
     def _refine(self, spec, delta, flux, L):
         """One Gauss-Newton step of each star's flux and position, the PSF fixed."""
         S = self.size
-        t, tx, ty = self._coarse_model(self._star_spectra(L), delta)
+        t, tx, ty = self._coarse_model(L, delta)
         r = spec - flux[:, None, None] * t
         D = np.stack([t, flux[:, None, None] * tx, flux[:, None, None] * ty], 1).reshape(len(flux), 3, S * S)
         A = np.einsum("kpj,kqj->kpq", D.conj(), D).real
@@ -526,7 +549,7 @@ class PixelPSFField:
         k = idx[ok]
         if k.size:
             pos = np.stack([np.asarray(s["x"])[k], np.asarray(s["y"])[k]], -1)
-            t, _, _ = self._coarse_model(self._star_spectra(self._basis(pos[:, 0], pos[:, 1])), pos - base[k])
+            t, _, _ = self._coarse_model(self._basis(pos[:, 0], pos[:, 1]), pos - base[k], derivatives=False)
             r = np.fft.ifft2(spec[k] - np.asarray(s["flux"])[k, None, None] * t).real
             out[ok] = np.fft.fftshift(r, axes=(-2, -1))
         return out
@@ -562,7 +585,7 @@ def _probe(model, spec, delta, flux, weight, L):
     probe = PixelPSFField(model.terms_images, model.order, model.oversampling, model.size, model.shape,
                           band_limit=model.band_limit)
     probe._solve(spec, delta, flux, weight, L)
-    dc = probe._star_spectra(L, normalise=False)[:, 0, 0].real / model.oversampling**2
+    dc = (L @ probe._spectra[:, 0, 0]).real / model.oversampling**2
     return float(np.sum(weight * probe._rss(spec, delta, flux * dc, L)))
 
 

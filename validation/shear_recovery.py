@@ -110,6 +110,8 @@ PSFS = {
     "F": ("WF4 (740,740) -6.0um", 4, 740.0, 740.0, -6.0),
 }
 METHODS = ("paper", "improved", "impr@w", "exact", "built", "KSB")
+#: Methods the noise run (--noise) measures on the noisy images.
+NOISE_METHODS = ("paper", "improved", "built")
 #: Stars of the built PSF: this many at random sub-pixel positions, flux S/N
 #: log-uniform in STAR_SNR (pixel noise; 0.2 px errors on the starting positions).
 N_STARS = 100
@@ -271,7 +273,7 @@ def _omega_rule(setup, kind, hlr):
     return max(OMEGA_STAR, float(r[order][np.searchsorted(cum, 0.5 * cum[-1])]))
 
 
-def run_setup(setup, sizes, rng_offsets, methods):
+def run_setup(setup, sizes, rng_offsets, methods, noise=None):
     """Render and measure every galaxy of one PSF orientation; returns per-galaxy arrays."""
     import galsim
 
@@ -325,6 +327,62 @@ def run_setup(setup, sizes, rng_offsets, methods):
         out["KSB"] = g
     p = setup.psf_at(OMEGA_STAR, "improved")
     out["psf"] = (float(p["p11"][0]), float(p["p12"][0]), float(p["p22"][0]))
+    if noise is not None:
+        out["noisy"] = _noise_runs(setup, image, raw, omegas, phi, out, [m for m in methods if m in NOISE_METHODS],
+                                   *noise)
+    return out
+
+
+def _noise_runs(setup, image, raw, omegas, phi, clean, methods, snr, pairs, seed):
+    """The same galaxies with Gaussian pixel noise at a weighted S/N ``snr``, ``pairs`` times
+    with noise ``+n`` and ``-n`` (the terms linear in the noise cancel in each pair's mean;
+    the noise bias, of second order, stays).  S/N is ``flux / flux_err`` of
+    ``measure_moments`` at the galaxy's omega (one sigma per galaxy, uniform over its
+    stamp).  Returns the corrected tables of every realisation (realisation-major, a
+    ``pair`` column) per method, and the pulls ``(e - e_noiseless) / e_err`` of ``built``.
+    """
+    from astropy.table import vstack
+
+    from ksbcore import measure_deconvolved
+    from ksbcore.correct import correct
+    from ksbcore.moments import measure_moments
+
+    n = len(raw)
+    cols = int(np.ceil(np.sqrt(n)))
+    x_in, y_in = np.asarray(raw["x_input"]), np.asarray(raw["y_input"])
+    unit = measure_moments(image, x_in, y_in, omegas, variance=1.0)
+    sigma = np.asarray(unit["flux"]) / (snr * np.asarray(unit["flux_err"]))
+    grid = np.zeros(((n + cols - 1) // cols) * cols)
+    grid[:n] = sigma
+    smap = np.zeros(image.shape)
+    tiles = np.kron(grid.reshape(-1, cols), np.ones((STAMP, STAMP)))
+    smap[PAD:PAD + tiles.shape[0], PAD:PAD + tiles.shape[1]] = tiles
+    smap[smap == 0] = sigma.min()  # the empty border and tiles: noise like the faintest neighbour
+    variance = smap**2
+    rng = np.random.default_rng(seed)
+    tables = {m: [] for m in methods}
+    pulls = []
+    psf_star = {m: _stack([setup.psf_at(OMEGA_STAR, m)] * n) for m in methods if m in ("paper", "improved")}
+    for pair in range(pairs):
+        noise = rng.standard_normal(image.shape) * smap
+        for sign in (1.0, -1.0):
+            noisy = image + sign * noise
+            meas = measure_moments(noisy, x_in, y_in, omegas, variance=variance)
+            for method in methods:
+                if method == "built":
+                    deconv = measure_deconvolved(noisy, meas["x"], meas["y"], omegas, setup.built_psf(),
+                                                 variance=variance)
+                    ref = clean["built"]
+                    pulls.append(np.stack([(deconv["e1"] - ref["e1"]) / deconv["e1_err"],
+                                           (deconv["e2"] - ref["e2"]) / deconv["e2_err"]], -1))
+                    table = correct(deconv, stages="d", phi=phi)
+                else:
+                    table = correct(meas, psf_star[method], phi=phi, method=method)
+                table["pair"] = np.full(n, pair)
+                tables[method].append(table)
+    out = {m: vstack(t, metadata_conflicts="silent") for m, t in tables.items()}
+    out["pulls"] = np.concatenate(pulls) if pulls else None
+    out["sigma"] = sigma
     return out
 
 
@@ -342,6 +400,13 @@ def _deconvolved(setup, image, raw, omegas):
         order.append(idx)
     table = _stack(parts)
     return table[np.argsort(np.concatenate(order))]
+
+
+def _noisy_view(data, method):
+    """A noise run's rows shaped for :func:`_estimate`: its table, shear index and pair."""
+    table = data["noisy"][method]
+    repeat = len(table) // len(data["shear"])
+    return {method: table, "shear": np.tile(data["shear"], repeat), "pair": np.asarray(table["pair"])}
 
 
 def _stack(tables):
@@ -384,11 +449,12 @@ def _fit(est_plus, est_minus, e_psf):
 
 def _worker(task):
     """One PSF orientation, run in a worker process (GalSim objects built there)."""
-    label, rotate, sizes, offsets, methods, camera, control, seed = task
+    label, rotate, sizes, offsets, methods, camera, control, seed, noise = task
     _, chip, x, y, focus = PSFS[label]
     setup = Setup(chip, x, y, focus, rotate, camera, np.random.default_rng(seed + 1), control=control)
     t0 = time.time()
-    data = run_setup(setup, sizes, offsets, methods)
+    data = run_setup(setup, sizes, offsets, methods,
+                     noise=None if noise is None else (*noise, seed + 3 + 2 * list(PSFS).index(label) + rotate))
     data["seconds"] = time.time() - t0
     return data
 
@@ -404,6 +470,10 @@ def main():
     ap.add_argument("--control", action="store_true",
                     help="replace each optical PSF by an elliptical Gaussian of its size and shape (pixel and "
                          "charge diffusion kept): the chain's own accuracy")
+    ap.add_argument("--noise", type=float, default=None, metavar="SNR",
+                    help=f"also measure {', '.join(NOISE_METHODS)} with pixel noise at this weighted S/N")
+    ap.add_argument("--out-suffix", default="", help="appended to the results file's name")
+    ap.add_argument("--pairs", type=int, default=40, help="noise realisations (+n, -n pairs) with --noise")
     args = ap.parse_args()
     t_start = time.time()
     rng = np.random.default_rng(args.seed)
@@ -422,7 +492,8 @@ def main():
               f"{'m1':>8} {'m2':>8} {'c1':>9} {'c2':>9} {'alpha':>8} {'rej':>5}")
     summary = {}
     rows = []
-    tasks = [(label, rotate, sizes, offsets, methods, args.camera, args.control, args.seed)
+    noise = None if args.noise is None else (args.noise, args.pairs)
+    tasks = [(label, rotate, sizes, offsets, methods, args.camera, args.control, args.seed, noise)
              for label in labels for rotate in (False, True)]
     if args.jobs > 1:
         from concurrent.futures import ProcessPoolExecutor
@@ -468,6 +539,36 @@ def main():
                     print(f"{label:<3} {np.hypot(*e_psf):5.3f} {float(g):5.3f} {kind:<4} {bin_name:<5} {n:4d} "
                           f"{dmean:5.2f} {method:<8} {m[0]:+8.4f} {m[1]:+8.4f} {c[0]:+9.5f} {c[1]:+9.5f} "
                           f"{alpha:+8.4f} {n_rej:5d}")
+                    if "noisy" not in data[0] or method not in data[0]["noisy"]:
+                        continue
+                    # the same rings with noise: every pair of realisations, and their mean
+                    noisy = [_noisy_view(d, method) for d in data]
+                    pairs = np.unique(noisy[0]["pair"])
+                    sel_n = [np.tile(sel0, 2 * pairs.size)] * 2
+                    est = [_estimate(d, method, s) for d, s in zip(noisy, sel_n)]
+                    mn, cn, an = _fit(est[0][0], est[1][0], e_psf)
+                    per_pair = np.array([_fit(*[_estimate(d, method, s & (d["pair"] == k))[0]
+                                                for d, s in zip(noisy, sel_n)], e_psf)[0] for k in pairs])
+                    m_err = per_pair.std(axis=0, ddof=1) / np.sqrt(pairs.size)
+                    bias = mn - m
+                    n_rej = est[0][1] + est[1][1]
+                    summary.setdefault((f"{method}@{args.noise:g}", bin_name), []).append(
+                        (mn, cn, an if np.hypot(*e_psf) > 0.05 else 0.0, bias, m_err))
+                    row = dict(rows[-1], method=f"{method}@{args.noise:g}", m1=float(mn[0]), m2=float(mn[1]),
+                               c1=float(cn[0]), c2=float(cn[1]), alpha=float(an), n_rejected=int(n_rej),
+                               noise_bias1=float(bias[0]), noise_bias2=float(bias[1]), m1_err=float(m_err[0]),
+                               m2_err=float(m_err[1]))
+                    if method == "built":
+                        pull = np.concatenate([d["noisy"]["pulls"][np.tile(sel0, 2 * pairs.size)] for d in data])
+                        pull = pull[np.all(np.isfinite(pull), axis=1)]
+                        row.update(pull_rms1=float(np.sqrt(np.mean(pull[:, 0] ** 2))),
+                                   pull_rms2=float(np.sqrt(np.mean(pull[:, 1] ** 2))))
+                    rows.append(row)
+                    print(f"{'':<3} {'':5} {'':5} {'':<4} {'':<5} {n:4d} {'':5} {'@S/N':<4}{args.noise:<4g} "
+                          f"{mn[0]:+8.4f} {mn[1]:+8.4f} {cn[0]:+9.5f} {cn[1]:+9.5f} {an:+8.4f} {n_rej:5d}  "
+                          f"noise bias {bias[0]:+.4f} +- {m_err[0]:.4f}, {bias[1]:+.4f} +- {m_err[1]:.4f}"
+                          + (f"  pull rms {row['pull_rms1']:.3f}, {row['pull_rms2']:.3f}" if "pull_rms1" in row
+                             else ""))
     print("\nSummary over PSFs and profiles: worst |m|, |c|, |alpha| per method and size bin "
           "(alpha over PSFs with |e^p| > 0.05)")
     for (method, bin_name), vals in sorted(summary.items()):
@@ -475,9 +576,15 @@ def main():
         c = max(np.abs(v[1]).max() for v in vals)
         a = max(abs(v[2]) for v in vals)
         mean_m = np.mean([v[0].mean() for v in vals])
-        print(f"  {method:<8} {bin_name:<5}  mean m {mean_m:+.4f}  max|m| {m:.4f}  max|c| {c:.5f}  max|alpha| {a:.4f}")
+        print(f"  {method:<8} {bin_name:<5}  mean m {mean_m:+.4f}  max|m| {m:.4f}  max|c| {c:.5f}  max|alpha| {a:.4f}"
+              + (f"  max|noise bias| {max(np.abs(v[3]).max() for v in vals):.4f} (+- "
+                 f"{max(v[4].max() for v in vals):.4f})" if len(vals[0]) > 3 else ""))
     print(f"\ntotal time {time.time() - t_start:.0f} s")
-    write("shear_recovery" + ("_control" if args.control else "") + ("_camera" if args.camera else ""), rows,
+    for row in rows:  # one set of columns for every row (NaN where a column does not apply)
+        for key in ("noise_bias1", "noise_bias2", "m1_err", "m2_err", "pull_rms1", "pull_rms2"):
+            row.setdefault(key, np.nan)
+    write("shear_recovery" + ("_control" if args.control else "") + ("_camera" if args.camera else "")
+          + (f"_snr{args.noise:g}" if args.noise else "") + (f"_{args.out_suffix}" if args.out_suffix else ""), rows,
           quick=bool(args.quick),
           description="m, c per PSF, profile, size bin and method: gamma_hat = (1 + m) gamma + c")
 
