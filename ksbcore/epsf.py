@@ -214,7 +214,8 @@ class PixelPSFField:
 
     @classmethod
     def fit(cls, image, x, y, *, order=0, oversampling=DEFAULT_OVERSAMPLING, size=None, variance=None,
-            mask=None, clip_sigma=CLIP_SIGMA, n_iter=_N_ITER, use=None, band_limit=DEFAULT_BAND_LIMIT):
+            mask=None, clip_sigma=CLIP_SIGMA, n_iter=_N_ITER, use=None, band_limit=DEFAULT_BAND_LIMIT,
+            positions_fitted=False):
         """Fit the effective PSF and its variation to the stars of one image.
 
         Parameters
@@ -245,6 +246,11 @@ class PixelPSFField:
         use : (K,) bool array, optional
             Stars allowed in the fit (the others are fitted for flux and
             position only: held-out stars for cross-validation).
+        positions_fitted : bool
+            ``x, y`` are already fitted positions (e.g. a previous fit's
+            ``stars["x"], stars["y"]``, for the folds of a cross-validation):
+            they are the start as they are, without the centroid step below,
+            and the fit converges in a pass or two.
         band_limit : float
             Largest frequency of the PSF along x and y, cycles/px (default
             :data:`DEFAULT_BAND_LIMIT`); coefficients beyond are zero.  It
@@ -273,10 +279,13 @@ class PixelPSFField:
         # Start from the Gaussian-weighted centroids (eq:centroid, omega = 2 px):
         # the PSF's centre is defined by the same centroid, so they start in its
         # gauge up to the aliasing of the pixel sums; stamps are cut about them.
-        start = measure_moments(image, x, y, CENTROID_OMEGA, mask=mask)
-        moved = np.isfinite(start["x"]) & (np.asarray(start["flags"]) & fl.BAD_MOMENTS == 0)
-        moved &= np.hypot(start["x"] - x, start["y"] - y) < 1.0
-        x0, y0 = np.where(moved, start["x"], x), np.where(moved, start["y"], y)
+        if positions_fitted:
+            x0, y0 = x, y
+        else:
+            start = measure_moments(image, x, y, CENTROID_OMEGA, mask=mask)
+            moved = np.isfinite(start["x"]) & (np.asarray(start["flags"]) & fl.BAD_MOMENTS == 0)
+            moved &= np.hypot(start["x"] - x, start["y"] - y) < 1.0
+            x0, y0 = np.where(moved, start["x"], x), np.where(moved, start["y"], y)
         stamps, flags, noise, base, delta = _cut(image, mask, variance, x0, y0, S)
         K = x.size
         if not 0 < float(band_limit) <= N / 2:
@@ -465,18 +474,17 @@ class PixelPSFField:
         gy = np.exp(-2j * np.pi * nu[None] * delta[:, 1, None, None])  # (K, a, j)
         gx = np.exp(-2j * np.pi * nu[None] * delta[:, 0, None, None])
         dnu = -2j * np.pi * nu[None]
-        # x aliases: one batched product per coarse x frequency, (jx, t ay jy, ax) @ (jx, ax, K)
-        Cj = C.transpose(4, 0, 1, 2, 3).reshape(S, T * N * S, N)
-        hx = np.matmul(Cj, gx.transpose(2, 1, 0)).reshape(S, T, N, S, K)
-        weights = Lk.T[None, :, None, None, :]  # (1, T, 1, 1, K)
-        hx = (hx * weights).sum(1) if T > 1 else hx[:, 0] * weights[:, 0]  # (jx, ay, jy, K)
+        # terms and x aliases in one batched product per coarse x frequency:
+        # (jx, ay jy, t ax) @ (jx, t ax, K), the stars' basis values folded into their phases
+        Cj = C.transpose(4, 1, 2, 0, 3).reshape(S, N * S, T * N)
+        phase = Lk.T[:, None, None, :] * gx.transpose(1, 2, 0)[None]  # (t, ax, jx, K)
+        hx = np.matmul(Cj, phase.transpose(2, 0, 1, 3).reshape(S, T * N, K)).reshape(S, N, S, K)
         gyt = gy.transpose(1, 2, 0)[None] / N**2  # (1, ay, jy, K)
-        t = (hx * gyt).sum(1).transpose(2, 1, 0)
+        t = (hx * gyt).sum(1).transpose(2, 1, 0)  # y aliases: elementwise products summed
         if not derivatives:
             return t, None, None
-        hdx = np.matmul(Cj, (gx * dnu).transpose(2, 1, 0)).reshape(S, T, N, S, K)
-        # the terms, then the y aliases: elementwise products summed (no copies for BLAS)
-        hdx = (hdx * weights).sum(1) if T > 1 else hdx[:, 0] * weights[:, 0]
+        dphase = phase * dnu[0][None, :, :, None]
+        hdx = np.matmul(Cj, dphase.transpose(2, 0, 1, 3).reshape(S, T * N, K)).reshape(S, N, S, K)
         tx = (hdx * gyt).sum(1).transpose(2, 1, 0)
         ty = (hx * (gyt * dnu[0][None, :, :, None])).sum(1).transpose(2, 1, 0)
         return t, tx, ty

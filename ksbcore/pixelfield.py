@@ -77,8 +77,13 @@ def cross_validate(image, x, y, order, *, k=5, rng=0, **fit_options):
     fold = np.full(len(stars), -1)
     fold[used] = np.random.default_rng(rng).permutation(np.arange(used.sum()) % k)
     held = np.full(len(stars), np.nan)
+    # the folds start from the full fit's star positions (they converge in a pass or two);
+    # stars the full fit could not place keep their input positions (they are not used)
+    fx = np.where(np.isfinite(stars["x"]), stars["x"], x)
+    fy = np.where(np.isfinite(stars["y"]), stars["y"], y)
     for j in range(k):
-        part = PixelPSFField.fit(image, x, y, order=order, use=used & (fold != j), **fit_options)
+        part = PixelPSFField.fit(image, fx, fy, order=order, use=used & (fold != j), positions_fitted=True,
+                                 **fit_options)
         held[fold == j] = np.asarray(part.stars["chi2"])[fold == j]
     out = Table({"x": stars["x"], "y": stars["y"], "fold": fold, "chi2": stars["chi2"], "chi2_heldout": held})
     out.meta["order"] = int(order)
