@@ -140,7 +140,8 @@ class _Transfer:
                 centre = self.images[0]
             else:
                 ny, nx = self.field.shape
-                centre = self.field.evaluate([(nx - 1) / 2], [(ny - 1) / 2])[0]
+                # not recentred: psf_radius2 measures about the weighted centroid anyway
+                centre = self.field.evaluate([(nx - 1) / 2], [(ny - 1) / 2], recenter=False)[0]
             self.cache["g2"] = psf_radius2(centre / centre.sum(), self.N)
         return self.cache["g2"]
 
@@ -151,10 +152,8 @@ class _Transfer:
         where ``|p^| <=`` :data:`OTF_FLOOR`; with ``power`` also ``|p^|^-2`` (double
         precision, for the noise sums)."""
         S = band.S
+        coarse = coarse_spectra(self.images, self.N, band, cache=self.cache)
         key = ("band", S, band.rows.size, band.cols)
-        if key not in self.cache:
-            self.cache[key] = band.take(coarse_spectra(self.images, self.N, S, cache=self.cache))
-        coarse = self.cache[key]
         if self.constant:
             otf = coarse.sum(0, keepdims=True)
             otf = (otf / otf[:, :1, :1].real).astype(FFT_DTYPE)
@@ -179,13 +178,13 @@ class _Transfer:
         the chip centre, on its own grid; bisection, to 0.01 px)."""
         if "min_omega" not in self.cache:
             M = self.N * self.side
-            fine = np.fft.fft2(np.fft.ifftshift(self.images, axes=(-2, -1)))
-            otf = fine.sum(0)
+            # the PSF is real: its transfer function's modulus is even, the half plane holds it
+            otf = np.fft.rfft2(np.fft.ifftshift(self.images.sum(0)))
             otf = otf / otf[0, 0].real
-            nu = np.fft.fftfreq(M, d=1.0 / self.N)
-            NX, NY = np.meshgrid(nu, nu)
+            NX, NY = np.meshgrid(np.fft.rfftfreq(M, d=1.0 / self.N), np.fft.fftfreq(M, d=1.0 / self.N))
+            mirrored = np.where((NX == 0) | (NX == NX.max()), 1.0, 2.0)  # columns the half plane stands for twice
             good = np.abs(otf) > OTF_FLOOR
-            inv = np.where(good, 1.0 / np.where(good, np.abs(otf), 1.0), 0.0)
+            inv = np.where(good, 1.0 / np.where(good, np.abs(otf), 1.0), 0.0) * mirrored
             out = (np.abs(NX) >= 0.5) | (np.abs(NY) >= 0.5)
 
             X2, R2 = NX**2, NX**2 + NY**2

@@ -98,22 +98,24 @@ def field_cache(field):
     return _field_caches.setdefault(field, {})
 
 
-def coarse_spectra(images, oversampling, S, cache=None):
+def coarse_spectra(images, oversampling, band, cache=None):
     """Transforms ``p^(nu)`` of oversampled PSF images ``(T, M, M)`` (centre index ``M//2``,
-    sample spacing ``1/N`` px) at the real-FFT frequencies of an S-px stamp:
-    ``(T, S, S//2 + 1)``, ``nu_y = fftfreq(S)``, ``nu_x = rfftfreq(S)`` cycles/px.
+    sample spacing ``1/N`` px) at the frequencies of a stamp's :class:`Band`,
+    ``(T, rows, cols)`` (cycles/px: ``band.nu_y``, ``band.nu_x``).
 
-    Two DFT matrix products (the coarse band only: no FFT of a padded fine
-    grid); kept in ``cache`` (a dict, e.g. :func:`field_cache`) per stamp side.
+    Two DFT matrix products on the band only (no FFT of a padded fine grid);
+    kept in ``cache`` (a dict, e.g. :func:`field_cache`) per stamp side and band.
     """
     cache = {} if cache is None else cache
-    key = ("coarse", int(S))
+    key = ("coarse", band.S, band.rows.size, band.cols)
     if key not in cache:
         N, M = int(oversampling), images.shape[-1]
         u = (np.arange(M) - M // 2) / N  # sample offsets from the centre, px
-        ey = np.exp(-2j * np.pi * np.fft.fftfreq(S)[:, None] * u[None, :])  # (S, M)
-        ex = np.exp(-2j * np.pi * np.fft.rfftfreq(S)[:, None] * u[None, :])  # (S//2 + 1, M)
-        cache[key] = np.matmul(np.matmul(ey, images), ex.T)
+        ey = np.exp(-2j * np.pi * band.nu_y[:, None] * u[None, :])  # (rows, M)
+        ex = np.exp(-2j * np.pi * band.nu_x[:, None] * u[None, :])  # (cols, M)
+        # the images are real: (ey.real + i ey.imag) @ images in two real products
+        left = np.matmul(ey.real, images) + 1j * np.matmul(ey.imag, images)
+        cache[key] = np.matmul(left, ex.T)
     return cache[key]
 
 
