@@ -298,7 +298,11 @@ def measure_deconvolved(image, x, y, omega, psf_image, *, oversampling=4, varian
             stamps, flags[idx], base, sigma2 = cut_stamps(pixels, mask, variance, x[idx], y[idx], S)
             cut = (flags[idx] & _PIXEL_FLAGS) == 0
             band = Band(S, w_t[idx].min())
-            inverse, inverse_power = transfer.inverse(band, base[:, 0], base[:, 1], power=V is not None)
+            # the PSF at each input position (the chip's centre for positions off it: flagged anyway)
+            off = (flags[idx] & fl.OFF_IMAGE) != 0
+            px = np.where(off, (image.shape[1] - 1) / 2, x[idx])
+            py = np.where(off, (image.shape[0] - 1) / 2, y[idx])
+            inverse, inverse_power = transfer.inverse(band, px, py, power=V is not None)
             k = idx[cut]
             origin = base[cut] - S // 2  # image pixel of stamp index (0, 0)
             spectra = deconvolved_spectra(stamps[cut], inverse if transfer.constant else inverse[cut], band)

@@ -10,11 +10,16 @@ Two pieces, plugged into the seams of :mod:`ksbcore.strategies` and
     variance.  The star fields a data set combines (e.g. M4 and NGC 6572) are
     fitted apart and their term images averaged, weighted by the stars used,
     as the moment model combines their moments.  The polynomial order of the
-    pixel values is :data:`PIXEL_ORDER` (0: one effective PSF per chip): the
-    moment model's ``fit_order`` (5 by default) is far beyond what a few
-    hundred stars carry at ``N^2 = 16`` unknowns per frequency and term, and a
-    cross-validated order costs minutes per chip
-    (:func:`ksbcore.pixelfield.select_pixel_order`).
+    pixel values is :data:`PIXEL_ORDER` (0: one effective PSF per chip), the
+    order cross-validation picks on the sample data: the moment model's
+    ``fit_order`` (5 by default) is far beyond what a few hundred stars carry
+    at ``N^2 = 16`` unknowns per frequency and term, and
+    :func:`ksbcore.pixelfield.select_pixel_order` over orders (0, 1, 2) with 5
+    folds on the 335 M4 stars of chip 3 gives mean held-out chi^2 43 +- 10
+    (order 0), 956 +- 324 (order 1; 48 unknowns per frequency from ~170
+    training stars: the bright stars see its noise) and no order 2 (too few
+    stars left after clipping), in 34 s of CPU per chip and star field --
+    too slow to run in every ``ksbcore run`` for the answer it gives.
     :meth:`PixelField.evaluate` measures the model's PSF images as a star at a
     pixel centre would be measured (every ``N``-th sample, weight
     ``omega_star``), inverts them with the improved chain

@@ -109,3 +109,57 @@ def test_correct_and_shear_take_the_table():
     assert_allclose(camera["e1"], out["e1"], rtol=1e-12)
     result = shear(camera)
     assert result["n"] == 2 and np.isfinite(result["G"])
+
+
+def _field_image(centres, Sig, shape, scale=1.0):
+    """Galaxies N(c, Sig) through a PSF that varies linearly across the image from the
+    Gaussian PSF (x = 0) to the wing PSF (x = nx - 1): the PSF field of order 1 whose
+    terms are (gauss + wings)/2 and (wings - gauss)/2 (Legendre P_1(u) = u)."""
+    nx = shape[1]
+    image = np.zeros(shape)
+    for c in centres:
+        f = c[0] / (nx - 1)
+        image += scale * ((1 - f) * _observed("gauss", Sig, [c], shape) + f * _observed("wings", Sig, [c], shape))
+    return image
+
+
+def _linear_field(shape):
+    from ksbcore.epsf import PixelPSFField
+
+    a, b = _psf("gauss"), _psf("wings")
+    terms = np.stack([(a + b) / 2, (b - a) / 2, np.zeros_like(a)])
+    return PixelPSFField(terms, 1, N, a.shape[0] // N, shape)
+
+
+def test_a_varying_psf_field_is_deconvolved_at_each_galaxy():
+    """Through a PSF field whose PSF changes from Gaussian to winged across the image, the
+    intrinsic moments are exact at every position (the transfer function is built at each
+    galaxy from the field's terms), and with noise the errors have unit pulls there too."""
+    rng = np.random.default_rng(11)
+    shape = (240, 480)
+    Sig = covariance(2.0, 0.3, 0.5)
+    centres = [(40.0 + 50 * i + rng.uniform(-0.5, 0.5), 40.0 + 50 * j + rng.uniform(-0.5, 0.5))
+               for i in range(9) for j in range(4)]
+    clean = _field_image(centres, Sig, shape, scale=3000.0)
+    field = _linear_field(shape)
+    cx, cy = np.array(centres).T
+    # the PSF is the field's at the input positions: give the centres
+    ref = measure_deconvolved(clean, cx, cy, 2.0, field, omega_t=2.6, stamp_size=48)
+    assert not np.any(ref["flags"])
+    J, J4 = moments(np.array([Sig] * len(centres)), 2.6)
+    assert_allclose(quad_tensor(ref), J, rtol=1e-6, atol=1e-8)
+    assert_allclose(quartic_tensor(ref), J4, rtol=1e-5, atol=1e-7)
+    assert_allclose(np.stack([ref["x"], ref["y"]], -1), centres, atol=1e-6)
+    # the one PSF of the image's centre is wrong away from it: the field is what makes it exact
+    middle = measure_deconvolved(clean, cx, cy, 2.0, field.evaluate([239.5], [119.5])[0], omega_t=2.6,
+                                 stamp_size=48)
+    assert np.abs(np.asarray(middle["j11"]) / J[:, 0, 0] - 1).max() > 1e-3
+    sigma = 3.0
+    pulls = []
+    for _ in range(40):
+        noisy = clean + rng.normal(0, sigma, clean.shape)
+        out = measure_deconvolved(noisy, cx, cy, 2.0, field, omega_t=2.6, stamp_size=48, variance=sigma**2)
+        assert not np.any(out["flags"])
+        pulls.append([(out["e1"] - ref["e1"]) / out["e1_err"], (out["e2"] - ref["e2"]) / out["e2_err"]])
+    rms = np.sqrt(np.mean(np.square(pulls), axis=(0, 2)))
+    assert np.all((rms > 0.9) & (rms < 1.1)), rms
