@@ -17,6 +17,18 @@ shared: quote the ratios, not the milliseconds):
 
 Goal (issue 11): <= 0.1 ms per galaxy for the exact method including kernel
 construction.  The PSF build itself (once per chip) is timed separately.
+Times are the best of ``--rounds`` interleaved rounds, wall and CPU (the
+process's own time, less disturbed by the other users of a shared machine);
+"field cached" is a second call on the same chip (transfer functions, g^2
+and the band limit kept with the field).
+
+Last run (2026-12-16, load average 27 on 2 cores): CPU ms per galaxy
+measure_moments 0.029 (0.05 x KSB), exact one PSF image 0.113 (0.20 x),
+exact order-1 field 0.141 (0.25 x), with e1_err, e2_err 0.165 (0.30 x),
+field cached 0.099 (0.18 x), GalSim KSB 0.558; PSF build 1.0 s CPU
+(constant), 1.5 s (order 1) for 103 stars.  Before this session's rewrite
+(inverse FFTs and ``measure_moments`` on a mosaic of deconvolved stamps):
+0.21 ms CPU (0.41 x KSB) and 6.9 / 8.8 s for the builds.
 """
 
 import argparse

@@ -32,7 +32,12 @@ Speed (``python benchmarks/exact_speed.py``)
     the stamp's band (exact: no interpolation between grid nodes), computed
     once per chip and stamp side and kept with the field; the FFTs and
     products run in single precision (:data:`ksbcore.exact_kernels.FFT_DTYPE`,
-    proven against the closed forms of ``tests/test_exact.py``).
+    proven against the closed forms of ``tests/test_exact.py``: moments to
+    3e-7, centroids to 1e-7 px; 2e-11 in double precision).  On one core,
+    361 galaxies of an 800-px chip through an order-1 field, kernels built
+    in the call: 0.14 ms CPU per galaxy, 0.25 x GalSim's KSB in the same run
+    (0.10 ms, 0.18 x KSB, for a chip's second call; 0.17 ms with
+    ``e1_err, e2_err``), measured on a machine loaded ~15x its cores.
 
 When it cannot be exact (flag ``DECONVOLUTION_UNRESOLVED``)
     * Out of band: ``(x^4 w)^ / p^`` has more than :data:`OUT_OF_BAND_TOLERANCE`

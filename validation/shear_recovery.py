@@ -71,6 +71,18 @@ a Gaussian isotropic part plus a compact anisotropic part is what limits it.
 ``--camera``: exact |m| <= 0.24%, |c| <= 1e-5; improved adds |c| up to 1.6e-3
 for small galaxies at a chip edge.
 
+The benchmark grid and the S/N 20 noise run (issue 11 section 5)
+    ``--noise 20 --pairs 10`` measures the same rings again with Gaussian
+    pixel noise at a weighted S/N of 20 (``flux / flux_err`` of
+    ``measure_moments`` at the galaxy's omega), ``+n`` and ``-n`` per pair:
+    the rings cancel the shape noise, the pairs the terms linear in the noise,
+    and the noise bias (second order) is ``m(S/N 20) - m(noiseless)`` with the
+    scatter of the pairs as its error; the pulls of ``built``'s ``e1_err,
+    e2_err`` are printed too.  The grid, one PSF per run (A-D and the untuned
+    E, F), and its summary against the goals: ``validation/grid_summary.py``
+    (results in ``results/shear_recovery_snr20_grid<PSF>.ecsv`` and
+    ``results/shear_recovery_grid.ecsv``).
+
 Size bins use d' = sqrt(d2) of the raw weighted moments (the paper's binning):
 small 1.0 < d' < 1.5 px, large d' > 1.5 px.  The default run takes a few
 minutes on one core; ``--quick`` uses two PSFs and fewer sizes; ``--control``

@@ -1,0 +1,69 @@
+"""The benchmark grid of the exact method: the per-PSF runs of ``shear_recovery.py`` in one table.
+
+    python validation/grid_summary.py
+
+The grid (issue 11 section 5) is run one PSF at a time, each on 2 cores at
+``nice -n 10`` (a PSF's two orientations in parallel)::
+
+    for p in A B C D E F; do
+        nice -n 10 python validation/shear_recovery.py --psfs $p --methods improved,built \\
+            --noise 20 --pairs 10 --out-suffix grid$p
+    done
+
+each writing ``results/shear_recovery_snr20_grid<PSF>.ecsv``: the ``built``
+method (the effective PSF built by ``ksbcore.build_psf_image`` from 100
+noisy stars at random sub-pixel positions, then ``measure_deconvolved``) and
+the improved chain, on every galaxy size, noiseless and at a weighted S/N of
+20 (10 pairs of noise realisations ``+n, -n``: the rings cancel the shape
+noise, the pairs the noise's linear terms).  This script stacks whatever
+PSFs have been run into ``results/shear_recovery_grid.ecsv`` and prints the
+worst ``|m|, |c|, |alpha|`` per method and size bin, the noise bias ``m(S/N
+20) - m(noiseless)`` with its error (the scatter of the pairs), and the pull
+rms of ``e1_err, e2_err``, against the goals.
+"""
+
+from pathlib import Path
+
+import numpy as np
+from astropy.table import Table, vstack
+from study_results import RESULTS, write
+
+GOALS = {"large": 0.005, "small": 0.015}  # |m|; large also |c| <= 5e-4, |alpha| <= 0.005
+
+
+def main():
+    files = sorted(Path(RESULTS).glob("shear_recovery_snr20_grid*.ecsv"))
+    if not files:
+        raise SystemExit("no results/shear_recovery_snr20_grid*.ecsv yet: run the grid (see the docstring)")
+    table = vstack([Table.read(f) for f in files], metadata_conflicts="silent")
+    psfs = sorted(set(table["psf"]))
+    print(f"PSFs run: {', '.join(psfs)} ({len(files)} files)")
+    for method in sorted(set(table["method"])):
+        for size in ("large", "small"):
+            t = table[(table["method"] == method) & (table["size_bin"] == size)]
+            if not len(t):
+                continue
+            m = np.abs(np.concatenate([t["m1"], t["m2"]])).max()
+            c = np.abs(np.concatenate([t["c1"], t["c2"]])).max()
+            a = np.abs(t["alpha"][t["psf_e"] > 0.05]).max() if np.any(t["psf_e"] > 0.05) else np.nan
+            line = f"{method:<12} {size:<5} max|m| {m:.4f}  max|c| {c:.5f}  max|alpha| {a:.4f}"
+            if "@" in method:
+                bias = np.concatenate([t["noise_bias1"], t["noise_bias2"]])
+                err = np.concatenate([t["m1_err"], t["m2_err"]])
+                k = np.argmax(np.abs(bias))
+                line += f"  worst noise bias {bias[k]:+.4f} +- {err[k]:.4f}"
+                if np.isfinite(t["pull_rms1"]).any():
+                    line += f"  pull rms {np.nanmin(t['pull_rms1']):.3f}-{np.nanmax(t['pull_rms1']):.3f} (e1), " \
+                            f"{np.nanmin(t['pull_rms2']):.3f}-{np.nanmax(t['pull_rms2']):.3f} (e2)"
+            if method.startswith("built") and "@" not in method:
+                line += f"   goal |m| <= {GOALS[size]}: {'met' if m <= GOALS[size] else 'NOT met'}"
+                if size == "large":
+                    line += f"; |c| <= 5e-4: {'met' if c <= 5e-4 else 'NOT met'}; " \
+                            f"|alpha| <= 0.005: {'met' if a <= 0.005 else 'NOT met'}"
+            print(line)
+    write("shear_recovery_grid", table, psfs=psfs,
+          description="the exact method's benchmark grid: shear_recovery.py per PSF, stacked (grid_summary.py)")
+
+
+if __name__ == "__main__":
+    main()
