@@ -154,7 +154,7 @@ class Band:
     def __init__(self, S, omega_min):
         self.S = int(S)
         nu_y, nu_x = np.fft.fftfreq(self.S), np.fft.rfftfreq(self.S)
-        fine = np.linspace(0.0, 1.0, 4001)
+        fine = np.linspace(0.0, 1.0, 401)  # the peaks, to ~1% (they only scale BAND_EPSILON)
         w = np.array([float(omega_min)])
         peak = np.abs(_axis_factors(fine, w)[0]).max(1)  # per power p
 
