@@ -457,14 +457,9 @@ class PixelPSFField:
             (len(L),) + self.terms_images.shape[1:])
 
     def _coarse_model(self, L, delta, normalise=True, derivatives=True):
-        """Coarse spectra of the stars (basis values ``L``, sub-pixel offsets ``delta``), unit
-        flux when ``normalise`` (else the raw sum of the terms), and their derivatives in
-        (dx, dy).
-
-        The aliases of the terms' spectra are gathered once, ``C[t, a_y, j_y, a_x, j_x]``
-        (``T N^2 S^2`` values), and contracted with each star's shift phases and basis
-        values in turn -- never one full ``M x M`` spectrum per star.
-        """
+        """Coarse spectra of the stars (basis values ``L``, offsets ``delta``), of unit flux if
+        ``normalise``, and their (dx, dy) derivatives: the terms' aliases ``C[t, ay, jy, ax, jx]``
+        gathered once and contracted with each star's phases -- no ``M x M`` spectrum per star."""
         N, S = self.oversampling, self.size
         K, T = L.shape
         q, nu = _alias_indices(N, S)

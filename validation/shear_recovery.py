@@ -346,15 +346,11 @@ def run_setup(setup, sizes, rng_offsets, methods, noise=None):
 
 
 def _noise_runs(setup, image, raw, omegas, phi, clean, methods, snr, pairs, seed):
-    """The same galaxies with Gaussian pixel noise at a weighted S/N ``snr``, ``pairs`` times
-    with noise ``+n`` and ``-n`` (the terms linear in the noise cancel in each pair's mean;
-    the noise bias, of second order, stays).  S/N is ``flux / flux_err`` of
-    ``measure_moments`` at the galaxy's omega (one sigma per galaxy, uniform over its
-    stamp).  Returns the corrected tables of every realisation (realisation-major, a
-    ``pair`` column) per method, and the pulls ``(e - e_noiseless) / e_err`` of ``built``.
-    """
+    """The galaxies with pixel noise at weighted S/N ``snr`` (``flux / flux_err`` of measure_moments
+    at their omega), ``pairs`` times ``+n`` and ``-n`` (a pair's mean cancels the terms linear in
+    the noise, keeps the noise bias): per method the corrected tables of every realisation
+    (realisation-major, a ``pair`` column); the pulls ``(e - e_noiseless) / e_err`` of ``built``."""
     from astropy.table import vstack
-
     from ksbcore import measure_deconvolved
     from ksbcore.correct import correct
     from ksbcore.moments import measure_moments
@@ -364,8 +360,7 @@ def _noise_runs(setup, image, raw, omegas, phi, clean, methods, snr, pairs, seed
     x_in, y_in = np.asarray(raw["x_input"]), np.asarray(raw["y_input"])
     unit = measure_moments(image, x_in, y_in, omegas, variance=1.0)
     sigma = np.asarray(unit["flux"]) / (snr * np.asarray(unit["flux_err"]))
-    grid = np.zeros(((n + cols - 1) // cols) * cols)
-    grid[:n] = sigma
+    grid = np.r_[sigma, np.zeros((-n) % cols)]  # the mosaic's tiles, row by row
     smap = np.zeros(image.shape)
     tiles = np.kron(grid.reshape(-1, cols), np.ones((STAMP, STAMP)))
     smap[PAD:PAD + tiles.shape[0], PAD:PAD + tiles.shape[1]] = tiles
