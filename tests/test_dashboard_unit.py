@@ -680,7 +680,8 @@ def plotted_values(fig):
 def test_the_story_shows_one_step_a_screen_with_its_figure_and_text(dash):
     from dashboard.tabs import story
 
-    dash.state.view = "story"
+    # the fixture is shared: an earlier test may have left the large subsample in view
+    dash.state.param.update(view="story", subsample="small")
     for number, step in enumerate(story.STEPS, start=1):
         dash.state.story_step = number
         texts = page_texts(dash)
