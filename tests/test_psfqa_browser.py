@@ -88,9 +88,10 @@ def open_app(page, url, query):
 RHO_READY_JS = """(names) => !!(window.Bokeh && Bokeh.documents.length) && names.every((n) => {
     const fig = Bokeh.documents[0].get_model_by_name(n);
     if (!fig) return false;
+    const col = (r, k) => (r.data_source.data instanceof Map ? r.data_source.data.get(k) : r.data_source.data[k]);
     const pts = fig.renderers.filter((r) => r.data_source && r.glyph && r.glyph.type === 'Scatter'
-                                       && r.data_source.data.get('err') !== undefined);
-    return pts.length === 2 && pts.every((r) => r.data_source.data.get('xip').length > 0);
+                                       && col(r, 'err') !== undefined);
+    return pts.length === 2 && pts.every((r) => col(r, 'xip').length > 0);
 })"""
 
 #: JavaScript: the largest |value| of the first image of a figure exceeds a threshold.
@@ -98,7 +99,8 @@ IMAGE_ABOVE_JS = """([name, level]) => {
     if (!window.Bokeh || !Bokeh.documents.length) return false;
     const fig = Bokeh.documents[0].get_model_by_name(name);
     if (!fig) return false;
-    const image = fig.renderers[0].data_source.data.get('image')[0];
+    const data = fig.renderers[0].data_source.data;
+    const image = (data instanceof Map ? data.get('image') : data.image)[0];
     const flat = ArrayBuffer.isView(image) ? image : image.flat();
     return Math.max(...Array.from(flat, Math.abs)) > level;
 }"""
@@ -157,7 +159,7 @@ BIAS_READY_JS = """() => {
     if (!window.Bokeh || !Bokeh.documents.length) return false;
     for (const m of Bokeh.documents[0]._all_models.values()) {
         if (m.name === 'method_bias' && m.source) {
-            const method = m.source.data.get('method');
+            const method = m.source.data instanceof Map ? m.source.data.get('method') : m.source.data.method;
             return method !== undefined && method.length === 3;
         }
     }
@@ -168,7 +170,8 @@ BIAS_DATA_JS = """() => {
     for (const m of Bokeh.documents[0]._all_models.values()) {
         if (m.name === 'method_bias' && m.source) {
             const out = {};
-            for (const [k, v] of m.source.data.entries()) out[k] = Array.from(v);
+            const d = m.source.data;
+            for (const [k, v] of (d instanceof Map ? d.entries() : Object.entries(d))) out[k] = Array.from(v);
             return out;
         }
     }
