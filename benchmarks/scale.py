@@ -162,7 +162,7 @@ def main():
             dataset = load_dataset(path)
             n = len(dataset.of_kind("galaxies"))
             pipe = Pipeline(dataset)
-            psf = pipe.psf_model(params)  # fitted once, as the distributed run does
+            psf = pipe.fitted_psf(params)  # fitted once, as the distributed run does
             reset_peak_rss()
             rss0 = peak_rss_mib()
             t_serial, cpu_serial, reference = serial_run(dataset, psf, params)

@@ -41,9 +41,9 @@ def no_distortion(distortion_solution):
             "field to draw.")
 
 
-def no_model_psf(model_psf):
+def no_model_psf(model_psf_by_focus):
     """Message for a data set without model-PSF fields."""
-    if model_psf:
+    if model_psf_by_focus:
         return ""
     return ("This data set has no model-PSF fields (kind = \"model_psf\" in its dataset.toml): there is no "
             "model PSF to show.")

@@ -14,7 +14,8 @@ Conventions are those of :mod:`ksbcore.conventions`: chip pixels are 0-based
 shears.  Whiskers are spin-2 headless segments: position angle
 ``atan2(e2, e1) / 2`` counter-clockwise from the chip's +x axis, length
 proportional to ``|e|``, drawn in the chevron frame of fig:wf_shear
-(:func:`ksbcore.wfpc2.chip_to_mosaic`).
+(:meth:`ksbcore.instrument.Instrument.chip_to_mosaic` of the data set's
+instrument, which also gives the chip outlines and the plot range).
 
 Every figure gets a Bokeh ``name`` (``plot.state.name``) so that browser tests
 and benchmarks can find its data in the Bokeh document.
@@ -25,19 +26,28 @@ import holoviews as hv
 import holoviews.plotting.bokeh  # noqa: F401  (registers the Bokeh backend for .opts)
 import pandas as pd
 
-from ksbcore import wfpc2
+from ksbcore.shapes import axis_ratio
 
 # Okabe & Ito (2008) colour-blind-safe palette.
 PALETTE = ("#0072B2", "#D55E00", "#009E73", "#CC79A7", "#E69F00", "#56B4E9", "#F0E442", "#000000")
-CHIP_SIZE = wfpc2.CHIP_SIZE  # pixels
-CHIP_CORNER = float(np.hypot(CHIP_SIZE / 2, CHIP_SIZE / 2))  # px, radius of a chip corner from its centre
 MOSAIC_FRAME = 430  # screen px of a chevron plot's (square) frame
 PROFILE_WIDTH = 460  # screen px of a profile panel
 PROFILE_HEIGHT = 330
 PROFILE_FRAME = (260, 220)  # screen px of a profile's frame (the legend sits outside, on the right)
 
-_X = hv.Dimension("X", label="mosaic X", unit="WF px")
-_Y = hv.Dimension("Y", label="mosaic Y", unit="WF px")
+
+
+def _mosaic_dimensions(instrument):
+    return (hv.Dimension("X", label="mosaic X", unit=instrument.mosaic_unit),
+            hv.Dimension("Y", label="mosaic Y", unit=instrument.mosaic_unit))
+
+
+def mosaic_axes(instrument, chips):
+    """Plot options of a mosaic plot of ``chips``: the square range that holds
+    them (:meth:`ksbcore.instrument.Instrument.mosaic_bounds`) and the axis labels."""
+    xlim, ylim = instrument.mosaic_bounds(chips)
+    unit = instrument.mosaic_unit
+    return {"xlim": xlim, "ylim": ylim, "xlabel": f"mosaic X ({unit})", "ylabel": f"mosaic Y ({unit})"}
 _R = hv.Dimension("r", label="radius from chip centre", unit="px")
 
 
@@ -64,7 +74,7 @@ def _column(table, name, fill=np.nan):
 
 # --- whiskers ----------------------------------------------------------------
 
-def whisker_segments(chip, x, y, e1, e2, scale):
+def whisker_segments(chip, x, y, e1, e2, scale, *, instrument):
     """Start and end points of spin-2 whiskers in the chevron frame.
 
     Parameters
@@ -74,7 +84,9 @@ def whisker_segments(chip, x, y, e1, e2, scale):
     e1, e2 : array_like
         Ellipticity in the chip frame.
     scale : float
-        Whisker length per unit ``|e|``, WF pixels of the plot frame.
+        Whisker length per unit ``|e|``, pixels of the plot frame.
+    instrument : ksbcore.instrument.Instrument
+        Places the chips in the plot frame.
 
     Returns
     -------
@@ -88,12 +100,12 @@ def whisker_segments(chip, x, y, e1, e2, scale):
     if chip.size == 0:
         empty = np.zeros(0)
         return {k: empty for k in ("X", "Y", "X0", "Y0", "X1", "Y1", "e", "angle_deg")}
-    X, Y = wfpc2.chip_to_mosaic(chip, np.asarray(x, float), np.asarray(y, float))
+    X, Y = instrument.chip_to_mosaic(chip, np.asarray(x, float), np.asarray(y, float))
     turn = np.zeros(chip.shape)
     for c in np.unique(chip):
-        turn[chip == c] = np.deg2rad(wfpc2.mosaic_angle_deg(int(c)))
+        turn[chip == c] = np.deg2rad(instrument.mosaic_angle_deg(int(c)))
     modulus = np.hypot(e1, e2)
-    angle = 0.5 * np.arctan2(e2, e1) + turn
+    angle = axis_ratio(e1, e2)[1] + turn  # the major axis
     half = np.where(np.isfinite(modulus), 0.5 * scale * modulus, 0.0)
     angle = np.where(np.isfinite(angle), angle, 0.0)
     dx, dy = half * np.cos(angle), half * np.sin(angle)
@@ -101,17 +113,16 @@ def whisker_segments(chip, x, y, e1, e2, scale):
             "e": modulus, "angle_deg": np.rad2deg(angle)}
 
 
-def _chip_outlines(chips):
+def _chip_outlines(instrument, chips):
     """Chip edges as segments and chip names at the centres, plot frame."""
-    corners_x = np.array([0, CHIP_SIZE, CHIP_SIZE, 0, 0], float) - 0.5
-    corners_y = np.array([0, 0, CHIP_SIZE, CHIP_SIZE, 0], float) - 0.5
     edges, labels = [], []
     for c in chips:
-        X, Y = wfpc2.chip_to_mosaic(np.full(5, c), corners_x, corners_y)
+        X, Y = instrument.chip_outline(c)
         edges += [(X[k], Y[k], X[k + 1], Y[k + 1]) for k in range(4)]
-        Xc, Yc = wfpc2.chip_to_mosaic(np.array([c]), np.array([399.5]), np.array([399.5]))
-        labels.append((float(Xc[0]), float(Yc[0]), wfpc2.CHIP_NAMES.get(int(c), str(c))))
-    return np.array(edges), labels
+        xc, yc = instrument.chip_center(c)
+        Xc, Yc = instrument.chip_to_mosaic(np.array([c]), np.array([xc]), np.array([yc]))
+        labels.append((float(Xc[0]), float(Yc[0]), instrument.chip_name(c)))
+    return np.array(edges).reshape(-1, 4), labels
 
 
 #: Hover text of a whisker: what a user knows (chip pixels, ellipticity), not the drawing's columns.
@@ -121,11 +132,13 @@ WHISKER_TOOLTIPS = [("chip", "@chip{0}"), ("x", "@x{0.0} px"), ("y", "@y{0.0} px
 RESIDUAL_TOOLTIPS = [*WHISKER_TOOLTIPS[:3], ("Δe1 (star - model)", "@e1{+0.0000}"),
                      ("Δe2 (star - model)", "@e2{+0.0000}"), ("|Δe|", "@e{0.0000}")]
 _OUTLINE_COLOR, _OUTLINE_WIDTH = "#999999", 1.0
-_KEY_X, _KEY_Y = 450.0, 420.0  # the scale key sits where PC1 would be (upper right), which is not drawn
+#: Where the scale key sits, as fractions of the mosaic range (upper right: for WFPC2, where PC1
+#: would be, which is not drawn).
+_KEY_AT = (0.75, 0.73)
 
 
-def whiskers(table, *, scale, key_e, title, name, e1="e1", e2="e2", color=PALETTE[0],
-             chips=wfpc2.WF_CHIPS, label="whiskers", tooltips=WHISKER_TOOLTIPS):
+def whiskers(table, *, scale, key_e, title, name, instrument, chips, e1="e1", e2="e2", color=PALETTE[0],
+             label="whiskers", tooltips=WHISKER_TOOLTIPS):
     """Whisker plot of an ellipticity field on the WF chevron (fig:wf_shear style).
 
     Parameters
@@ -135,15 +148,17 @@ def whiskers(table, *, scale, key_e, title, name, e1="e1", e2="e2", color=PALETT
         columns named by ``e1``, ``e2``.  Rows on chips outside ``chips`` are
         not drawn.
     scale : float
-        Whisker length per unit ``|e|``, plot (WF) pixels.
+        Whisker length per unit ``|e|``, plot pixels.
     key_e : float
         Ellipticity of the scale key whisker.
     title, name : str
         Plot title (names the paper's figure) and Bokeh figure name.
     color : str
         Whisker colour.
+    instrument : ksbcore.instrument.Instrument
+        Places the chips (:meth:`~ksbcore.instrument.Instrument.chip_to_mosaic`).
     chips : sequence of int
-        Chips drawn (outlines always show the three WF chips).
+        Chips drawn (outlines always show every science chip).
     tooltips : list of (str, str)
         Hover text (:data:`WHISKER_TOOLTIPS`, or :data:`RESIDUAL_TOOLTIPS`
         for residuals).
@@ -164,16 +179,19 @@ def whiskers(table, *, scale, key_e, title, name, e1="e1", e2="e2", color=PALETT
         chip = np.asarray(table["chip"])[keep]
         x, y = _column(table, "x")[keep], _column(table, "y")[keep]
         a, b = _column(table, e1)[keep], _column(table, e2)[keep]
-    seg = whisker_segments(chip, x, y, a, b, scale)
-    edges, names = _chip_outlines(wfpc2.WF_CHIPS)
+    seg = whisker_segments(chip, x, y, a, b, scale, instrument=instrument)
+    edges, names = _chip_outlines(instrument, instrument.science_chips)
+    axes = mosaic_axes(instrument, instrument.science_chips)
+    (lo, hi), side = axes["xlim"], axes["xlim"][1] - axes["xlim"][0]
+    key_x, key_y = lo + _KEY_AT[0] * side, axes["ylim"][0] + _KEY_AT[1] * side
     length = key_e * scale
     n, m = len(seg["X0"]), len(edges)
     nan = np.full(m + 1, np.nan)
     frame = pd.DataFrame({
-        "X": np.concatenate([seg["X0"], edges[:, 0], [_KEY_X - length / 2]]),
-        "Y": np.concatenate([seg["Y0"], edges[:, 1], [_KEY_Y]]),
-        "X1": np.concatenate([seg["X1"], edges[:, 2], [_KEY_X + length / 2]]),
-        "Y1": np.concatenate([seg["Y1"], edges[:, 3], [_KEY_Y]]),
+        "X": np.concatenate([seg["X0"], edges[:, 0], [key_x - length / 2]]),
+        "Y": np.concatenate([seg["Y0"], edges[:, 1], [key_y]]),
+        "X1": np.concatenate([seg["X1"], edges[:, 2], [key_x + length / 2]]),
+        "Y1": np.concatenate([seg["Y1"], edges[:, 3], [key_y]]),
         "chip": np.concatenate([np.asarray(chip, float), nan]), "x": np.concatenate([x, nan]),
         "y": np.concatenate([y, nan]), "e1": np.concatenate([a, nan]), "e2": np.concatenate([b, nan]),
         "e": np.concatenate([seg["e"], nan]),
@@ -181,21 +199,21 @@ def whiskers(table, *, scale, key_e, title, name, e1="e1", e2="e2", color=PALETT
         "color": [color] * n + [_OUTLINE_COLOR] * m + ["#000000"],
         "width": np.concatenate([np.full(n, 1.6), np.full(m, _OUTLINE_WIDTH), [2.5]]),
     })
-    segments = hv.Segments(frame, kdims=[_X, _Y, "X1", "Y1"],
+    dims = _mosaic_dimensions(instrument)
+    segments = hv.Segments(frame, kdims=[*dims, "X1", "Y1"],
                            vdims=["chip", "x", "y", "e1", "e2", "e", "kind", "color", "width"], label=label).opts(
         color="color", line_width="width", tools=["hover"], hover_tooltips=tooltips)
-    text = pd.DataFrame({"X": [v[0] for v in names] + [_KEY_X], "Y": [v[1] for v in names] + [_KEY_Y + 90.0],
+    text = pd.DataFrame({"X": [v[0] for v in names] + [key_x], "Y": [v[1] for v in names] + [key_y + 0.05 * side],
                          "text": [v[2] for v in names] + [f"|e| = {key_e:g}"],
                          "tcolor": ["#bbbbbb"] * len(names) + ["#000000"]})
-    labels = hv.Labels(text, kdims=[_X, _Y], vdims=["text", "tcolor"]).opts(
+    labels = hv.Labels(text, kdims=list(dims), vdims=["text", "tcolor"]).opts(
         text_color="tcolor", text_font_size="13pt")
     return (segments * labels).opts(
-        hv.opts.Overlay(title=title, frame_width=MOSAIC_FRAME, frame_height=MOSAIC_FRAME,
-                        xlim=(-900, 900), ylim=(-900, 900), show_legend=False, hooks=[named(name)],
-                        toolbar="right", xlabel="mosaic X (WF px)", ylabel="mosaic Y (WF px)"))
+        hv.opts.Overlay(title=title, frame_width=MOSAIC_FRAME, frame_height=MOSAIC_FRAME, show_legend=False,
+                        hooks=[named(name)], toolbar="right", **axes))
 
 
-def star_points(table, chips=wfpc2.WF_CHIPS):
+def star_points(table, *, instrument, chips):
     """Selectable markers at star positions (the ``row`` column indexes ``table``).
 
     Returns
@@ -207,10 +225,10 @@ def star_points(table, chips=wfpc2.WF_CHIPS):
         frame = pd.DataFrame({"X": [], "Y": [], "row": [], "chip": []})
     else:
         rows = np.flatnonzero(np.isin(np.asarray(table["chip"]), list(chips)))
-        X, Y = wfpc2.chip_to_mosaic(np.asarray(table["chip"])[rows], _column(table, "x")[rows],
-                                    _column(table, "y")[rows])
+        X, Y = instrument.chip_to_mosaic(np.asarray(table["chip"])[rows], _column(table, "x")[rows],
+                                         _column(table, "y")[rows])
         frame = pd.DataFrame({"X": X, "Y": Y, "row": rows, "chip": np.asarray(table["chip"])[rows]})
-    return hv.Points(frame, kdims=[_X, _Y], vdims=["row", "chip"]).opts(
+    return hv.Points(frame, kdims=list(_mosaic_dimensions(instrument)), vdims=["row", "chip"]).opts(
         size=5, alpha=0.25, color="#444444", tools=["tap", "box_select"], selection_alpha=1.0,
         selection_color="#D55E00", nonselection_alpha=0.15)
 
@@ -393,7 +411,7 @@ def validity_panel(table, column, *, title, name, ylabel):
 
 # --- teaching ----------------------------------------------------------------
 
-def e_rotate_pattern(e1r, e2r, *, title, rotate, name="e_rotate"):
+def e_rotate_pattern(e1r, e2r, *, title, rotate, chip_shape, name="e_rotate"):
     """Ellipses around a chip centre with a given rotated ellipticity (fig:e_rotate).
 
     Parameters
@@ -402,34 +420,37 @@ def e_rotate_pattern(e1r, e2r, *, title, rotate, name="e_rotate"):
         The rotated ellipticity every ellipse has.
     rotate : callable
         ``rotate(e1r, e2r, polar_angle) -> (e1, e2)``, the inverse of
-        :func:`ksbcore.shapes.rotate_ellipticity` (passed in so that the sign
-        convention lives in ksbcore only).
+        :func:`ksbcore.shapes.rotate_ellipticity`
+        (:func:`ksbcore.shapes.ellipticity_from_rotated`).
+    chip_shape : (int, int)
+        ``(nx, ny)`` pixels of the chip drawn (the instrument's).
 
     Returns
     -------
     hv.Overlay
         Ellipses (``hv.Path``) on two rings and the chip outline.
     """
+    nx, ny = chip_shape
+    size = min(nx, ny)
+    xc, yc = (nx - 1) / 2, (ny - 1) / 2
     paths = []
     t = np.linspace(0, 2 * np.pi, 49)
-    for radius, count in ((150.0, 8), (300.0, 16)):
+    for radius, count in ((0.1875 * size, 8), (0.375 * size, 16)):
         p = np.arange(count) * 2 * np.pi / count
         e1, e2 = rotate(np.full(count, e1r), np.full(count, e2r), p)
-        for pk, a1, a2 in zip(p, e1, e2):
-            modulus = np.hypot(a1, a2)
-            # Axis ratio from |e| = (a^2 - b^2) / (a^2 + b^2); major axis at atan2(e2, e1) / 2.
-            q = np.sqrt((1 - modulus) / (1 + modulus))
-            major, minor = 30.0, 30.0 * q
-            angle = 0.5 * np.arctan2(a2, a1)
-            u, v = major * np.cos(t), minor * np.sin(t)
-            cx, cy = 399.5 + radius * np.cos(pk), 399.5 + radius * np.sin(pk)
+        q, angles = axis_ratio(e1, e2)
+        for pk, ratio, angle in zip(p, q, angles):
+            major = 0.0375 * size
+            u, v = major * np.cos(t), major * ratio * np.sin(t)
+            cx, cy = xc + radius * np.cos(pk), yc + radius * np.sin(pk)
             paths.append(np.column_stack([cx + u * np.cos(angle) - v * np.sin(angle),
                                           cy + u * np.sin(angle) + v * np.cos(angle)]))
-    box = hv.Bounds((-0.5, -0.5, 799.5, 799.5)).opts(color="#888888", line_dash="dotted")
-    centre = hv.Points([(399.5, 399.5)]).opts(color="black", size=6, marker="x")
+    box = hv.Bounds((-0.5, -0.5, nx - 0.5, ny - 0.5)).opts(color="#888888", line_dash="dotted")
+    centre = hv.Points([(xc, yc)]).opts(color="black", size=6, marker="x")
+    margin = 0.075 * size
     return (box * centre * hv.Path(paths, kdims=["x", "y"]).opts(color=PALETTE[0], line_width=2)).opts(
         hv.opts.Overlay(title=title, frame_width=220, frame_height=220, xaxis=None, yaxis=None, toolbar=None,
-                        xlim=(-60, 860), ylim=(-60, 860), hooks=[named(name)]))
+                        xlim=(-margin, nx + margin), ylim=(-margin, ny + margin), hooks=[named(name)]))
 
 
 def whatif_image(image, *, title, name):

@@ -7,12 +7,12 @@ import numpy as np
 from bokeh.models import ColumnDataSource, DataRange1d, HoverTool, Legend, LegendItem, Range1d
 from bokeh.plotting import figure
 
-from .plots import CHIP_CORNER, PALETTE, PROFILE_FRAME, _column
+from .plots import PALETTE, PROFILE_FRAME, _column
 
 _PROFILE_LABELS = {"e1r": "<e1r> (radial +, tangential -)", "e2r": "<e2r> (anti-clockwise swirl +)"}
 
 
-def profile_data(curves, component):
+def profile_data(curves, component, rmax=None):
     """The columns of a rotated-ellipticity profile figure.
 
     Parameters
@@ -26,6 +26,9 @@ def profile_data(curves, component):
         limits) and ``errors`` (default True).
     component : {"e1r", "e2r"}
         Which rotated component to plot.
+    rmax : float, optional
+        End of the zero line, pixels (the chips' corner radius; default the
+        largest radius drawn).
 
     Returns
     -------
@@ -38,7 +41,10 @@ def profile_data(curves, component):
         per sample drawn, in the style its curve is drawn.  Empty bins (NaN)
         are not drawn.
     """
-    zero = {"r": [0.0], "v": [0.0], "r1": [CHIP_CORNER], "v1": [0.0], "color": ["#999999"]}
+    if rmax is None:
+        radii = [np.nanmax(_column(c["table"], "r")) for c in curves if c.get("table") is not None and len(c["table"])]
+        rmax = max(radii, default=1.0)
+    zero = {"r": [0.0], "v": [0.0], "r1": [float(rmax)], "v1": [0.0], "color": ["#999999"]}
     solid, dashed = [zero], []
     points = {"r": [], "v": [], "err": [], "sample": [], "color": []}
     keys = {"sample": [], "color": [], "dash": []}
@@ -93,14 +99,19 @@ class ProfileFigure:
         Bokeh figure name (tests and benchmarks find it by name).
     ylim : (float, float), optional
         Fixed y range; default automatic.
+    rmax : float, optional
+        Radius range ``0 .. rmax`` (pixels; the instrument's chip corner radius,
+        :meth:`ksbcore.instrument.Instrument.corner_radius`); default automatic.
     """
 
-    def __init__(self, component, name, ylim=None):
+    def __init__(self, component, name, ylim=None, rmax=None):
         self.component = component
+        self.rmax = rmax
         label = _PROFILE_LABELS[component]
         self.figure = figure(
             name=name, frame_width=PROFILE_FRAME[0], frame_height=PROFILE_FRAME[1], output_backend="canvas",
-            x_range=Range1d(0, 580), y_range=Range1d(*ylim) if ylim else DataRange1d(),
+            x_range=Range1d(0, 1.025 * rmax) if rmax else DataRange1d(start=0),
+            y_range=Range1d(*ylim) if ylim else DataRange1d(),
             x_axis_label="radius from chip centre (px)", y_axis_label=label,
             tools="pan,wheel_zoom,box_zoom,reset,save", toolbar_location="right")
         self.solid = ColumnDataSource({"r": [], "v": [], "r1": [], "v1": [], "color": []})
@@ -124,7 +135,7 @@ class ProfileFigure:
 
     def update(self, curves, title):
         """Draw ``curves`` (see :func:`profile_data`) under ``title``."""
-        solid, dashed, points, keys = profile_data(curves, self.component)
+        solid, dashed, points, keys = profile_data(curves, self.component, self.rmax)
         nowhere = np.full(len(keys["sample"]), np.nan)
         self.solid.data, self.dashed.data, self.points.data = solid, dashed, points
         self.keys.data = {**keys, "r": nowhere, "v": nowhere}

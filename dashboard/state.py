@@ -15,7 +15,6 @@ import param
 
 from ksbcore import instrument
 from ksbcore import params as kp
-from ksbcore import wfpc2
 from ksbcore.vocabulary import Stage
 
 from . import tabs, urlstate
@@ -88,8 +87,9 @@ class DashboardState(param.Parameterized):
     subsample = param.Selector(default="small", objects=["small", "large"], label="Galaxy subsample shown",
                                doc="Which size subsample the galaxy and correction profiles show "
                                    "(fig:er_small / fig:er_large, fig:correction_small / _large).")
-    chips = param.ListSelector(default=list(wfpc2.WF_CHIPS), objects=list(wfpc2.WF_CHIPS), label="Chips",
-                               doc="WF chips included in the profiles, statistics and whiskers.")
+    # the default instrument's science chips until for_dataset sets the data set's
+    chips = param.ListSelector(default=list(kp.Params().chips), objects=list(kp.Params().chips), label="Chips",
+                               doc="Chips included in the profiles, statistics and whiskers.")
     radial_bins = pipeline_parameter("radial_bins")
     whisker_scale = param.Number(default=40.0, bounds=(10.0, 200.0), step=5.0, label="Whisker scale (px)",
                                  doc="Length on the plot, WF pixels, of the scale-key whisker (|e| = 0.1 "
@@ -97,9 +97,9 @@ class DashboardState(param.Parameterized):
     focus = param.Selector(default=None, objects=[], allow_None=True, label="Model PSF focus",
                            doc="Which model-PSF field (focus) the fig:tt whisker view shows.")
     validity_psf = param.Selector(default="optics", objects=["optics", "gaussian"], label="PSF of the simulation",
-                                  doc="fig:errors: 'optics' is the WFPC2 optical PSF at chip 2, pixel (100, 100), "
-                                      "as the paper's Tiny Tim PSF (needs GalSim); 'gaussian' a Gaussian with the "
-                                      "fitted PSF moments there (the method is exact for it).")
+                                  doc="fig:errors: 'optics' is the instrument's optical PSF at its reference "
+                                      "position, as the paper's Tiny Tim PSF (needs GalSim); 'gaussian' a Gaussian "
+                                      "with the fitted PSF moments there (the method is exact for it).")
     view = param.Selector(default=VIEWS[0], objects=list(VIEWS), label="View",
                           doc="The tab on show (kept in the URL).")
     # --- teaching: what-if ----------------------------------------------------------
@@ -110,7 +110,8 @@ class DashboardState(param.Parameterized):
     wi_e2 = param.Number(default=0.0, bounds=(-0.8, 0.8), step=0.05, label="Galaxy e2",
                          doc="Intrinsic ellipticity e2 of the what-if galaxy.")
     wi_g = param.Number(default=0.9, bounds=(0.3, 3.0), step=0.05, label="PSF size g (px)",
-                        doc="Radius g of the what-if Gaussian PSF (eq:pij_decomp), pixels (WFPC2: ~0.89).")
+                        doc="Radius g of the what-if Gaussian PSF (eq:pij_decomp), pixels (the paper's WFPC2 "
+                            "PSF: ~0.89).")
     wi_pe1 = param.Number(default=0.05, bounds=(-0.3, 0.3), step=0.01, label="PSF e1",
                           doc="Ellipticity e1 of the what-if PSF.")
     wi_pe2 = param.Number(default=0.0, bounds=(-0.3, 0.3), step=0.01, label="PSF e2",
@@ -119,9 +120,9 @@ class DashboardState(param.Parameterized):
                              doc="Lensing shear gamma1 applied to the what-if galaxy before the PSF.")
     wi_gamma2 = param.Number(default=0.0, bounds=(-0.2, 0.2), step=0.01, label="Shear γ2",
                              doc="Lensing shear gamma2 applied to the what-if galaxy before the PSF.")
-    wi_camera = param.Boolean(default=True, label="Camera distortion (WF2 corner)",
-                              doc="Apply the WFPC2 camera distortion of chip 2 near pixel (100, 100) "
-                                  "after the PSF, as the validity simulation's PSF position.")
+    wi_camera = param.Boolean(default=True, label="Camera distortion (reference position)",
+                              doc="Apply the instrument's camera distortion (its default solution) at its "
+                                  "reference position after the PSF, as the validity simulation's PSF position.")
 
     @classmethod
     def for_dataset(cls, dataset, **values):
@@ -132,10 +133,14 @@ class DashboardState(param.Parameterized):
         state.param.star_field.objects = fields or [COMBINED]
         if state.star_field not in state.param.star_field.objects:
             state.star_field = state.param.star_field.objects[0]
-        chips = list(instrument.get(dataset.instrument).science_chips)  # the data set's camera
+        camera = instrument.get(dataset.instrument)  # the data set's camera: its chips and distortion solutions
+        chips = list(camera.science_chips)
         state.param.chips.objects = chips
         if not set(state.chips) <= set(chips):
             state.chips = chips
+        state.param.distortion.objects = [*camera.distortion_solutions, instrument.DISTORTION_NONE]
+        if state.distortion not in state.param.distortion.objects:
+            state.distortion = camera.default_distortion
         return state
 
     def set_focus_labels(self, labels):

@@ -98,7 +98,7 @@ class Dashboard(pn.viewable.Viewer):
             self.url_notes.append(f"the link's settings {given} cannot be used together ({exc}); "
                                   "the defaults are used instead")
             self.result = self._first_result()  # raises on bad data: nothing to show
-        self.state.set_focus_labels(self.result.model_psf)
+        self.state.set_focus_labels(self.result.model_psf_by_focus)
         if sync is not None:
             values, notes, _ = sync.read(pending)  # choices known only now (e.g. the model-PSF focus)
             self.url_notes += notes + self.state.apply(values, sync)
@@ -215,8 +215,8 @@ class Dashboard(pn.viewable.Viewer):
         if self.dataset.simulated:
             items.append(pn.pane.Alert(
                 f"**Simulated data.** *{literal(self.dataset.name)}* was made by ksbcore's own simulator from published "
-                "WFPC2 facts; it is not archival HST data. Its input shear is known, so the results can be "
-                "checked against it.", alert_type="warning", sizing_mode="stretch_width", name="simulated_note"))
+                f"{literal(self.pipeline.instrument.name)} facts; it is not archival data. Its input shear is "
+                "known, so the results can be checked against it.", alert_type="warning", sizing_mode="stretch_width", name="simulated_note"))
         if self.url_notes:
             items.append(pn.pane.Alert(
                 "**Not all of the link's settings could be used:** "

@@ -1,8 +1,10 @@
 """Compute-for-display: the small tables each view plots, from a pipeline Result.
 
-A thin driver over :mod:`ksbcore.diagnostics` (profiles, subsamples, the
-validity simulation) and the pipeline's tables: no physics is implemented
-here, only selection of rows and calls.  Every function is pure
+A thin driver over ksbcore (:mod:`ksbcore.diagnostics` profiles,
+:func:`ksbcore.products.stage_subsamples`, :func:`ksbcore.selection.used_for_psf`,
+:mod:`ksbcore.psf_quality`; the validity simulation is :mod:`ksbcore.validity`)
+and the pipeline's tables: no physics is implemented here, only selection of
+rows by chip and calls.  Every function is pure
 (results and settings in, tables out) so the unit tests can check the plotted
 numbers without a browser.
 
@@ -10,15 +12,16 @@ Galaxy stages are named as in tab:stats: ``"raw"`` (suffix ``""``), ``"d"``,
 ``"d,a"``, ``"d,a,i"`` (column suffixes of :data:`STAGE_SUFFIX`).
 """
 
-import dataclasses
 import functools
 import io
 
 import numpy as np
-from astropy.table import Table, vstack
+from astropy.table import vstack
 
-from ksbcore import diagnostics
+from ksbcore import diagnostics, psf_quality
 from ksbcore import flags as fl
+from ksbcore.products import stage_subsamples
+from ksbcore.selection import used_for_psf
 from ksbcore.vocabulary import Stage
 
 #: Stage title -> column suffix (:class:`ksbcore.vocabulary.Stage`).
@@ -47,12 +50,13 @@ class LazyResult:
         # the parameters used: the data set's star fields, its instrument's chips and distortion
         self.params = pipeline.resolve(params)
         self._asked = params
+        self.instrument = pipeline.instrument
 
     distortion = _piece("distortion_grid")
     stars = _piece("stars")
     psf_grid = _piece("psf_grid")
-    model_psf = _piece("model_psf")
-    psf_model = _piece("psf_model")
+    model_psf_by_focus = _piece("model_psf_by_focus")
+    fitted_psf = _piece("fitted_psf")
     galaxies = _piece("galaxies")
 
     @functools.cached_property
@@ -69,30 +73,31 @@ class LazyResult:
         return self.full.shear
 STAGE_LABELS = {"raw": "raw (no correction)", "d": "d: camera distortion", "d,a": "d,a: + PSF anisotropy",
                 "d,a,i": "d,a,i: + isotropic PSF"}
-STAR_BAD = fl.BAD_MOMENTS | fl.PSF_INVALID | fl.STAR_REJECTED
 
 
 def _chips_mask(table, chips):
     return np.isin(np.asarray(table["chip"]), list(chips))
 
 
-def profile_table(table, e1="e1", e2="e2", *, bins, chips, mask=None):
+def profile_table(table, e1="e1", e2="e2", *, bins, chips, instrument, mask=None):
     """Radial profile (:func:`ksbcore.diagnostics.radial_profile`) of the rows
-    of ``table`` on ``chips`` (and ``mask``), about each chip's centre."""
+    of ``table`` on ``chips`` (and ``mask``), about each chip's centre, out to
+    the corner of the instrument's science chips."""
+    rmax = instrument.corner_radius(instrument.science_chips)
     if table is None or len(table) == 0:
-        return diagnostics.radial_profile(np.zeros(0), np.zeros(0), np.zeros(0), np.zeros(0), bins=bins)
+        return diagnostics.radial_profile(np.zeros(0), np.zeros(0), np.zeros(0), np.zeros(0), bins=bins, rmax=rmax,
+                                          center=(np.zeros(0), np.zeros(0)))
     use = _chips_mask(table, chips)
     if mask is not None:
         use &= np.asarray(mask, bool)
     return diagnostics.radial_profile(np.asarray(table["x"])[use], np.asarray(table["y"])[use],
-                                      np.asarray(table[e1])[use], np.asarray(table[e2])[use], bins=bins)
+                                      np.asarray(table[e1])[use], np.asarray(table[e2])[use], bins=bins, rmax=rmax,
+                                      center=instrument.centers(np.asarray(table["chip"])[use]))
 
 
-def good_stars(table):
-    """Stars the PSF model uses (``selected``, else unflagged)."""
-    if "selected" in table.colnames:
-        return np.asarray(table["selected"], bool)
-    return (np.asarray(table["flags"]) & STAR_BAD) == 0
+def _profiles(result, bins, chips):
+    """:func:`profile_table` with the result's instrument, ``bins`` and ``chips``."""
+    return functools.partial(profile_table, bins=bins, chips=chips, instrument=result.instrument)
 
 
 _COMBINED = {}
@@ -130,57 +135,43 @@ def inst_curves(result, *, bins, chips):
         ``label``, ``table`` (radial profile), ``dash``; see
         :func:`dashboard.plots.profile`.
     """
+    profile = _profiles(result, bins, chips)
     curves = []
     fields = list(result.stars)
     if len(result.params.star_fields) > 1:
         combined = star_table(result, "combined")
         curves.append({"label": f"stars {combined_label(result)}",
-                       "table": profile_table(combined, bins=bins, chips=chips, mask=good_stars(combined))})
+                       "table": profile(combined, mask=used_for_psf(combined))})
     for name in fields:
         t = result.stars[name]
-        curves.append({"label": f"stars {name}", "table": profile_table(t, bins=bins, chips=chips,
-                                                                         mask=good_stars(t))})
-    for label, t in result.model_psf.items():
+        curves.append({"label": f"stars {name}", "table": profile(t, mask=used_for_psf(t))})
+    for label, t in result.model_psf_by_focus.items():
         mask = np.asarray(t["flags"]) == 0 if "flags" in t.colnames else None
-        curves.append({"label": f"model PSF {label}", "table": profile_table(t, bins=bins, chips=chips, mask=mask),
-                       "dash": "dashed"})
-    curves.append({"label": "camera distortion e^phi", "table": profile_table(result.distortion, bins=bins,
-                                                                              chips=chips),
+        curves.append({"label": f"model PSF {label}", "table": profile(t, mask=mask), "dash": "dashed"})
+    curves.append({"label": "camera distortion e^phi", "table": profile(result.distortion),
                    "dash": "dotdash", "color": "#000000", "errors": False})
     return curves
 
 
 # --- galaxies ---------------------------------------------------------------------
 
-def galaxy_masks(galaxies, *, small_range, large_min, e_max, stage="raw"):
-    """Small and large subsamples (:func:`ksbcore.diagnostics.subsample_masks`)
-    with the ``e < e_max`` cut on ``stage``'s ellipticity, good raw moments only."""
-    suffix = STAGE_SUFFIX[stage]
-    e = np.hypot(np.asarray(galaxies["e1" + suffix], float), np.asarray(galaxies["e2" + suffix], float))
-    masks = diagnostics.subsample_masks(np.asarray(galaxies["dprime"], float), e, small_range=small_range,
-                                        large_min=large_min, e_max=e_max)
-    ok = (np.asarray(galaxies["flags"]) & fl.BAD_MOMENTS) == 0
-    return {k: v & ok for k, v in masks.items()}
-
-
 def galaxy_curves(result, sample, *, bins, chips, small_range, large_min, e_max):
     """Profiles of fig:er_small / fig:er_large: the raw galaxies of one size
     subsample, the combined stars (d = 0 limit), the camera distortion
     (d -> inf limit) and the eq:comb prediction for the same galaxies (the
     pipeline's ``e1_comb, e2_comb`` columns)."""
+    profile = _profiles(result, bins, chips)
     g = result.galaxies
-    mask = galaxy_masks(g, small_range=small_range, large_min=large_min, e_max=e_max)[sample]
+    mask = stage_subsamples(g, small_range=small_range, large_min=large_min, e_max=e_max)[sample]
     stars = star_table(result, "combined")
     return [
         {"label": f"{sample} galaxies (raw), n = {int(np.sum(mask & _chips_mask(g, chips)))}",
-         "table": profile_table(g, bins=bins, chips=chips, mask=mask)},
-        {"label": f"stars {combined_label(result)}", "table": profile_table(stars, bins=bins, chips=chips,
-                                                                           mask=good_stars(stars)),
+         "table": profile(g, mask=mask)},
+        {"label": f"stars {combined_label(result)}", "table": profile(stars, mask=used_for_psf(stars)),
          "errors": False},
-        {"label": "camera distortion e^phi", "table": profile_table(result.distortion, bins=bins, chips=chips),
+        {"label": "camera distortion e^phi", "table": profile(result.distortion),
          "dash": "dotdash", "color": "#000000", "errors": False},
-        {"label": "model eq:comb", "table": profile_table(g, "e1_comb", "e2_comb", bins=bins, chips=chips,
-                                                          mask=mask),
+        {"label": "model eq:comb", "table": profile(g, "e1_comb", "e2_comb", mask=mask),
          "dash": "dashed", "errors": False},
     ]
 
@@ -192,12 +183,13 @@ def correction_curves(result, sample, *, bins, chips, small_range, large_min, e_
     stage's own ellipticity (section "Strip").  Stages not in ``stages`` give
     an empty curve (so the plot keeps its layers and updates in place).
     """
+    profile = _profiles(result, bins, chips)
     g = result.galaxies
     curves = []
     for stage, suffix in STAGE_SUFFIX.items():
         if stage in stages and "e1" + suffix in g.colnames:
-            mask = galaxy_masks(g, small_range=small_range, large_min=large_min, e_max=e_max, stage=stage)[sample]
-            table = profile_table(g, "e1" + suffix, "e2" + suffix, bins=bins, chips=chips, mask=mask)
+            mask = stage_subsamples(g, stage, small_range=small_range, large_min=large_min, e_max=e_max)[sample]
+            table = profile(g, "e1" + suffix, "e2" + suffix, mask=mask)
         else:
             table = None
         curves.append({"label": STAGE_LABELS[stage], "table": table, "errors": stage == "d,a,i"
@@ -251,75 +243,18 @@ def stats_latex(stats):
 
 # --- PSF QA -----------------------------------------------------------------------
 
-def residual_tables(model, k=5, rng=0):
-    """Residuals (star - model) of the fitted stars and k-fold held-out residuals.
-
-    Returns
-    -------
-    fit, heldout : Table
-        :meth:`ksbcore.psffield.PSFFieldModel.residuals` and
-        :meth:`~ksbcore.psffield.PSFFieldModel.cross_validate` rows of the
-        stars used in the fit (``mag`` among them when the star table has it).
-    """
-    fit = model.residuals()
-    try:
-        held = model.cross_validate(k, rng)
-    except Exception:  # too few stars for k folds at this order: show none
-        held = fit[:0].copy()
-        held["fold"] = np.zeros(0, int)
-    out = []
-    for table in (fit, held):
-        used = np.asarray(table["used"], bool) if len(table) else np.zeros(0, bool)
-        out.append(table[used])
-    return tuple(out)
-
-
-def order_scan(fit_model, orders):
-    """RMS residual |e| of the fitted and of held-out stars against fit order.
-
-    Parameters
-    ----------
-    fit_model : callable
-        ``fit_model(order) -> PSFFieldModel`` (the cached pipeline fit).
-    orders : iterable of int
-
-    Returns
-    -------
-    Table
-        ``order, rms_fit, rms_heldout, rms_heldout_err`` (dimensionless);
-        NaN for orders that cannot be fitted.
-    """
-    rows = []
-    for order in orders:
-        try:
-            fit, held = residual_tables(fit_model(order))
-        except Exception:
-            rows.append((order, np.nan, np.nan, np.nan))
-            continue
-        r_fit = np.hypot(np.asarray(fit["de1"], float), np.asarray(fit["de2"], float))
-        r_held = np.hypot(np.asarray(held["de1"], float), np.asarray(held["de2"], float))
-        r_fit, r_held = r_fit[np.isfinite(r_fit)], r_held[np.isfinite(r_held)]
-        rms_fit = np.sqrt(np.mean(r_fit**2)) if r_fit.size else np.nan
-        rms_held = np.sqrt(np.mean(r_held**2)) if r_held.size else np.nan
-        # error of an rms from n values: rms / sqrt(2 n)
-        err = rms_held / np.sqrt(2 * r_held.size) if r_held.size else np.nan
-        rows.append((order, rms_fit, rms_held, err))
-    return Table(rows=rows or None, names=("order", "rms_fit", "rms_heldout", "rms_heldout_err"),
-                 dtype=(int, float, float, float))
-
-
 _RESIDUALS = {}
 
 
 def cached_residuals(model):
-    """:func:`residual_tables` of the last few PSF models (keyed on the model
+    """:func:`ksbcore.psf_quality.residual_tables` of the last few PSF models (keyed on the model
     object, which the pipeline caches on its parameters)."""
     key = id(model)
     hit = _RESIDUALS.get(key)
     if hit is None or hit[0] is not model:
         if len(_RESIDUALS) >= _ORDER_SCANS_KEPT:
             _RESIDUALS.pop(next(iter(_RESIDUALS)))
-        hit = _RESIDUALS[key] = (model, residual_tables(model))
+        hit = _RESIDUALS[key] = (model, psf_quality.residual_tables(model))
     return hit[1]
 
 
@@ -328,12 +263,12 @@ _ORDER_SCANS_KEPT = 16  # PSF settings whose order scan is kept per process
 
 
 def cached_order_scan(key, fit_model, orders):
-    """:func:`order_scan`, memoised per process on a small key (the PSF
+    """:func:`ksbcore.psf_quality.order_scan`, memoised per process on a small key (the PSF
     parameters other than the fit order), the oldest forgotten first."""
     if key not in _ORDER_SCANS:
         if len(_ORDER_SCANS) >= _ORDER_SCANS_KEPT:
             _ORDER_SCANS.pop(next(iter(_ORDER_SCANS)))
-        _ORDER_SCANS[key] = order_scan(fit_model, orders)
+        _ORDER_SCANS[key] = psf_quality.order_scan(fit_model, orders)
     return _ORDER_SCANS[key]
 
 
@@ -390,64 +325,3 @@ def selection_table(table, rows, psf_there):
     for col in ("g", "e1", "e2"):
         frame[f"model {col}"] = [round(float(v), 4) for v in np.asarray(psf_there[col])] if len(rows) else []
     return pd.DataFrame(frame)
-
-
-# --- fig:errors -------------------------------------------------------------------
-
-#: Where the paper puts the PSF of its validity simulation: chip 2, pixel (100, 100).
-VALIDITY_POSITION = (2, 100.0, 100.0)
-VALIDITY_SIZES = (1.0, 1.5, 2.0, 2.5, 3.0, 4.0)  # px, galaxy sizes d (paper: 1 < d < 4)
-VALIDITY_ELLIPTICITIES = tuple(np.round(np.linspace(0.0, 0.8, 9), 3))
-VALIDITY_SCALE = 0.1  # WFPC2 px per fine pixel: 10x oversampled, as the paper
-_VALIDITY_CACHE = {}
-
-
-def optics_available():
-    """Whether the GalSim optics model (the ``sim`` extra) is installed."""
-    try:
-        import galsim  # noqa: F401
-    except ImportError:
-        return False
-    return True
-
-
-def validity_psf(kind, psf_model=None, focus_um=-1.5):
-    """The PSF of the validity simulation (section "validity").
-
-    Parameters
-    ----------
-    kind : {"optics", "gaussian"}
-        "optics": the WFPC2 optical PSF (:func:`ksbcore.simulate.optics.wfpc2_psf`,
-        Tiny Tim's numbers) at chip 2, pixel (100, 100), drawn 10x oversampled
-        without pixel response, as the paper's Tiny Tim PSF; needs GalSim.
-        "gaussian": a Gaussian with the fitted PSF model's unweighted moments
-        there (``psf_model`` required); the method is exact for it, so the
-        errors are only numerical.
-
-    Returns
-    -------
-    ndarray or tuple
-        The oversampled image, or ``(p11, p12, p22)`` (pixels^2).
-    """
-    chip, x, y = VALIDITY_POSITION
-    if kind == "optics":
-        from ksbcore.simulate import optics
-
-        size = int(round(16 / VALIDITY_SCALE)) + 1
-        profile = optics.wfpc2_psf(chip, x, y, focus_um=focus_um)
-        return profile.drawImage(nx=size, ny=size, scale=VALIDITY_SCALE, method="no_pixel").array
-    there = psf_model.evaluate(chip, x, y)
-    return tuple(float(there[c][0]) for c in ("p11", "p12", "p22"))
-
-
-def validity_table(kind, *, omega_star, omega_min, method, psf_model=None):
-    """fig:errors for one PSF: :func:`ksbcore.diagnostics.validity_errors`,
-    cached per process on (kind, the PSF moments or optics position,
-    omega_star, omega_min, method)."""
-    psf = validity_psf(kind, psf_model)
-    key = (kind, psf if kind == "gaussian" else VALIDITY_POSITION, float(omega_star), float(omega_min), method)
-    if key not in _VALIDITY_CACHE:
-        _VALIDITY_CACHE[key] = diagnostics.validity_errors(
-            psf, sizes=VALIDITY_SIZES, ellipticities=VALIDITY_ELLIPTICITIES, scale=VALIDITY_SCALE,
-            omega_star=omega_star, omega_min=omega_min, method=method)
-    return _VALIDITY_CACHE[key]

@@ -18,6 +18,8 @@ Moments
 Ellipticity (a *distortion*, not a shear)
     ``e = (J11 - J22, 2 J12) / (J11 + J22)`` (eq:epsilon_def), ``|e| <= 1``
     for a positive-definite tensor.  Columns ``e1, e2`` always mean this.
+    An ellipse of radii ``a >= b`` has ``|e| = (a^2 - b^2) / (a^2 + b^2)``
+    (:func:`ksbcore.shapes.axis_ratio`).
     ``d2 = (J11 + J22) / 2`` (eq:d_def), pixels^2.
 
 Shear
@@ -36,7 +38,8 @@ Rotated ellipticity (section "Application to HST images")
     ``e1r = e1 cos 2p + e2 sin 2p``, ``e2r = -e1 sin 2p + e2 cos 2p``, with
     ``p`` the polar angle of the object about the chip centre, counter-clockwise
     from +x.  ``e1r > 0`` radial, ``< 0`` tangential; ``e2r > 0`` an
-    anti-clockwise swirl.  The centre is that of the object's chip
+    anti-clockwise swirl; the inverse is ``e = R(2 p) e^r``
+    (:func:`ksbcore.shapes.ellipticity_from_rotated`).  The centre is that of the object's chip
     (:meth:`ksbcore.instrument.Instrument.chip_center`, ``((nx - 1) / 2, (ny -
     1) / 2)``); functions that take one default to :data:`CHIP_CENTER`, the
     WFPC2 chip's ``(399.5, 399.5)``.

@@ -25,6 +25,7 @@ from . import flags
 from .correct import correct
 from .moments import measure_moments
 from .psf import psf_moments
+from .selection import used_for_psf
 
 from .shapes import rotate_ellipticity
 from .vocabulary import Stage
@@ -182,17 +183,11 @@ def stats_row(sample, corrections, e1, e2, x, y, chip=None, *, chips=WF_CHIPS, m
     return {"sample": sample, "corrections": corrections, **stats}
 
 
-def _good_star_rows(table):
-    if "selected" in table.colnames:
-        return np.asarray(table["selected"], bool)
-    return np.asarray(table["flags"]) == 0
-
-
 def _stage_columns(table, stage):
     return table["e1" + stage.suffix], table["e2" + stage.suffix]
 
 
-def stats_table(distortion=None, stars=None, model_psf=None, galaxies=None, *,
+def stats_table(distortion=None, stars=None, model_psf_by_focus=None, galaxies=None, *,
                 star_fields=None, chips=WF_CHIPS, e_max=E_MAX, bad_bits=None, centers=None):
     """The paper's tab:stats: chip-averaged ellipticities per sample and stage.
 
@@ -207,7 +202,7 @@ def stats_table(distortion=None, stars=None, model_psf=None, galaxies=None, *,
         PSF anisotropy with the fitted PSF model, as the galaxies), and a
         boolean ``selected`` (stars used for the PSF model; else
         ``flags == 0``).  Rows "stars <field>" for "" and "d,a".
-    model_psf : dict of str -> Table, optional
+    model_psf_by_focus : dict of str -> Table, optional
         Focus label (e.g. "-1.5um") -> model PSF table ``chip, x, y, e1, e2,
         flags``.  Rows "model PSF <label>" (the paper's Tiny Tim rows).
     galaxies : Table, optional
@@ -257,14 +252,14 @@ def stats_table(distortion=None, stars=None, model_psf=None, galaxies=None, *,
             groups.append(("+".join(names), vstack([stars[n] for n in names], metadata_conflicts="silent")))
         groups += list(stars.items())
         for name, table in groups:
-            good = _good_star_rows(table)
+            good = used_for_psf(table)
             for stage in (Stage.RAW, Stage.DA):
                 if stage is not Stage.RAW and "e1" + stage.suffix not in table.colnames:
                     continue
                 e1, e2 = _stage_columns(table, stage)
                 rows.append(stats_row(f"stars {name}", stage.label, e1, e2, table["x"], table["y"], table["chip"],
                                       chips=chips, mask=good, center=center(table)))
-    for label, table in (model_psf or {}).items():
+    for label, table in (model_psf_by_focus or {}).items():
         good = np.asarray(table["flags"]) == 0 if "flags" in table.colnames else None
         rows.append(stats_row(f"model PSF {label}", "", table["e1"], table["e2"], table["x"], table["y"],
                               table["chip"], chips=chips, mask=good, center=center(table)))

@@ -111,6 +111,37 @@ class Instrument(abc.ABC):
         yy, xx = np.meshgrid(axes[1], axes[0], indexing="ij")
         return xx.ravel(), yy.ravel()
 
+    #: Unit of the mosaic plane of :meth:`chip_to_mosaic`, for axis labels.
+    mosaic_unit = "px"
+    #: One sentence on where the chips sit in the mosaic plot ("" to say nothing).
+    mosaic_note = ""
+
+    def reference_position(self):
+        """``(chip, x, y)``: where the single-object views (the validity
+        simulation, the what-if galaxy) take the PSF and the camera
+        distortion; by default the centre of the first science chip."""
+        chip = self.science_chips[0]
+        return (int(chip), *self.chip_center(chip))
+
+    def chip_outline(self, chip):
+        """The chip's edge in the mosaic plane: ``(X, Y)`` of its 4 corners and
+        the first again (pixel edges, half a pixel outside the pixel centres)."""
+        nx, ny = self.chip_shape(int(chip))
+        x = np.array([0, nx, nx, 0, 0], float) - 0.5
+        y = np.array([0, 0, ny, ny, 0], float) - 0.5
+        return self.chip_to_mosaic(np.full(5, int(chip)), x, y)
+
+    def mosaic_bounds(self, chips=None, margin=0.05):
+        """A square ``(lo, hi)`` range for both axes of a mosaic plot of ``chips``
+        (default every chip): it holds every chip's outline, with ``margin``
+        (a fraction of its side) to spare, centred on them."""
+        corners = [self.chip_outline(c) for c in (chips if chips is not None else self.chips)]
+        X = np.concatenate([c[0] for c in corners])
+        Y = np.concatenate([c[1] for c in corners])
+        half = 0.5 * max(np.ptp(X), np.ptp(Y)) * (1 + 2 * margin)
+        cx, cy = 0.5 * (X.min() + X.max()), 0.5 * (Y.min() + Y.max())
+        return (float(cx - half), float(cx + half)), (float(cy - half), float(cy + half))
+
     def check_chips(self, chips):
         """``DataError`` naming the chips of ``chips`` the instrument does not have."""
         unknown = [c for c in chips if c not in self.chips]

@@ -424,7 +424,7 @@ def write_run_products(result_set, result, params):
     grid = result.psf_grid.copy()
     grid.meta = dict(meta)
     result_set.write_table(grid, "psf_model.ecsv")
-    to_table = getattr(result.psf_model, "to_table", None)
+    to_table = getattr(result.fitted_psf, "to_table", None)
     if callable(to_table):
         result_set.write_table(to_table(), "psf_coefficients.ecsv")
     for name, table in (("stats.ecsv", result.stats), ("shear.ecsv", result.shear)):

@@ -197,7 +197,7 @@ class Pipeline:
         params = self.resolve(params)
         return vstack([self._psf_stars_field(f, params) for f in params.star_fields], metadata_conflicts="silent")
 
-    def psf_model(self, params=Params()):
+    def fitted_psf(self, params=Params()):
         """The PSF model fitted to the selected stars (a polynomial of
         ``fit_order`` per chip and moment component); cached on
         ``params.key("psf_model")`` (star fields, omega_star, selection,
@@ -230,7 +230,7 @@ class Pipeline:
 
         def make():
             pieces = []
-            psf_model = self.psf_model(params) if through_psf else None
+            psf_model = self.fitted_psf(params) if through_psf else None
             for spec in self.dataset.of_kind("galaxies"):
                 images, catalogue = self._field_inputs(spec.name)  # read once, kept for re-measuring
                 self.calls["measure_galaxies"] += 1
@@ -250,10 +250,10 @@ class Pipeline:
         def make():
             if self.pointing_map is not None:  # the same table, pointing by pointing on a cluster
                 self.calls["correct"] += 1
-                return self.pointing_map(self.dataset, self.psf_model(params), params)
+                return self.pointing_map(self.dataset, self.fitted_psf(params), params)
             moments = self.galaxy_moments(params)
             self.calls["correct"] += 1
-            table = correct_pointing(moments, self.psf_model(params), params, instrument=self.instrument)
+            table = correct_pointing(moments, self.fitted_psf(params), params, instrument=self.instrument)
             table.add_column(moments["pointing"], name="pointing", index=0)
             table.add_column(moments["field"], name="field", index=1)
             return table
@@ -290,7 +290,7 @@ class Pipeline:
         """The fitted PSF on a grid: ``chip, x, y, g, e1, e2, e1r, e2r, flags``."""
         params = self.resolve(params)
         return self._cached("psf_grid", self._psf_key(params),
-                            lambda: products.psf_grid(self.psf_model(params), params.chips, self.instrument))
+                            lambda: products.psf_grid(self.fitted_psf(params), params.chips, self.instrument))
 
     def stars(self, params=Params()):
         """Star field -> star table of :attr:`Result.stars` (raw and
@@ -298,7 +298,7 @@ class Pipeline:
         params = self.resolve(params)
 
         def make():
-            model = self.psf_model(params)
+            model = self.fitted_psf(params)
             out = {}
             for spec in self.dataset.of_kind("stars"):
                 moments = self.star_moments(spec.name, params.omega_star)
@@ -311,8 +311,9 @@ class Pipeline:
             return out
         return self._cached("stars", self._psf_key(params), make)
 
-    def model_psf(self, params=Params()):
-        """Focus label -> model-PSF stars measured at ``omega_star`` (raw)."""
+    def model_psf_by_focus(self, params=Params()):
+        """Focus label -> model-PSF stars (the data set's ``model_psf`` fields) measured
+        at ``omega_star`` (raw)."""
         def make():
             out = {}
             for spec in self.dataset.of_kind("model_psf"):
@@ -339,18 +340,19 @@ class Pipeline:
             fields = params.star_fields
             distortion = self.distortion_grid(params)
             stars = self.stars(params)
-            model_psf = self.model_psf(params)
+            model_psf_by_focus = self.model_psf_by_focus(params)
             galaxies = self.galaxies(params)
-            stats = dg.stats_table(distortion, stars, model_psf, galaxies, star_fields=fields,
+            stats = dg.stats_table(distortion, stars, model_psf_by_focus, galaxies, star_fields=fields,
                                    chips=params.chips, e_max=params.e_max, centers=self.instrument.centers)
-            profiles = products.profiles(distortion, stars, model_psf, galaxies, fields, params, self.instrument)
+            profiles = products.profiles(distortion, stars, model_psf_by_focus, galaxies, fields, params,
+                                         self.instrument)
             meta = {"dataset": self.dataset.name, "simulated": self.dataset.simulated,
                     "description": self.dataset.description, "star_fields": fields,
                     "instrument": self.instrument.name}
             return Result(params=params, distortion=distortion, stars=stars, psf_grid=self.psf_grid(params),
-                          model_psf=model_psf, galaxies=galaxies, stats=stats,
+                          model_psf_by_focus=model_psf_by_focus, galaxies=galaxies, stats=stats,
                           shear=self.shear_table(galaxies, params), profiles=profiles, meta=meta,
-                          psf_model=self.psf_model(params))
+                          fitted_psf=self.fitted_psf(params))
         return self._cached("run", params, make)
 
     def clear_cache(self):
@@ -398,7 +400,7 @@ def run_to_directory(data, out, params=Params(), progress=None, overwrite=False,
         if pipe.dataset.simulated:
             say(f"data set {pipe.dataset.name!r} is simulated (not archival HST data)")
         say("measuring stars and fitting the PSF model")
-        pipe.psf_model(params)
+        pipe.fitted_psf(params)
         if pointing_map is None:
             say("measuring galaxies")
             pipe.galaxy_moments(params)

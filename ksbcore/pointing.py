@@ -113,7 +113,7 @@ def correct_pointing(moments, psf_model, params, stages="dai", instrument=WFPC2)
         :func:`measure_pointing` output (or any ``measure_moments`` table with
         ``chip``).
     psf_model : PSFFieldModel
-        Fitted PSF model (:meth:`ksbcore.pipeline.Pipeline.psf_model`).
+        Fitted PSF model (:meth:`ksbcore.pipeline.Pipeline.fitted_psf`).
     params : Params
         ``distortion`` and ``method`` (the strategy, :mod:`ksbcore.strategies`) are used.
     stages : str

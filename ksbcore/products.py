@@ -16,10 +16,11 @@ from . import diagnostics as dg
 from . import flags as F
 from .params import Params
 from .pointing import camera_phi, positions, psf_at, with_rotated
+from .selection import used_for_psf
 from .vocabulary import Stage
 
 __all__ = ["Result", "GRID_STEP", "distortion_grid", "psf_grid", "model_psf_table", "with_subsamples",
-           "profiles"]
+           "stage_subsamples", "profiles"]
 
 #: Spacing of the grids of the camera-distortion and PSF-model tables, pixels.
 GRID_STEP = 50
@@ -45,8 +46,9 @@ class Result:
     psf_grid : Table
         The fitted PSF (unweighted, camera-corrected, eq:pij_decomp) on a grid:
         ``chip, x, y, g, e1, e2, e1r, e2r, flags``.
-    model_psf : dict of str -> Table
-        Focus label (e.g. "-1.5um") -> model-PSF stars: ``chip, x, y, e1, e2,
+    model_psf_by_focus : dict of str -> Table
+        Focus label (e.g. "-1.5um") -> the data set's model-PSF fields (``kind =
+        "model_psf"``, e.g. Tiny Tim grids) measured as stars: ``chip, x, y, e1, e2,
         e1r, e2r, flags`` (weighted with omega_*, as observed).
     galaxies : Table
         Every galaxy of every pointing at every stage (see
@@ -62,8 +64,8 @@ class Result:
         eq:comb prediction.
     meta : dict
         Data set name, whether it is simulated, the star fields used.
-    psf_model : ksbcore.psfmodel.PSFField
-        The fitted PSF-field model (the per-chip polynomial,
+    fitted_psf : ksbcore.psfmodel.PSFField
+        The PSF-field model fitted to the star fields (the per-chip polynomial,
         :class:`ksbcore.psffield.PolynomialPSFField`, for the moment methods).
     """
 
@@ -71,13 +73,13 @@ class Result:
     distortion: Table
     stars: dict
     psf_grid: Table
-    model_psf: dict
+    model_psf_by_focus: dict
     galaxies: Table
     stats: Table
     shear: Table
     profiles: dict = dataclasses.field(default_factory=dict)
     meta: dict = dataclasses.field(default_factory=dict)
-    psf_model: object = None
+    fitted_psf: object = None
 
 
 def _grid(chips, instrument):
@@ -127,7 +129,36 @@ def with_subsamples(corrected, params):
     return table
 
 
-def profiles(distortion, stars, model_psf, galaxies, fields, params, instrument):
+def stage_subsamples(galaxies, stage=Stage.RAW, *, small_range, large_min, e_max):
+    """The small and large galaxies at one correction stage, as tab:stats and the
+    profile figures select them: the size cut on the raw observed ``d'``
+    (:func:`ksbcore.diagnostics.subsample_masks`), ``|e| < e_max`` on that
+    stage's own ellipticity (section "Strip"), good raw moments only (no
+    :data:`ksbcore.flags.BAD_MOMENTS` bit).
+
+    Parameters
+    ----------
+    galaxies : Table
+        ``dprime, flags`` and the stage's ``e1<suffix>, e2<suffix>``.
+    stage : ksbcore.vocabulary.Stage or str
+        Any spelling :meth:`Stage.parse` takes.
+    small_range, large_min, e_max
+        As :class:`ksbcore.params.Params` (pixels; ``e_max`` dimensionless).
+
+    Returns
+    -------
+    dict
+        ``small`` and ``large`` boolean arrays.
+    """
+    suffix = Stage.parse(stage).suffix
+    e = np.hypot(np.asarray(galaxies["e1" + suffix], float), np.asarray(galaxies["e2" + suffix], float))
+    masks = dg.subsample_masks(np.asarray(galaxies["dprime"], float), e, small_range=small_range,
+                               large_min=large_min, e_max=e_max)
+    good = (np.asarray(galaxies["flags"]) & F.BAD_MOMENTS) == 0
+    return {k: v & good for k, v in masks.items()}
+
+
+def profiles(distortion, stars, model_psf_by_focus, galaxies, fields, params, instrument):
     """Radial profiles of every tab:stats sample and stage (and eq:comb).
 
     Returns
@@ -155,10 +186,10 @@ def profiles(distortion, stars, model_psf, galaxies, fields, params, instrument)
         star_tables = {"+".join(fields): vstack([stars[f] for f in fields], metadata_conflicts="silent"),
                        **star_tables}
     for name, table in star_tables.items():
-        good = np.asarray(table["selected"], bool)
+        good = used_for_psf(table)
         for stage in (Stage.RAW, Stage.DA):
             out[(f"stars {name}", stage.label)] = profile(table, stage.suffix, good)
-    for label, table in model_psf.items():
+    for label, table in model_psf_by_focus.items():
         out[(f"model PSF {label}", Stage.RAW.label)] = profile(table, "", np.asarray(table["flags"]) == 0)
     for sample, stages in (("small", (Stage.RAW, Stage.D, Stage.DA)), ("large", tuple(Stage))):
         base = np.asarray(galaxies[sample], bool)

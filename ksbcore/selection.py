@@ -11,7 +11,23 @@ import numpy as np
 from . import flags as F
 from .manifest import SATURATION_KEYWORDS  # written once, with the manifest's saturation_dn
 
-__all__ = ["select_stars", "neighbour_contamination", "SATURATION_KEYWORDS"]
+__all__ = ["select_stars", "neighbour_contamination", "used_for_psf", "SATURATION_KEYWORDS"]
+
+
+def used_for_psf(stars):
+    """The stars the PSF model is fitted to, as a boolean array: the
+    pipeline's ``selected`` column (stars without any flag on the chips used,
+    see :meth:`ksbcore.pipeline.Pipeline.psf_stars`), else the stars without
+    any flag.  One rule for tab:stats, the profiles and the dashboard's whiskers.
+
+    Parameters
+    ----------
+    stars : Table
+        ``flags`` and optionally ``selected``.
+    """
+    if "selected" in stars.colnames:
+        return np.asarray(stars["selected"], bool)
+    return np.asarray(stars["flags"]) == 0
 
 
 def _neighbour_pairs(x, y, chip, reach):

@@ -172,6 +172,60 @@ def rotate_ellipticity(e1, e2, x, y, center=CHIP_CENTER):
     return rotate_spinor(e1, e2, 2, polar_angle(x, y, center))
 
 
+def ellipticity_from_rotated(e1r, e2r, phi):
+    """Chip-frame ellipticity of an object with rotated ellipticity ``(e1r, e2r)``
+    at polar angle ``phi`` about the chip centre: the inverse of
+    :func:`rotate_ellipticity`, ``e_i = R_ij(2 phi) e^r_j``
+    (:mod:`ksbcore.conventions`, "Rotated ellipticity").
+
+    Parameters
+    ----------
+    e1r, e2r : array_like
+        Rotated ellipticity (``e1r > 0`` radial, ``e2r > 0`` anti-clockwise swirl).
+    phi : array_like
+        Polar angle of the object about the chip centre, radians counter-clockwise from +x.
+
+    Returns
+    -------
+    e1, e2 : ndarray
+
+    Examples
+    --------
+    A radial ellipse straight above the centre (phi = 90 deg) is stretched along y, ``e1 < 0``:
+
+    >>> e1, e2 = ellipticity_from_rotated(0.4, 0.0, np.pi / 2)
+    >>> print(round(float(e1), 12), round(float(e2), 12) + 0.0)
+    -0.4 0.0
+    """
+    return rotate_spinor(np.asarray(e1r, float), np.asarray(e2r, float), 2, -np.asarray(phi, float))
+
+
+def axis_ratio(e1, e2):
+    """Axis ratio and major-axis angle of the ellipse of ellipticity ``(e1, e2)``.
+
+    From ``|e| = (a^2 - b^2) / (a^2 + b^2)`` (eq:epsilon_def for an ellipse
+    of radii ``a >= b``): ``b / a = sqrt((1 - |e|) / (1 + |e|))``; the major
+    axis lies at ``atan2(e2, e1) / 2``.
+
+    Parameters
+    ----------
+    e1, e2 : array_like
+        Ellipticity, ``|e| <= 1``.
+
+    Returns
+    -------
+    q : ndarray
+        ``b / a`` in ``[0, 1]``; NaN where ``|e| > 1``.
+    alpha : ndarray
+        Position angle of the major axis, radians counter-clockwise from +x.
+    """
+    e1, e2 = np.asarray(e1, float), np.asarray(e2, float)
+    modulus = np.hypot(e1, e2)
+    with np.errstate(invalid="ignore"):
+        q = np.where(modulus <= 1, np.sqrt(np.clip((1 - modulus) / (1 + modulus), 0, 1)), np.nan)
+    return q, 0.5 * np.arctan2(e2, e1)
+
+
 def shape_columns(J, J4, omega):
     """The derived shape columns of a moments table: ``d2, e1, e2, lam, mu1,
     mu2, nu1, nu2`` from ``J``, ``J4`` and their weight width ``omega``."""

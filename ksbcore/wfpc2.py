@@ -144,6 +144,8 @@ def chip_reference(chip, date=None):
 # quarter turns: the paper's figure is the WF3 frame turned by 180 deg.
 _MOSAIC_ANGLE_DEG = {1: 0, 2: 90, 3: 180, 4: 270}
 _MOSAIC_GAP_PX = 20.0  # WF pixels between a chip's (0, 0) pixel and the apex, each axis
+#: (chip, x, y) of the PSF of the paper's validity simulation (section "validity"): WF2, pixel (100, 100).
+VALIDITY_POSITION = (2, 100.0, 100.0)
 
 
 def mosaic_offset(chip):
@@ -287,6 +289,14 @@ class _WFPC2(instrument.Instrument):
 
     def mosaic_angle_deg(self, chip):
         return mosaic_angle_deg(chip)
+
+    mosaic_unit = "WF px"
+    mosaic_note = ("Chips WF2, WF3, WF4 are upper left, lower left and lower right (PC1, not shown, would be "
+                   "upper right).")
+
+    def reference_position(self):
+        # the paper's validity simulation puts its Tiny Tim PSF at WF2 pixel (100, 100)
+        return VALIDITY_POSITION
 
 
 #: The WFPC2 instrument (registered as "WFPC2").

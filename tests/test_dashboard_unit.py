@@ -19,7 +19,8 @@ from dashboard.app import build_page
 from dashboard.state import DashboardState
 from dashboard.tabs import helpers, teaching, validity
 from dashboard.viewer import Dashboard
-from ksbcore import wfpc2
+from ksbcore import psf_quality, wfpc2
+from ksbcore import validity as simulation
 from ksbcore.pipeline import Params, Pipeline
 
 hv.extension("bokeh")
@@ -32,7 +33,7 @@ def test_whisker_is_a_headless_spin2_segment(chip):
     # |e| = 0.1 along the chip's x axis (e2 = 0): a segment of length scale * 0.1,
     # centred on the object, along the chip's x axis turned by the chip's mosaic angle.
     scale, e = 500.0, 0.1
-    seg = plots.whisker_segments([chip], [400.0], [300.0], [e], [0.0], scale)
+    seg = plots.whisker_segments([chip], [400.0], [300.0], [e], [0.0], scale, instrument=wfpc2.WFPC2)
     length = np.hypot(seg["X1"] - seg["X0"], seg["Y1"] - seg["Y0"])[0]
     assert abs(length - scale * e) < 1e-9, f"length {length}, expected {scale * e}"
     X, Y = wfpc2.chip_to_mosaic(np.array([chip]), np.array([400.0]), np.array([300.0]))
@@ -42,13 +43,13 @@ def test_whisker_is_a_headless_spin2_segment(chip):
     # spin 2: the segment has no head, so +-direction are the same whisker
     assert abs(abs(direction @ [np.cos(turn), np.sin(turn)]) - 1) < 1e-9, f"direction {direction}, chip angle {turn}"
     # e2 > 0 alone turns the whisker by +45 deg (atan2(e2, e1) / 2)
-    seg2 = plots.whisker_segments([chip], [400.0], [300.0], [0.0], [e], scale)
+    seg2 = plots.whisker_segments([chip], [400.0], [300.0], [0.0], [e], scale, instrument=wfpc2.WFPC2)
     angle = np.arctan2(seg2["Y1"][0] - seg2["Y0"][0], seg2["X1"][0] - seg2["X0"][0])
     assert abs(np.sin(2 * (angle - turn - np.pi / 4))) < 1e-9, f"angle {np.rad2deg(angle)} deg"
 
 
 def test_nonfinite_ellipticity_is_a_zero_length_whisker():
-    seg = plots.whisker_segments([3], [10.0], [20.0], [np.nan], [0.1], 100.0)
+    seg = plots.whisker_segments([3], [10.0], [20.0], [np.nan], [0.1], 100.0, instrument=wfpc2.WFPC2)
     assert seg["X0"][0] == seg["X1"][0] and seg["Y0"][0] == seg["Y1"][0]
 
 
@@ -194,7 +195,7 @@ def test_url_settings_the_pipeline_refuses_together_fall_back_to_the_defaults(da
 
 
 def test_heldout_residuals_against_magnitude_are_plotted(dash):
-    fit, held = views.residual_tables(dash.result.psf_model)
+    fit, held = psf_quality.residual_tables(dash.result.fitted_psf)
     for table in (fit, held):  # the PSF fit carries the catalogue magnitude through to its residuals
         assert len(table) > 10 and np.all(np.isfinite(np.asarray(table["mag"], float))), table.colnames
     dash.state.view = "psf_qa"
@@ -216,8 +217,9 @@ def test_validity_plots_follow_omega_min(dash):
     after = curves()
     dash.state.omega_min = 2.0
     assert len(before) == len(after) > 1
-    expected = views.validity_table("gaussian", omega_star=dash.state.omega_star, omega_min=3.0,
-                                    method=dash.state.method, psf_model=dash.result.psf_model)
+    expected = simulation.validity_table("gaussian", omega_star=dash.state.omega_star, omega_min=3.0,
+                                         method=dash.state.method, fitted_psf=dash.result.fitted_psf,
+                                         instrument=dash.pipeline.instrument)
     small = np.asarray(expected["d"]) == np.min(expected["d"])
     assert_allclose(after[0], np.asarray(expected["f"], float)[small], rtol=1e-12)
     assert not np.allclose(before[0], after[0], rtol=0, atol=0), "the plot did not follow omega_min"
@@ -351,7 +353,7 @@ def test_selecting_stars_shows_stamps_and_the_model(dash):
     # stamps are 21 px wide, normalised to their peak: the first two are stars, the rest blank (0)
     assert np.nanmax(image[:, :21]) == pytest.approx(1.0) and np.nanmax(image[:, 21:42]) == pytest.approx(1.0)
     assert np.all(image[:, 42:] == 0)
-    frame = helpers.selection_frame(dash.inspect, dash.result.stars, dash.result.psf_model)
+    frame = helpers.selection_frame(dash.inspect, dash.result.stars, dash.result.fitted_psf)
     assert len(frame) == 2 and np.all(np.isfinite(frame["model g"])), frame
 
 
@@ -382,8 +384,8 @@ def test_shear_view_against_the_truth(dash):
 
 def test_validity_is_exact_for_a_gaussian_psf(dash):
     # The method corrects a Gaussian PSF exactly: Delta e(0) and f(e) vanish but for numerics.
-    table = views.validity_table("gaussian", omega_star=2.0, omega_min=2.0, method="improved",
-                                 psf_model=dash.result.psf_model)
+    table = simulation.validity_table("gaussian", omega_star=2.0, omega_min=2.0, method="improved",
+                                      fitted_psf=dash.result.fitted_psf, instrument=dash.pipeline.instrument)
     assert np.nanmax(np.abs(table["de0_1"])) < 2e-3 and np.nanmax(np.abs(table["f"])) < 5e-3, table
 
 
@@ -398,7 +400,7 @@ def test_the_teaching_and_validity_views_take_the_exact_method(dash):
     assert exact.colnames == improved.colnames
     for name in exact.colnames:
         assert list(exact[name]) == list(improved[name]), name
-    table = validity.validity(dash.result.psf_model, "gaussian", 2.0, "exact", 2.0)
+    table = validity.validity(dash.result.fitted_psf, "gaussian", 2.0, "exact", 2.0, dash.pipeline.instrument)
     assert np.nanmax(np.abs(table["de0_1"])) < 2e-3, table
 
 # --- empty states: a message in the plot's place ---------------------------------------------

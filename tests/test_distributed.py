@@ -60,7 +60,7 @@ def wait_for(condition, what):
 def test_local_cluster_is_bitwise_the_serial_run(serial, capsys):
     pipe, params, expected = serial
     with connect(workers=2, say=print) as client:
-        psf = pipe.psf_model(params)
+        psf = pipe.fitted_psf(params)
         got = PointingMapper(client)(pipe.dataset, psf, params)
         one_at_a_time = PointingMapper(client, in_flight=1, progress=False)(pipe.dataset, psf, params)
     assert_same_table(got, expected)
@@ -146,7 +146,7 @@ def test_separate_scheduler_and_a_killed_worker(serial, separate_cluster, capsys
 
     with connect(scheduler=address, say=print) as client:
         client.wait_for_workers(2, timeout=DEADLINE)
-        psf = pipe.psf_model(params)
+        psf = pipe.fitted_psf(params)
         result = {}
 
         def run():

@@ -139,7 +139,7 @@ def test_the_bound_fails_without_the_deconvolution(run):
     """Companion: the same galaxies, weights and estimator through a round PSF much narrower
     than the true one (almost nothing deconvolved) miss the bound by the PSF's dilution."""
     _, pipe, result = run
-    model = pipe.psf_model(PARAMS)
+    model = pipe.fitted_psf(PARAMS)
     some = model.field(2)
     M = some.oversampling * some.size
     u = (np.arange(M) - M // 2) / some.oversampling  # px from the centre
@@ -187,7 +187,7 @@ def test_flags_propagate_and_no_silent_nan(run):
     assert np.array_equal(np.asarray(g["e1_dai"]), np.asarray(g["e1_d"]), equal_nan=True)
     # a galaxy measured with too narrow a kernel or off its chip's PSF model is flagged, never silent
     images, catalogue = pipe._field_inputs("p01")
-    model = pipe.psf_model(PARAMS)
+    model = pipe.fitted_psf(PARAMS)
     strategy = strategies.get("exact")
     tiny = strategy.measure(images, catalogue[:4], np.full(4, 0.2), "p01", psf_model=model)
     assert np.all(np.asarray(tiny["flags"]) & F.DECONVOLUTION_UNRESOLVED)
@@ -203,7 +203,7 @@ def test_the_pixel_model_evaluates_psf_moments(run):
     """The pixel model's PSF moments at the stars (for residuals, whiskers and the stars'
     self-correction) are the data set's Gaussian PSF's, to the pixel fit's accuracy."""
     _, pipe, result = run
-    model = pipe.psf_model(PARAMS)
+    model = pipe.fitted_psf(PARAMS)
     psf = model.evaluate([2, 3, 4, 9], [400.0, 100.0, 700.0, 400.0], [400.0, 650.0, 300.0, 400.0])
     assert np.allclose(psf["g"][:3], PSF_G, atol=0.01)
     assert np.allclose(psf["e1"][:3], PSF_E[0], atol=0.003) and np.allclose(psf["e2"][:3], PSF_E[1], atol=0.003)

@@ -1,5 +1,6 @@
 """The instrument seam: a second camera (one 2048 x 4096 chip, no camera
-distortion) runs the whole chain, from its manifest to stats.ecsv and the shear.
+distortion) runs the whole chain, from its manifest to stats.ecsv and the shear,
+and the dashboard.
 
 The data set is made from closed forms (Gaussian stars with a known PSF
 covariance that is tangential about the chip centre, Gaussian galaxies in
@@ -10,9 +11,13 @@ conftest.py, on a chip whose centre is (1023.5, 2047.5).
 import numpy as np
 import pytest
 from astropy.table import Table
+from bokeh.document import Document
+from bokeh.models import Plot, Range1d
 from numpy.testing import assert_allclose
 
 import conftest
+from dashboard import tabs
+from dashboard.app import build_page
 from ksbcore import instrument, psfmodel
 from ksbcore.cli import main
 from ksbcore.errors import DataError
@@ -127,6 +132,40 @@ def test_geometry_of_the_camera():
     assert WFPC2.science_chips == (2, 3, 4) and "trauger" in WFPC2.distortion_solutions
 
 
+def test_mosaic_layout_of_the_camera_and_of_wfpc2():
+    # a chip's outline is its pixel edges, half a pixel outside the pixel centres
+    X, Y = TESTCAM.chip_outline(1)
+    assert list(X) == [-0.5, SHAPE[0] - 0.5, SHAPE[0] - 0.5, -0.5, -0.5]
+    assert list(Y) == [-0.5, -0.5, SHAPE[1] - 0.5, SHAPE[1] - 0.5, -0.5]
+    # the mosaic range is a square about the chips, with the margin asked for
+    (x0, x1), (y0, y1) = TESTCAM.mosaic_bounds(margin=0.05)
+    assert x1 - x0 == pytest.approx(1.1 * SHAPE[1]) and y1 - y0 == pytest.approx(1.1 * SHAPE[1])
+    assert (x0 + x1) / 2 == pytest.approx(CENTER[0]) and (y0 + y1) / 2 == pytest.approx(CENTER[1])
+    assert TESTCAM.reference_position() == (1, *CENTER) and TESTCAM.mosaic_unit == "px"
+    # WFPC2's chevron: each WF chip spans 800 px from the 20 px gap at the apex, in its own quadrant
+    (x0, x1), (y0, y1) = WFPC2.mosaic_bounds(WFPC2.science_chips, margin=0.0)
+    assert x1 - x0 == pytest.approx(2 * 820.5, abs=2) and y1 - y0 == pytest.approx(x1 - x0)
+    assert WFPC2.reference_position() == (2, 100.0, 100.0) and WFPC2.mosaic_unit == "WF px"
+
+
+def test_the_dashboard_shows_the_camera(camera_dataset):
+    """Every tab builds on the camera's data set, with the camera's chips, mosaic and radii:
+    the dashboard holds no WFPC2 number."""
+    dash = build_page(["app.py", "--data", str(camera_dataset)]).dashboard
+    root = dash.__panel__().get_root(Document())
+    assert dash.state.chips == [1] and dash.state.distortion == "none"
+    figures = {}
+    for tab in tabs.TABS:  # a tab's figures are in the document while it is on show
+        dash.state.view = tab.name
+        assert dash.message == "", (tab.name, dash.message)
+        figures.update({m.name: m for m in root.references() if isinstance(m, Plot)})
+    whiskers = figures["stars_0"]
+    assert whiskers.x_range.start < -0.5 and whiskers.x_range.end > SHAPE[0] - 0.5
+    assert whiskers.y_range.start < -0.5 and whiskers.y_range.end > SHAPE[1] - 0.5
+    profile = figures["inst_e1r"]
+    assert isinstance(profile.x_range, Range1d) and profile.x_range.end > TESTCAM.corner_radius() > 2000
+
+
 def test_psf_model_on_the_rectangular_chip(result, tmp_path):
     grid = result.psf_grid
     P = psf_covariance(grid["x"], grid["y"])
@@ -136,12 +175,12 @@ def test_psf_model_on_the_rectangular_chip(result, tmp_path):
     assert_allclose(grid["e1"][inner], e1[inner], atol=3e-3, rtol=0)
     assert_allclose(grid["e2"][inner], e2[inner], atol=3e-3, rtol=0)
     # saved and loaded back by its type name, with the chip's shape
-    table = result.psf_model.to_table()
+    table = result.fitted_psf.to_table()
     assert table.meta["psf_field"] == "polynomial" and table.meta["chip_size"] == list(SHAPE)
     path = tmp_path / "psf.ecsv"
     write_table(table, path)
     back = psfmodel.load(Table.read(path))
-    ev_a, ev_b = result.psf_model.evaluate(1, grid["x"], grid["y"]), back.evaluate(1, grid["x"], grid["y"])
+    ev_a, ev_b = result.fitted_psf.evaluate(1, grid["x"], grid["y"]), back.evaluate(1, grid["x"], grid["y"])
     assert_allclose(ev_b["p11"], ev_a["p11"], rtol=1e-13, atol=0)
 
 

@@ -17,6 +17,8 @@ import closed_forms as cf
 import conftest
 from ksbcore import flags as F
 from ksbcore import pipeline as pl
+from ksbcore.products import stage_subsamples
+from ksbcore.selection import used_for_psf
 from ksbcore.diagnostics import STATS_COLUMNS
 from ksbcore.selection import _saturation_level
 from ksbcore.errors import DataError
@@ -131,6 +133,28 @@ def test_galaxy_columns_and_subsamples(result):
     assert np.array_equal(g["large"], d > 1.5) and np.array_equal(g["small"], (d > 1.0) & (d < 1.5))
 
 
+def test_stage_subsamples_cut_size_raw_and_e_per_stage():
+    g = Table({"dprime": [1.2, 1.2, 2.0, 2.0, 2.0, 1.7], "e1": [0.1, 0.1, 0.1, 0.9, 0.1, 0.1],
+               "e2": [0.0] * 6, "e1_dai": [0.1, 0.9, 0.1, 0.1, 0.1, 0.1], "e2_dai": [0.0] * 6,
+               "flags": [0, 0, 0, 0, F.EDGE, 0]})
+    raw = stage_subsamples(g, small_range=(1.0, 1.5), large_min=1.5, e_max=0.5)
+    assert list(raw["small"]) == [True, True, False, False, False, False]
+    assert list(raw["large"]) == [False, False, True, False, False, True]  # |e| >= 0.5 and a bad measurement out
+    final = stage_subsamples(g, "d,a,i", small_range=(1.0, 1.5), large_min=1.5, e_max=0.5)
+    # the size cut stays on the raw d', the e cut moves to the stage's own e
+    assert list(final["small"]) == [True, False, False, False, False, False]
+    assert list(final["large"]) == [False, False, True, True, False, True]
+
+
+def test_one_rule_for_the_stars_the_psf_model_uses(result):
+    for table in result.stars.values():  # the pipeline's selection, as tab:stats and the dashboard use it
+        assert np.array_equal(used_for_psf(table), np.asarray(table["selected"], bool))
+        assert np.all(np.asarray(table["flags"])[used_for_psf(table)] == 0)
+    # without a selection column: any flag excludes a star (a saturated one too)
+    stars = Table({"flags": [0, F.SATURATED, F.STAR_REJECTED, F.EDGE]})
+    assert list(used_for_psf(stars)) == [True, False, False, False]
+
+
 def test_profiles_cover_every_stats_row(result):
     for r in result.stats:
         prof = result.profiles[(r["sample"], r["corrections"])]
@@ -179,7 +203,7 @@ def test_cheap_parameter_changes_do_not_remeasure(tiny_dataset):
 def test_process_pointing_is_pure_and_matches_the_pipeline(pipe, result):
     spec = pipe.dataset.field("p01")
     images, catalogue = spec.read_images(), spec.read_catalogue()
-    model = pipe.psf_model(PARAMS)
+    model = pipe.fitted_psf(PARAMS)
     a = pl.process_pointing(images, catalogue, model, PARAMS)
     b = pl.process_pointing(images, catalogue, model, PARAMS)
     for col in ("e1_dai", "e2_dai", "x", "y"):

@@ -126,7 +126,7 @@ def test_the_pipeline_fits_the_strategy_s_model(tiny_dataset, monkeypatch):
     spatial pattern (the fixture's PSF is tangential), unlike the polynomial."""
     monkeypatch.setattr(strategies.get("improved"), "psf_field", ConstantPSFField.kind)
     result = Pipeline(tiny_dataset).run(Params(distortion="none", fit_order=3))
-    assert isinstance(result.psf_model, ConstantPSFField)
+    assert isinstance(result.fitted_psf, ConstantPSFField)
     by = {(r["sample"], r["corrections"]): r for r in result.stats}
     assert by[("stars M4", "d,a")]["e1r"] < -0.005, dict(by[("stars M4", "d,a")])
     assert conftest.PSF_G == pytest.approx(np.median(result.psf_grid["g"]), rel=0.02)

@@ -63,6 +63,33 @@ def test_rotated_ellipticity_radial_and_tangential():
     np.testing.assert_allclose(e1r, -1, atol=1e-12)
 
 
+def test_ellipticity_from_rotated_inverts_the_rotation():
+    # closed form: a radial ellipse at polar angle p has e = |e| (cos 2p, sin 2p); a clockwise
+    # swirl (e2r < 0) at p = 0 is stretched along the -45 deg diagonal, e = (0, e2r)
+    p = np.linspace(-np.pi, np.pi, 13)
+    e1, e2 = shapes.ellipticity_from_rotated(0.4, 0.0, p)
+    np.testing.assert_allclose(e1, 0.4 * np.cos(2 * p), atol=1e-12)
+    np.testing.assert_allclose(e2, 0.4 * np.sin(2 * p), atol=1e-12)
+    np.testing.assert_allclose(shapes.ellipticity_from_rotated(0.0, -0.3, 0.0), (0.0, -0.3), atol=1e-12)
+    rng = np.random.default_rng(3)
+    e1r, e2r = rng.uniform(-0.8, 0.8, (2, 50))
+    x, y = rng.uniform(0, 800, (2, 50))
+    back = shapes.rotate_ellipticity(*shapes.ellipticity_from_rotated(e1r, e2r, shapes.polar_angle(x, y)), x, y)
+    np.testing.assert_allclose(back, (e1r, e2r), atol=1e-12)
+
+
+def test_axis_ratio_of_an_ellipse():
+    # an ellipse of radii a, b at angle alpha has J = R diag(a^2, b^2) R^T, so its ellipticity
+    # (eq:epsilon_def) must give back b / a and alpha
+    for a, b, alpha in ((3.0, 1.5, 0.4), (2.0, 2.0, 0.0), (5.0, 0.5, -1.2)):
+        e1, e2 = shapes.ellipticity(elliptical(a, b, alpha)[None])
+        q, angle = shapes.axis_ratio(e1, e2)
+        assert q[0] == pytest.approx(b / a, rel=1e-12)
+        if a != b:
+            assert np.cos(2 * (angle[0] - alpha)) == pytest.approx(1.0, abs=1e-12)
+    assert shapes.axis_ratio(1.0, 0.0)[0] == 0.0 and np.isnan(shapes.axis_ratio(1.2, 0.0)[0])
+
+
 def test_tensor_columns_round_trip():
     rng = np.random.default_rng(1)
     J4 = tensors.symmetrize(rng.normal(size=(3, 2, 2, 2, 2)), 4)

@@ -85,8 +85,8 @@ def test_a_method_that_measures_through_the_psf_model(tiny_dataset, monkeypatch)
     pipe = Pipeline(tiny_dataset)
     params = Params(distortion="none", fit_order=3)
     pipe.galaxies(params)
-    assert seen and seen[-1] is pipe.psf_model(params)
+    assert seen and seen[-1] is pipe.fitted_psf(params)
     calls = pipe.calls["measure_galaxies"]
     pipe.galaxies(Params(distortion="none", fit_order=2))
-    assert pipe.calls["measure_galaxies"] == calls + 1 and seen[-1] is pipe.psf_model(Params(distortion="none",
+    assert pipe.calls["measure_galaxies"] == calls + 1 and seen[-1] is pipe.fitted_psf(Params(distortion="none",
                                                                                             fit_order=2))

@@ -15,7 +15,7 @@ from collections.abc import Callable
 #: ``model_psf_by_focus`` the moments of the data set's model-PSF fields (``kind = "model_psf"``),
 #: a dict focus label -> table.
 PIECES = {"distortion_grid": "distortion", "stars": "stars", "psf_grid": "psf_grid",
-          "model_psf_by_focus": "model_psf", "galaxies": "galaxies", "fitted_psf": "psf_model",
+          "model_psf_by_focus": "model_psf_by_focus", "galaxies": "galaxies", "fitted_psf": "fitted_psf",
           "stats": "stats", "shear": "shear"}
 
 
@@ -77,6 +77,9 @@ class Context:
         e.g. ``state.param.subsample``).
     pipeline : ksbcore.pipeline.Pipeline
     dataset : ksbcore.manifest.Dataset
+    instrument : ksbcore.instrument.Instrument
+        The data set's camera: chips, mosaic layout, reference position (no
+        instrument number is written in the dashboard).
     """
 
     def __init__(self, dashboard, name):
@@ -86,6 +89,7 @@ class Context:
         self.state = dashboard.state
         self.pipeline = dashboard.pipeline
         self.dataset = dashboard.dataset
+        self.instrument = dashboard.pipeline.instrument
 
     @property
     def result(self):

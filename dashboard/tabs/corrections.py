@@ -33,7 +33,8 @@ def build(context):
     return pn.Column(markdown(
         "Galaxy profiles at each correction stage (d: camera distortion, a: PSF anisotropy, i: isotropic "
         "PSF). Error bars on the last stage shown; the others are similar."), subsample_selector(context),
-        empty.instead(pn.FlexBox(*profile_pair(draw, title, "corr", **refs(f, *SUBSAMPLE, "stages", "subsample")),
+        empty.instead(pn.FlexBox(*profile_pair(context, draw, title, "corr",
+                                               **refs(f, *SUBSAMPLE, "stages", "subsample")),
                                  sizing_mode="stretch_width"),
                       lambda chips, stages: empty.first(empty.no_chip(chips), empty.no_stage(stages)),
                       **refs(f, "chips", "stages")))

@@ -4,6 +4,7 @@ import panel as pn
 
 from .. import empty, plots
 from .base import Tab
+from ..text import literal
 from .helpers import KEY_SMALL, WHISKER_WIDTH, dmap, markdown, refs
 
 
@@ -12,11 +13,12 @@ def build(context):
 
     def draw(distortion_grid, whisker_scale, chips, distortion_solution):
         return plots.whiskers(distortion_grid, scale=whisker_scale / KEY_SMALL, key_e=KEY_SMALL, chips=chips,
+                              instrument=context.instrument,
                               title=f"fig:wf_shear: camera distortion e^φ = 2γ ({distortion_solution})",
                               name="wf_shear", color="#000000")
-    text = ("The ellipticity the WFPC2 camera distortion gives an intrinsically round source "
-            "(eq:epsilon_phi). Chips WF2, WF3, WF4 are upper left, lower left and lower right (PC1, not "
-            "shown, would be upper right). Whiskers are spin 2: angle atan2(e2, e1)/2, length ∝ |e|.")
+    text = (f"The ellipticity the {literal(context.instrument.name)} camera distortion gives an intrinsically "
+            f"round source (eq:epsilon_phi). {context.instrument.mosaic_note} Whiskers are spin 2: angle "
+            "atan2(e2, e1)/2, length ∝ |e|.")
     plot = dmap(draw, **refs(f, "distortion_grid", "whisker_scale", "chips"), distortion_solution=f.param.distortion)
     return pn.Column(markdown(text), empty.instead(
         plot, lambda chips, distortion: empty.first(empty.no_distortion(distortion), empty.no_chip(chips)),

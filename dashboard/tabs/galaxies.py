@@ -35,7 +35,7 @@ def build(context):
         "Raw galaxy profiles per size subsample (small: d' in the small range; large: d' above the figures' "
         "bound), with the combined stars (the d → 0 limit), the camera distortion (d → ∞) and the "
         "simplified model eq:comb for the same galaxies."), subsample_selector(context),
-        empty.instead(pn.FlexBox(*profile_pair(draw, title, "er", **refs(f, *SUBSAMPLE, "subsample")),
+        empty.instead(pn.FlexBox(*profile_pair(context, draw, title, "er", **refs(f, *SUBSAMPLE, "subsample")),
                                  sizing_mode="stretch_width"), empty.no_chip, chips=f.param.chips))
 
 

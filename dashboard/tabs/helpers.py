@@ -12,6 +12,8 @@ import numpy as np
 import pandas as pd
 import panel as pn
 
+from ksbcore.selection import used_for_psf
+
 from .. import empty, plots, profiles, views
 
 #: |e| of the scale key: PSF whiskers and their residuals (star - model: same scale, so
@@ -47,12 +49,14 @@ def text_io(text):
     return io.BytesIO(text.encode())
 
 
-def profile_pair(curves_of, title, name, **references):
+def profile_pair(context, curves_of, title, name, **references):
     """Two profile figures (<e1r>, <e2r>) of the same curves, side by side,
     redrawn in place when a bound value changes.
 
     Parameters
     ----------
+    context : dashboard.tabs.Context
+        Gives the radius range (the instrument's chip corner).
     curves_of : callable
         ``curves_of(**values)`` -> curves (:func:`dashboard.profiles.profile_data`).
     title : str or callable
@@ -62,7 +66,8 @@ def profile_pair(curves_of, title, name, **references):
     **references : param.Parameter
         Bound values (feed parameters).
     """
-    figures = [profiles.ProfileFigure(c, f"{name}_{c}") for c in ("e1r", "e2r")]
+    rmax = context.instrument.corner_radius(context.instrument.science_chips)
+    figures = [profiles.ProfileFigure(c, f"{name}_{c}", rmax=rmax) for c in ("e1r", "e2r")]
 
     def draw(**values):
         curves = curves_of(**values)
@@ -89,12 +94,13 @@ def star_whiskers(context, field, index):
     def draw(stars, whisker_scale, chips):
         table = stars.get(field)
         if table is not None:  # whiskers of the stars the PSF model uses, as the paper's figures
-            table = table[views.good_stars(table)]
+            table = table[used_for_psf(table)]
         return plots.whiskers(table, scale=whisker_scale / KEY_PSF, key_e=KEY_PSF, chips=chips,
-                              title="", name=f"stars_{index}", color=plots.PALETTE[index % 2])
+                              instrument=context.instrument, title="", name=f"stars_{index}",
+                              color=plots.PALETTE[index % 2])
 
     def points(stars, chips):  # every star, rejected ones too, can be selected
-        return plots.star_points(stars.get(field), chips)
+        return plots.star_points(stars.get(field), instrument=context.instrument, chips=chips)
     whiskers = dmap(draw, **refs(feed, "stars", "whisker_scale", "chips"))
     markers = dmap(points, **refs(feed, "stars", "chips"))
     selection = hv.streams.Selection1D(source=markers)
@@ -102,8 +108,8 @@ def star_whiskers(context, field, index):
     # the overlay of the two DynamicMaps takes its plot options here (its own win over the layers')
     return no_chip((whiskers * markers).opts(hv.opts.Overlay(
         hooks=[plots.named(f"stars_{index}")], frame_width=plots.MOSAIC_FRAME, frame_height=plots.MOSAIC_FRAME,
-        show_legend=False, xlim=(-900, 900), ylim=(-900, 900), xlabel="mosaic X (WF px)",
-        ylabel="mosaic Y (WF px)", title=f"{figure}: stars {field} (raw, weighted with ω*; grey: all stars)")),
+        show_legend=False, **plots.mosaic_axes(context.instrument, context.instrument.science_chips),
+        title=f"{figure}: stars {field} (raw, weighted with ω*; grey: all stars)")),
         feed)
 
 

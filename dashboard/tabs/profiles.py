@@ -23,7 +23,7 @@ def build(context):
         markdown("Rotated ellipticity about each chip centre (e1r > 0 radial, < 0 tangential; e2r > 0 "
                  "anti-clockwise swirl), averaged over the chips: star fields (solid), model PSF per focus "
                  "(dashed), camera distortion (dot-dash). Error bars: standard error of the mean per bin."),
-        empty.instead(pn.FlexBox(*profile_pair(draw, "fig:inst", "inst",
+        empty.instead(pn.FlexBox(*profile_pair(context, draw, "fig:inst", "inst",
                                                **refs(f, "stars", "model_psf_by_focus", "distortion_grid",
                                                       "radial_bins", "chips")),
                                  sizing_mode="stretch_width"), empty.no_chip, chips=f.param.chips))

@@ -16,13 +16,15 @@ def build(context):
 
     def fitted(psf_grid, whisker_scale, chips, fit_order):
         return plots.whiskers(psf_grid, scale=whisker_scale / KEY_PSF, key_e=KEY_PSF, chips=chips,
+                              instrument=context.instrument,
                               title=f"fig:m4sm: fitted PSF ({'+'.join(context.result.params.star_fields)}, "
                                     f"order {fit_order}; weight- and camera-corrected)",
                               name="psf_fit", color=plots.PALETTE[2])
 
     def model(model_psf_by_focus, focus, whisker_scale, chips):
         return plots.whiskers(model_psf_by_focus.get(focus), scale=whisker_scale / KEY_PSF, key_e=KEY_PSF,
-                              chips=chips, title=f"fig:tt: model PSF at focus {focus} (with camera distortion)",
+                              chips=chips, instrument=context.instrument,
+                              title=f"fig:tt: model PSF at focus {focus} (with camera distortion)",
                               name="model_psf", color=plots.PALETTE[3])
     strip = dmap(lambda inspect: stamps(context, inspect), inspect=f.param.inspect)
     table = pn.widgets.Tabulator(pn.bind(selection_frame, f.param.inspect, f.param.stars, f.param.fitted_psf),

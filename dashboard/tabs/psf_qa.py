@@ -14,7 +14,7 @@ ORDER_SCAN = range(0, 8)  # PSF fit orders of the residual-vs-order view
 
 
 def residuals(fitted_psf):
-    """Residuals of the fitted and of held-out stars (:func:`dashboard.views.residual_tables`)."""
+    """Residuals of the fitted and of held-out stars (:func:`ksbcore.psf_quality.residual_tables`)."""
     return views.cached_residuals(fitted_psf)
 
 
@@ -24,7 +24,7 @@ def order_scan(context):
     params = context.result.params
 
     def fit(order):
-        return context.pipeline.psf_model(dataclasses.replace(params, fit_order=int(order)))
+        return context.pipeline.fitted_psf(dataclasses.replace(params, fit_order=int(order)))
     return views.cached_order_scan(dataclasses.replace(params, fit_order=0, e_max=1.0, radial_bins=1,
                                                        small_range=(0.0, 1.0), large_min=0.0), fit, ORDER_SCAN)
 
@@ -35,6 +35,7 @@ def build(context):
     def residual_whiskers(which, name, title, color):
         def draw(fitted_psf, whisker_scale, chips):
             return plots.whiskers(residuals(fitted_psf)[which], e1="de1", e2="de2", chips=chips,
+                                  instrument=context.instrument,
                                   scale=whisker_scale / KEY_PSF, key_e=KEY_PSF, name=name, color=color,
                                   title=title, tooltips=plots.RESIDUAL_TOOLTIPS)
         return no_chip(dmap(draw, **refs(f, "fitted_psf", "whisker_scale", "chips")), f)

@@ -1,11 +1,10 @@
 """Teaching: what e1r and e2r mean (fig:e_rotate), and a what-if galaxy taken through
 every correction stage."""
 
-import numpy as np
 import panel as pn
 
-from ksbcore import wfpc2
-from ksbcore.shapes import rotate_spinor
+from ksbcore.instrument import DISTORTION_NONE
+from ksbcore.shapes import ellipticity_from_rotated
 from ksbcore.vocabulary import moment_chain
 from ksbcore.whatif import what_if as what_if_galaxy
 
@@ -19,9 +18,15 @@ WHAT_IF = ("wi_d", "wi_e1", "wi_e2", "wi_g", "wi_pe1", "wi_pe2", "wi_gamma1", "w
 
 def what_if(context, d, e1, e2, g, pe1, pe2, gamma1, gamma2, camera, omega_star, method):
     """:func:`ksbcore.whatif.what_if` of the controls' galaxy (the latest one kept: the image
-    and the stage table share it)."""
+    and the stage table share it); the camera distortion is the instrument's default
+    solution at its reference position (:meth:`ksbcore.instrument.Instrument.reference_position`)."""
+    instrument = context.instrument
+
     def make():
-        phi = wfpc2.distortion_matrix(2, [100.0], [100.0])[0] if camera else None
+        chip, x, y = instrument.reference_position()
+        solution = instrument.default_distortion
+        phi = (instrument.distortion_matrix(chip, [x], [y], solution)[0]
+               if camera and solution != DISTORTION_NONE else None)
         return what_if_galaxy(d, (e1, e2), g, (pe1, pe2), (gamma1, gamma2), phi=phi, omega_star=omega_star,
                               method=moment_chain(method))
     return context.latest("whatif", (d, e1, e2, g, pe1, pe2, gamma1, gamma2, camera, omega_star, method), make)
@@ -29,10 +34,9 @@ def what_if(context, d, e1, e2, g, pe1, pe2, gamma1, gamma2, camera, omega_star,
 
 def build(context):
     f = context.feed
-
-    def rotate(e1r, e2r, angle):  # chip-frame e from rotated e: e = R(2 phi) e^r
-        return rotate_spinor(e1r, e2r, 2, -np.asarray(angle))
-    patterns = pn.Row(*[pn.pane.HoloViews(plots.e_rotate_pattern(a, b, title=t, rotate=rotate, name=f"e_rotate_{i}"))
+    shape = context.instrument.chip_shape(context.instrument.science_chips[0])
+    patterns = pn.Row(*[pn.pane.HoloViews(plots.e_rotate_pattern(a, b, title=t, rotate=ellipticity_from_rotated,
+                                                                 chip_shape=shape, name=f"e_rotate_{i}"))
                         for i, (a, b, t) in enumerate(((0.4, 0, "e1r > 0: radial"), (-0.4, 0, "e1r < 0: tangential"),
                                                        (0, 0.4, "e2r > 0: anti-clockwise"),
                                                        (0, -0.4, "e2r < 0: clockwise")))])

@@ -3,20 +3,23 @@ galaxies (section "validity")."""
 
 import panel as pn
 
+from ksbcore import validity as simulation
 from ksbcore.vocabulary import moment_chain
 
-from .. import plots, views
+from .. import plots
 from .base import Tab
+from ..text import literal
 from .helpers import dmap, markdown, refs
 
 
-def validity(fitted_psf, kind, omega_star, method, omega_min):
-    """The fig:errors table (:func:`dashboard.views.validity_table`); the Gaussian PSF
-    where the optics model cannot be made (no GalSim); the moment chain of ``method``."""
-    if kind == "optics" and not views.optics_available():
+def validity(fitted_psf, kind, omega_star, method, omega_min, instrument):
+    """The fig:errors table (:func:`ksbcore.validity.validity_table`); the Gaussian PSF
+    where the optics model cannot be made (no GalSim, or none of the instrument);
+    the moment chain of ``method``."""
+    if kind == "optics" and not simulation.optics_available(instrument):
         kind = "gaussian"
-    return views.validity_table(kind, omega_star=omega_star, omega_min=omega_min, method=moment_chain(method),
-                                psf_model=fitted_psf)
+    return simulation.validity_table(kind, omega_star=omega_star, omega_min=omega_min, method=moment_chain(method),
+                                     fitted_psf=fitted_psf, instrument=instrument)
 
 
 def build(context):
@@ -26,12 +29,16 @@ def build(context):
 
     def panel(draw):
         return dmap(lambda fitted_psf, validity_psf, omega_star, method, omega_min: draw(
-            validity(fitted_psf, validity_psf, omega_star, method, omega_min)), **bound)
-    note = ("" if views.optics_available() else
-            " GalSim is not installed, so the Gaussian PSF is used instead of the optics model.")
+            validity(fitted_psf, validity_psf, omega_star, method, omega_min, context.instrument)), **bound)
+    instrument = context.instrument
+    note = ("" if simulation.optics_available(instrument) else
+            f" There is no optical PSF model of {literal(instrument.name)} here (it needs GalSim), so the "
+            "Gaussian PSF is used instead of the optics model.")
+    chip, x, y = instrument.reference_position()
+    where = f"{literal(instrument.chip_name(chip))}, pixel ({x:g}, {y:g})"
     return pn.Column(
         markdown("The validity simulation (section \"validity\"): noiseless elliptical Gaussian galaxies "
-                 "convolved with the PSF at chip 2, pixel (100, 100), 10x oversampled, measured with "
+                 f"convolved with the PSF at {where}, {1 / simulation.SCALE:g}x oversampled, measured with "
                  "ω = max(ω_min, d), corrected, and compared with the true weighted ellipticity; "
                  "Δe = Δe(0) + f(e) ê (eq:error_model), h = [f' + f/e]/2 (eq:delta_delta_e). "
                  "The first view of a new setting takes a few seconds. With the exact method (pixels "
