@@ -355,7 +355,7 @@ def model_params(params, which):
 def _stars_with_fields(pipeline, params):
     """The model's fit-input stars (one row per PSF star) with their star field."""
     params = pipeline.resolve(params)
-    model = pipeline.psf_model(params)
+    model = pipeline.fitted_psf(params)
     stars = model.stars.copy(copy_data=False)
     stars["field"] = pipeline.psf_stars(params)["field"]
     return model, stars
@@ -419,7 +419,7 @@ def star_stamps(pipeline, params, field, rows, which, *, half=STAMP_HALF):
         chip's sky, variance its noise estimate (:func:`ksbcore.measure.sky_and_noise`).
     """
     p = pipeline.resolve(model_params(params, which))
-    model = pipeline.psf_model(p)
+    model = pipeline.fitted_psf(p)
     stars = pipeline.star_moments(field, p.omega_star)
     rows = np.asarray(list(rows), int)
     if rows.size and (rows.min() < 0 or rows.max() >= len(stars)):

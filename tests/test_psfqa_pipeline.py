@@ -31,7 +31,7 @@ def test_rho_of_both_models_through_the_cache(pipe):
     fits = pipe.calls["fit_psf"]
     assert psfqa.model_rho(pipe, PARAMS) is table and pipe.calls["fit_psf"] == fits  # cached
     # the moment rows are rho_statistics of the moment model, pairs within each star field and chip
-    model = pipe.psf_model(PARAMS)
+    model = pipe.fitted_psf(PARAMS)
     stars = pipe.psf_stars(PARAMS)
     groups = np.char.add(np.char.add(np.asarray(stars["field"]).astype(str), "/"), np.asarray(stars["chip"]).astype(str))
     direct = rho_statistics(model, groups=groups)
@@ -53,7 +53,7 @@ def test_star_stamps_follow_the_rows_asked(pipe):
         p = psfqa.model_params(PARAMS, which)
         x, y = np.asarray(stars["x"])[rows[0]], np.asarray(stars["y"])[rows[0]]
         phi = None if which == "pixel" else camera_phi([3], [x], [y], pipe.resolve(p).distortion, pipe.instrument)
-        one = psfqa.psf_stamps(pipe.psf_model(p), image - sky, 3, [x], [y], variance=sigma**2, phi=phi)
+        one = psfqa.psf_stamps(pipe.fitted_psf(p), image - sky, 3, [x], [y], variance=sigma**2, phi=phi)
         np.testing.assert_allclose(table["residual"][0], one["residual"][0])
         assert np.isfinite(table["chi2"]).all()
     with pytest.raises(DataError, match="rows"):
@@ -65,7 +65,7 @@ def test_star_stamps_follow_the_rows_asked(pipe):
 def test_chip_residuals_average_the_stars_the_model_used(pipe):
     for which in psfqa.MODELS:
         table = psfqa.chip_residuals(pipe, PARAMS, which)
-        model = pipe.psf_model(psfqa.model_params(PARAMS, which))
+        model = pipe.fitted_psf(psfqa.model_params(PARAMS, which))
         used = model.stars[np.asarray(model.stars["used"], bool)]
         for row in table:
             assert 0 < row["n"] <= int((np.asarray(used["chip"]) == row["chip"]).sum())
