@@ -33,7 +33,11 @@ PALETTE = ("#0072B2", "#D55E00", "#009E73", "#CC79A7", "#E69F00", "#56B4E9", "#F
 MOSAIC_FRAME = 430  # screen px of a chevron plot's (square) frame
 PROFILE_WIDTH = 460  # screen px of a profile panel
 PROFILE_HEIGHT = 330
-PROFILE_FRAME = (260, 220)  # screen px of a profile's frame (the legend sits outside, on the right)
+#: Screen px of a rotated-ellipticity profile figure: it is as wide as its place in the page (at
+#: least the minimum width: frame, axes and the legend outside on the right), this high.
+PROFILE_MIN_WIDTH, PROFILE_FIGURE_HEIGHT = 440, 340
+#: CSS of a figure's pane in a FlexBox: it grows from this basis, two to a row where they fit.
+FLEX_ITEM = {"flex": "1 1 460px"}
 
 
 
@@ -324,8 +328,8 @@ def stamp_strip(stamps, *, title, name, size=21):
         strip[:h, k * size:k * size + w] = stamp[:h, :w] / (peak if peak > 0 else 1.0)
     bounds = (-0.5, -0.5, n * size - 0.5, size - 0.5)
     return hv.Image(strip[::-1], bounds=bounds, kdims=["column", "row"], vdims=hv.Dimension("f", label="flux / peak")).opts(
-        cmap="viridis", frame_width=8 * 90, frame_height=90, title=title, hooks=[named(name)], clim=(0, 1),
-        yaxis=None)
+        cmap="viridis", frame_width=8 * 56, frame_height=56, title=title, hooks=[named(name)], clim=(0, 1),
+        yaxis=None, tools=["hover"], hover_tooltips=[("x in the strip", "$x{0} px"), ("flux / peak", "@image{0.000}")])
 
 
 # --- shear -------------------------------------------------------------------
@@ -462,7 +466,8 @@ def whatif_image(image, *, title, name):
     return hv.Image(image[::-1] / (peak or 1.0), bounds=bounds, kdims=["x_px", "y_px"],
                     vdims=hv.Dimension("f", label="flux / peak")).opts(
         cmap="magma", frame_width=260, frame_height=260, title=title, hooks=[named(name)], clim=(0, 1),
-        colorbar=True, framewise=True, xlabel="x (px)", ylabel="y (px)")
+        colorbar=True, framewise=True, xlabel="x (px)", ylabel="y (px)", tools=["hover"],
+        hover_tooltips=[("x", "$x{0.0} px"), ("y", "$y{0.0} px"), ("flux / peak", "@image{0.000}")])
 
 
 def whatif_stages(table, *, title, name):
@@ -497,7 +502,8 @@ def whatif_stages(table, *, title, name):
                 color=color, tools=["hover"], hover_tooltips=[("stage", "@stage"), (f"{comp} {label}",
                                                                                      "@value{+0.0000}")], **style))
     return hv.Overlay(layers).opts(hv.opts.Overlay(
-        title=title, width=620, height=340, legend_position="right", hooks=[named(name)], show_grid=True))
+        title=title, width=560, height=440, legend_position="bottom", legend_cols=2, hooks=[named(name)],
+        show_grid=True))
 
 
 def validity_constant(table, *, title, name):

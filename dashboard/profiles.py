@@ -7,7 +7,7 @@ import numpy as np
 from bokeh.models import ColumnDataSource, DataRange1d, HoverTool, Legend, LegendItem, Range1d
 from bokeh.plotting import figure
 
-from .plots import PALETTE, PROFILE_FRAME, _column
+from .plots import PALETTE, PROFILE_FIGURE_HEIGHT, PROFILE_MIN_WIDTH, _column
 
 _PROFILE_LABELS = {"e1r": "<e1r> (radial +, tangential -)", "e2r": "<e2r> (anti-clockwise swirl +)"}
 
@@ -109,7 +109,9 @@ class ProfileFigure:
         self.rmax = rmax
         label = _PROFILE_LABELS[component]
         self.figure = figure(
-            name=name, frame_width=PROFILE_FRAME[0], frame_height=PROFILE_FRAME[1], output_backend="canvas",
+            # as wide as its place in the page: a wider window gives a wider frame
+            name=name, sizing_mode="stretch_width", min_width=PROFILE_MIN_WIDTH, height=PROFILE_FIGURE_HEIGHT,
+            output_backend="canvas",
             x_range=Range1d(0, 1.025 * rmax) if rmax else DataRange1d(start=0),
             y_range=Range1d(*ylim) if ylim else DataRange1d(),
             x_axis_label="radius from chip centre (px)", y_axis_label=label,

@@ -40,6 +40,12 @@ from .text import literal
 
 log = logging.getLogger(__name__)
 
+#: The tab bar wraps onto a second line where the titles do not fit (Bokeh's scrolls them
+#: out of sight): every tab stays one click away on a small screen or a projector.
+_WRAP_TAB_BAR = """
+:host .bk-header, :host .bk-headers-wrapper, :host .bk-headers { flex-wrap: wrap; overflow: visible; }
+"""
+
 
 class Dashboard(pn.viewable.Viewer):
     """Every figure and the table of RRG (2000), live, on one data set.
@@ -250,7 +256,8 @@ class Dashboard(pn.viewable.Viewer):
         self._holders = {v: pn.Column(sizing_mode="stretch_width", min_height=400, name=f"tab_{v}") for v in VIEWS}
         self._ensure_built(self.state.view, defer=False)
         bar = pn.Tabs(*[(tabs.get(v).title, self._holders[v]) for v in VIEWS], dynamic=True,
-                      sizing_mode="stretch_width", name="views", active=VIEWS.index(self.state.view))
+                      sizing_mode="stretch_width", name="views", active=VIEWS.index(self.state.view),
+                      stylesheets=[_WRAP_TAB_BAR])
         bar.param.watch(lambda event: setattr(self.state, "view", VIEWS[event.new]), "active")
         self.state.param.watch(lambda event: self._ensure_built(event.new), "view")
         self.state.param.watch(lambda event: setattr(bar, "active", VIEWS.index(event.new)), "view")

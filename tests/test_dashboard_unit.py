@@ -517,7 +517,7 @@ def test_profile_legends_show_each_curve_in_the_line_style_it_is_drawn_in(dash):
 #: Names a hover tooltip may show: physical quantities a user knows (units in the values).
 HOVER_NAMES = {"chip", "x", "y", "e1", "e2", "|e|", "Δe1 (star - model)", "Δe2 (star - model)", "|Δe|",
                "magnitude", "sample", "r", "e1r", "e2r", "pointing", "gamma1 input", "gamma1 recovered",
-               "gamma2 input", "gamma2 recovered", "stage",
+               "gamma2 input", "gamma2 recovered", "stage", "flux / peak", "x in the strip",
                *(f"{c} {what}" for c in ("e1", "e2")
                  for what in ("measured", "exact (weighted Gaussian)", "eq:comb (unweighted, first order)"))}
 #: Fields of the drawing, never shown.

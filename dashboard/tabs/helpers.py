@@ -23,6 +23,24 @@ KEY_PSF, KEY_SMALL = 0.1, 0.01
 WHISKER_WIDTH = plots.MOSAIC_FRAME + 110
 
 
+#: Tabulator styles: a cell's text wraps and the columns share the width, so that no column is
+#: cut off at the right of a narrow window (a QA laptop, a projector at 1024 x 768).
+WRAPPING_TABLE = """
+.tabulator, .tabulator-row, .tabulator-header { font-size: clamp(10px, 1.05vw, 14px) !important; }
+.tabulator-cell, .tabulator-col-title { white-space: normal !important; text-overflow: clip !important; }
+.tabulator-col .tabulator-col-sorter { display: none !important; }
+.tabulator-col-title-holder { padding-right: 0 !important; }
+.tabulator-cell { padding: 3px !important; }
+.tabulator-col .tabulator-col-content { padding: 3px !important; }
+"""
+
+
+def table(value, **kwargs):
+    """A read-only Tabulator as wide as the page whose columns always fit it (:data:`WRAPPING_TABLE`)."""
+    return pn.widgets.Tabulator(value, disabled=True, show_index=False, sizing_mode="stretch_width",
+                                layout="fit_columns", stylesheets=[WRAPPING_TABLE], **kwargs)
+
+
 def dmap(function, **references):
     """A DynamicMap of ``function`` bound to parameters (updates in place)."""
     return hv.DynamicMap(pn.bind(function, **references))
@@ -76,7 +94,8 @@ def profile_pair(context, curves_of, title, name, **references):
             fig.update(curves, f"{heading}: <{fig.component}>")
     draw(**{k: getattr(ref.owner, ref.name) for k, ref in references.items()})
     pn.bind(draw, watch=True, **references)
-    return [pn.pane.Bokeh(fig.figure) for fig in figures]
+    return [pn.pane.Bokeh(fig.figure, sizing_mode="stretch_width", min_width=plots.PROFILE_MIN_WIDTH,
+                          styles=plots.FLEX_ITEM) for fig in figures]
 
 
 def subsample_selector(context):

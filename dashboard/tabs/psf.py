@@ -6,7 +6,7 @@ import panel as pn
 from .. import empty, plots
 from .base import Tab
 from .helpers import (KEY_PSF, WHISKER_WIDTH, dmap, markdown, no_chip, refs, selection_frame, stamps,
-                       star_whiskers)
+                      star_whiskers, table)
 
 
 def build(context):
@@ -27,8 +27,7 @@ def build(context):
                               title=f"fig:tt: model PSF at focus {focus} (with camera distortion)",
                               name="model_psf", color=plots.PALETTE[3])
     strip = dmap(lambda inspect: stamps(context, inspect), inspect=f.param.inspect)
-    table = pn.widgets.Tabulator(pn.bind(selection_frame, f.param.inspect, f.param.stars, f.param.fitted_psf),
-                                 disabled=True, show_index=False, height=200, sizing_mode="stretch_width")
+    moments = table(pn.bind(selection_frame, f.param.inspect, f.param.stars, f.param.fitted_psf), height=200)
     return pn.Column(
         markdown("Star ellipticities (raw, weighted with ω*), the PSF model fitted to the selected stars "
                  "and the model PSF per focus. **Tap or box-select stars** on a star plot to see their "
@@ -43,7 +42,7 @@ def build(context):
                                                                      empty.no_chip(chips)),
                        width=WHISKER_WIDTH, **refs(f, "model_psf_by_focus", "chips")),
                    strip, sizing_mode="stretch_width"),
-        table)
+        moments)
 
 
 TAB = Tab(name="psf", title="PSF", build=build, pieces=("stars", "psf_grid", "model_psf_by_focus", "fitted_psf"),

@@ -4,7 +4,7 @@ import panel as pn
 
 from .. import empty, plots
 from .base import Tab
-from .helpers import dmap, markdown
+from .helpers import dmap, markdown, table
 from ..text import literal
 
 
@@ -27,13 +27,12 @@ def build(context):
 
     def draw(shear):
         return plots.shear_comparison(shear, title="Recovered shear per chip against the input shear", name="shear")
-    table = pn.widgets.Tabulator(pn.bind(lambda shear: shear.to_pandas(), f.param.shear), disabled=True,
-                                 show_index=False, sizing_mode="stretch_width", height=300)
+    numbers = table(pn.bind(lambda shear: shear.to_pandas(), f.param.shear), height=300)
     return pn.Column(pn.bind(caption, f.param.shear),
                      empty.instead(dmap(draw, shear=f.param.shear),
                                    lambda shear: empty.first(empty.no_shear(shear), empty.no_truth(shear)),
                                    width=520, shear=f.param.shear),
-                     table)
+                     numbers)
 
 
 TAB = Tab(name="shear", title="Recovered shear", build=build, pieces=("shear",),

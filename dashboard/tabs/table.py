@@ -3,15 +3,15 @@ ECSV and LaTeX downloads."""
 
 import panel as pn
 
-from .. import views
+from .. import empty, views
 from .base import Tab
-from .helpers import markdown, text_io
+from .helpers import markdown, table, text_io
 
 
 def build(context):
     f = context.feed
-    table = pn.widgets.Tabulator(pn.bind(views.stats_frame, f.param.stats), disabled=True, show_index=False,
-                                 sizing_mode="stretch_width", name="stats_table")
+    stats = table(pn.bind(views.stats_frame, f.param.stats), name="stats_table",
+                  widths={"sample": "13%", "corrections": "8%", "n": "4%"})
     ecsv = pn.widgets.FileDownload(callback=lambda: text_io(views.stats_ecsv(context.result.stats)),
                                    filename="stats.ecsv", label="Download ECSV", button_type="primary")
     latex = pn.widgets.FileDownload(callback=lambda: text_io(views.stats_latex(context.result.stats)),
@@ -20,7 +20,9 @@ def build(context):
         "tab:stats: chip-averaged ellipticities per sample and correction stage (d: camera distortion, a: "
         "PSF anisotropy, i: isotropic PSF), over the chips chosen; errors are standard errors of the mean "
         "over objects; σ_e² = ⟨e²⟩/2. Large galaxies here use the table's d' bound."),
-        pn.Row(ecsv, latex), table)
+        pn.Row(ecsv, latex),
+        # with no chip ticked there is no average to show (the pipeline would average every chip)
+        empty.instead(stats, empty.no_chip, chips=f.param.chips))
 
 
 TAB = Tab(name="table", title="Table (tab:stats)", build=build, pieces=("stats",),

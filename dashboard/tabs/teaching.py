@@ -10,7 +10,7 @@ from ksbcore.whatif import what_if as what_if_galaxy
 
 from .. import plots
 from .base import Tab
-from .helpers import dmap, markdown
+from .helpers import dmap, markdown, table
 
 #: The what-if controls (state parameters), in the order shown.
 WHAT_IF = ("wi_d", "wi_e1", "wi_e2", "wi_g", "wi_pe1", "wi_pe2", "wi_gamma1", "wi_gamma2", "wi_camera")
@@ -35,11 +35,12 @@ def what_if(context, d, e1, e2, g, pe1, pe2, gamma1, gamma2, camera, omega_star,
 def build(context):
     f = context.feed
     shape = context.instrument.chip_shape(context.instrument.science_chips[0])
-    patterns = pn.Row(*[pn.pane.HoloViews(plots.e_rotate_pattern(a, b, title=t, rotate=ellipticity_from_rotated,
+    patterns = pn.FlexBox(*[pn.pane.HoloViews(plots.e_rotate_pattern(a, b, title=t, rotate=ellipticity_from_rotated,
                                                                  chip_shape=shape, name=f"e_rotate_{i}"))
                         for i, (a, b, t) in enumerate(((0.4, 0, "e1r > 0: radial"), (-0.4, 0, "e1r < 0: tangential"),
                                                        (0, 0.4, "e2r > 0: anti-clockwise"),
-                                                       (0, -0.4, "e2r < 0: clockwise")))])
+                                                       (0, -0.4, "e2r < 0: clockwise")))],
+                          sizing_mode="stretch_width")
     controls = pn.Param(context.state, parameters=list(WHAT_IF), show_name=False, width=300,
                         widgets={n: pn.widgets.FloatSlider for n in WHAT_IF if n != "wi_camera"})
     bound = dict(d=f.param.wi_d, e1=f.param.wi_e1, e2=f.param.wi_e2, g=f.param.wi_g, pe1=f.param.wi_pe1,
@@ -54,8 +55,7 @@ def build(context):
     def stages(**values):
         return plots.whatif_stages(what_if(context, **values)["stages"], name="whatif_stages",
                                    title="e per stage: measured, exact, eq:comb")
-    numbers = pn.widgets.Tabulator(pn.bind(lambda **v: what_if(context, **v)["stages"].to_pandas().round(5), **bound),
-                                   disabled=True, show_index=False, sizing_mode="stretch_width")
+    numbers = table(pn.bind(lambda **v: what_if(context, **v)["stages"].to_pandas().round(5), **bound))
     return pn.Column(
         markdown("### What e1r and e2r mean (fig:e_rotate)\nThe rotated ellipticity is the ellipticity in "
                  "axes turned to point away from the chip centre."), patterns,
@@ -64,7 +64,8 @@ def build(context):
                  "*Exact*: the weighted ellipticity the stage should leave (closed form for Gaussians); "
                  "*eq:comb*: the paper's simplified unweighted model. The stages are the moment chain's "
                  "(with the exact method, the improved chain's)."),
-        pn.Row(controls, pn.Column(dmap(image, **bound), dmap(stages, **bound))), numbers)
+        # wraps on a narrow window: the controls above the plots rather than the plots cut off
+        pn.FlexBox(controls, dmap(image, **bound), dmap(stages, **bound), sizing_mode="stretch_width"), numbers)
 
 
 TAB = Tab(name="teaching", title="Teaching", build=build, pieces=(),
