@@ -8,6 +8,7 @@ its parameter's label and help (declared once, in :mod:`ksbcore.params` or
 
 import panel as pn
 
+from . import tabs
 from .state import EXPENSIVE
 
 #: Controls whose change shows the loading spinner at once (:func:`busy_link`):
@@ -51,21 +52,57 @@ def busy_link(widget, name, spinner):
 
 
 def control(state, name, kind, spinner):
-    """A widget for one state parameter (css class ``ctl-<name>`` for tests),
-    labelled even when Panel's widget has no title (button groups)."""
+    """A widget for one state parameter (css class ``ctl-<name>`` for tests), with its
+    label (which carries the unit) and its one-line help (the parameter's ``doc``,
+    declared once in :mod:`ksbcore.params` or :mod:`dashboard.state`): the widget's own
+    tooltip where it has one, else a help icon beside it.
+
+    Returns
+    -------
+    layout, widget
+        What the sidebar shows, and the widget itself.
+    """
     p = state.param[name]
     kwargs = dict(css_classes=[f"ctl-{name}"], sizing_mode="stretch_width")
     if "description" in kind.param:  # a tooltip where the widget has one (sliders do not)
         kwargs["description"] = p.doc
     if kind in (pn.widgets.RadioButtonGroup, pn.widgets.CheckButtonGroup):
         widget = busy_link(kind.from_param(p, button_type="primary", button_style="outline", **kwargs), name, spinner)
-        return pn.Column(pn.pane.HTML(f"<span style='font-size: 0.9em'>{p.label}</span>",
-                                      margin=(5, 10, -8, 10)), widget, sizing_mode="stretch_width")
-    return busy_link(kind.from_param(p, **kwargs), name, spinner)
+        label = pn.Row(pn.pane.HTML(f"<span style='font-size: 0.9em'>{p.label}</span>", margin=(5, 0, -8, 10)),
+                       pn.widgets.TooltipIcon(value=p.doc, margin=(5, 0, -8, 4)))
+        return pn.Column(label, widget, sizing_mode="stretch_width"), widget
+    widget = busy_link(kind.from_param(p, **kwargs), name, spinner)
+    if "description" in kind.param:
+        return widget, widget
+    return pn.Row(widget, pn.widgets.TooltipIcon(value=p.doc, margin=(20, 4, 0, 0)), sizing_mode="stretch_width"), widget
+
+
+#: css class of the sidebar's note on the controls of the tab in view (tests find it by this).
+NOTE_CLASS = "controls-note"
 
 
 def sidebar(state, spinner):
-    """The sidebar: the pipeline and display controls, grouped in cards."""
-    cards = [pn.Card(*[control(state, n, WIDGETS[n], spinner) for n in names], title=title,
-                     sizing_mode="stretch_width", collapsible=True) for title, names in GROUPS]
-    return pn.Column(*cards, sizing_mode="stretch_width")
+    """The sidebar: the pipeline and display controls, grouped in cards.
+
+    The controls that change the tab in view (its ``Tab.controls``,
+    :mod:`dashboard.tabs`) are shown as usual; the others are greyed out, and
+    a note at the top says so.  They stay usable: a setting can be made before
+    switching to the tab it changes."""
+    shown, widgets = {}, {}
+    for names in (names for _, names in GROUPS):
+        for n in names:
+            shown[n], widgets[n] = control(state, n, WIDGETS[n], spinner)
+    note = pn.pane.Markdown("", css_classes=[NOTE_CLASS], sizing_mode="stretch_width", margin=(0, 10),
+                            styles={"font-size": "0.9em", "color": "#555555"})
+
+    def follow(view):
+        tab = tabs.get(view)
+        for n, layout in shown.items():
+            layout.styles = {"opacity": "1" if n in tab.controls else "0.4"}
+        off = [n for n in widgets if n not in tab.controls]
+        note.object = (f"Greyed out: controls that do not change the *{tab.title}* tab." if off else "")
+    follow(state.view)
+    state.param.watch(lambda event: follow(event.new), "view")
+    cards = [pn.Card(*[shown[n] for n in names], title=title, sizing_mode="stretch_width", collapsible=True)
+             for title, names in GROUPS]
+    return pn.Column(note, *cards, sizing_mode="stretch_width")

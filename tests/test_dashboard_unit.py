@@ -7,6 +7,7 @@ from urllib.parse import parse_qsl
 
 import holoviews as hv
 import numpy as np
+import panel as pn
 import pytest
 from astropy.table import Table
 from bokeh.document import Document
@@ -640,3 +641,28 @@ def test_every_registered_tab_is_built_with_its_title_and_only_its_pieces(dash):
         for piece, attribute in tabs.pieces_of(tab.name).items():
             assert getattr(feed, piece) is getattr(dash.result, attribute), (tab.name, piece)
     dash.state.view = "distortion"
+
+
+def test_the_sidebar_greys_out_the_controls_that_do_not_change_the_tab(dash):
+    from dashboard import controls, tabs
+
+    sidebar = dash.controls()
+    notes = [m for m in sidebar.select(pn.pane.Markdown) if controls.NOTE_CLASS in m.css_classes]
+    assert len(notes) == 1
+    for view in ("profiles", "table", "teaching"):
+        dash.state.view = view
+        tab = tabs.get(view)
+        for name in controls.WIDGETS:
+            widget = [w for w in sidebar.select(pn.widgets.Widget) if f"ctl-{name}" in w.css_classes]
+            assert len(widget) == 1, name
+            greyed = any((o.styles or {}).get("opacity") == "0.4" for o in sidebar.select(pn.viewable.Viewable)
+                         if widget[0] is o or (isinstance(o, pn.layout.ListLike) and widget[0] in o.objects))
+            assert greyed == (name not in tab.controls), (view, name)
+        assert tab.title in notes[0].object
+    dash.state.view = "distortion"
+    # every sidebar control has its one-line help, from the declared doc of its parameter
+    for name in controls.WIDGETS:
+        doc = dash.state.param[name].doc
+        helps = [w.value for w in sidebar.select(pn.widgets.TooltipIcon)] + \
+                [w.description for w in sidebar.select(pn.widgets.Widget) if getattr(w, "description", None)]
+        assert doc and doc in helps, name
