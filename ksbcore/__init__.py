@@ -16,6 +16,9 @@ Conventions (pixels, e, gamma, rotations) are stated once in
 :mod:`ksbcore.conventions`.
 """
 
+# first: modules imported below record it in their outputs (ksbcore.outputs.table_meta)
+__version__ = "0.1.0"
+
 # ``ksbcore.correct`` and ``ksbcore.shear`` are the modules, callable as the
 # functions of the public contract (ksbcore._callable): no function shadows a module.
 from . import correct, shear
@@ -28,7 +31,6 @@ from .io import sample_data_path
 from .pixelfield import build_psf_image
 from .exact import measure_deconvolved
 
-__version__ = "0.1.0"
 
 __all__ = ["measure_moments", "psf_moments", "correct", "shear", "rotate_ellipticity", "build_psf_image",
            "measure_deconvolved", "sample_data_path",

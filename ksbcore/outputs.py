@@ -49,10 +49,13 @@ import numpy as np
 from astropy.io import fits
 from astropy.table import Table, vstack
 
+from . import __version__
 from .errors import OutputError
+from .manifest import dataset_warnings
 
 __all__ = ["check_output_path", "write_file", "write_table", "write_text", "ResultSet",
-           "RESULT_MANIFEST", "read_result_manifest", "RUN_KIND", "write_run_products"]
+           "RESULT_MANIFEST", "read_result_manifest", "RUN_KIND", "write_run_products", "run_meta",
+           "table_meta"]
 
 #: File written last into a result set, naming every file of it (JSON).
 RESULT_MANIFEST = "ksbcore_result.json"
@@ -389,14 +392,71 @@ class ResultSet:
 RUN_KIND = "ksbcore run"
 
 
-def _plain_meta(params, result, fits=False):
-    """Provenance for the written tables: the data set and every parameter
-    (as one JSON card in FITS files, whose keywords are 8 characters)."""
+def run_meta(params, dataset, simulated):
+    """The provenance every ``ksbcore run`` table carries (stats.ecsv, shear.ecsv,
+    ...): the data set's name, whether it is simulated, and every parameter.
+
+    Parameters
+    ----------
+    params : ksbcore.params.Params
+        The parameters used (resolved for the data set).
+    dataset : str
+        The data set's name.
+    simulated : bool
+
+    Returns
+    -------
+    dict
+        ``dataset``, ``simulated``, ``params`` (name -> value, tuples as lists).
+    """
     values = {k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(params).items()}
-    meta = {"dataset": result.meta.get("dataset", ""), "simulated": bool(result.meta.get("simulated", False))}
+    return {"dataset": dataset, "simulated": bool(simulated), "params": values}
+
+
+def table_meta(params, dataset, what, *, warnings=None, extra=None):
+    """The metadata a table handed to a user carries (a download from the
+    dashboard): what the table is, the ``ksbcore run`` provenance
+    (:func:`run_meta`: data set and every parameter), the data set's manifest
+    warnings and the ksbcore version.
+
+    Parameters
+    ----------
+    params : ksbcore.params.Params
+        The parameters that made the table.
+    dataset : ksbcore.io.Dataset
+        The data set it was made from.
+    what : str
+        One line saying what the table is (e.g. "tab:stats" or "fig:inst: star
+        field profiles, <e1r>").
+    warnings : sequence of str, optional
+        The data set's warnings (default: :func:`ksbcore.manifest.dataset_warnings`,
+        which reads image headers and catalogues: pass them when known).
+    extra : dict, optional
+        Further settings that shaped the table (e.g. a view's display settings),
+        recorded under ``settings``.
+
+    Returns
+    -------
+    dict
+        ``table``, ``dataset``, ``simulated``, ``params``, [``settings``,]
+        ``dataset_path``, ``dataset_warnings``, ``ksbcore_version``: plain
+        values (str, bool, numbers, lists, dicts), as ECSV and JSON keep them.
+    """
+    meta = {"table": str(what), **run_meta(params, dataset.name, dataset.simulated)}
+    if extra:
+        meta["settings"] = {k: (list(v) if isinstance(v, tuple) else v) for k, v in extra.items()}
+    lines = dataset_warnings(dataset) if warnings is None else warnings
+    meta.update(dataset_path=str(dataset.path), dataset_warnings=[str(w) for w in lines],
+                ksbcore_version=__version__)
+    return meta
+
+
+def _plain_meta(params, result, fits=False):
+    """Provenance for the written tables (:func:`run_meta`; as one JSON card in
+    FITS files, whose keywords are 8 characters)."""
+    meta = run_meta(params, result.meta.get("dataset", ""), result.meta.get("simulated", False))
     if fits:
-        return {"DATASET": meta["dataset"], "SIMULATD": meta["simulated"], "PARAMS": json.dumps(values)}
-    meta["params"] = values
+        return {"DATASET": meta["dataset"], "SIMULATD": meta["simulated"], "PARAMS": json.dumps(meta["params"])}
     return meta
 
 
