@@ -80,8 +80,12 @@ def server_environment(warnings="ignore"):
 
 
 @contextlib.contextmanager
-def serve(data=None, port=None, timeout=90.0, log=None, attempts=3, extra_args=(), warnings="ignore"):
-    """Run ``panel serve dashboard/app.py [--args --data DATA]``; yield ``(url, process)``.
+def serve(data=None, port=None, timeout=90.0, log=None, attempts=3, extra_args=(), warnings="ignore", app_args=()):
+    """Run ``panel serve dashboard/app.py [--args --data DATA ...]``; yield ``(url, process)``.
+
+    ``data`` is a path or a list of paths (one ``--data`` each); ``app_args``
+    are further words after ``--args`` (e.g. ``["--workers", "1"]``);
+    ``extra_args`` are ``panel serve``'s own.
 
     Waits until the server says it listens (its log line, not a probe of the
     port: see :func:`_listening`); a port taken in the meantime gets a new
@@ -99,8 +103,10 @@ def serve(data=None, port=None, timeout=90.0, log=None, attempts=3, extra_args=(
             command = [sys.executable, "-m", "panel", "serve", str(APP), "--address", "127.0.0.1",
                        "--port", str(chosen), "--allow-websocket-origin", f"127.0.0.1:{chosen}", "--num-procs", "1",
                        *extra_args]
-            if data is not None:
-                command += ["--args", "--data", str(data)]
+            paths = [] if data is None else [data] if isinstance(data, (str, os.PathLike)) else list(data)
+            words = [w for path in paths for w in ("--data", str(path))] + [str(w) for w in app_args]
+            if words:
+                command += ["--args", *words]
             with open(log, "w") as out:
                 process = _start(command, out, env)
             deadline = time.monotonic() + timeout

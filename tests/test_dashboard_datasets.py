@@ -18,6 +18,7 @@ from dashboard.app import build_page
 from ksbcore.io import sample_data_path, write_manifest
 
 HOSTILE_NAME = "<img src=x onerror=alert(1)> *bold* & ../../etc"
+TINY_LABEL = "tiny analytic test set (tiny)"  # the selector's text: the manifest's name and the URL key
 
 
 def variant(source, target, name, drop_saturation=True):
@@ -169,3 +170,98 @@ def test_the_dashboard_on_a_local_cluster_gives_the_in_process_result(tiny_datas
             np.testing.assert_array_equal(np.asarray(there.result.stats[name]), np.asarray(here.result.stats[name]))
     finally:
         data.clear()
+
+
+# --- in a real browser -------------------------------------------------------------------
+
+@pytest.fixture(scope="session")
+def browser_type_launch_args(browser_type_launch_args):
+    from dashboard.testing import CHROMIUM, CHROMIUM_ARGS
+
+    return {**browser_type_launch_args, "executable_path": CHROMIUM, "args": CHROMIUM_ARGS}
+
+
+@pytest.fixture(scope="module")
+def two_served(two, tmp_path_factory):
+    from dashboard.testing import serve
+
+    log = tmp_path_factory.mktemp("serve") / "panel.log"
+    with serve([two / "tiny", two / "hostile"], log=log) as (url, _):
+        yield url
+
+
+def _open(page, url, query):
+    from dashboard.testing import wait_for_data, wait_for_idle
+
+    errors = []
+    page.on("console", lambda m: errors.append(m.text) if m.type == "error" else None)
+    page.on("pageerror", lambda e: errors.append(str(e)))
+    page.set_default_timeout(120000)
+    page.set_viewport_size({"width": 1600, "height": 1000})
+    page.goto(url + query, timeout=120000)
+    wait_for_data(page, ["wf_shear"])
+    wait_for_idle(page)
+    return errors
+
+
+#: JavaScript: is there exactly one figure named ``name`` reachable from the document's
+#: roots, with data?  (Models a switch removed stay in Bokeh.documents[0] for a while.)
+LIVE_FIGURE_WITH_DATA_JS = """(name) => {
+    if (!window.Bokeh || !Bokeh.documents.length) return false;
+    const live = new Set();
+    for (const root of Bokeh.documents[0].roots()) for (const m of root.references()) live.add(m);
+    const found = [...live].filter((m) => m.name === name);
+    return found.length === 1 && found[0].renderers.some((r) => {
+        const d = r.data_source && r.data_source.data;
+        const columns = d instanceof Map ? Array.from(d.values()) : Object.values(d || {});
+        return columns.length > 0 && columns[0].length > 0;
+    });
+}"""
+
+#: JavaScript: the value of the live widget with css class ``cls``.
+LIVE_VALUE_JS = """(cls) => {
+    for (const root of Bokeh.documents[0].roots()) for (const m of root.references()) {
+        if (m.css_classes && m.css_classes.includes(cls) && 'value' in m) return m.value;
+    }
+    return null;
+}"""
+
+
+@pytest.mark.browser
+def test_switching_data_sets_in_the_browser(page, two_served):
+    from dashboard.testing import wait_for_idle, wait_for_url
+
+    errors = _open(page, two_served, "?distortion=none&fit_order=4&whisker_scale=60")
+    wait_for_url(page, "dataset=tiny")
+    select = page.locator(".ctl-dataset select")
+    assert select.input_value() == TINY_LABEL
+    assert page.locator(".dataset-warnings").first.is_hidden()
+    select.select_option(label=f"{HOSTILE_NAME} (hostile)")
+    wait_for_url(page, "dataset=hostile")
+    # the new data set's dashboard: its (escaped) name in the simulated-data note, its warnings
+    page.get_by_text(HOSTILE_NAME, exact=True).first.wait_for()
+    page.get_by_text("saturated stars are not rejected").first.wait_for()
+    # BokehJS forgets the old data set's models up to 30 s later: look among the live ones
+    page.wait_for_function(LIVE_FIGURE_WITH_DATA_JS, arg="wf_shear")
+    wait_for_idle(page)
+    assert page.locator("img[src=x]").count() == 0  # the name is text, never markup
+    search = dict(parse_qsl(page.evaluate("window.location.search").lstrip("?")))
+    assert (search["dataset"], search["fit_order"], search["whisker_scale"], search["distortion"]) == (
+        "hostile", "4", "60.0", "none"), search
+    assert page.evaluate(LIVE_VALUE_JS, "ctl-fit_order") == 4  # the slider itself, not only the URL
+    # and back, then a reload of the link shows the same data set
+    select.select_option(label=TINY_LABEL)
+    wait_for_url(page, "dataset=tiny")
+    page.locator(".dataset-warnings").first.wait_for(state="hidden")
+    page.goto(two_served + "?dataset=hostile&distortion=none", timeout=120000)
+    page.get_by_text("saturated stars are not rejected").first.wait_for()
+    assert page.locator(".ctl-dataset select").input_value() == f"{HOSTILE_NAME} (hostile)"
+    assert errors == [], errors
+
+
+@pytest.mark.browser
+def test_an_unknown_data_set_in_a_link_shows_a_note_in_the_browser(page, two_served):
+    errors = _open(page, two_served, "?dataset=nowhere%3Cb%3E&distortion=none")
+    page.get_by_text("nowhere<b>: not one of the data sets served").first.wait_for()
+    assert page.locator(".ctl-dataset select").input_value() == TINY_LABEL
+    assert errors == [], errors
