@@ -202,8 +202,9 @@ def provide(obj, source, what=None):
         The Bokeh figure, HoloViews object, pane or widget shown.
     source : callable
         ``source() -> astropy.table.Table``, called at download time.
-    what : str, optional
-        One line saying what the table is (its metadata's ``table``).
+    what : str or callable, optional
+        One line saying what the table is (its metadata's ``table``), or
+        ``what() -> str`` (e.g. from the figure's current title).
     """
     _PROVIDED[obj] = (source, what)
 
@@ -282,8 +283,9 @@ class ExportBar(pn.viewable.Viewer):
         The figure's name in file names (default: its Bokeh figure name).
     source : callable, optional
         ``source() -> Table``: the data to export (default :func:`table_of` of the target).
-    what : str, optional
-        What the table is, for its metadata (default from the tab and figure).
+    what : str or callable, optional
+        What the table is, for its metadata, or ``what() -> str`` (default
+        from the tab and figure).
     warnings : callable, optional
         ``warnings() -> list of str``: the data set's manifest warnings
         (default: read by :func:`ksbcore.outputs.table_meta`).
@@ -346,7 +348,8 @@ class ExportBar(pn.viewable.Viewer):
         context = self.context
         table = self.source() if self.source is not None else table_of(
             self.target.object if self.is_figure else self.target)
-        what = self.what or f"{context.name} tab, {self.figure_label()}: the data drawn"
+        what = self.what() if callable(self.what) else self.what
+        what = what or f"{context.name} tab, {self.figure_label()}: the data drawn"
         settings = {n: getattr(context.state, n) for n in context.state.param if n != "name"}
         warnings = self.warnings() if self.warnings is not None else None
         table.meta.update(table_meta(context.result.params, context.dataset, what, warnings=warnings,

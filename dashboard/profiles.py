@@ -5,7 +5,10 @@ drawn with Bokeh directly so that a control change replaces their data in place
 
 import numpy as np
 from bokeh.models import ColumnDataSource, DataRange1d, HoverTool, Legend, LegendItem, Range1d
+from astropy.table import Table
 from bokeh.plotting import figure
+
+from . import export
 
 from .plots import CHIP_CORNER, PALETTE, PROFILE_FRAME, _column
 
@@ -121,6 +124,8 @@ class ProfileFigure:
         legend = Legend(items=[LegendItem(label={"field": "sample"}, renderers=[key_lines, key_markers])],
                         label_text_font_size="8pt", spacing=0, padding=4)
         self.figure.add_layout(legend, "right")
+        export.provide(self.figure, self.table, what=lambda: f"{self.figure.title.text}: profile points "
+                       f"(mean {component} and its standard error per radial bin, per sample)")
 
     def update(self, curves, title):
         """Draw ``curves`` (see :func:`profile_data`) under ``title``."""
@@ -129,3 +134,14 @@ class ProfileFigure:
         self.solid.data, self.dashed.data, self.points.data = solid, dashed, points
         self.keys.data = {**keys, "r": nowhere, "v": nowhere}
         self.figure.title.text = title
+
+    def table(self):
+        """The profile points drawn, one row per sample and radial bin:
+        ``sample``, ``r`` (bin centre, px), the mean rotated component and its
+        standard error (the ECSV download of the figure, :mod:`dashboard.export`)."""
+        data = self.points.data
+        table = Table({"sample": [str(s) for s in data["sample"]], "r": np.asarray(data["r"], float),
+                       self.component: np.asarray(data["v"], float),
+                       f"{self.component}_err": np.asarray(data["err"], float)})
+        table["r"].unit = "pix"
+        return table

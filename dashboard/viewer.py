@@ -33,7 +33,7 @@ import param
 
 from ksbcore.errors import KsbcoreError
 
-from . import controls, tabs, views
+from . import controls, data, export, tabs, views
 from .feed import Feed, same as _same
 from .state import EXPENSIVE, PIPELINE_PARAMETERS, VIEWS, DashboardState
 from .text import literal
@@ -111,6 +111,9 @@ class Dashboard(pn.viewable.Viewer):
         display = [n for n in self.state.param if n not in PIPELINE_PARAMETERS and n != "name"]
         self.state.param.watch(self._on_display_change, display)
         self.param.watch(lambda event: self.memo.clear(), "result")
+        #: tab name -> its figures' and tables' export bars (dashboard.export), once built
+        self.export_bars = {}
+        self.param.watch(lambda event: self._refresh_exports(), "result")
         self.param.watch(lambda event: self._sync_feed(), "inspect")
 
     def _first_result(self):
@@ -236,7 +239,16 @@ class Dashboard(pn.viewable.Viewer):
 
         def build():
             try:
-                holder.objects = [tabs.get(view).build(self.context(view))]
+                context = self.context(view)
+                content = tabs.get(view).build(context)
+                # every figure and table of every tab gets its PNG / SVG / ECSV buttons here, once
+                self.export_bars[view] = export.attach(content, context,
+                                                       warnings=lambda: data.warnings_of(self.pipeline))
+                holder.objects = [content]
+                # once drawn, the figures' names are known: now in a page already shown, else when it loads
+                self._refresh_exports(view)
+                if doc is not None and doc.session_context is not None and not self._layout.objects:
+                    pn.state.onload(lambda: self._refresh_exports(view))
             finally:
                 holder.loading = False
         doc = pn.state.curdoc
@@ -245,6 +257,13 @@ class Dashboard(pn.viewable.Viewer):
             pn.state.execute(build, schedule=True)
         else:
             build()
+
+    def _refresh_exports(self, view=None):
+        """Bring the export file names up to date with the result (of one tab, or all)."""
+        for name, bars in self.export_bars.items():
+            if view is None or name == view:
+                for bar in bars:
+                    bar.refresh()
 
     def _build(self):
         self._holders = {v: pn.Column(sizing_mode="stretch_width", min_height=400, name=f"tab_{v}") for v in VIEWS}

@@ -156,3 +156,91 @@ def test_attach_puts_a_bar_under_every_figure_and_table(tiny):
     assert names == {"ECSV"}
     stats = _read(bars[2]._ecsv().read())
     assert list(stats["sample"]) == list(result.stats["sample"]) and stats.meta["params"]["fit_order"] == 5
+
+
+def test_a_profile_figure_exports_its_points_with_units(tiny):
+    pipe, params, result = tiny
+    fig = profiles.ProfileFigure("e2r", "inst_e2r")
+    fig.update(views.inst_curves(result, bins=8, chips=[2, 3, 4]), "fig:inst: <e2r>")
+    bar = export.ExportBar(pn.pane.Bokeh(fig.figure), _context(pipe, params, "profiles"), warnings=list)
+    back = _read(bar._ecsv().read())
+    assert back.colnames == ["sample", "r", "e2r", "e2r_err"] and str(back["r"].unit) == "pix"
+    np.testing.assert_array_equal(np.asarray(back["e2r"]), np.asarray(fig.points.data["v"], float))
+    assert back.meta["table"].startswith("fig:inst: <e2r>: profile points")
+    assert bar.download.filename.startswith("profiles_inst_e2r_tiny-analytic-test-set_")
+
+
+# --- in a real browser -------------------------------------------------------------------
+
+@pytest.fixture(scope="session")
+def browser_type_launch_args(browser_type_launch_args):
+    from dashboard.testing import CHROMIUM, CHROMIUM_ARGS
+
+    return {**browser_type_launch_args, "executable_path": CHROMIUM, "args": CHROMIUM_ARGS}
+
+
+@pytest.fixture(scope="module")
+def served(tiny_dataset, tmp_path_factory):
+    from dashboard.testing import serve
+
+    with serve(tiny_dataset, log=tmp_path_factory.mktemp("serve") / "panel.log") as (url, _):
+        yield url
+
+
+#: JavaScript: the file names of the page's ECSV downloads (live models, page order).
+ECSV_NAMES_JS = """() => {
+    const names = [];
+    for (const root of Bokeh.documents[0].roots()) for (const m of root.references()) {
+        if (m.css_classes && m.css_classes.includes('export-ecsv')) names.push(m.filename);
+    }
+    return names;
+}"""
+
+
+def _download(page, selector):
+    with page.expect_download() as info:
+        page.locator(selector).first.click()
+    download = info.value
+    return download.suggested_filename, open(download.path(), "rb").read()
+
+
+@pytest.mark.browser
+def test_figures_and_tables_download_as_png_svg_and_ecsv_with_the_parameters(page, served):
+    from dashboard.testing import SET_VALUE_JS, wait_for_data, wait_for_idle
+
+    errors = []
+    page.on("console", lambda m: errors.append(m.text) if m.type == "error" else None)
+    page.on("pageerror", lambda e: errors.append(str(e)))
+    page.set_default_timeout(120000)
+    page.set_viewport_size({"width": 1600, "height": 1000})
+    page.goto(served + "?distortion=none&fit_order=4&view=shear", timeout=120000)
+    wait_for_data(page, ["shear"])
+    wait_for_idle(page)
+    stem = "shear_shear_tiny-analytic-test-set_improved_order4_wstar2_wrrg"
+    page.wait_for_function(f"() => ({ECSV_NAMES_JS})().includes('{stem}.ecsv')")
+    name, body = _download(page, ".export-ecsv button")
+    assert name == f"{stem}.ecsv"
+    table = _read(body)
+    assert table.meta["params"]["fit_order"] == 4 and table.meta["params"]["distortion"] == "none"
+    assert table.meta["dataset"] == "tiny analytic test set" and table.meta["settings"]["view"] == "shear"
+    assert table.meta["ksbcore_version"] == ksbcore.__version__ and table.meta["dataset_warnings"] == []
+    # the figure's data by its axes' names: input and recovered shear per pointing and chip
+    assert {"layer", "true", "recovered", "err", "pointing", "chip"} <= set(table.colnames) and len(table) > 0
+    name, body = _download(page, ".export-png button")
+    assert name == f"{stem}.png" and body[:8] == b"\x89PNG\r\n\x1a\n"
+    name, body = _download(page, ".export-svg button")
+    assert name == f"{stem}.svg" and b"<svg" in body[:400]
+    # the table under the figure: its own download, the shear table itself
+    page.locator(".export-ecsv button").nth(1).wait_for()
+    with page.expect_download() as info:
+        page.locator(".export-ecsv button").nth(1).click()
+    shear = _read(open(info.value.path(), "rb").read())
+    assert info.value.suggested_filename.startswith("shear_table_tiny-analytic-test-set_improved_order4")
+    assert {"pointing", "chip", "gamma1", "gamma2", "gamma1_true"} <= set(shear.colnames)
+    assert len(shear) == 3 and shear.meta["params"]["fit_order"] == 4  # the fixture: one pointing, 3 chips
+    # a control changes: the names and the metadata follow
+    assert page.evaluate(SET_VALUE_JS, ["ctl-fit_order", 3])
+    page.wait_for_function(f"() => ({ECSV_NAMES_JS})().includes('{stem.replace('order4', 'order3')}.ecsv')")
+    name, body = _download(page, ".export-ecsv button")
+    assert name == f"{stem.replace('order4', 'order3')}.ecsv" and _read(body).meta["params"]["fit_order"] == 3
+    assert errors == [], errors

@@ -1,9 +1,9 @@
 """Table (tab:stats): chip-averaged ellipticities per sample and correction stage, with
-ECSV and LaTeX downloads."""
+LaTeX and (under the table, as every table's, :mod:`dashboard.export`) ECSV downloads."""
 
 import panel as pn
 
-from .. import views
+from .. import export, views
 from .base import Tab
 from .helpers import markdown, text_io
 
@@ -12,15 +12,16 @@ def build(context):
     f = context.feed
     table = pn.widgets.Tabulator(pn.bind(views.stats_frame, f.param.stats), disabled=True, show_index=False,
                                  sizing_mode="stretch_width", name="stats_table")
-    ecsv = pn.widgets.FileDownload(callback=lambda: text_io(views.stats_ecsv(context.result.stats)),
-                                   filename="stats.ecsv", label="Download ECSV", button_type="primary")
+    # its ECSV download (dashboard.export, under the table) is tab:stats itself, units and every parameter
+    export.provide(table, lambda: context.result.stats, what="tab:stats: chip-averaged ellipticities per sample "
+                   "and correction stage")
     latex = pn.widgets.FileDownload(callback=lambda: text_io(views.stats_latex(context.result.stats)),
                                     filename="stats.tex", label="Download LaTeX", button_type="primary")
     return pn.Column(markdown(
         "tab:stats: chip-averaged ellipticities per sample and correction stage (d: camera distortion, a: "
         "PSF anisotropy, i: isotropic PSF), over the chips chosen; errors are standard errors of the mean "
         "over objects; σ_e² = ⟨e²⟩/2. Large galaxies here use the table's d' bound."),
-        pn.Row(ecsv, latex), table)
+        pn.Row(latex), table)
 
 
 TAB = Tab(name="table", title="Table (tab:stats)", build=build, pieces=("stats",),
