@@ -22,8 +22,19 @@ page with Playwright:
    first page, and again after ``--sessions`` more pages are loaded and kept
    open.
 
+4. First visit of each tab in a fresh session (click to its first figure with
+   data and the document idle); the slowest counts.
+5. Many users at once: ``--concurrent`` pages (default 8) opened together,
+   each timed from its request to its first complete render; then 200
+   control changes spread over them, the server's resident memory with those
+   sessions open; and a second round (the pages closed, as many new ones, 200
+   more changes) to see whether the memory grows.
+
 Goals (issue 5): p95 < 300 ms for cheap controls, < 1.5 s for expensive ones,
-cold start < 10 s, < 30 MB per extra session.
+cold start < 10 s, < 30 MB per extra session.  Issue 9 section 6: the slowest
+tab's first visit < 2 s; each of 8 concurrent sessions complete within 15 s;
+server RSS after them and 200 control changes < 600 MB, and not growing on a
+second round (< 5 % more).
 """
 
 import argparse
@@ -37,7 +48,42 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from dashboard.testing import CHROMIUM, CHROMIUM_ARGS, serve, wait_for_figures  # noqa: E402
 
-GOALS = {"cheap_p95_ms": 300.0, "expensive_p95_ms": 1500.0, "cold_start_s": 10.0, "session_mb": 30.0}
+GOALS = {"cheap_p95_ms": 300.0, "expensive_p95_ms": 1500.0, "cold_start_s": 10.0, "session_mb": 30.0,
+         "first_tab_visit_s": 2.0, "concurrent_render_s": 15.0, "rss_after_rounds_mb": 600.0,
+         "rss_growth_fraction": 0.05}
+
+#: A figure each tab draws first: its first visit ends when it has data (the table tab has
+#: none: its visit ends when its table shows rows).
+TAB_FIGURE = {"distortion": "wf_shear", "psf": "psf_fit", "psf_qa": "residual_fit", "profiles": "inst_e1r",
+              "galaxies": "er_e1r", "corrections": "corr_e1r", "table": None, "validity": "errors_a",
+              "shear": "shear", "teaching": "whatif_image"}
+#: Cheap and expensive changes a round of users makes (control, property, values to cycle through).
+ROUND_CHANGES = (("e_max", "value", [0.9, 0.8, 0.7, 1.0]), ("radial_bins", "value", [6, 7, 9, 8]),
+                 ("whisker_scale", "value", [50.0, 60.0, 40.0]), ("fit_order", "value", [4, 5]))
+
+#: JavaScript: set a control by its css class (as a user's change sends it); true if found.
+SET_JS = """([cls, prop, value]) => {
+    for (const m of Bokeh.documents[0]._all_models.values()) {
+        if (m.css_classes && m.css_classes.includes(cls) && prop in m) { m[prop] = value; return true; }
+    }
+    return false;
+}"""
+
+#: JavaScript: is the document idle with the figure (or widget) named ``name`` present
+#: and, for a figure, holding data?
+READY_JS = """(name) => {
+    if (!window.Bokeh || !Bokeh.documents.length || !Bokeh.documents[0].is_idle) return false;
+    const live = new Set();
+    for (const root of Bokeh.documents[0].roots()) for (const m of root.references()) live.add(m);
+    const found = [...live].filter((m) => m.name === name);
+    if (found.length !== 1) return false;
+    if (!found[0].renderers) return true;
+    return found[0].renderers.some((r) => {
+        const d = r.data_source && r.data_source.data;
+        const columns = d instanceof Map ? Array.from(d.values()) : Object.values(d || {});
+        return columns.length > 0 && columns[0].length > 0;
+    });
+}"""
 
 #: JavaScript: set a control (css class ctl-<name>) to a value and resolve with the
 #: milliseconds until the named figure's data changed and was painted.
@@ -121,12 +167,68 @@ def summary(label, times, goal):
     return p95
 
 
+def first_visits(browser, url):
+    """Seconds from a click on each tab (first visit of a fresh session) to its
+    first figure with data and the document idle, in tab-bar order."""
+    from dashboard import tabs
+
+    page, _ = open_page(browser, url)
+    times = {}
+    for tab in tabs.TABS:
+        if tab.name == "distortion":  # the first page shows it already
+            continue
+        t = time.perf_counter()
+        page.locator(".bk-tab", has_text=tab.title).first.click()
+        if TAB_FIGURE[tab.name] is None:
+            page.locator(".tabulator-row:visible").first.wait_for(timeout=180000)
+        else:
+            page.wait_for_function(READY_JS, arg=TAB_FIGURE[tab.name], timeout=180000)
+        times[tab.name] = time.perf_counter() - t
+    page.close()
+    return times
+
+
+def _ready(page, name):
+    try:
+        return page.evaluate(READY_JS, name)
+    except Exception:  # noqa: BLE001 - the page is still navigating (no document yet)
+        return False
+
+
+def concurrent_round(browser, url, n_pages, n_changes, timeout=180.0):
+    """Open ``n_pages`` pages at once; the seconds each took to its first complete
+    render; then ``n_changes`` control changes spread over them, each awaited."""
+    pages = [browser.new_page(viewport={"width": 1280, "height": 800}) for _ in range(n_pages)]
+    start = time.perf_counter()
+    for page in pages:
+        page.goto(url, wait_until="commit", timeout=int(timeout * 1000))
+    rendered = {}
+    while len(rendered) < n_pages and time.perf_counter() - start < timeout:
+        for k, page in enumerate(pages):
+            if k not in rendered and _ready(page, "wf_shear"):
+                rendered[k] = time.perf_counter() - start
+    seconds = np.array([rendered.get(k, np.inf) for k in range(n_pages)])
+    done = 0
+    for step in range(n_changes):
+        page = pages[step % n_pages]
+        name, prop, values = ROUND_CHANGES[step % len(ROUND_CHANGES)]
+        value = values[(step // len(ROUND_CHANGES)) % len(values)]
+        if page.evaluate(SET_JS, [f"ctl-{name}", prop, value]):
+            done += 1
+        page.wait_for_function(READY_JS, arg="wf_shear", timeout=int(timeout * 1000))
+    return pages, seconds, done
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--data", default=None, help="data set directory (default: the shipped sample data)")
     parser.add_argument("--repeats", type=int, default=10, help="changes per control")
     parser.add_argument("--sessions", type=int, default=4, help="extra browser sessions for the memory figure")
     parser.add_argument("--log", default=None, help="file for the server's output")
+    parser.add_argument("--concurrent", type=int, default=8, help="pages opened at once (issue 9 section 6)")
+    parser.add_argument("--changes", type=int, default=200, help="control changes per round of concurrent pages")
+    parser.add_argument("--only-new", action="store_true",
+                        help="measure only the tab visits and the concurrent rounds (sections 4-5)")
     args = parser.parse_args(argv)
     from playwright.sync_api import sync_playwright
 
@@ -143,6 +245,9 @@ def main(argv=None):
             warm = time.perf_counter() - t
             second.close()
             print(f"data: {args.data or 'shipped sample data'}")
+            if args.only_new:
+                page.close()
+                return new_goals(browser, url, process, args)
             print(f"cold start (server launch to first complete render): {cold:6.2f} s  "
                   f"(goal < {GOALS['cold_start_s']:.0f} s: {'ok' if cold < GOALS['cold_start_s'] else 'ABOVE GOAL'})")
             print(f"page load on the warm server:                         {warm:6.2f} s")
@@ -195,9 +300,48 @@ def main(argv=None):
             print(f"\nconsole errors on the measured page: {len(errors)}")
             for e in errors[:5]:
                 print("  ", e)
+            page.close()
+            figures = new_goals(browser, url, process, args)
         browser.close()
     return {"cold_start_s": cold, "cheap_p95_ms": cheap_p95, "expensive_p95_ms": expensive_p95,
-            "session_mb": per}
+            "session_mb": per, **figures}
+
+
+def _verdict(ok):
+    return "ok" if ok else "ABOVE GOAL"
+
+
+def new_goals(browser, url, process, args):
+    """Sections 4 and 5 of the docstring (issue 9 section 6); prints and returns the figures."""
+    print("\nfirst visit of each tab (fresh session)")
+    visits = first_visits(browser, url)
+    for name, seconds in visits.items():
+        print(f"  {name:12s} {seconds:6.2f} s")
+    slowest = max(visits, key=visits.get)
+    goal = GOALS["first_tab_visit_s"]
+    print(f"slowest first visit: {slowest} {visits[slowest]:.2f} s (goal < {goal:.0f} s: "
+          f"{_verdict(visits[slowest] < goal)})")
+
+    rounds = []
+    for label in ("first", "second"):
+        print(f"\n{label} round: {args.concurrent} pages at once, then {args.changes} control changes")
+        pages, seconds, done = concurrent_round(browser, url, args.concurrent, args.changes)
+        goal = GOALS["concurrent_render_s"]
+        print(f"  first complete render per page: {', '.join(f'{s:.1f}' for s in seconds)} s; slowest "
+              f"{seconds.max():.1f} s (goal each < {goal:.0f} s: {_verdict(seconds.max() < goal)})")
+        rss = rss_mb(process.pid)
+        rounds.append(rss)
+        goal = GOALS["rss_after_rounds_mb"]
+        print(f"  {done} changes made; server RSS with these pages open: {rss:7.1f} MB "
+              f"(goal < {goal:.0f} MB: {_verdict(rss < goal)})")
+        for page in pages:
+            page.close()
+    growth = rounds[1] / rounds[0] - 1.0
+    goal = GOALS["rss_growth_fraction"]
+    print(f"RSS growth from the first round to the second: {100 * growth:+.1f} % "
+          f"(goal < {100 * goal:.0f} %: {_verdict(growth < goal)})")
+    return {"first_tab_visit_s": visits[slowest], "concurrent_render_s": float(seconds.max()),
+            "rss_after_rounds_mb": max(rounds), "rss_growth_fraction": growth}
 
 
 if __name__ == "__main__":

@@ -30,6 +30,12 @@ Adding a tab
 2. Add one line to :data:`TABS` below (``<name>.TAB``, where it goes in the tab bar)
    and its module to the import.
 
+Every figure (``pn.pane.HoloViews``, ``pn.pane.Bokeh``) and table (``pn.widgets.Tabulator``)
+the build function returns gets PNG / SVG / ECSV buttons under it (:func:`dashboard.export.attach`,
+called by the viewer): nothing to add.  Where the data behind a figure is not what it draws
+(curves drawn as segments, a table shown rounded), say which table it is with
+``dashboard.export.provide(figure_or_widget, lambda: table, what="...")``.
+
 ``context`` (:class:`dashboard.tabs.base.Context`) gives the tab its feed, the
 controls (``context.state``), the current result, the pipeline and data set,
 and per-result memoisation (``context.memo``).  Shared drawing helpers are in
