@@ -21,6 +21,7 @@ caches its measurements on small parameter keys.
 import argparse
 import atexit
 import contextlib
+import contextvars
 import dataclasses
 import os
 import threading
@@ -40,7 +41,11 @@ _LOCK = threading.Lock()
 _CLUSTER = {}  # (scheduler, workers) -> PointingMapper, for the life of the process
 _CLUSTER_LOCK = threading.Lock()
 _CLUSTER_STACK = contextlib.ExitStack()
-atexit.register(_CLUSTER_STACK.close)
+# The cluster's client is opened and closed in a context of its own: a dask Client records
+# itself in a context variable, and must be closed in the context it was opened in (at
+# exit, not in the browser session that happened to open it).
+_CLUSTER_CONTEXT = contextvars.Context()
+atexit.register(lambda: _CLUSTER_CONTEXT.run(_CLUSTER_STACK.close))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -200,7 +205,8 @@ def _pointing_map(args):
     key = (args.scheduler, args.workers)
     with _CLUSTER_LOCK:
         if key not in _CLUSTER:
-            client = _CLUSTER_STACK.enter_context(connect(args.scheduler, args.workers, say=lambda m: None))
+            client = _CLUSTER_CONTEXT.run(_CLUSTER_STACK.enter_context,
+                                          connect(args.scheduler, args.workers, say=lambda m: None))
             _CLUSTER[key] = PointingMapper(client, progress=False)
         return _CLUSTER[key]
 
