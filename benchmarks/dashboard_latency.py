@@ -215,6 +215,9 @@ def concurrent_round(browser, url, n_pages, n_changes, timeout=180.0):
         value = values[(step // len(ROUND_CHANGES)) % len(values)]
         if page.evaluate(SET_JS, [f"ctl-{name}", prop, value]):
             done += 1
+        # the server has applied it when it writes it into the page's URL
+        page.wait_for_function("(text) => window.location.search.includes(text)", arg=f"{name}={value}",
+                               timeout=int(timeout * 1000))
         page.wait_for_function(READY_JS, arg="wf_shear", timeout=int(timeout * 1000))
     return pages, seconds, done
 
