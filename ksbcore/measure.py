@@ -8,10 +8,10 @@ with errors from that noise.  Pixels: :mod:`ksbcore.conventions`.
 """
 
 import numpy as np
-from astropy.table import vstack
 
 from .errors import DataError
 from .moments import measure_moments
+from .tables import stack
 
 __all__ = ["measure_field", "sky_and_noise"]
 
@@ -107,8 +107,7 @@ def measure_field(images, catalogue, omega, name="catalogue", *, noise=None, mea
         order.append(rows)
     if not pieces:
         raise DataError(f"{name}: no objects on any chip")
-    out = vstack(pieces, metadata_conflicts="silent")
-    out = out[np.argsort(np.concatenate(order), kind="stable")]
+    out = stack(pieces, np.argsort(np.concatenate(order), kind="stable"))
     for col in ("id", "mag", "area", "kind"):
         if col in catalogue.colnames:
             out[col] = catalogue[col]

@@ -32,7 +32,6 @@ import dataclasses
 import threading
 
 import numpy as np
-from astropy.table import vstack
 
 from . import diagnostics as dg
 from . import flags as F
@@ -52,6 +51,7 @@ from .products import Result
 from .psf import correct_psf_distortion
 from .selection import neighbour_contamination, select_stars
 from .shear import shear_table
+from .tables import stack
 
 __all__ = ["Params", "Pipeline", "Result", "measure_pointing", "correct_pointing", "process_pointing",
            "galaxy_omega", "select_stars", "neighbour_contamination", "sky_and_noise", "run_to_directory",
@@ -195,7 +195,7 @@ class Pipeline:
         the selection flags (:func:`ksbcore.selection.select_stars`) and columns ``field, snr,
         selected``."""
         params = self.resolve(params)
-        return vstack([self._psf_stars_field(f, params) for f in params.star_fields], metadata_conflicts="silent")
+        return stack([self._psf_stars_field(f, params) for f in params.star_fields])
 
     def psf_model(self, params=Params()):
         """The PSF model fitted to the selected stars (a polynomial of
@@ -240,7 +240,7 @@ class Pipeline:
                 pieces.append(table)
             if not pieces:
                 raise DataError(f"{self.dataset.path}: no galaxy fields in the data set")
-            return vstack(pieces, metadata_conflicts="silent")
+            return stack(pieces)
         key = params.key("corrected") if through_psf else params.key("galaxy_moments")
         return self._cached("galaxy_moments", key, make)
 
