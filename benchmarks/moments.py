@@ -12,7 +12,9 @@ Run standalone: ``python benchmarks/moments.py [--n 4096] [--quick]``.
    32 x 32 stamps of the same objects, for ``galsim.hsm.FindAdaptiveMom`` and
    ``galsim.hsm.EstimateShear(gal, psf, shear_est="KSB")``, the ratios (goals:
    chain >= 30 x and ``measure_moments`` >= 50 x faster than GalSim's KSB),
-   the time spent in each part of ``measure_moments`` and its peak memory
+   the time spent in each part of ``measure_moments``, the numpy floor (the
+   stamp gather alone, and one pass reading the stamps: the least any numpy
+   kernel with two centroid passes spends) and its peak memory
    (tracemalloc) relative to the size of all the stamps (goal < 2 x).
 2. The bias on e of the stamp truncation at the default ``h = ceil(5 omega)``:
    analytic elliptical Gaussians (sigma 0.5-20 px, |e| <= 0.8, omega 1.5-4
@@ -111,6 +113,27 @@ def profile_parts(image, x, y, omega, repeat=3):
     parts = {k: v / repeat for k, v in spent.items()}
     parts["other (bookkeeping)"] = total - sum(parts.values())
     return total, parts
+
+
+def numpy_floor(image, x, y, omega, repeat=3):
+    """Seconds (CPU, best of ``repeat``) of the least numpy work any
+    stamp-based measurement of these objects does: the strided gather of
+    every stamp (``h = ceil(5 omega)`` plus the centroid margin, one gather
+    per stamp size, as ``measure_moments`` cuts them) and one pass reading
+    every stamp (a sum), which the two centroid passes each make at least."""
+    h = np.ceil(km.TRUNCATION_K * omega).astype(int) + km.STAMP_MARGIN
+    cx, cy = np.floor(x + 0.5).astype(np.intp), np.floor(y + 0.5).astype(np.intp)
+    groups = [(mk._Stamps(image, None, None, int(hb)), np.flatnonzero(h == hb)) for hb in np.unique(h)]
+    best_gather = best_read = np.inf
+    for _ in range(repeat):
+        c0 = time.process_time()
+        stamps = [cutter.gather(image, cutter._win, cx[k], cy[k], 0.0)[0] for cutter, k in groups]
+        c1 = time.process_time()
+        for s in stamps:
+            s.sum(axis=(1, 2))
+        c2 = time.process_time()
+        best_gather, best_read = min(best_gather, c1 - c0), min(best_read, c2 - c1)
+    return best_gather, best_read
 
 
 def chain_inputs(image, x, y):
@@ -239,6 +262,13 @@ def main(argv=None):
     total, parts = profile_parts(image, x, y, omega, repeat=max(1, repeat // 2))
     for name, value in sorted(parts.items(), key=lambda kv: -kv[1]):
         print(f"    {name:24s} {value / args.n * 1e6:6.2f} us/object ({100 * value / total:4.1f} %, wall)")
+
+    gather, read = numpy_floor(image, x, y, omega, repeat=repeat)
+    floor = gather + 2 * read
+    print(f"    numpy floor: stamp gather {gather / args.n * 1e6:.2f} us/object, one pass reading the stamps "
+          f"{read / args.n * 1e6:.2f} us/object (CPU); gather + two passes = {floor / args.n * 1e6:.2f} "
+          f"us/object, at most {best['gksb'][0] / (floor / args.n * 1e6):.0f} x GalSim's KSB for numpy kernels "
+          f"with two centroid passes")
 
     h = np.ceil(km.TRUNCATION_K * omega).astype(int)
     stamp_bytes = int(np.sum((2 * h + 1) ** 2) * 8)
