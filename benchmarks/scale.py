@@ -3,6 +3,20 @@
     python benchmarks/scale.py [--strip DIR] [--survey DIR] [--workers 1 2]
                                [--no-separate]
 
+The run that measures every goal below (1- and 2-worker efficiency, memory
+per worker at 28 against 200 pointings, and the cluster of separately
+started ``dask scheduler`` and ``dask worker`` processes), after making its
+two data sets once (the strip about 8 min of CPU, the survey seconds)::
+
+    ksbcore simulate --pointings 28 --out STRIP28 --quiet
+    ksbcore simulate --survey --pointings 200 --out SURVEY200
+    python benchmarks/scale.py --strip STRIP28 --survey SURVEY200 --workers 1 2
+
+It takes about 3-5 minutes on an idle 2-core machine (each data set: the
+serial run, LocalClusters of 1 and 2 workers, then the separate scheduler
+and 2 workers; the cluster start-ups are not timed).  Run it on an idle
+machine: efficiency is a ratio of wall-clock times.
+
 For each data set -- the 28-pointing Survey Strip (``--strip``, made by
 ``ksbcore simulate --pointings 28 --out DIR``; without it, a 28-pointing
 survey reusing the sample data's 6 pointings stands in, and the output says
@@ -143,8 +157,10 @@ def separate_cluster(n_workers):
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--strip", default=None, help="the 28-pointing strip data set (default: a stand-in survey)")
-    ap.add_argument("--survey", default=None, help="the 200-pointing survey (default: made here)")
+    ap.add_argument("--strip", default=None, help="the 28-pointing strip data set, from `ksbcore simulate "
+                    "--pointings 28 --out DIR` (default: a stand-in survey reusing the sample data's 6 pointings)")
+    ap.add_argument("--survey", default=None, help="the 200-pointing survey, from `ksbcore simulate --survey "
+                    "--pointings 200 --out DIR` (default: made here, in a temporary directory)")
     ap.add_argument("--workers", type=int, nargs="+", default=[1, 2], help="LocalCluster sizes (default 1 2)")
     ap.add_argument("--no-separate", action="store_true", help="skip the separately started scheduler")
     args = ap.parse_args()
