@@ -32,6 +32,7 @@ _DITHER_2 = 2  # SUBTRACTIVE_DITHER_2 in the FITS standard (and astropy's DITHER
 
 
 def _setting(header, name, default):
+    """A compression parameter (``ZNAMEi = name`` / ``ZVALi``) of a tile-compressed header."""
     for i in range(1, 1000):
         key = f"ZNAME{i}"
         if key not in header:
