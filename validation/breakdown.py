@@ -186,7 +186,8 @@ def main():
           sampling_fit=dict(g=gs.tolist(), b=b.tolist(), B0=b0, B1=b1, e_bias=be.tolist()),
           separation_by_A=[list(r) for r in scan], separation_by_X=[list(r) for r in by_x],
           separation_by_R=[list(r) for r in by_r],
-          separation_columns=["threshold(s) (A0, A1, C for separation_by_A)", "flagged_beyond", "flagged_within", "missed", "passed"],
+          separation_columns=["threshold(s) (A0, A1, C for separation_by_A)", "flagged_beyond", "flagged_within",
+                              "missed", "passed"],
           gamma=list(GAMMA))
 
 
