@@ -24,6 +24,11 @@ The image is then measured and corrected with the library itself
   the distortion and the PSF anisotropy), with the galaxy's own unweighted
   lensed ellipticity ``e_L`` in the place of ``2 gamma``.
 
+and the final shear estimate ``gamma = <e> / G`` (eq:gamma_epsilon, ``G`` of
+eq:epsilon_gamma, :func:`ksbcore.shear.shear`) of the galaxy and its turned
+copies (a ring) against the input shear, with whether the moment corrections
+hold for it (flag ``MOMENT_BREAKDOWN``, :mod:`ksbcore.resolution`).
+
 Conventions: :mod:`ksbcore.conventions`.
 """
 
