@@ -680,17 +680,17 @@ def plotted_values(fig):
 def test_the_story_shows_one_step_a_screen_with_its_figure_and_text(dash):
     from dashboard.tabs import story
 
-    dash.state.view = "story"
+    dash.state.param.update(view="story", subsample="small")
     for number, step in enumerate(story.STEPS, start=1):
         dash.state.story_step = number
         texts = page_texts(dash)
         assert sum(f"Step {number} of {len(story.STEPS)}: {step.title}" in t for t in texts) == 1
         assert sum(step.text[:40] in t for t in texts) == 1, step.title
-        if step.figure == "story_wf_shear":  # this fixture's link says distortion=none: a message instead
+        if step.figure == "story_wf_shear" and dash.state.distortion == "none":  # the fixture's link: a message
             assert any("no distortion field to draw" in t for t in texts)
             continue
         if step.figure == "story_corr_e1r":  # the tiny data set has no small galaxies: a message, then large
-            assert any("No small galaxies pass the cuts" in t for t in texts) and dash.state.subsample == "small"
+            assert any("No small galaxies pass the cuts" in t for t in texts)
             dash.state.subsample = "large"
             assert not any("No large galaxies" in t for t in page_texts(dash))
         values = plotted_values(figure(dash, step.figure))
