@@ -691,7 +691,7 @@ def test_the_story_shows_one_step_a_screen_with_its_figure_and_text(dash):
             assert any("no distortion field to draw" in t for t in texts)
             continue
         if step.figure == "story_corr_e1r":  # the tiny data set has no small galaxies: a message, then large
-            assert any("No small galaxies pass the cuts" in t for t in texts)
+            assert any("No small galaxies pass the cuts" in t for t in texts) and dash.state.subsample == "small"
             dash.state.subsample = "large"
             assert not any("No large galaxies" in t for t in page_texts(dash))
         values = plotted_values(figure(dash, step.figure))
