@@ -687,7 +687,7 @@ def test_the_story_shows_one_step_a_screen_with_its_figure_and_text(dash):
         texts = page_texts(dash)
         assert sum(f"Step {number} of {len(story.STEPS)}: {step.title}" in t for t in texts) == 1
         assert sum(step.text[:40] in t for t in texts) == 1, step.title
-        if step.figure == "story_wf_shear":  # this fixture's link says distortion=none: a message instead
+        if step.figure == "story_wf_shear" and dash.state.distortion == "none":  # the fixture's link: a message
             assert any("no distortion field to draw" in t for t in texts)
             continue
         if step.figure == "story_corr_e1r":  # the tiny data set has no small galaxies: a message, then large
