@@ -18,7 +18,7 @@ import io
 import numpy as np
 from astropy.table import vstack
 
-from ksbcore import diagnostics, psf_quality
+from ksbcore import diagnostics, instrument, psf_quality
 from ksbcore import flags as fl
 from ksbcore.products import stage_subsamples
 from ksbcore.selection import used_for_psf
@@ -96,8 +96,10 @@ def profile_table(table, e1="e1", e2="e2", *, bins, chips, instrument, mask=None
 
 
 def _profiles(result, bins, chips):
-    """:func:`profile_table` with the result's instrument, ``bins`` and ``chips``."""
-    return functools.partial(profile_table, bins=bins, chips=chips, instrument=result.instrument)
+    """:func:`profile_table` with the result's instrument, ``bins`` and ``chips`` (a
+    :class:`LazyResult` holds its instrument; a pipeline Result names it in its meta)."""
+    camera = getattr(result, "instrument", None) or instrument.get(result.meta["instrument"])
+    return functools.partial(profile_table, bins=bins, chips=chips, instrument=camera)
 
 
 _COMBINED = {}

@@ -19,6 +19,7 @@ from dashboard import export, plots, profiles, views
 from ksbcore.io import load_dataset
 from ksbcore.outputs import run_meta, table_meta
 from ksbcore.pipeline import Params, Pipeline, run_to_directory
+from ksbcore.wfpc2 import WFPC2
 
 hv.extension("bokeh")
 
@@ -97,7 +98,7 @@ def test_safe_names_keep_what_is_safe():
 def test_the_data_of_a_holoviews_figure_is_what_it_draws_without_drawing_columns(tiny):
     _, _, result = tiny
     grid = result.psf_grid
-    figure = plots.whiskers(grid, scale=400, key_e=0.1, chips=[2, 3, 4], title="t", name="psf_fit", color="#000000")
+    figure = plots.whiskers(grid, scale=400, key_e=0.1, chips=[2, 3, 4], instrument=WFPC2, title="t", name="psf_fit", color="#000000")
     table = export.table_of(hv.DynamicMap(lambda: figure))
     whiskers = table[table["kind"] == "whisker"]
     assert {"layer", "chip", "x", "y", "e1", "e2"} <= set(table.colnames)
@@ -126,7 +127,7 @@ def _context(pipe, params, name="psf"):
 
 def test_an_export_bar_downloads_the_figure_data_with_every_parameter(tiny):
     pipe, params, result = tiny
-    figure = plots.whiskers(result.psf_grid, scale=400, key_e=0.1, chips=[2, 3, 4], title="t", name="psf_fit",
+    figure = plots.whiskers(result.psf_grid, scale=400, key_e=0.1, chips=[2, 3, 4], instrument=WFPC2, title="t", name="psf_fit",
                             color="#000000")
     pane = pn.pane.HoloViews(hv.DynamicMap(lambda: figure))
     bar = export.ExportBar(pane, _context(pipe, params), label="psf_fit", warnings=lambda: ["careful"])
@@ -141,7 +142,7 @@ def test_an_export_bar_downloads_the_figure_data_with_every_parameter(tiny):
 
 def test_attach_puts_a_bar_under_every_figure_and_table(tiny):
     pipe, params, result = tiny
-    figure = plots.whiskers(result.psf_grid, scale=400, key_e=0.1, chips=[2], title="t", name="psf_fit",
+    figure = plots.whiskers(result.psf_grid, scale=400, key_e=0.1, chips=[2], instrument=WFPC2, title="t", name="psf_fit",
                             color="#000000")
     fig = profiles.ProfileFigure("e1r", "inst_e1r")
     table = pn.widgets.Tabulator(result.stats.to_pandas())
