@@ -16,11 +16,13 @@ import functools
 import io
 
 import numpy as np
+import pandas as pd
 from astropy.table import vstack
 
 from ksbcore import diagnostics, instrument, psf_quality
 from ksbcore import flags as fl
 from ksbcore.products import stage_subsamples
+from ksbcore.reference import BESIDE_PAPER_COLUMNS, stats_beside_paper
 from ksbcore.selection import used_for_psf
 from ksbcore.vocabulary import Stage
 
@@ -204,10 +206,6 @@ def correction_curves(result, sample, *, bins, chips, small_range, large_min, e_
 def stats_frame(stats):
     """tab:stats as a DataFrame for display, each mean beside the paper's
     (:func:`ksbcore.reference.stats_beside_paper`)."""
-    import pandas as pd
-
-    from ksbcore.reference import BESIDE_PAPER_COLUMNS, stats_beside_paper
-
     return pd.DataFrame(stats_beside_paper(stats), columns=list(BESIDE_PAPER_COLUMNS))
 
 
@@ -315,8 +313,6 @@ def selection_table(table, rows, psf_there):
     psf_there : Table
         The fitted PSF evaluated at those stars (``g, e1, e2``).
     """
-    import pandas as pd
-
     rows = list(rows)
     frame = {"row": rows, "chip": [int(table["chip"][r]) for r in rows],
              "x": [round(float(table["x"][r]), 1) for r in rows], "y": [round(float(table["y"][r]), 1) for r in rows]}

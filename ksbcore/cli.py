@@ -216,7 +216,7 @@ def _run(args):
     with contextlib.ExitStack() as stack:
         pointing_map = None
         if args.scheduler is not None or args.workers is not None:
-            from .distributed import PointingMapper, connect
+            from .distributed import PointingMapper, connect  # deferred: dask is the optional distributed extra
 
             client = stack.enter_context(connect(args.scheduler, args.workers, say=progress or (lambda m: None)))
             pointing_map = PointingMapper(client, progress=False if args.quiet else None)
@@ -278,7 +278,7 @@ def _simulate(args):
 
 
 def _survey(args):
-    from .simulate.survey import make_survey
+    from .simulate.survey import make_survey  # deferred: the simulate package imports GalSim (sim extra)
 
     if args.out is None:
         raise KsbcoreError("ksbcore simulate --survey: give --out (a new directory)")

@@ -149,7 +149,7 @@ class _Progress:
         self.bar = None
         if enabled:
             try:
-                from tqdm import tqdm
+                from tqdm import tqdm  # deferred: optional, for the progress bar only
 
                 self.bar = tqdm(total=total, desc="simulating WFPC2 chips", unit="task")
             except ImportError:
