@@ -5,14 +5,16 @@ drawn with Bokeh directly so that a control change replaces their data in place
 
 import numpy as np
 from bokeh.models import ColumnDataSource, DataRange1d, HoverTool, Legend, LegendItem, Range1d
+from astropy.table import Table
 from bokeh.plotting import figure
 
-from .plots import CHIP_CORNER, PALETTE, PROFILE_FRAME, _column
+from . import export
+from .plots import PALETTE, PROFILE_FIGURE_HEIGHT, PROFILE_MIN_WIDTH, _column
 
 _PROFILE_LABELS = {"e1r": "<e1r> (radial +, tangential -)", "e2r": "<e2r> (anti-clockwise swirl +)"}
 
 
-def profile_data(curves, component):
+def profile_data(curves, component, rmax=None):
     """The columns of a rotated-ellipticity profile figure.
 
     Parameters
@@ -26,6 +28,9 @@ def profile_data(curves, component):
         limits) and ``errors`` (default True).
     component : {"e1r", "e2r"}
         Which rotated component to plot.
+    rmax : float, optional
+        End of the zero line, pixels (the chips' corner radius; default the
+        largest radius drawn).
 
     Returns
     -------
@@ -38,7 +43,10 @@ def profile_data(curves, component):
         per sample drawn, in the style its curve is drawn.  Empty bins (NaN)
         are not drawn.
     """
-    zero = {"r": [0.0], "v": [0.0], "r1": [CHIP_CORNER], "v1": [0.0], "color": ["#999999"]}
+    if rmax is None:
+        radii = [np.nanmax(_column(c["table"], "r")) for c in curves if c.get("table") is not None and len(c["table"])]
+        rmax = max(radii, default=1.0)
+    zero = {"r": [0.0], "v": [0.0], "r1": [float(rmax)], "v1": [0.0], "color": ["#999999"]}
     solid, dashed = [zero], []
     points = {"r": [], "v": [], "err": [], "sample": [], "color": []}
     keys = {"sample": [], "color": [], "dash": []}
@@ -93,14 +101,21 @@ class ProfileFigure:
         Bokeh figure name (tests and benchmarks find it by name).
     ylim : (float, float), optional
         Fixed y range; default automatic.
+    rmax : float, optional
+        Radius range ``0 .. rmax`` (pixels; the instrument's chip corner radius,
+        :meth:`ksbcore.instrument.Instrument.corner_radius`); default automatic.
     """
 
-    def __init__(self, component, name, ylim=None):
+    def __init__(self, component, name, ylim=None, rmax=None):
         self.component = component
+        self.rmax = rmax
         label = _PROFILE_LABELS[component]
         self.figure = figure(
-            name=name, frame_width=PROFILE_FRAME[0], frame_height=PROFILE_FRAME[1], output_backend="canvas",
-            x_range=Range1d(0, 580), y_range=Range1d(*ylim) if ylim else DataRange1d(),
+            # as wide as its place in the page: a wider window gives a wider frame
+            name=name, sizing_mode="stretch_width", min_width=PROFILE_MIN_WIDTH, height=PROFILE_FIGURE_HEIGHT,
+            output_backend="canvas",
+            x_range=Range1d(0, 1.025 * rmax) if rmax else DataRange1d(start=0),
+            y_range=Range1d(*ylim) if ylim else DataRange1d(),
             x_axis_label="radius from chip centre (px)", y_axis_label=label,
             tools="pan,wheel_zoom,box_zoom,reset,save", toolbar_location="right")
         self.solid = ColumnDataSource({"r": [], "v": [], "r1": [], "v1": [], "color": []})
@@ -121,11 +136,24 @@ class ProfileFigure:
         legend = Legend(items=[LegendItem(label={"field": "sample"}, renderers=[key_lines, key_markers])],
                         label_text_font_size="8pt", spacing=0, padding=4)
         self.figure.add_layout(legend, "right")
+        export.provide(self.figure, self.table, what=lambda: f"{self.figure.title.text}: profile points "
+                       f"(mean {component} and its standard error per radial bin, per sample)")
 
     def update(self, curves, title):
         """Draw ``curves`` (see :func:`profile_data`) under ``title``."""
-        solid, dashed, points, keys = profile_data(curves, self.component)
+        solid, dashed, points, keys = profile_data(curves, self.component, self.rmax)
         nowhere = np.full(len(keys["sample"]), np.nan)
         self.solid.data, self.dashed.data, self.points.data = solid, dashed, points
         self.keys.data = {**keys, "r": nowhere, "v": nowhere}
         self.figure.title.text = title
+
+    def table(self):
+        """The profile points drawn, one row per sample and radial bin:
+        ``sample``, ``r`` (bin centre, px), the mean rotated component and its
+        standard error (the ECSV download of the figure, :mod:`dashboard.export`)."""
+        data = self.points.data
+        table = Table({"sample": [str(s) for s in data["sample"]], "r": np.asarray(data["r"], float),
+                       self.component: np.asarray(data["v"], float),
+                       f"{self.component}_err": np.asarray(data["err"], float)})
+        table["r"].unit = "pix"
+        return table

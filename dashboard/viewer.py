@@ -33,12 +33,18 @@ import param
 
 from ksbcore.errors import KsbcoreError
 
-from . import controls, tabs, views
+from . import controls, data, export, tabs, views
 from .feed import Feed, same as _same
 from .state import EXPENSIVE, PIPELINE_PARAMETERS, VIEWS, DashboardState
 from .text import literal
 
 log = logging.getLogger(__name__)
+
+#: The tab bar wraps onto a second line where the titles do not fit (Bokeh's scrolls them
+#: out of sight): every tab stays one click away on a small screen or a projector.
+_WRAP_TAB_BAR = """
+:host .bk-header, :host .bk-headers-wrapper, :host .bk-headers { flex-wrap: wrap; overflow: visible; }
+"""
 
 
 class Dashboard(pn.viewable.Viewer):
@@ -98,7 +104,7 @@ class Dashboard(pn.viewable.Viewer):
             self.url_notes.append(f"the link's settings {given} cannot be used together ({exc}); "
                                   "the defaults are used instead")
             self.result = self._first_result()  # raises on bad data: nothing to show
-        self.state.set_focus_labels(self.result.model_psf)
+        self.state.set_focus_labels(self.result.model_psf_by_focus)
         if sync is not None:
             values, notes, _ = sync.read(pending)  # choices known only now (e.g. the model-PSF focus)
             self.url_notes += notes + self.state.apply(values, sync)
@@ -111,6 +117,9 @@ class Dashboard(pn.viewable.Viewer):
         display = [n for n in self.state.param if n not in PIPELINE_PARAMETERS and n != "name"]
         self.state.param.watch(self._on_display_change, display)
         self.param.watch(lambda event: self.memo.clear(), "result")
+        #: tab name -> its figures' and tables' export bars (dashboard.export), once built
+        self.export_bars = {}
+        self.param.watch(lambda event: self._refresh_exports(), "result")
         self.param.watch(lambda event: self._sync_feed(), "inspect")
 
     def _first_result(self):
@@ -215,8 +224,8 @@ class Dashboard(pn.viewable.Viewer):
         if self.dataset.simulated:
             items.append(pn.pane.Alert(
                 f"**Simulated data.** *{literal(self.dataset.name)}* was made by ksbcore's own simulator from published "
-                "WFPC2 facts; it is not archival HST data. Its input shear is known, so the results can be "
-                "checked against it.", alert_type="warning", sizing_mode="stretch_width", name="simulated_note"))
+                f"{literal(self.pipeline.instrument.name)} facts; it is not archival data. Its input shear is "
+                "known, so the results can be checked against it.", alert_type="warning", sizing_mode="stretch_width", name="simulated_note"))
         if self.url_notes:
             items.append(pn.pane.Alert(
                 "**Not all of the link's settings could be used:** "
@@ -236,7 +245,16 @@ class Dashboard(pn.viewable.Viewer):
 
         def build():
             try:
-                holder.objects = [tabs.get(view).build(self.context(view))]
+                context = self.context(view)
+                content = tabs.get(view).build(context)
+                # every figure and table of every tab gets its PNG / SVG / ECSV buttons here, once
+                self.export_bars[view] = export.attach(content, context,
+                                                       warnings=lambda: data.warnings_of(self.pipeline))
+                holder.objects = [content]
+                # once drawn, the figures' names are known: now in a page already shown, else when it loads
+                self._refresh_exports(view)
+                if doc is not None and doc.session_context is not None and not self._layout.objects:
+                    pn.state.onload(lambda: self._refresh_exports(view))
             finally:
                 holder.loading = False
         doc = pn.state.curdoc
@@ -246,11 +264,19 @@ class Dashboard(pn.viewable.Viewer):
         else:
             build()
 
+    def _refresh_exports(self, view=None):
+        """Bring the export file names up to date with the result (of one tab, or all)."""
+        for name, bars in self.export_bars.items():
+            if view is None or name == view:
+                for bar in bars:
+                    bar.refresh()
+
     def _build(self):
         self._holders = {v: pn.Column(sizing_mode="stretch_width", min_height=400, name=f"tab_{v}") for v in VIEWS}
         self._ensure_built(self.state.view, defer=False)
         bar = pn.Tabs(*[(tabs.get(v).title, self._holders[v]) for v in VIEWS], dynamic=True,
-                      sizing_mode="stretch_width", name="views", active=VIEWS.index(self.state.view))
+                      sizing_mode="stretch_width", name="views", active=VIEWS.index(self.state.view),
+                      stylesheets=[_WRAP_TAB_BAR])
         bar.param.watch(lambda event: setattr(self.state, "view", VIEWS[event.new]), "active")
         self.state.param.watch(lambda event: self._ensure_built(event.new), "view")
         self.state.param.watch(lambda event: setattr(bar, "active", VIEWS.index(event.new)), "view")

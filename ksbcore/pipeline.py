@@ -32,7 +32,6 @@ import dataclasses
 import threading
 
 import numpy as np
-from astropy.table import vstack
 
 from . import diagnostics as dg
 from . import flags as F
@@ -52,6 +51,7 @@ from .products import Result
 from .psf import correct_psf_distortion
 from .selection import neighbour_contamination, select_stars
 from .shear import shear_table
+from .tables import stack
 
 __all__ = ["Params", "Pipeline", "Result", "measure_pointing", "correct_pointing", "process_pointing",
            "galaxy_omega", "select_stars", "neighbour_contamination", "sky_and_noise", "run_to_directory",
@@ -205,9 +205,9 @@ class Pipeline:
         the selection flags (:func:`ksbcore.selection.select_stars`) and columns ``field, snr,
         selected``."""
         params = self.resolve(params)
-        return vstack([self._psf_stars_field(f, params) for f in params.star_fields], metadata_conflicts="silent")
+        return stack([self._psf_stars_field(f, params) for f in params.star_fields])
 
-    def psf_model(self, params=Params()):
+    def fitted_psf(self, params=Params()):
         """The PSF model fitted to the selected stars (a polynomial of
         ``fit_order`` per chip and moment component); cached on
         ``params.key("psf_model")`` (star fields, omega_star, selection,
@@ -240,7 +240,7 @@ class Pipeline:
 
         def make():
             pieces = []
-            psf_model = self.psf_model(params) if through_psf else None
+            psf_model = self.fitted_psf(params) if through_psf else None
             for spec in self.dataset.of_kind("galaxies"):
                 images, catalogue = self._field_inputs(spec.name)  # read once, kept for re-measuring
                 self.calls["measure_galaxies"] += 1
@@ -250,7 +250,7 @@ class Pipeline:
                 pieces.append(table)
             if not pieces:
                 raise DataError(f"{self.dataset.path}: no galaxy fields in the data set")
-            return vstack(pieces, metadata_conflicts="silent")
+            return stack(pieces)
         key = params.key("corrected") if through_psf else params.key("galaxy_moments")
         return self._cached("galaxy_moments", key, make)
 
@@ -260,10 +260,10 @@ class Pipeline:
         def make():
             if self.pointing_map is not None:  # the same table, pointing by pointing on a cluster
                 self.calls["correct"] += 1
-                return self.pointing_map(self.dataset, self.psf_model(params), params)
+                return self.pointing_map(self.dataset, self.fitted_psf(params), params)
             moments = self.galaxy_moments(params)
             self.calls["correct"] += 1
-            table = correct_pointing(moments, self.psf_model(params), params, instrument=self.instrument)
+            table = correct_pointing(moments, self.fitted_psf(params), params, instrument=self.instrument)
             table.add_column(moments["pointing"], name="pointing", index=0)
             table.add_column(moments["field"], name="field", index=1)
             return table
@@ -300,7 +300,7 @@ class Pipeline:
         """The fitted PSF on a grid: ``chip, x, y, g, e1, e2, e1r, e2r, flags``."""
         params = self.resolve(params)
         return self._cached("psf_grid", self._psf_key(params),
-                            lambda: products.psf_grid(self.psf_model(params), params.chips, self.instrument))
+                            lambda: products.psf_grid(self.fitted_psf(params), params.chips, self.instrument))
 
     def stars(self, params=Params()):
         """Star field -> star table of :attr:`Result.stars` (raw and
@@ -308,7 +308,7 @@ class Pipeline:
         params = self.resolve(params)
 
         def make():
-            model = self.psf_model(params)
+            model = self.fitted_psf(params)
             out = {}
             for spec in self.dataset.of_kind("stars"):
                 moments = self.star_moments(spec.name, params.omega_star)
@@ -321,8 +321,9 @@ class Pipeline:
             return out
         return self._cached("stars", self._psf_key(params), make)
 
-    def model_psf(self, params=Params()):
-        """Focus label -> model-PSF stars measured at ``omega_star`` (raw)."""
+    def model_psf_by_focus(self, params=Params()):
+        """Focus label -> model-PSF stars (the data set's ``model_psf`` fields) measured
+        at ``omega_star`` (raw)."""
         def make():
             out = {}
             for spec in self.dataset.of_kind("model_psf"):
@@ -349,18 +350,19 @@ class Pipeline:
             fields = params.star_fields
             distortion = self.distortion_grid(params)
             stars = self.stars(params)
-            model_psf = self.model_psf(params)
+            model_psf_by_focus = self.model_psf_by_focus(params)
             galaxies = self.galaxies(params)
-            stats = dg.stats_table(distortion, stars, model_psf, galaxies, star_fields=fields,
+            stats = dg.stats_table(distortion, stars, model_psf_by_focus, galaxies, star_fields=fields,
                                    chips=params.chips, e_max=params.e_max, centers=self.instrument.centers)
-            profiles = products.profiles(distortion, stars, model_psf, galaxies, fields, params, self.instrument)
+            profiles = products.profiles(distortion, stars, model_psf_by_focus, galaxies, fields, params,
+                                         self.instrument)
             meta = {"dataset": self.dataset.name, "simulated": self.dataset.simulated,
                     "description": self.dataset.description, "star_fields": fields,
                     "instrument": self.instrument.name}
             return Result(params=params, distortion=distortion, stars=stars, psf_grid=self.psf_grid(params),
-                          model_psf=model_psf, galaxies=galaxies, stats=stats,
+                          model_psf_by_focus=model_psf_by_focus, galaxies=galaxies, stats=stats,
                           shear=self.shear_table(galaxies, params), profiles=profiles, meta=meta,
-                          psf_model=self.psf_model(params))
+                          fitted_psf=self.fitted_psf(params))
         return self._cached("run", params, make)
 
     def clear_cache(self):
@@ -408,7 +410,7 @@ def run_to_directory(data, out, params=Params(), progress=None, overwrite=False,
         if pipe.dataset.simulated:
             say(f"data set {pipe.dataset.name!r} is simulated (not archival HST data)")
         say("measuring stars and fitting the PSF model")
-        pipe.psf_model(params)
+        pipe.fitted_psf(params)
         if pointing_map is None:
             say("measuring galaxies")
             pipe.galaxy_moments(params)

@@ -7,6 +7,7 @@ from urllib.parse import parse_qsl
 
 import holoviews as hv
 import numpy as np
+import panel as pn
 import pytest
 from astropy.table import Table
 from bokeh.document import Document
@@ -19,7 +20,8 @@ from dashboard.app import build_page
 from dashboard.state import DashboardState
 from dashboard.tabs import helpers, teaching, validity
 from dashboard.viewer import Dashboard
-from ksbcore import wfpc2
+from ksbcore import psf_quality, wfpc2
+from ksbcore import validity as simulation
 from ksbcore.rho import RHO_NAMES
 from ksbcore.pipeline import Params, Pipeline
 
@@ -33,7 +35,7 @@ def test_whisker_is_a_headless_spin2_segment(chip):
     # |e| = 0.1 along the chip's x axis (e2 = 0): a segment of length scale * 0.1,
     # centred on the object, along the chip's x axis turned by the chip's mosaic angle.
     scale, e = 500.0, 0.1
-    seg = plots.whisker_segments([chip], [400.0], [300.0], [e], [0.0], scale)
+    seg = plots.whisker_segments([chip], [400.0], [300.0], [e], [0.0], scale, instrument=wfpc2.WFPC2)
     length = np.hypot(seg["X1"] - seg["X0"], seg["Y1"] - seg["Y0"])[0]
     assert abs(length - scale * e) < 1e-9, f"length {length}, expected {scale * e}"
     X, Y = wfpc2.chip_to_mosaic(np.array([chip]), np.array([400.0]), np.array([300.0]))
@@ -43,13 +45,13 @@ def test_whisker_is_a_headless_spin2_segment(chip):
     # spin 2: the segment has no head, so +-direction are the same whisker
     assert abs(abs(direction @ [np.cos(turn), np.sin(turn)]) - 1) < 1e-9, f"direction {direction}, chip angle {turn}"
     # e2 > 0 alone turns the whisker by +45 deg (atan2(e2, e1) / 2)
-    seg2 = plots.whisker_segments([chip], [400.0], [300.0], [0.0], [e], scale)
+    seg2 = plots.whisker_segments([chip], [400.0], [300.0], [0.0], [e], scale, instrument=wfpc2.WFPC2)
     angle = np.arctan2(seg2["Y1"][0] - seg2["Y0"][0], seg2["X1"][0] - seg2["X0"][0])
     assert abs(np.sin(2 * (angle - turn - np.pi / 4))) < 1e-9, f"angle {np.rad2deg(angle)} deg"
 
 
 def test_nonfinite_ellipticity_is_a_zero_length_whisker():
-    seg = plots.whisker_segments([3], [10.0], [20.0], [np.nan], [0.1], 100.0)
+    seg = plots.whisker_segments([3], [10.0], [20.0], [np.nan], [0.1], 100.0, instrument=wfpc2.WFPC2)
     assert seg["X0"][0] == seg["X1"][0] and seg["Y0"][0] == seg["Y1"][0]
 
 
@@ -195,7 +197,7 @@ def test_url_settings_the_pipeline_refuses_together_fall_back_to_the_defaults(da
 
 
 def test_heldout_residuals_against_magnitude_are_plotted(dash):
-    fit, held = views.residual_tables(dash.result.psf_model)
+    fit, held = psf_quality.residual_tables(dash.result.fitted_psf)
     for table in (fit, held):  # the PSF fit carries the catalogue magnitude through to its residuals
         assert len(table) > 10 and np.all(np.isfinite(np.asarray(table["mag"], float))), table.colnames
     dash.state.view = "psf_qa"
@@ -217,8 +219,9 @@ def test_validity_plots_follow_omega_min(dash):
     after = curves()
     dash.state.omega_min = 2.0
     assert len(before) == len(after) > 1
-    expected = views.validity_table("gaussian", omega_star=dash.state.omega_star, omega_min=3.0,
-                                    method=dash.state.method, psf_model=dash.result.psf_model)
+    expected = simulation.validity_table("gaussian", omega_star=dash.state.omega_star, omega_min=3.0,
+                                         method=dash.state.method, fitted_psf=dash.result.fitted_psf,
+                                         instrument=dash.pipeline.instrument)
     small = np.asarray(expected["d"]) == np.min(expected["d"])
     assert_allclose(after[0], np.asarray(expected["f"], float)[small], rtol=1e-12)
     assert not np.allclose(before[0], after[0], rtol=0, atol=0), "the plot did not follow omega_min"
@@ -352,7 +355,7 @@ def test_selecting_stars_shows_stamps_and_the_model(dash):
     # stamps are 21 px wide, normalised to their peak: the first two are stars, the rest blank (0)
     assert np.nanmax(image[:, :21]) == pytest.approx(1.0) and np.nanmax(image[:, 21:42]) == pytest.approx(1.0)
     assert np.all(image[:, 42:] == 0)
-    frame = helpers.selection_frame(dash.inspect, dash.result.stars, dash.result.psf_model)
+    frame = helpers.selection_frame(dash.inspect, dash.result.stars, dash.result.fitted_psf)
     assert len(frame) == 2 and np.all(np.isfinite(frame["model g"])), frame
 
 
@@ -383,8 +386,8 @@ def test_shear_view_against_the_truth(dash):
 
 def test_validity_is_exact_for_a_gaussian_psf(dash):
     # The method corrects a Gaussian PSF exactly: Delta e(0) and f(e) vanish but for numerics.
-    table = views.validity_table("gaussian", omega_star=2.0, omega_min=2.0, method="improved",
-                                 psf_model=dash.result.psf_model)
+    table = simulation.validity_table("gaussian", omega_star=2.0, omega_min=2.0, method="improved",
+                                      fitted_psf=dash.result.fitted_psf, instrument=dash.pipeline.instrument)
     assert np.nanmax(np.abs(table["de0_1"])) < 2e-3 and np.nanmax(np.abs(table["f"])) < 5e-3, table
 
 
@@ -399,7 +402,7 @@ def test_the_teaching_and_validity_views_take_the_exact_method(dash):
     assert exact.colnames == improved.colnames
     for name in exact.colnames:
         assert list(exact[name]) == list(improved[name]), name
-    table = validity.validity(dash.result.psf_model, "gaussian", 2.0, "exact", 2.0)
+    table = validity.validity(dash.result.fitted_psf, "gaussian", 2.0, "exact", 2.0, dash.pipeline.instrument)
     assert np.nanmax(np.abs(table["de0_1"])) < 2e-3, table
 
 # --- empty states: a message in the plot's place ---------------------------------------------
@@ -516,7 +519,8 @@ def test_profile_legends_show_each_curve_in_the_line_style_it_is_drawn_in(dash):
 #: Names a hover tooltip may show: physical quantities a user knows (units in the values).
 HOVER_NAMES = {"chip", "x", "y", "e1", "e2", "|e|", "Δe1 (star - model)", "Δe2 (star - model)", "|Δe|",
                "magnitude", "sample", "r", "e1r", "e2r", "pointing", "gamma1 input", "gamma1 recovered",
-               "gamma2 input", "gamma2 recovered", "stage", "PSF model", "separation", "star pairs", *RHO_NAMES.values(),
+               "gamma2 input", "gamma2 recovered", "stage", "flux / peak", "x in the strip",
+               "PSF model", "separation", "star pairs", *RHO_NAMES.values(),
                *(f"{c} {what}" for c in ("e1", "e2")
                  for what in ("measured", "exact (weighted Gaussian)", "eq:comb (unweighted, first order)"))}
 #: Fields of the drawing, never shown.
@@ -672,6 +676,31 @@ def test_psf_qa_shows_both_models_and_the_selected_stars(dash):
     assert dash.inspect == (None, [])
 
 
+def test_the_sidebar_greys_out_the_controls_that_do_not_change_the_tab(dash):
+    from dashboard import controls, tabs
+
+    sidebar = dash.controls()
+    notes = [m for m in sidebar.select(pn.pane.Markdown) if controls.NOTE_CLASS in m.css_classes]
+    assert len(notes) == 1
+    for view in ("profiles", "table", "teaching"):
+        dash.state.view = view
+        tab = tabs.get(view)
+        for name in controls.WIDGETS:
+            widget = [w for w in sidebar.select(pn.widgets.Widget) if f"ctl-{name}" in w.css_classes]
+            assert len(widget) == 1, name
+            greyed = any((o.styles or {}).get("opacity") == "0.4" for o in sidebar.select(pn.viewable.Viewable)
+                         if widget[0] is o or (isinstance(o, pn.layout.ListLike) and widget[0] in o.objects))
+            assert greyed == (name not in tab.controls), (view, name)
+        assert tab.title in notes[0].object
+    dash.state.view = "distortion"
+    # every sidebar control has its one-line help, from the declared doc of its parameter
+    for name in controls.WIDGETS:
+        doc = dash.state.param[name].doc
+        helps = [w.value for w in sidebar.select(pn.widgets.TooltipIcon)] + \
+                [w.description for w in sidebar.select(pn.widgets.Widget) if getattr(w, "description", None)]
+        assert doc and doc in helps, name
+
+
 # --- teaching: the what-if galaxy's shear and breakdown; the story -----------------------------
 
 def page_texts(dash):
@@ -719,7 +748,7 @@ def test_the_story_shows_one_step_a_screen_with_its_figure_and_text(dash):
         texts = page_texts(dash)
         assert sum(f"Step {number} of {len(story.STEPS)}: {step.title}" in t for t in texts) == 1
         assert sum(step.text[:40] in t for t in texts) == 1, step.title
-        if step.figure == "story_wf_shear":  # this fixture's link says distortion=none: a message instead
+        if step.figure == "story_wf_shear" and dash.state.distortion == "none":  # the fixture's link: a message
             assert any("no distortion field to draw" in t for t in texts)
             continue
         if step.figure == "story_corr_e1r":  # the tiny data set has no small galaxies: a message, then large

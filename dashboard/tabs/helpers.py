@@ -12,6 +12,8 @@ import numpy as np
 import pandas as pd
 import panel as pn
 
+from ksbcore.selection import used_for_psf
+
 from .. import empty, plots, profiles, views
 
 #: |e| of the scale key: PSF whiskers and their residuals (star - model: same scale, so
@@ -19,6 +21,24 @@ from .. import empty, plots, profiles, views
 KEY_PSF, KEY_SMALL = 0.1, 0.01
 #: Width of a message in a whisker plot's place (its frame and axes), screen px.
 WHISKER_WIDTH = plots.MOSAIC_FRAME + 110
+
+
+#: Tabulator styles: a cell's text wraps and the columns share the width, so that no column is
+#: cut off at the right of a narrow window (a QA laptop, a projector at 1024 x 768).
+WRAPPING_TABLE = """
+.tabulator, .tabulator-row, .tabulator-header { font-size: clamp(10px, 1.05vw, 14px) !important; }
+.tabulator-cell, .tabulator-col-title { white-space: normal !important; text-overflow: clip !important; }
+.tabulator-col .tabulator-col-sorter { display: none !important; }
+.tabulator-col-title-holder { padding-right: 0 !important; }
+.tabulator-cell { padding: 3px !important; }
+.tabulator-col .tabulator-col-content { padding: 3px !important; }
+"""
+
+
+def table(value, **kwargs):
+    """A read-only Tabulator as wide as the page whose columns always fit it (:data:`WRAPPING_TABLE`)."""
+    return pn.widgets.Tabulator(value, disabled=True, show_index=False, sizing_mode="stretch_width",
+                                layout="fit_columns", stylesheets=[WRAPPING_TABLE], **kwargs)
 
 
 def dmap(function, **references):
@@ -47,12 +67,14 @@ def text_io(text):
     return io.BytesIO(text.encode())
 
 
-def profile_pair(curves_of, title, name, **references):
+def profile_pair(context, curves_of, title, name, **references):
     """Two profile figures (<e1r>, <e2r>) of the same curves, side by side,
     redrawn in place when a bound value changes.
 
     Parameters
     ----------
+    context : dashboard.tabs.Context
+        Gives the radius range (the instrument's chip corner).
     curves_of : callable
         ``curves_of(**values)`` -> curves (:func:`dashboard.profiles.profile_data`).
     title : str or callable
@@ -62,7 +84,8 @@ def profile_pair(curves_of, title, name, **references):
     **references : param.Parameter
         Bound values (feed parameters).
     """
-    figures = [profiles.ProfileFigure(c, f"{name}_{c}") for c in ("e1r", "e2r")]
+    rmax = context.instrument.corner_radius(context.instrument.science_chips)
+    figures = [profiles.ProfileFigure(c, f"{name}_{c}", rmax=rmax) for c in ("e1r", "e2r")]
 
     def draw(**values):
         curves = curves_of(**values)
@@ -71,7 +94,8 @@ def profile_pair(curves_of, title, name, **references):
             fig.update(curves, f"{heading}: <{fig.component}>")
     draw(**{k: getattr(ref.owner, ref.name) for k, ref in references.items()})
     pn.bind(draw, watch=True, **references)
-    return [pn.pane.Bokeh(fig.figure) for fig in figures]
+    return [pn.pane.Bokeh(fig.figure, sizing_mode="stretch_width", min_width=plots.PROFILE_MIN_WIDTH,
+                          styles=plots.FLEX_ITEM) for fig in figures]
 
 
 def subsample_selector(context):
@@ -89,12 +113,13 @@ def star_whiskers(context, field, index):
     def draw(stars, whisker_scale, chips):
         table = stars.get(field)
         if table is not None:  # whiskers of the stars the PSF model uses, as the paper's figures
-            table = table[views.good_stars(table)]
+            table = table[used_for_psf(table)]
         return plots.whiskers(table, scale=whisker_scale / KEY_PSF, key_e=KEY_PSF, chips=chips,
-                              title="", name=f"stars_{index}", color=plots.PALETTE[index % 2])
+                              instrument=context.instrument, title="", name=f"stars_{index}",
+                              color=plots.PALETTE[index % 2])
 
     def points(stars, chips):  # every star, rejected ones too, can be selected
-        return plots.star_points(stars.get(field), chips)
+        return plots.star_points(stars.get(field), instrument=context.instrument, chips=chips)
     whiskers = dmap(draw, **refs(feed, "stars", "whisker_scale", "chips"))
     markers = dmap(points, **refs(feed, "stars", "chips"))
     selection = hv.streams.Selection1D(source=markers)
@@ -102,8 +127,8 @@ def star_whiskers(context, field, index):
     # the overlay of the two DynamicMaps takes its plot options here (its own win over the layers')
     return no_chip((whiskers * markers).opts(hv.opts.Overlay(
         hooks=[plots.named(f"stars_{index}")], frame_width=plots.MOSAIC_FRAME, frame_height=plots.MOSAIC_FRAME,
-        show_legend=False, xlim=(-900, 900), ylim=(-900, 900), xlabel="mosaic X (WF px)",
-        ylabel="mosaic Y (WF px)", title=f"{figure}: stars {field} (raw, weighted with ω*; grey: all stars)")),
+        show_legend=False, **plots.mosaic_axes(context.instrument, context.instrument.science_chips),
+        title=f"{figure}: stars {field} (raw, weighted with ω*; grey: all stars)")),
         feed)
 
 

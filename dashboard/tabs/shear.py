@@ -8,7 +8,7 @@ from ksbcore.method_bias import method_bias
 from .. import empty, plots, qa_plots
 from ..deferred import Deferred
 from .base import Tab
-from .helpers import dmap, markdown
+from .helpers import dmap, markdown, table
 from ..text import literal
 
 
@@ -43,14 +43,14 @@ def bias_caption(value):
 def bias_view(context):
     """m, c per method, computed once per setting behind the spinner (cached in the pipeline)."""
     f = context.feed
-    table = pn.widgets.Tabulator(qa_plots.bias_frame(None), disabled=True, show_index=False,
+    frame = pn.widgets.Tabulator(qa_plots.bias_frame(None), disabled=True, show_index=False,
                                  sizing_mode="stretch_width", height=150, name="method_bias")
-    bias = Deferred(lambda: method_bias(context.pipeline, context.result.params), panes=[table])
-    bias.param.watch(lambda event: setattr(table, "value", qa_plots.bias_frame(event.new)), "value")
+    bias = Deferred(lambda: method_bias(context.pipeline, context.result.params), panes=[frame])
+    bias.param.watch(lambda event: setattr(frame, "value", qa_plots.bias_frame(event.new)), "value")
     f.param.watch(bias.refresh, "shear")
     bias.refresh()
     return pn.Column(pn.bind(bias_caption, bias.param.value),
-                     empty.instead(table, bias_message, value=bias.param.value, error=bias.param.message))
+                     empty.instead(frame, bias_message, value=bias.param.value, error=bias.param.message))
 
 
 def build(context):
@@ -58,13 +58,12 @@ def build(context):
 
     def draw(shear):
         return plots.shear_comparison(shear, title="Recovered shear per chip against the input shear", name="shear")
-    table = pn.widgets.Tabulator(pn.bind(lambda shear: shear.to_pandas(), f.param.shear), disabled=True,
-                                 show_index=False, sizing_mode="stretch_width", height=300)
+    numbers = table(pn.bind(lambda shear: shear.to_pandas(), f.param.shear), height=300)
     return pn.Column(pn.bind(caption, f.param.shear),
                      empty.instead(dmap(draw, shear=f.param.shear),
                                    lambda shear: empty.first(empty.no_shear(shear), empty.no_truth(shear)),
                                    width=520, shear=f.param.shear),
-                     table, bias_view(context))
+                     numbers, bias_view(context))
 
 
 TAB = Tab(name="shear", title="Recovered shear", build=build, pieces=("shear",),

@@ -15,6 +15,9 @@ from collections.abc import Callable
 
 import panel as pn
 
+from ksbcore.products import stage_subsamples
+from ksbcore.selection import used_for_psf
+
 from .. import empty, plots, views
 from .base import Tab
 from .corrections import curves as correction_curves
@@ -40,8 +43,8 @@ def _distortion(context):
 
     def draw(distortion_grid, whisker_scale, chips):
         return plots.whiskers(distortion_grid, scale=whisker_scale / KEY_SMALL, key_e=KEY_SMALL, chips=chips,
-                              title="Camera distortion e^φ = 2γ, per chip (fig:wf_shear)", name="story_wf_shear",
-                              color="#000000")
+                              instrument=context.instrument, title="Camera distortion e^φ = 2γ, per chip (fig:wf_shear)",
+                              name="story_wf_shear", color="#000000")
     return empty.instead(dmap(draw, **refs(f, "distortion_grid", "whisker_scale", "chips")),
                          lambda chips, distortion: empty.first(empty.no_distortion(distortion), empty.no_chip(chips)),
                          width=WHISKER_WIDTH, **refs(f, "chips", "distortion"))
@@ -55,8 +58,9 @@ def _stars(context):
     def draw(stars, whisker_scale, chips):
         table = stars.get(field) if field is not None else None
         if table is not None:  # the stars the PSF model uses, as the paper's figure
-            table = table[views.good_stars(table)]
+            table = table[used_for_psf(table)]
         return plots.whiskers(table, scale=whisker_scale / KEY_PSF, key_e=KEY_PSF, chips=chips,
+                              instrument=context.instrument,
                               title=f"Stars of {field}, raw, weighted with ω* (fig:m4ellipt)", name="story_stars",
                               color=plots.PALETTE[0])
     return empty.instead(dmap(draw, **refs(f, "stars", "whisker_scale", "chips")), empty.no_chip,
@@ -68,6 +72,7 @@ def _psf_model(context):
 
     def draw(psf_grid, whisker_scale, chips, fit_order):
         return plots.whiskers(psf_grid, scale=whisker_scale / KEY_PSF, key_e=KEY_PSF, chips=chips,
+                              instrument=context.instrument,
                               title=f"The PSF model: a polynomial of order {fit_order} per chip (fig:m4sm)",
                               name="story_psf_fit", color=plots.PALETTE[2])
     return empty.instead(dmap(draw, **refs(f, "psf_grid", "whisker_scale", "chips", "fit_order")), empty.no_chip,
@@ -82,7 +87,7 @@ def _sizes(context):
         small, large = (galaxy_curves(context, sample, *settings) for sample in ("small", "large"))
         # the two sizes, then the limits between them: the stars (d -> 0) and the camera (d -> inf)
         return [small[0], {**large[0], "color": plots.PALETTE[1]}, small[1], small[2]]
-    figure = profile_pair(draw, "Small and large galaxies, raw (fig:er_small, fig:er_large)", "story_sizes",
+    figure = profile_pair(context, draw, "Small and large galaxies, raw (fig:er_small, fig:er_large)", "story_sizes",
                           **refs(f, *SUBSAMPLE))[0]
     return empty.instead(figure, empty.no_chip, chips=f.param.chips)
 
@@ -96,7 +101,7 @@ def _corrections(context):
 
     def title(subsample, **values):
         return f"{subsample.capitalize()} galaxies at each correction stage (fig:correction_{subsample})"
-    figure = profile_pair(draw, title, "story_corr", **refs(f, *SUBSAMPLE, "subsample"))[0]
+    figure = profile_pair(context, draw, title, "story_corr", **refs(f, *SUBSAMPLE, "subsample"))[0]
 
     def message(chips, **values):
         return empty.first(empty.no_chip(chips), no_galaxies(**values))
@@ -106,7 +111,7 @@ def _corrections(context):
 
 def no_galaxies(galaxies, subsample, small_range, large_min_figures, e_max):
     """Message when the subsample shown has no galaxy (e.g. no small ones in a data set)."""
-    masks = views.galaxy_masks(galaxies, small_range=small_range, large_min=large_min_figures, e_max=e_max)
+    masks = stage_subsamples(galaxies, small_range=small_range, large_min=large_min_figures, e_max=e_max)
     if masks[subsample].any():
         return ""
     return f"No {subsample} galaxies pass the cuts in this data set: choose the other subsample above."

@@ -1,17 +1,16 @@
 """Teaching: what e1r and e2r mean (fig:e_rotate), and a what-if galaxy taken through
 every correction stage."""
 
-import numpy as np
 import panel as pn
 
-from ksbcore import wfpc2
-from ksbcore.shapes import rotate_spinor
+from ksbcore.instrument import DISTORTION_NONE
+from ksbcore.shapes import ellipticity_from_rotated
 from ksbcore.vocabulary import moment_chain
 from ksbcore.whatif import what_if as what_if_galaxy
 
 from .. import plots
 from .base import Tab
-from .helpers import dmap, markdown
+from .helpers import dmap, markdown, table
 
 #: The what-if controls (state parameters), in the order shown.
 WHAT_IF = ("wi_d", "wi_e1", "wi_e2", "wi_g", "wi_pe1", "wi_pe2", "wi_gamma1", "wi_gamma2", "wi_camera")
@@ -19,9 +18,15 @@ WHAT_IF = ("wi_d", "wi_e1", "wi_e2", "wi_g", "wi_pe1", "wi_pe2", "wi_gamma1", "w
 
 def what_if(context, d, e1, e2, g, pe1, pe2, gamma1, gamma2, camera, omega_star, method):
     """:func:`ksbcore.whatif.what_if` of the controls' galaxy (the latest one kept: the image
-    and the stage table share it)."""
+    and the stage table share it); the camera distortion is the instrument's default
+    solution at its reference position (:meth:`ksbcore.instrument.Instrument.reference_position`)."""
+    instrument = context.instrument
+
     def make():
-        phi = wfpc2.distortion_matrix(2, [100.0], [100.0])[0] if camera else None
+        chip, x, y = instrument.reference_position()
+        solution = instrument.default_distortion
+        phi = (instrument.distortion_matrix(chip, [x], [y], solution)[0]
+               if camera and solution != DISTORTION_NONE else None)
         return what_if_galaxy(d, (e1, e2), g, (pe1, pe2), (gamma1, gamma2), phi=phi, omega_star=omega_star,
                               method=moment_chain(method))
     return context.latest("whatif", (d, e1, e2, g, pe1, pe2, gamma1, gamma2, camera, omega_star, method), make)
@@ -54,13 +59,13 @@ def breakdown_alert(out):
 
 def build(context):
     f = context.feed
-
-    def rotate(e1r, e2r, angle):  # chip-frame e from rotated e: e = R(2 phi) e^r
-        return rotate_spinor(e1r, e2r, 2, -np.asarray(angle))
-    patterns = pn.Row(*[pn.pane.HoloViews(plots.e_rotate_pattern(a, b, title=t, rotate=rotate, name=f"e_rotate_{i}"))
+    shape = context.instrument.chip_shape(context.instrument.science_chips[0])
+    patterns = pn.FlexBox(*[pn.pane.HoloViews(plots.e_rotate_pattern(a, b, title=t, rotate=ellipticity_from_rotated,
+                                                                 chip_shape=shape, name=f"e_rotate_{i}"))
                         for i, (a, b, t) in enumerate(((0.4, 0, "e1r > 0: radial"), (-0.4, 0, "e1r < 0: tangential"),
                                                        (0, 0.4, "e2r > 0: anti-clockwise"),
-                                                       (0, -0.4, "e2r < 0: clockwise")))])
+                                                       (0, -0.4, "e2r < 0: clockwise")))],
+                          sizing_mode="stretch_width")
     controls = pn.Param(context.state, parameters=list(WHAT_IF), show_name=False, width=300,
                         widgets={n: pn.widgets.FloatSlider for n in WHAT_IF if n != "wi_camera"})
     bound = dict(d=f.param.wi_d, e1=f.param.wi_e1, e2=f.param.wi_e2, g=f.param.wi_g, pe1=f.param.wi_pe1,
@@ -79,8 +84,7 @@ def build(context):
                         pn.bind(lambda **v: markdown(shear_summary(what_if(context, **v)),
                                                      css_classes=["whatif-shear"]), **bound),
                         sizing_mode="stretch_width")
-    numbers = pn.widgets.Tabulator(pn.bind(lambda **v: what_if(context, **v)["stages"].to_pandas().round(5), **bound),
-                                   disabled=True, show_index=False, sizing_mode="stretch_width")
+    numbers = table(pn.bind(lambda **v: what_if(context, **v)["stages"].to_pandas().round(5), **bound))
     return pn.Column(
         markdown("### What e1r and e2r mean (fig:e_rotate)\nThe rotated ellipticity is the ellipticity in "
                  "axes turned to point away from the chip centre."), patterns,
@@ -89,7 +93,9 @@ def build(context):
                  "*Exact*: the weighted ellipticity the stage should leave (closed form for Gaussians); "
                  "*eq:comb*: the paper's simplified unweighted model. The stages are the moment chain's "
                  "(with the exact method, the improved chain's)."),
-        pn.Row(controls, pn.Column(dmap(image, **bound), dmap(stages, **bound))), summary, numbers)
+        # wraps on a narrow window: the controls above the plots rather than the plots cut off
+        pn.FlexBox(controls, dmap(image, **bound), dmap(stages, **bound), sizing_mode="stretch_width"), summary,
+        numbers)
 
 
 TAB = Tab(name="teaching", title="Teaching", build=build, pieces=(),
