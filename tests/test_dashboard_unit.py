@@ -489,7 +489,9 @@ def test_no_model_psf_and_no_truth_are_messages_not_misleading_axes(bare_dataset
     assert len(model) == 1 and hidden(root, model[0])
     bare.state.view = "shear"
     shown = empty_messages(root)
-    assert len(shown) == 1 and "no truth table" in shown[0], shown  # not every point at x = 0 under "truth"
+    # the plot's message and the m, c table's: both say why (not every point at x = 0 under "truth")
+    assert len(shown) == 2 and sum("no truth table (" in t for t in shown) == 1 \
+        and sum("No m and c per method" in t for t in shown) == 1, shown
     shear = [m for m in root.references() if isinstance(m, Plot) and m.name == "shear"]
     assert len(shear) == 1 and hidden(root, shear[0])
 
@@ -520,7 +522,7 @@ def test_profile_legends_show_each_curve_in_the_line_style_it_is_drawn_in(dash):
 HOVER_NAMES = {"chip", "x", "y", "e1", "e2", "|e|", "Δe1 (star - model)", "Δe2 (star - model)", "|Δe|",
                "magnitude", "sample", "r", "e1r", "e2r", "pointing", "gamma1 input", "gamma1 recovered",
                "gamma2 input", "gamma2 recovered", "stage", "flux / peak", "x in the strip",
-               "PSF model", "separation", "star pairs", *RHO_NAMES.values(),
+               "PSF model", "separation (px)", "star pairs", *RHO_NAMES.values(),
                *(f"{c} {what}" for c in ("e1", "e2")
                  for what in ("measured", "exact (weighted Gaussian)", "eq:comb (unweighted, first order)"))}
 #: Fields of the drawing, never shown.
@@ -662,7 +664,7 @@ def test_psf_qa_shows_both_models_and_the_selected_stars(dash):
             finite = np.isfinite(np.asarray(rows["xip"], float))
             assert_allclose(data["xip"], np.asarray(rows["xip"])[finite])
     context = dash.context("psf_qa")
-    stars = psf_qa.fit_stars(context, dash.result.psf_model)
+    stars = psf_qa.fit_stars(context, dash.result.fitted_psf)
     psf_qa._selected(context, stars, [3, 4])
     field, rows = dash.inspect
     assert field == str(stars["field"][3]) and rows == [int(stars["row"][3]), int(stars["row"][4])]

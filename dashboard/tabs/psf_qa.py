@@ -157,7 +157,7 @@ def build(context):
         if which:
             return no_chip(dmap(draw, **refs(f, "fitted_psf", "whisker_scale", "chips")), f)
         # the fitted stars can be selected: their images below
-        points = dmap(lambda fitted_psf, chips: plots.star_points(fit_stars(context, fitted_psf), chips),
+        points = dmap(lambda fitted_psf, chips: plots.star_points(fit_stars(context, fitted_psf), instrument=context.instrument, chips=chips),
                       **refs(f, "fitted_psf", "chips"))
         selection = hv.streams.Selection1D(source=points)
         selection.param.watch(lambda event: _selected(context, fit_stars(context, f.fitted_psf), event.new), "index")
