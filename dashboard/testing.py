@@ -231,3 +231,11 @@ def record_loading(page, cls):
 def loading_history(page, cls):
     """The loading states recorded since :func:`record_loading` (oldest first)."""
     return page.evaluate("(cls) => Array.from(window.__loading[cls])", cls)
+
+
+def console_errors(page):
+    """The console errors and uncaught exceptions of a Playwright page, collected as they come."""
+    errors = []
+    page.on("console", lambda m: errors.append(m.text) if m.type == "error" else None)
+    page.on("pageerror", lambda e: errors.append(str(e)))
+    return errors

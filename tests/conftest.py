@@ -163,3 +163,22 @@ def tiny_dataset(tmp_path_factory):
                           "description": "Gaussian stars and galaxies from closed forms (tests/conftest.py)",
                           "truth": "truth/shear_truth.ecsv", "fields": fields})
     return root
+
+
+# --- browser tests: Debian's chromium, the app served on the tiny data set -----------------------
+
+@pytest.fixture(scope="session")
+def browser_type_launch_args(browser_type_launch_args):
+    """pytest-playwright's launch arguments with Debian's chromium (no browser downloads here)."""
+    from dashboard.testing import CHROMIUM, CHROMIUM_ARGS  # deferred: only browser tests need the dashboard
+
+    return {**browser_type_launch_args, "executable_path": CHROMIUM, "args": CHROMIUM_ARGS}
+
+
+@pytest.fixture(scope="module")
+def app_url(tiny_dataset, tmp_path_factory):
+    """The dashboard served on the tiny data set, one server per test module."""
+    from dashboard.testing import serve  # deferred: only browser tests need the dashboard
+
+    with serve(tiny_dataset, log=tmp_path_factory.mktemp("serve") / "panel.log") as (url, _):
+        yield url

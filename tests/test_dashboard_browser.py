@@ -12,8 +12,7 @@ import tomllib
 import numpy as np
 import pytest
 
-from dashboard.testing import (CHROMIUM, CHROMIUM_ARGS, figure_data, serve, wait_for_data, wait_for_idle,
-                               wait_for_url)
+from dashboard.testing import console_errors, figure_data, serve, wait_for_data, wait_for_idle, wait_for_url
 
 pytestmark = pytest.mark.browser
 
@@ -30,25 +29,6 @@ TAB_FIGURES = {
     "Teaching": ["whatif_image", "whatif_stages"],
     "Story": ["story_wf_shear"],
 }
-
-
-@pytest.fixture(scope="session")
-def browser_type_launch_args(browser_type_launch_args):
-    return {**browser_type_launch_args, "executable_path": CHROMIUM, "args": CHROMIUM_ARGS}
-
-
-@pytest.fixture(scope="module")
-def app_url(tiny_dataset, tmp_path_factory):
-    log = tmp_path_factory.mktemp("serve") / "panel.log"
-    with serve(tiny_dataset, log=log) as (url, _):
-        yield url
-
-
-def console_errors(page):
-    errors = []
-    page.on("console", lambda m: errors.append(m.text) if m.type == "error" else None)
-    page.on("pageerror", lambda e: errors.append(str(e)))
-    return errors
 
 
 def open_app(page, url, query="?subsample=large"):

@@ -174,13 +174,6 @@ def test_the_dashboard_on_a_local_cluster_gives_the_in_process_result(tiny_datas
 
 # --- in a real browser -------------------------------------------------------------------
 
-@pytest.fixture(scope="session")
-def browser_type_launch_args(browser_type_launch_args):
-    from dashboard.testing import CHROMIUM, CHROMIUM_ARGS
-
-    return {**browser_type_launch_args, "executable_path": CHROMIUM, "args": CHROMIUM_ARGS}
-
-
 @pytest.fixture(scope="module")
 def two_served(two, tmp_path_factory):
     from dashboard.testing import serve

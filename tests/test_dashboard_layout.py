@@ -8,9 +8,9 @@ BokehJS's idle state), never on a fixed delay."""
 import pytest
 
 from dashboard import tabs
-from dashboard.testing import CHROMIUM, CHROMIUM_ARGS, serve, wait_for_data, wait_for_idle
+from dashboard.testing import console_errors, wait_for_data, wait_for_idle
 
-from test_dashboard_browser import TAB_FIGURES, TITLES_CLIPPED_JS, console_errors
+from test_dashboard_browser import TAB_FIGURES, TITLES_CLIPPED_JS
 
 pytestmark = pytest.mark.browser
 
@@ -39,17 +39,6 @@ ACTIVE_TAB_JS = """() => {
     walk(document);
     return found;
 }"""
-
-
-@pytest.fixture(scope="session")
-def browser_type_launch_args(browser_type_launch_args):
-    return {**browser_type_launch_args, "executable_path": CHROMIUM, "args": CHROMIUM_ARGS}
-
-
-@pytest.fixture(scope="module")
-def app_url(tiny_dataset, tmp_path_factory):
-    with serve(tiny_dataset, log=tmp_path_factory.mktemp("serve") / "panel.log") as (url, _):
-        yield url
 
 
 def open_at(browser, url, size, query="?subsample=large&view=profiles"):

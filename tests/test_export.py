@@ -4,7 +4,6 @@ stats.ecsv), ECSV that round-trips through astropy with every parameter,
 and file names that stay safe whatever the data set is called."""
 
 import dataclasses
-import io
 import re
 import types
 
@@ -16,7 +15,6 @@ from astropy.table import Table
 
 import ksbcore
 from dashboard import export, plots, profiles, views
-from ksbcore.io import load_dataset
 from ksbcore.outputs import run_meta, table_meta
 from ksbcore.pipeline import Params, Pipeline, run_to_directory
 from ksbcore.wfpc2 import WFPC2
@@ -172,13 +170,6 @@ def test_a_profile_figure_exports_its_points_with_units(tiny):
 
 
 # --- in a real browser -------------------------------------------------------------------
-
-@pytest.fixture(scope="session")
-def browser_type_launch_args(browser_type_launch_args):
-    from dashboard.testing import CHROMIUM, CHROMIUM_ARGS
-
-    return {**browser_type_launch_args, "executable_path": CHROMIUM, "args": CHROMIUM_ARGS}
-
 
 @pytest.fixture(scope="module")
 def served(tiny_dataset, tmp_path_factory):

@@ -7,7 +7,7 @@ values; the step's heading; the query string), never on a fixed sleep."""
 import pytest
 
 from dashboard.tabs.story import STEPS
-from dashboard.testing import CHROMIUM, CHROMIUM_ARGS, serve, wait_for_idle, wait_for_url
+from dashboard.testing import console_errors, wait_for_idle, wait_for_url
 
 pytestmark = pytest.mark.browser
 
@@ -34,25 +34,6 @@ PLOTTED_JS = """(name) => {
     }
     return null;
 }"""
-
-
-@pytest.fixture(scope="session")
-def browser_type_launch_args(browser_type_launch_args):
-    return {**browser_type_launch_args, "executable_path": CHROMIUM, "args": CHROMIUM_ARGS}
-
-
-@pytest.fixture(scope="module")
-def app_url(tiny_dataset, tmp_path_factory):
-    log = tmp_path_factory.mktemp("serve") / "panel.log"
-    with serve(tiny_dataset, log=log) as (url, _):
-        yield url
-
-
-def console_errors(page):
-    errors = []
-    page.on("console", lambda m: errors.append(m.text) if m.type == "error" else None)
-    page.on("pageerror", lambda e: errors.append(str(e)))
-    return errors
 
 
 def expect_step(page, number):
