@@ -184,11 +184,9 @@ def two_served(two, tmp_path_factory):
 
 
 def _open(page, url, query):
-    from dashboard.testing import wait_for_data, wait_for_idle
+    from dashboard.testing import console_errors, wait_for_data, wait_for_idle
 
-    errors = []
-    page.on("console", lambda m: errors.append(m.text) if m.type == "error" else None)
-    page.on("pageerror", lambda e: errors.append(str(e)))
+    errors = console_errors(page)
     page.set_default_timeout(120000)
     page.set_viewport_size({"width": 1600, "height": 1000})
     page.goto(url + query, timeout=120000)
