@@ -239,3 +239,17 @@ def console_errors(page):
     page.on("console", lambda m: errors.append(m.text) if m.type == "error" else None)
     page.on("pageerror", lambda e: errors.append(str(e)))
     return errors
+
+
+def open_page(page, url, query=""):
+    """Open the served app at ``url + query`` (a 1600x1000 window) and wait until it
+    has rendered: the first figure has data and Bokeh is idle.  Returns the list
+    that collects the page's console errors.  Timeouts are generous: the machine's
+    two cores may be busy with other work."""
+    errors = console_errors(page)
+    page.set_default_timeout(120000)
+    page.set_viewport_size({"width": 1600, "height": 1000})
+    page.goto(url + query, timeout=120000)
+    wait_for_data(page, ["wf_shear"])
+    wait_for_idle(page)
+    return errors

@@ -12,7 +12,7 @@ import tomllib
 import numpy as np
 import pytest
 
-from dashboard.testing import console_errors, figure_data, serve, wait_for_data, wait_for_idle, wait_for_url
+from dashboard.testing import console_errors, figure_data, open_page, serve, wait_for_data, wait_for_idle, wait_for_url
 
 pytestmark = pytest.mark.browser
 
@@ -34,14 +34,7 @@ TAB_FIGURES = {
 def open_app(page, url, query="?subsample=large"):
     """Open the page (by default on the large galaxies: the tiny data set has
     none with d' < 1.5 px, see conftest.py) and wait until it has rendered."""
-    errors = console_errors(page)
-    # generous: the machine's two cores may be busy with other work
-    page.set_default_timeout(120000)
-    page.set_viewport_size({"width": 1600, "height": 1000})
-    page.goto(url + query, timeout=120000)
-    wait_for_data(page, ["wf_shear"])
-    wait_for_idle(page)
-    return errors
+    return open_page(page, url, query)
 
 
 def centres(bins):

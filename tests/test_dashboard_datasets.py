@@ -184,15 +184,9 @@ def two_served(two, tmp_path_factory):
 
 
 def _open(page, url, query):
-    from dashboard.testing import console_errors, wait_for_data, wait_for_idle
+    from dashboard.testing import open_page
 
-    errors = console_errors(page)
-    page.set_default_timeout(120000)
-    page.set_viewport_size({"width": 1600, "height": 1000})
-    page.goto(url + query, timeout=120000)
-    wait_for_data(page, ["wf_shear"])
-    wait_for_idle(page)
-    return errors
+    return open_page(page, url, query)
 
 
 #: JavaScript: is there exactly one figure named ``name`` reachable from the document's

@@ -23,6 +23,19 @@ def _psf(kind):
     return p / p.sum()
 
 
+def assert_pulls_near_one(clean, cx, cy, psf, ref, rng, sigma=3.0, realisations=40):
+    """e1_err, e2_err of measure_deconvolved through ``psf`` (an image or a field) are
+    right: over noise realisations the pulls against the noiseless ``ref`` have rms 0.9-1.1."""
+    pulls = []
+    for _ in range(realisations):
+        noisy = clean + rng.normal(0, sigma, clean.shape)
+        out = measure_deconvolved(noisy, cx, cy, 2.0, psf, omega_t=2.6, stamp_size=48, variance=sigma**2)
+        assert not np.any(out["flags"])
+        pulls.append([(out["e1"] - ref["e1"]) / out["e1_err"], (out["e2"] - ref["e2"]) / out["e2_err"]])
+    rms = np.sqrt(np.mean(np.square(pulls), axis=(0, 2)))
+    assert np.all((rms > 0.9) & (rms < 1.1)), rms
+
+
 @pytest.mark.parametrize("kind", ["gauss", "wings"])
 def test_intrinsic_moments_of_gaussian_galaxies(kind):
     """Galaxies of 1.2-3 px at random sub-pixel centres, measured from a start 0.4 px off:
@@ -91,15 +104,7 @@ def test_errors_have_unit_pulls():
     clean = 3000 * _observed("wings", Sig, centres, (n_side * pitch, n_side * pitch))
     cx, cy = np.array(centres).T
     ref = measure_deconvolved(clean, cx, cy, 2.0, psf, omega_t=2.6, stamp_size=48)
-    sigma = 3.0
-    pulls = []
-    for k in range(40):
-        noisy = clean + rng.normal(0, sigma, clean.shape)
-        out = measure_deconvolved(noisy, cx, cy, 2.0, psf, omega_t=2.6, stamp_size=48, variance=sigma**2)
-        assert not np.any(out["flags"])
-        pulls.append([(out["e1"] - ref["e1"]) / out["e1_err"], (out["e2"] - ref["e2"]) / out["e2_err"]])
-    rms = np.sqrt(np.mean(np.square(pulls), axis=(0, 2)))
-    assert np.all((rms > 0.9) & (rms < 1.1)), rms
+    assert_pulls_near_one(clean, cx, cy, psf, ref, rng)
 
 
 def test_correct_and_shear_take_the_table():
@@ -154,12 +159,4 @@ def test_a_varying_psf_field_is_deconvolved_at_each_galaxy():
     middle = measure_deconvolved(clean, cx, cy, 2.0, field.evaluate([239.5], [119.5])[0], omega_t=2.6,
                                  stamp_size=48)
     assert np.abs(np.asarray(middle["j11"]) / J[:, 0, 0] - 1).max() > 1e-3
-    sigma = 3.0
-    pulls = []
-    for _ in range(40):
-        noisy = clean + rng.normal(0, sigma, clean.shape)
-        out = measure_deconvolved(noisy, cx, cy, 2.0, field, omega_t=2.6, stamp_size=48, variance=sigma**2)
-        assert not np.any(out["flags"])
-        pulls.append([(out["e1"] - ref["e1"]) / out["e1_err"], (out["e2"] - ref["e2"]) / out["e2_err"]])
-    rms = np.sqrt(np.mean(np.square(pulls), axis=(0, 2)))
-    assert np.all((rms > 0.9) & (rms < 1.1)), rms
+    assert_pulls_near_one(clean, cx, cy, field, ref, rng)
