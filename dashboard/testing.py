@@ -231,3 +231,25 @@ def record_loading(page, cls):
 def loading_history(page, cls):
     """The loading states recorded since :func:`record_loading` (oldest first)."""
     return page.evaluate("(cls) => Array.from(window.__loading[cls])", cls)
+
+
+def console_errors(page):
+    """The console errors and uncaught exceptions of a Playwright page, collected as they come."""
+    errors = []
+    page.on("console", lambda m: errors.append(m.text) if m.type == "error" else None)
+    page.on("pageerror", lambda e: errors.append(str(e)))
+    return errors
+
+
+def open_page(page, url, query=""):
+    """Open the served app at ``url + query`` (a 1600x1000 window) and wait until it
+    has rendered: the first figure has data and Bokeh is idle.  Returns the list
+    that collects the page's console errors.  Timeouts are generous: the machine's
+    two cores may be busy with other work."""
+    errors = console_errors(page)
+    page.set_default_timeout(120000)
+    page.set_viewport_size({"width": 1600, "height": 1000})
+    page.goto(url + query, timeout=120000)
+    wait_for_data(page, ["wf_shear"])
+    wait_for_idle(page)
+    return errors

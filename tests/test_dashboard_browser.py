@@ -12,8 +12,7 @@ import tomllib
 import numpy as np
 import pytest
 
-from dashboard.testing import (CHROMIUM, CHROMIUM_ARGS, figure_data, serve, wait_for_data, wait_for_idle,
-                               wait_for_url)
+from dashboard.testing import console_errors, figure_data, open_page, serve, wait_for_data, wait_for_idle, wait_for_url
 
 pytestmark = pytest.mark.browser
 
@@ -32,36 +31,10 @@ TAB_FIGURES = {
 }
 
 
-@pytest.fixture(scope="session")
-def browser_type_launch_args(browser_type_launch_args):
-    return {**browser_type_launch_args, "executable_path": CHROMIUM, "args": CHROMIUM_ARGS}
-
-
-@pytest.fixture(scope="module")
-def app_url(tiny_dataset, tmp_path_factory):
-    log = tmp_path_factory.mktemp("serve") / "panel.log"
-    with serve(tiny_dataset, log=log) as (url, _):
-        yield url
-
-
-def console_errors(page):
-    errors = []
-    page.on("console", lambda m: errors.append(m.text) if m.type == "error" else None)
-    page.on("pageerror", lambda e: errors.append(str(e)))
-    return errors
-
-
 def open_app(page, url, query="?subsample=large"):
     """Open the page (by default on the large galaxies: the tiny data set has
     none with d' < 1.5 px, see conftest.py) and wait until it has rendered."""
-    errors = console_errors(page)
-    # generous: the machine's two cores may be busy with other work
-    page.set_default_timeout(120000)
-    page.set_viewport_size({"width": 1600, "height": 1000})
-    page.goto(url + query, timeout=120000)
-    wait_for_data(page, ["wf_shear"])
-    wait_for_idle(page)
-    return errors
+    return open_page(page, url, query)
 
 
 def centres(bins):

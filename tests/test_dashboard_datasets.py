@@ -174,13 +174,6 @@ def test_the_dashboard_on_a_local_cluster_gives_the_in_process_result(tiny_datas
 
 # --- in a real browser -------------------------------------------------------------------
 
-@pytest.fixture(scope="session")
-def browser_type_launch_args(browser_type_launch_args):
-    from dashboard.testing import CHROMIUM, CHROMIUM_ARGS
-
-    return {**browser_type_launch_args, "executable_path": CHROMIUM, "args": CHROMIUM_ARGS}
-
-
 @pytest.fixture(scope="module")
 def two_served(two, tmp_path_factory):
     from dashboard.testing import serve
@@ -191,17 +184,9 @@ def two_served(two, tmp_path_factory):
 
 
 def _open(page, url, query):
-    from dashboard.testing import wait_for_data, wait_for_idle
+    from dashboard.testing import open_page
 
-    errors = []
-    page.on("console", lambda m: errors.append(m.text) if m.type == "error" else None)
-    page.on("pageerror", lambda e: errors.append(str(e)))
-    page.set_default_timeout(120000)
-    page.set_viewport_size({"width": 1600, "height": 1000})
-    page.goto(url + query, timeout=120000)
-    wait_for_data(page, ["wf_shear"])
-    wait_for_idle(page)
-    return errors
+    return open_page(page, url, query)
 
 
 #: JavaScript: is there exactly one figure named ``name`` reachable from the document's
