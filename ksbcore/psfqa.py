@@ -361,10 +361,15 @@ def _stars_with_fields(pipeline, params):
     return model, stars
 
 
-def model_rho(pipeline, params, *, bins=DEFAULT_BINS, errors="shot"):
-    """rho1 ... rho5 (:func:`ksbcore.rho.rho_statistics`) of both PSF-field models.
+def model_rho(pipeline, params, *, bins=DEFAULT_BINS, errors="shot", models=MODELS):
+    """rho1 ... rho5 (:func:`ksbcore.rho.rho_statistics`) of the PSF-field models.
 
     Pairs within one star field and chip; cached in the pipeline.
+
+    Parameters
+    ----------
+    models : sequence of {"moment", "pixel"}
+        The models, in the table's order (the pixel model is the costly one to fit).
 
     Returns
     -------
@@ -372,8 +377,10 @@ def model_rho(pipeline, params, *, bins=DEFAULT_BINS, errors="shot"):
         The rows of :func:`~ksbcore.rho.rho_statistics` for each model, with a
         first column ``model`` ("moment", "pixel").
     """
-    parts = {which: pipeline.resolve(model_params(params, which)) for which in MODELS}
-    key = (tuple(p.key("psf_model") for p in parts.values()), tuple(bins), errors)
+    parts = {which: pipeline.resolve(model_params(params, which)) for which in models}
+    if not parts:
+        raise DataError("no PSF model asked for")
+    key = (tuple(parts), tuple(p.key("psf_model") for p in parts.values()), tuple(bins), errors)
 
     def make():
         tables = []

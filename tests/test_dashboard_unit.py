@@ -655,6 +655,14 @@ def test_psf_qa_shows_both_models_and_the_selected_stars(dash):
 
     dash.state.view = "psf_qa"
     params = dash.result.params
+    # the moment model's QA at once; the pixel model's (tens of seconds on real data) on request
+    moment_only = [s.data for s in sources(figure(dash, "rho1")) if "npairs" in s.data]
+    assert [len(d["xip"]) > 0 for d in moment_only] == [True, False]
+    buttons = [w for w in dash._holders["psf_qa"].select(pn.widgets.Button)
+               if "pixel-qa-button" in w.css_classes]
+    assert len(buttons) == 1 and buttons[0].visible
+    buttons[0].clicks += 1  # no server: computed at once
+    assert not buttons[0].visible
     rho = psfqa.model_rho(dash.pipeline, params)
     for n in (1, 3):
         points = [s.data for s in sources(figure(dash, f"rho{n}")) if "npairs" in s.data]

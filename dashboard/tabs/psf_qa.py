@@ -8,6 +8,7 @@ import dataclasses
 import holoviews as hv
 import numpy as np
 import panel as pn
+from astropy.table import vstack
 
 from ksbcore import psfqa
 
@@ -63,6 +64,12 @@ def _selected(context, table, index):
     context.inspect(field, [int(table["row"][k]) for k in picked if str(table["field"][k]) == field])
 
 
+#: What the pixel-model button costs (measured on the shipped sample data: ``python benchmarks/psfqa_cost.py``).
+PIXEL_COST = ("fits the pixel PSF model (an oversampled effective PSF varying across each chip) to every PSF "
+              "star: about 15 s of server CPU on the sample data the first time for these PSF settings (more on "
+              "a busy server), then instant for every session")
+
+
 def stamp_message(inspect, error):
     """The stamps' empty state: nothing selected, or why they could not be made."""
     if error:
@@ -78,71 +85,128 @@ def rho_message(value, error):
         return f"No rho statistics: {literal(error)}"
     if value is not None and not np.any(np.asarray(value["rho"]["npairs"]) > 0):
         return "No pairs of PSF stars in the separation bins: no rho statistics to show."
-    return "Computing the pixel model and the rho statistics..." if value is None else ""
+    return "Computing the moment model's residual images and rho statistics..." if value is None else ""
+
+
+def pixel_message(state, error):
+    """The pixel model's empty state: not asked for, computing, or why there is none."""
+    if error:
+        return f"No pixel-model QA: {literal(error)}"
+    if state == "idle":
+        return f"The pixel model's images and rho statistics are computed on request: the button {PIXEL_COST}."
+    if state == "computing":
+        return "Fitting the pixel PSF model to the stars (the rho plots add its points when it is done)..."
+    return ""
+
+
+def _rho_of(*values):
+    """The rho rows of the models computed so far (None: none yet)."""
+    tables = [v["rho"] for v in values if v is not None]
+    return vstack(tables, metadata_conflicts="silent") if tables else None
 
 
 def qa_views(context):
-    """The pixel-level QA of both PSF models (:mod:`ksbcore.psfqa`): stamps of the selected
-    stars, mean residual per chip, rho1-rho5; computed behind the spinner."""
+    """The pixel-level QA of both PSF models (:mod:`ksbcore.psfqa`), as FlexBox items: stamps of the
+    selected stars, mean residual per chip, rho1-rho5.  The moment model's at once (cheap, off the
+    event loop); the pixel model's on request (or at once when it is the tab's own model or computed
+    already), each computed once per data set and PSF settings for every session."""
     f = context.feed
     pipeline = context.pipeline
 
-    def models_qa():
-        params = context.result.params
-        return {"rho": psfqa.model_rho(pipeline, params),
-                "chips": {w: psfqa.chip_residuals(pipeline, params, w) for w in psfqa.MODELS}}
+    def model_key(which):
+        return pipeline.resolve(psfqa.model_params(context.result.params, which)).key("psf_model")
 
-    def stamps_qa():
+    def model_qa(params, which):
+        return {"rho": psfqa.model_rho(pipeline, params, models=(which,)),
+                "chips": psfqa.chip_residuals(pipeline, params, which)}
+
+    def deferred_model(which):
+        return Deferred(model_qa, lambda: (("psf_qa", pipeline, which, model_key(which)),
+                                           {"params": context.result.params, "which": which}),
+                        auto=lambda: which == "moment" or context.result.params.method == "exact")
+    qa = {which: deferred_model(which) for which in psfqa.MODELS}
+
+    def picked_models():
+        return tuple(w for w in psfqa.MODELS if qa[w].state == "done" and qa[w].value is not None)
+
+    def stamps_request():
         inspect = f.inspect
-        if not inspect or not inspect[1] or inspect[0] is None:
-            return None
-        field, rows = inspect
-        rows = list(rows)[:qa_plots.MAX_STAMPS]
-        return {w: psfqa.star_stamps(pipeline, context.result.params, field, rows, w) for w in psfqa.MODELS}
+        rows = tuple(inspect[1][:qa_plots.MAX_STAMPS]) if inspect and inspect[1] else ()
+        field = inspect[0] if rows else None
+        models = picked_models()
+        return (("psf_stamps", pipeline, tuple(model_key(w) for w in models), field, rows),
+                {"params": context.result.params, "field": field, "rows": rows, "models": models})
 
-    qa = Deferred(models_qa)
-    picks = Deferred(stamps_qa)
+    def stamps_qa(params, field, rows, models):
+        if field is None:
+            return None
+        return {w: psfqa.star_stamps(pipeline, params, field, list(rows), w) for w in models}
+    picks = Deferred(stamps_qa, stamps_request, auto=lambda: True)
 
     def stamps(which):
         def draw(value):
-            table = None if value is None else value[which]
+            table = None if value is None else value.get(which)
             return qa_plots.stamp_rows(table, title=qa_plots.MODEL_LABELS[which], name=f"qa_stamps_{which}")
         return dmap(draw, value=picks.param.value)
 
     def chip_strip(which):
         def draw(value, chips):
-            table = None if value is None else value["chips"][which]
+            table = None if value is None else value["chips"]
             return qa_plots.chip_residual_strip(table, chips, title=f"Mean (star - model) / flux per chip, "
                                                 f"{qa_plots.MODEL_LABELS[which]}", name=f"qa_chip_{which}")
-        return dmap(draw, value=qa.param.value, chips=f.param.chips)
+        return dmap(draw, value=qa[which].param.value, chips=f.param.chips)
 
     def rho(n):
-        return dmap(lambda value: qa_plots.rho_panel(None if value is None else value["rho"], n, name=f"rho{n}"),
-                    value=qa.param.value)
+        return dmap(lambda moment, pixel: qa_plots.rho_panel(_rho_of(moment, pixel), n, name=f"rho{n}"),
+                    moment=qa["moment"].param.value, pixel=qa["pixel"].param.value)
 
-    stamp_box = pn.Row(stamps("moment"), stamps("pixel"))
-    chip_box = pn.Row(chip_strip("moment"), chip_strip("pixel"))
+    button = pn.widgets.Button(label="Fit the pixel model and compare", color="primary",
+                               css_classes=["pixel-qa-button"], description=f"The button {PIXEL_COST}.")
+    button.on_click(qa["pixel"].start)
+    # shown and hidden through a Column: Panel 1.9 fails to pass `visible` into a Layout's pane
+    pixel_stamps, moment_stamps = pn.Column(stamps("pixel"), margin=0), pn.Column(stamps("moment"), margin=0)
+    moment_box = pn.Column(moment_stamps, chip_strip("moment"), margin=0)
+    pixel_box = pn.Column(pixel_stamps, chip_strip("pixel"), margin=0)
     rho_box = pn.FlexBox(*(rho(n) for n in range(1, 6)), sizing_mode="stretch_width")
-    qa.panes, picks.panes = [chip_box, rho_box], [stamp_box]
-    f.param.watch(qa.refresh, "fitted_psf")
-    f.param.watch(picks.refresh, ["inspect", "fitted_psf"])
-    qa.refresh()
-    picks.refresh()
-    return pn.Column(
+    qa["moment"].panes, qa["pixel"].panes, picks.panes = [moment_box, rho_box], [pixel_box], [moment_box, pixel_box]
+
+    def visibility(*_):
+        pixel = qa["pixel"]
+        button.visible = pixel.state == "idle"
+        pixel_box.visible = pixel.state != "idle" and not pixel.message
+        pixel_stamps.visible = moment_stamps.visible = not stamp_message(f.inspect, picks.message)
+    for which in psfqa.MODELS:
+        f.param.watch(qa[which].show, "fitted_psf")
+        qa[which].param.watch(picks.show, "state")
+    qa["pixel"].param.watch(visibility, ["state", "message"])
+    picks.param.watch(visibility, ["message"])
+    f.param.watch(visibility, ["inspect"])
+    f.param.watch(picks.show, ["inspect", "fitted_psf"])
+    for deferred in (*qa.values(), picks):
+        deferred.show()
+    visibility()
+    full_line = {"flex": "1 1 100%"}
+    return [
         markdown("### Pixel-level QA: the moment model and the pixel model side by side\n"
                  "Star, model and star - model of the selected stars (flux and sub-pixel position fitted; "
-                 "divided by the star's flux). The moment model is drawn as the elliptical Gaussian of its "
-                 "moments p11, p12, p22 (what the moment chain assumes the PSF is); the pixel model as its "
-                 "effective PSF at the star."),
-        empty.instead(stamp_box, stamp_message, inspect=f.param.inspect, error=picks.param.message),
-        empty.instead(chip_box, lambda error: f"No residual images: {literal(error)}" if error else "",
-                      error=qa.param.message),
+                 "divided by the star's flux), and the mean star - model of each chip. The moment model is "
+                 "drawn as the elliptical Gaussian of its moments p11, p12, p22 (what the moment chain "
+                 "assumes the PSF is); the pixel model as its effective PSF at the star.", styles=full_line),
+        pn.Column(pn.bind(lambda inspect, error: markdown(stamp_message(inspect, error)) if stamp_message(inspect, error)
+                          else None, f.param.inspect, picks.param.message),
+                  pn.Row(button, margin=0),
+                  pn.bind(lambda state, error: markdown(pixel_message(state, error)) if pixel_message(state, error)
+                          else None, qa["pixel"].param.state, qa["pixel"].param.message),
+                  styles=full_line, sizing_mode="stretch_width", margin=0),
+        empty.instead(moment_box, lambda error: f"No residual images: {literal(error)}" if error else "",
+                      error=qa["moment"].param.message),
+        pixel_box,
         markdown("**rho statistics** (Rowe 2010; Jarvis et al. 2016) of the PSF stars: correlations of "
                  "the model ellipticity e, its error de (star - model) and the size error e dT/T "
                  "(T = p11 + p22) at separations in pixels, pairs within one star field and chip; 1σ shot "
                  "noise. e is ksbcore's ellipticity (a distortion, about 2× the shear-like one: rho about 4× "
-                 "the shear-convention values). A right model has rho1 = rho3 = rho4 = 0."),
-        empty.instead(rho_box, rho_message, value=qa.param.value, error=qa.param.message))
+                 "the shear-convention values). A right model has rho1 = rho3 = rho4 = 0.", styles=full_line),
+        empty.instead(rho_box, rho_message, value=qa["moment"].param.value, error=qa["moment"].param.message)]
 
 
 def build(context):
@@ -182,8 +246,10 @@ def build(context):
                    residual_whiskers(1, "residual_heldout", "Residuals star - model, held out (5-fold)",
                                      plots.PALETTE[4]),
                    dmap(against_mag, fitted_psf=f.param.fitted_psf),
-                   dmap(against_order, fitted_psf=f.param.fitted_psf), sizing_mode="stretch_width"),
-        qa_views(context))
+                   dmap(against_order, fitted_psf=f.param.fitted_psf),
+                   # the QA views sit inside the FlexBox: a figure after a FlexBox leaves the FlexBox's
+                   # figures unpainted, the page never reports ready (Panel 1.9 / Bokeh 3.9)
+                   *qa_views(context), sizing_mode="stretch_width"))
 
 
 TAB = Tab(name="psf_qa", title="PSF fit QA", build=build, pieces=("fitted_psf",),

@@ -1,9 +1,11 @@
 """Recovered shear: the shear per pointing and chip against the simulation's input shear,
 and m, c of every correction method on the same galaxies (ksbcore.method_bias)."""
 
+import dataclasses
+
 import panel as pn
 
-from ksbcore.method_bias import method_bias
+from ksbcore.method_bias import METHODS, method_bias
 
 from .. import empty, plots, qa_plots
 from ..deferred import Deferred
@@ -26,12 +28,22 @@ def caption(shear):
     return markdown(f"Shear from {sample}; 1σ errors. {truth}")
 
 
-def bias_message(value, error):
-    """The m, c table's empty state."""
-    if error:
+#: What the m, c button costs (measured on the shipped sample data: ``python benchmarks/psfqa_cost.py``).
+BIAS_COST = ("runs the paper, improved and exact chains on every galaxy; the exact one fits the pixel PSF model "
+             "and deconvolves each galaxy through it: about 20 s of server CPU on the sample data the first "
+             "time for these settings (15 s of it the pixel model, shared with the PSF QA tab), then instant "
+             "for every session")
+
+
+def bias_message(value, error, state, has_truth=True):
+    """The m, c table's empty state (not asked for, computing, or why there is none)."""
+    if not has_truth or error:
         return f"No m and c per method: {literal(error)}"
-    return "Running every method on these galaxies (the exact one takes a while the first time)..." \
-        if value is None else ""
+    if state == "computing":
+        return "Computing m and c of every method on these galaxies (the exact method takes a while)..."
+    if state == "idle":
+        return f"m and c of each method are computed on request: the button {BIAS_COST}."
+    return ""
 
 
 def bias_caption(value):
@@ -40,17 +52,36 @@ def bias_caption(value):
                     f"per pointing and chip; 1σ from the quoted errors): {selection}.")
 
 
+def bias_key(context):
+    """What m, c per method depend on: the data set and every parameter but the method."""
+    return ("method_bias", context.pipeline, dataclasses.replace(context.result.params, method=METHODS[0]))
+
+
 def bias_view(context):
-    """m, c per method, computed once per setting behind the spinner (cached in the pipeline)."""
+    """m, c per method behind a button (the exact method costs tens of seconds), computed once per
+    data set and settings for every session; shown at once when already computed."""
     f = context.feed
+    pipeline = context.pipeline
+    no_truth = pipeline.dataset.read_truth() is None
     frame = pn.widgets.Tabulator(qa_plots.bias_frame(None), disabled=True, show_index=False,
-                                 sizing_mode="stretch_width", height=150, name="method_bias")
-    bias = Deferred(lambda: method_bias(context.pipeline, context.result.params), panes=[frame])
+                                 sizing_mode="stretch_width", height=150, css_classes=["method-bias-table"])
+    bias = Deferred(lambda params: method_bias(pipeline, params),
+                    lambda: (bias_key(context), {"params": context.result.params}), panes=[frame])
+    button = pn.widgets.Button(label="Compute m and c for every method", color="primary",
+                               css_classes=["method-bias-button"],
+                               description=f"The button {BIAS_COST}.", disabled=no_truth)
+    button.on_click(bias.start)
     bias.param.watch(lambda event: setattr(frame, "value", qa_plots.bias_frame(event.new)), "value")
-    f.param.watch(bias.refresh, "shear")
-    bias.refresh()
-    return pn.Column(pn.bind(bias_caption, bias.param.value),
-                     empty.instead(frame, bias_message, value=bias.param.value, error=bias.param.message))
+    bias.param.watch(lambda event: setattr(button, "visible", event.new == "idle" and not no_truth), "state")
+    f.param.watch(bias.show, "shear")
+    if no_truth:
+        bias.message = f"{pipeline.dataset.path.name}: no truth table, so no m and c (the data set has no input shear)"
+    else:
+        bias.show()
+    button.visible = bias.state == "idle" and not no_truth
+    return pn.Column(pn.bind(bias_caption, bias.param.value), button,
+                     empty.instead(frame, lambda value, error, state: bias_message(value, error, state, not no_truth),
+                                   value=bias.param.value, error=bias.param.message, state=bias.param.state))
 
 
 def build(context):
