@@ -43,6 +43,20 @@ def test_rho_of_both_models_through_the_cache(pipe):
     assert np.nansum(moment["npairs"]) > 0 and table.meta["n_stars"]["moment"] == direct.meta["n_stars"]
 
 
+def test_rho_of_the_moment_model_alone_does_not_fit_the_pixel_model(tiny_dataset):
+    """The dashboard shows the moment model's rho at once and fits the pixel model on request."""
+    pipe = Pipeline(tiny_dataset)
+    alone = psfqa.model_rho(pipe, PARAMS, models=("moment",))
+    assert set(alone["model"]) == {"moment"} and list(alone.meta["n_stars"]) == ["moment"]
+    assert pipe.resolve(psfqa.model_params(PARAMS, "pixel")).key("psf_model") not in pipe._caches["psf_model"]
+    both = psfqa.model_rho(pipe, PARAMS)
+    moment = both[both["model"] == "moment"]
+    np.testing.assert_array_equal(alone["xip"], moment["xip"])
+    np.testing.assert_array_equal(alone["npairs"], moment["npairs"])
+    with pytest.raises(DataError, match="no PSF model"):
+        psfqa.model_rho(pipe, PARAMS, models=())
+
+
 def test_star_stamps_follow_the_rows_asked(pipe):
     stars = pipe.star_moments("M4", PARAMS.omega_star)
     chips = np.asarray(stars["chip"])
