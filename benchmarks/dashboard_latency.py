@@ -56,7 +56,7 @@ GOALS = {"cheap_p95_ms": 300.0, "expensive_p95_ms": 1500.0, "cold_start_s": 10.0
 #: none: its visit ends when its table shows rows).
 TAB_FIGURE = {"distortion": "wf_shear", "psf": "psf_fit", "psf_qa": "residual_fit", "profiles": "inst_e1r",
               "galaxies": "er_e1r", "corrections": "corr_e1r", "table": None, "validity": "errors_a",
-              "shear": "shear", "teaching": "whatif_image"}
+              "shear": "shear", "teaching": "whatif_image", "story": "story_wf_shear"}
 #: Cheap and expensive changes a round of users makes (control, property, values to cycle through).
 ROUND_CHANGES = (("e_max", "value", [0.9, 0.8, 0.7, 1.0]), ("radial_bins", "value", [6, 7, 9, 8]),
                  ("whisker_scale", "value", [50.0, 60.0, 40.0]), ("fit_order", "value", [4, 5]))
@@ -289,6 +289,8 @@ def main(argv=None):
             expensive_p95 = summary("all expensive controls", np.concatenate(expensive), GOALS["expensive_p95_ms"])
 
             print("\nmemory")
+            # from here: the latency runs above filled the pipeline's caches, which are not a session's cost
+            rss_one = rss_mb(process.pid)
             pages = []
             for _ in range(args.sessions):
                 pages.append(open_page(browser, url)[0])

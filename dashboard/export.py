@@ -339,7 +339,9 @@ class ExportBar(pn.viewable.Viewer):
         for model, _ in list(getattr(self.target, "_models", {}).values()):
             if isinstance(model, Plot):
                 stem = name[: -len(".ecsv")]
-                for tool in model.select({"type": SaveTool}):
+                # the figure's own toolbar: ``model.select`` would walk every model it references
+                # (150 ms a change on the corrections tab)
+                for tool in (t for t in model.toolbar.tools if isinstance(t, SaveTool)):
                     if tool.filename != stem:
                         tool.filename = stem
 
