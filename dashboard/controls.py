@@ -105,4 +105,9 @@ def sidebar(state, spinner):
     state.param.watch(lambda event: follow(event.new), "view")
     cards = [pn.Card(*[shown[n] for n in names], title=title, sizing_mode="stretch_width", collapsible=True)
              for title, names in GROUPS]
-    return pn.Column(note, *cards, sizing_mode="stretch_width")
+    # every tab's: never greyed
+    large = pn.widgets.Checkbox.from_param(state.param.presentation, css_classes=["ctl-presentation"],
+                                           sizing_mode="stretch_width", margin=(8, 10, 0, 10))
+    large = pn.Row(large, pn.widgets.TooltipIcon(value=state.param.presentation.doc, margin=(8, 4, 0, 0)),
+                   sizing_mode="stretch_width")
+    return pn.Column(large, note, *cards, sizing_mode="stretch_width")

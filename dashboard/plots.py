@@ -28,6 +28,8 @@ import pandas as pd
 
 from ksbcore.shapes import axis_ratio
 
+from . import presentation
+
 # Okabe & Ito (2008) colour-blind-safe palette.
 PALETTE = ("#0072B2", "#D55E00", "#009E73", "#CC79A7", "#E69F00", "#56B4E9", "#F0E442", "#000000")
 MOSAIC_FRAME = 430  # screen px of a chevron plot's (square) frame
@@ -59,7 +61,8 @@ def named(name):
     """A HoloViews hook that names the Bokeh figure (for tests) and draws it on
     a 2-D canvas: HoloViews' default WebGL backend leaves whole tabs unpainted
     in browsers without a GPU (headless Chromium) once an image shares the
-    page, and these plots are small enough for the canvas."""
+    page, and these plots are small enough for the canvas.  In presentation
+    mode it also makes the figure's text large (:mod:`dashboard.presentation`)."""
     def hook(plot, element):
         plot.state.name = name
         plot.state.output_backend = "canvas"
@@ -67,6 +70,9 @@ def named(name):
             # sized by its frame: its outer size follows from the frame and the axes.  Panel's
             # default "fixed" asks for a width and height too (Bokeh's W-1005 in the server log).
             plot.state.sizing_mode = None
+        # HoloViews sets its own fonts on every update: large again in presentation mode
+        if presentation.is_large(plot.state.document):
+            presentation.style_figure(plot.state, True)
     return hook
 
 

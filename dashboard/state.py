@@ -100,6 +100,9 @@ class DashboardState(param.Parameterized):
                                   doc="fig:errors: 'optics' is the instrument's optical PSF at its reference "
                                       "position, as the paper's Tiny Tim PSF (needs GalSim); 'gaussian' a Gaussian "
                                       "with the fitted PSF moments there (the method is exact for it).")
+    presentation = param.Boolean(default=False, label="Presentation mode (large type)",
+                                 doc="Large type for a projector: the page's text and every figure's title, "
+                                     "axis labels, tick labels and legend about 1.5x larger, on every tab.")
     view = param.Selector(default=VIEWS[0], objects=list(VIEWS), label="View",
                           doc="The tab on show (kept in the URL).")
     # --- the story: the paper step by step ---------------------------------------------

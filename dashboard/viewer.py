@@ -33,7 +33,7 @@ import param
 
 from ksbcore.errors import KsbcoreError
 
-from . import controls, data, export, tabs, views
+from . import controls, data, export, presentation, tabs, views
 from .feed import Feed, same as _same
 from .state import EXPENSIVE, PIPELINE_PARAMETERS, VIEWS, DashboardState
 from .text import literal
@@ -71,7 +71,7 @@ class Dashboard(pn.viewable.Viewer):
     def __init__(self, pipeline, *, location=None, **params):
         super().__init__(**params)
         # the page's main column, filled on first view; expensive changes mark it as loading
-        self._layout = pn.Column(sizing_mode="stretch_width", name="dashboard")
+        self._layout = pn.Column(sizing_mode="stretch_width", name="dashboard", stylesheets=[presentation.STYLESHEET])
         # the indicator of quick changes: empty, pinned to the window's top right corner
         self._spinner = pn.pane.HTML("", width=36, height=36, margin=0, css_classes=["busy-spinner"],
                                      styles={"position": "fixed", "top": "64px", "right": "24px", "z-index": "1000"})
@@ -121,6 +121,7 @@ class Dashboard(pn.viewable.Viewer):
         self.export_bars = {}
         self.param.watch(lambda event: self._refresh_exports(), "result")
         self.param.watch(lambda event: self._sync_feed(), "inspect")
+        self.state.param.watch(lambda event: self._show_presentation(), "presentation")
 
     def _first_result(self):
         result = views.LazyResult(self.pipeline, self.state.to_params())
@@ -235,6 +236,18 @@ class Dashboard(pn.viewable.Viewer):
                                    visible=self.param.message.rx.bool(), name="error_alert"))
         return items
 
+    def _show_presentation(self, views=None):
+        """Large type on the page or back to normal (:mod:`dashboard.presentation`), on the
+        tabs built so far (or on ``views``); a tab built later gets it when it is built."""
+        large = self.state.presentation
+        doc = pn.state.curdoc
+        presentation.set_document(doc, large)
+        self._layout.css_classes = [presentation.CSS_CLASS] if large else []
+        for view in views or VIEWS:
+            holder = self._holders.get(view) if hasattr(self, "_holders") else None
+            if holder is not None and holder.objects:
+                presentation.style_models([model for model, _ in list(holder._models.values())], large)
+
     def _ensure_built(self, view, defer=True):
         """Build a tab's content the first time it is shown (a session pays only
         for what it opens).  On a server the tab first shows the loading
@@ -251,6 +264,8 @@ class Dashboard(pn.viewable.Viewer):
                 self.export_bars[view] = export.attach(content, context,
                                                        warnings=lambda: data.warnings_of(self.pipeline))
                 holder.objects = [content]
+                if self.state.presentation:
+                    self._show_presentation([view])
                 # once drawn, the figures' names are known: now in a page already shown, else when it loads
                 self._refresh_exports(view)
                 if doc is not None and doc.session_context is not None and not self._layout.objects:
@@ -286,4 +301,9 @@ class Dashboard(pn.viewable.Viewer):
     def __panel__(self):
         if not self._layout.objects:
             self._layout.objects = self._build()
+            if self.state.presentation:  # asked for by the link: once the page's figures exist
+                self._layout.css_classes = [presentation.CSS_CLASS]
+                doc = pn.state.curdoc
+                if doc is not None and doc.session_context is not None:
+                    pn.state.onload(self._show_presentation)
         return self._layout

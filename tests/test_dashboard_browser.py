@@ -324,7 +324,7 @@ TITLES_CLIPPED_JS = """() => {
         const t = m.title;
         if (!t || !t.text || m.inner_width === undefined || !m.inner_width) continue;
         ctx.font = `${t.text_font_style} ${t.text_font_size} ${t.text_font}`;
-        const width = ctx.measureText(t.text).width;
+        const width = Math.max(...t.text.split('\\n').map((line) => ctx.measureText(line).width));
         if (width > m.inner_width) clipped.push([m.name, t.text, Math.round(width), m.inner_width]);
     }
     return clipped;

@@ -32,6 +32,7 @@ WRAPPING_TABLE = """
 .tabulator-col-title-holder { padding-right: 0 !important; }
 .tabulator-cell { padding: 3px !important; }
 .tabulator-col .tabulator-col-content { padding: 3px !important; }
+.tabulator { font-size: var(--type-ramp-base-font-size, 14px); }
 """
 
 
