@@ -1,6 +1,6 @@
 """From the archive to a shear catalogue, on the six simulated Survey-Strip pointings.
 
-    python benchmarks/archival.py [--work DIR] [--pointings 6]
+    python benchmarks/archival.py [--work DIR] [--pointings 6] [--seed N] [--lost FILE]
 
 1. ``ksbcore simulate --archival``: the shipped sample data's scenes (same
    seed: the same galaxies and stars) as two CR-split exposures per field with
@@ -16,6 +16,11 @@
    and the table of where the scored galaxies are lost
    (:func:`ksbcore.archival.truth.selection_losses`).
 
+With ``--seed`` other than the sample data's, the scenes are new: the
+comparisons with the shipped sample data (its curated-catalogue run, the
+one-image detection) are left out.  ``--lost FILE`` writes every scored
+galaxy with its cause (:func:`ksbcore.archival.truth.selection_losses`).
+
 Timings are wall-clock on a shared machine: other processes' load inflates them.
 """
 
@@ -26,6 +31,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from astropy.io import fits
 from astropy.table import Table
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -37,6 +43,7 @@ from ksbcore.archival.truth import loss_table_lines, match_to_truth, selection_l
 from ksbcore.io import load_dataset  # noqa: E402
 from ksbcore.pipeline import Params, run_to_directory  # noqa: E402
 from ksbcore.simulate.archival import make_archival_exposures  # noqa: E402
+from ksbcore.simulate.fields import DEFAULT_SEED  # noqa: E402
 
 
 def _timed(label, fn):
@@ -100,22 +107,35 @@ def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--work", default="/tmp/ksbcore-archival-benchmark", help="working directory")
     parser.add_argument("--pointings", type=int, default=6)
+    parser.add_argument("--seed", type=int, default=DEFAULT_SEED, help="simulation seed (default: the sample data's)")
+    parser.add_argument("--lost", help="write the scored galaxies and their causes to this ECSV file")
     args = parser.parse_args(argv)
+    shipped = args.seed == DEFAULT_SEED
     work = Path(args.work)
     sim = work / "sim"
     if not (sim / "raw").is_dir():
         _timed(f"simulate --archival ({args.pointings} pointings + 2 star fields)",
-               lambda: make_archival_exposures(sim, n_pointings=args.pointings, progress=print))
+               lambda: make_archival_exposures(sim, seed=args.seed, n_pointings=args.pointings, progress=print))
     raw = sorted(str(p) for p in (sim / "raw").glob("*_c0m.fits"))
+    made_with = fits.getval(raw[0], "SIMSEED") if raw else None
+    if made_with != args.seed:
+        parser.error(f"{sim} was simulated with seed {made_with}, not {args.seed}: use another --work")
     print(f"{len(raw)} exposures, {os.cpu_count()} CPUs")
     _, t_prepare = _timed("ksbcore prepare", lambda: prepare(
         raw, work / "prepared", PrepareOptions(truth=str(sim / "truth/shear_truth.ecsv"), overwrite=True)))
     params = Params()
     archival, t_run = _timed("ksbcore run (prepared)", lambda: run_to_directory(
         work / "prepared", work / "results", params, overwrite=True))
+    print(f"prepare {t_prepare:.1f} s (goal < 60 s) beside run {t_run:.1f} s")
+    if not shipped:
+        print(f"seed {args.seed}: new scenes, no curated sample data to compare with")
+        print("shear against the input (large galaxies, d,a,i):")
+        print(_fit_line("from the archive", archival.shear))
+        scores = selection_scores(sim, work / "prepared", Table.read(work / "results/stars.fits"))
+        _print_scores(scores, None)
+        return _print_losses(sim, work / "prepared", args.lost)
     curated, t_curated = _timed("ksbcore run (shipped sample data, curated catalogues)", lambda: run_to_directory(
         ROOT / "sample_data", work / "results_curated", params, overwrite=True))
-    print(f"prepare {t_prepare:.1f} s (goal < 60 s) beside run {t_run:.1f} s")
     print("shear against the input (large galaxies, d,a,i):")
     print(_fit_line("from the archive", archival.shear))
     print(_fit_line("curated catalogues", curated.shear))
@@ -136,22 +156,35 @@ def main(argv=None):
     print(f"galaxies in the shear: archive {int(np.sum(a['n']))}, curated {int(np.sum(c['n']))}")
     scores = selection_scores(sim, work / "prepared", Table.read(work / "results/stars.fits"),
                               curated=_curated_with_areas(ROOT / "sample_data"))
+    _print_scores(scores, _one_image_detection(sim, ROOT / "sample_data"))
+    return _print_losses(sim, work / "prepared", args.lost)
+
+
+def _print_scores(scores, one_image):
     print("selection against the truth:")
     print(f"  PSF stars that are true stars: {scores['psf_star_purity']:.3f} of {scores['n_psf_stars']} (goal >= 0.95)")
     print(f"  true galaxies (d' > 1 px, I < 25, outside the edges and the vignetted strip) detected and kept: "
           f"{scores['completeness_unmasked']:.3f} of {scores['n_galaxies_scored']} (goal >= 0.90); "
           f"everywhere {scores['completeness_all']:.3f}")
-    print(f"  of those the curated catalogue has: {scores['completeness_vs_curated']:.3f} of "
-          f"{scores['n_curated_scored']}")
-    print(f"  of those whose RRG stamp (5 omega, the curated catalogue's omega) and edge strip fit on the chip: "
-          f"{scores['completeness_measurable']:.3f} of {scores['n_measurable']}")
-    print(f"  of them detected at all (any class and flags): {scores['detected_unmasked']:.3f}; by the same "
-          f"detection on the shipped one-exposure 2800 s images (no cosmic rays): "
-          f"{_one_image_detection(sim, ROOT / 'sample_data'):.3f}")
+    if one_image is not None:
+        print(f"  of those the curated catalogue has: {scores['completeness_vs_curated']:.3f} of "
+              f"{scores['n_curated_scored']}")
+        print(f"  of those whose RRG stamp (5 omega, the curated catalogue's omega) and edge strip fit on the chip: "
+              f"{scores['completeness_measurable']:.3f} of {scores['n_measurable']}")
+    print(f"  of them detected at all (any class and flags): {scores['detected_unmasked']:.3f}"
+          + ("" if one_image is None else f"; by the same detection on the shipped one-exposure 2800 s images "
+             f"(no cosmic rays): {one_image:.3f}"))
     print(f"  kept galaxies that are true galaxies: {scores['galaxy_purity']:.3f} of {scores['n_galaxies_kept']}")
+
+
+def _print_losses(simulation, prepared, lost_path):
+    losses = selection_losses(simulation, prepared)
     print("where the scored galaxies are lost (first reason of each; alone: lost to that reason only):")
-    for line in loss_table_lines(selection_losses(sim, work / "prepared")):
+    for line in loss_table_lines(losses):
         print(line)
+    if lost_path:
+        losses["galaxies"].write(lost_path, overwrite=True)
+        print(f"wrote {lost_path}")
     return 0
 
 

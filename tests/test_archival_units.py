@@ -13,9 +13,10 @@ from ksbcore.archival.classify import MIN_STAR_R50, classify, stellar_locus
 from ksbcore.archival.crreject import combine_exposures
 from ksbcore.archival.detect import DETECT_THRESH, detect, detection_kernel
 from ksbcore.archival.masks import chip_mask, object_flags
-from ksbcore.archival.prepare import sharp_defects
+from ksbcore.archival.prepare import MAX_FILLED_CORE_PIXELS, _fill_bad, _filled_core_flags, sharp_defects
 from ksbcore.archival.truth import MATCH_RADIUS_PX, match_to_truth
 from ksbcore.errors import DataError
+from ksbcore.moments import measure_moments
 
 GAIN, READ_NOISE = 7.0, 5.0
 
@@ -226,3 +227,48 @@ def test_pixels_sharper_than_any_source_are_found_and_only_those():
     image[20, 90] += 60.0
     found = sharp_defects(image, noise)
     assert sorted(zip(*np.nonzero(found))) == [(20, 90), (80, 80)]
+
+
+def _elliptical_gaussian(n, x0, y0, sigma, e1):
+    q = math.sqrt((1 - e1) / (1 + e1))  # axis ratio of a distortion e1 along x
+    yy, xx = np.mgrid[:n, :n]
+    return np.exp(-0.5 * (((xx - x0) / (sigma / math.sqrt(q))) ** 2 + ((yy - y0) / (sigma * math.sqrt(q))) ** 2))
+
+
+@pytest.mark.parametrize("sigma_px, most", [(1.2, 0.017), (1.6, 0.007)])
+def test_a_filled_core_pixel_barely_changes_a_lensing_galaxys_ellipticity(sigma_px, most):
+    # MAX_FILLED_CORE_PIXELS: a core pixel replaced by the mean of its 8 neighbours (_fill_bad) changes the
+    # omega = 2 px ellipticity (|delta e|) of a Gaussian of sigma 1.2 px (d' ~ 1 px, the smallest lensing galaxy) by
+    # < 0.017, of 1.6 px by < 0.007, wherever in the core it falls: noise far below the shape noise (0.3)
+    image = _elliptical_gaussian(41, 20.2, 19.9, sigma_px, 0.3)
+    before = measure_moments(image, [20.2], [19.9], 2.0)
+    for dx, dy in [(0, 0), (1, 0), (0, 1), (1, 1), (-1, 0), (0, -1), (-1, -1), (1, -1), (-1, 1)]:
+        bad = np.zeros(image.shape, bool)
+        bad[20 + dy, 20 + dx] = True
+        after = measure_moments(_fill_bad(image, bad), [20.2], [19.9], 2.0)
+        change = math.hypot(after["e1"][0] - before["e1"][0], after["e2"][0] - before["e2"][0])
+        assert change < most, (dx, dy, change)
+
+
+def test_a_filled_core_pixel_spoils_a_star():
+    # a star (the PSF, sigma ~0.9 px) changes by up to 0.03: more than the PSF model can take (its
+    # residuals are ~1e-3), so a star may hold none
+    image = _elliptical_gaussian(41, 20.2, 19.9, 0.9, 0.0)
+    before = measure_moments(image, [20.2], [19.9], 2.0)
+    changes = []
+    for dx, dy in [(dx, dy) for dx in (-1, 0, 1) for dy in (-1, 0, 1)]:
+        bad = np.zeros(image.shape, bool)
+        bad[20 + dy, 20 + dx] = True
+        after = measure_moments(_fill_bad(image, bad), [20.2], [19.9], 2.0)
+        changes.append(math.hypot(after["e1"][0] - before["e1"][0], after["e2"][0] - before["e2"][0]))
+    assert max(changes) > 0.03
+
+
+def test_filled_core_pixels_flag_a_star_at_one_and_a_galaxy_past_the_limit():
+    n = MAX_FILLED_CORE_PIXELS
+    detections = Table({"bad_core": [0, 1, 0, n, 1, 0], "coincident_core": [1, 0, n, 1, n, 0]})
+    kind = np.array(["star", "star", "galaxy", "galaxy", "galaxy", "star"])
+    flags = _filled_core_flags(detections, kind)
+    assert n == 2
+    assert flags.tolist() == [F.COSMIC_RAY, F.DQ_BAD_PIXEL, 0, F.DQ_BAD_PIXEL | F.COSMIC_RAY,
+                              F.DQ_BAD_PIXEL | F.COSMIC_RAY, 0]

@@ -41,7 +41,7 @@ except ImportError:  # pragma: no cover - sep is a dependency; say so plainly if
 
 __all__ = ["sky_and_noise", "detect", "detection_kernel", "snr_map", "isophotal_area", "DEBLEND_CONTRAST",
            "DETECT_THRESH", "DETECT_MINAREA", "DETECT_KERNEL_SIGMA_PX", "DETECT_WIDE_KERNEL_SIGMA_PX",
-           "DETECT_WIDE_THRESH", "AREA_ISOPHOTE_SIGMA", "AREA_KERNEL"]
+           "DETECT_WIDE_THRESH", "DEBLEND_NTHRESH", "AREA_ISOPHOTE_SIGMA", "AREA_KERNEL"]
 
 #: Detection threshold, sigmas of the S/N map (:func:`snr_map`).
 DETECT_THRESH = 3.5
@@ -66,6 +66,8 @@ DETECT_KERNEL_SIGMA_PX = 1.0
 #: of their flux.  (SExtractor's default 0.005 merged galaxies 5.75 mag
 #: fainter than a neighbour into it.)
 DEBLEND_CONTRAST = 0.001
+#: sep's deblending levels between the threshold and each composite's peak.
+DEBLEND_NTHRESH = 32
 #: The isophote of the weight rule's area: pixels whose image filtered with
 #: :data:`AREA_KERNEL` is above this many *pixel* sigmas (SExtractor's and
 #: sep's defaults, ``DETECT_THRESH = 1.5`` with ``default.conv``: the
@@ -228,7 +230,7 @@ def detect(image, noise, mask=None, exptime_s=1.0, zeropoint_mag=np.nan, thresh=
 def _extract(data, weight, mask, kernel_sigma_px, thresh, minarea, deblend_cont):
     snr = np.ascontiguousarray(snr_map(data, weight, detection_kernel(kernel_sigma_px)))
     return sep.extract(snr, float(thresh), err=1.0, mask=mask, minarea=minarea, filter_kernel=None,
-                       deblend_nthresh=32, deblend_cont=deblend_cont, clean=True, segmentation_map=True)
+                       deblend_nthresh=DEBLEND_NTHRESH, deblend_cont=deblend_cont, clean=True, segmentation_map=True)
 
 
 def _add_outside(objects, segmap, extra, extra_segmap):

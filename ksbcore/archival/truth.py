@@ -202,13 +202,16 @@ def selection_losses(simulation, prepared, dprime_min=1.0, mag_max=25.0, margin_
     dict
         ``n`` (scored galaxies), ``first`` (cause -> galaxies), ``alone``
         (cause -> galaxies lost to that cause only: what removing it alone
-        would gain).
+        would gain), ``galaxies`` (a Table, one row per scored galaxy:
+        ``field, chip, x, y, mag, dprime_true, cause, det_id``, the id of
+        the detection matched to it or -1).
     """
     truth = read_catalogue(f"{simulation}/truth/objects.ecsv", required=("x", "y", "chip", "target", "kind"))
     ds = load_dataset(prepared)
     first = {name: 0 for name, _ in LOSS_CAUSES}
     alone = {name: 0 for name, _ in LOSS_CAUSES}
     n = 0
+    rows = []
     for spec in ds.fields:
         if spec.kind != "galaxies":
             continue
@@ -229,25 +232,33 @@ def selection_losses(simulation, prepared, dprime_min=1.0, mag_max=25.0, margin_
             kept = (kind == "galaxy") & ((flags & _GALAXY_REJECT) == 0)
             idx = match_to_truth(dc["x"], dc["y"], tc)
             dx, dy = np.asarray(dc["x"], float), np.asarray(dc["y"], float)
+            ids = np.asarray(dc["id"]) if "id" in dc.colnames else np.arange(len(dc))
             for i in np.flatnonzero(scored):
                 n += 1
                 owned = np.flatnonzero(idx == i)
+                cause, det_id = None, -1
                 if owned.size and kept[owned].any():
-                    first["kept"] += 1
-                    continue
-                if owned.size:
+                    cause, det_id = "kept", ids[owned[kept[owned]][0]]
+                elif owned.size:
                     k = owned[np.argmax(np.asarray(dc["flux"], float)[owned])] if "flux" in dc.colnames else owned[0]
+                    det_id = ids[k]
                     causes = [name for name, bit in LOSS_CAUSES[1:9]
                               if (name == "classified a star" and kind[k] == "star")
                               or (name == "classified an artefact" and kind[k] == "artefact")
                               or (bit is not None and flags[k] & bit)]
                     if causes:
-                        first[causes[0]] += 1
+                        cause = causes[0]
                         if len(causes) == 1:
-                            alone[causes[0]] += 1
-                    continue
-                first[_undetected_cause(x[i], y[i], dx, dy, dc, idx)] += 1
-    return {"n": n, "first": first, "alone": alone}
+                            alone[cause] += 1
+                else:
+                    cause = _undetected_cause(x[i], y[i], dx, dy, dc, idx)
+                if cause is not None:
+                    first[cause] += 1
+                rows.append((spec.name, int(chip), x[i], y[i], float(tc["mag"][i]), float(tc["dprime_true"][i]),
+                             cause or "kept by no reason (unflagged, not a galaxy)", int(det_id)))
+    galaxies = Table(rows=rows or None, names=("field", "chip", "x", "y", "mag", "dprime_true", "cause", "det_id"),
+                     dtype=("<U32", int, float, float, float, float, "<U64", np.int64))
+    return {"n": n, "first": first, "alone": alone, "galaxies": galaxies}
 
 
 def _undetected_cause(x, y, dx, dy, dc, idx):
