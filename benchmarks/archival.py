@@ -39,7 +39,8 @@ sys.path.insert(0, str(ROOT))
 
 from ksbcore.archival import PrepareOptions, prepare  # noqa: E402
 from ksbcore.archival.detect import detect, sky_and_noise  # noqa: E402
-from ksbcore.archival.truth import loss_table_lines, match_to_truth, selection_losses, selection_scores  # noqa: E402
+from ksbcore.archival.truth import (SATURATED_CLEAR_PX, loss_table_lines, match_to_truth,  # noqa: E402
+                                   selection_losses, selection_scores)
 from ksbcore.io import load_dataset  # noqa: E402
 from ksbcore.pipeline import Params, run_to_directory  # noqa: E402
 from ksbcore.simulate.archival import make_archival_exposures  # noqa: E402
@@ -171,6 +172,9 @@ def _print_scores(scores, one_image):
               f"{scores['n_curated_scored']}")
         print(f"  of those whose RRG stamp (5 omega, the curated catalogue's omega) and edge strip fit on the chip: "
               f"{scores['completeness_measurable']:.3f} of {scores['n_measurable']}")
+    print(f"  of those farther than {SATURATED_CLEAR_PX:.0f} px from every saturated star: "
+          f"{scores['completeness_clear']:.3f} of {scores['n_clear']} (a diagnostic: the simulated pointings have "
+          "~6 saturated stars per chip, I < 19)")
     print(f"  of them detected at all (any class and flags): {scores['detected_unmasked']:.3f}"
           + ("" if one_image is None else f"; by the same detection on the shipped one-exposure 2800 s images "
              f"(no cosmic rays): {one_image:.3f}"))

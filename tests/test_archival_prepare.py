@@ -144,11 +144,12 @@ def test_star_and_galaxy_selection_against_the_truth(archive, prepared, results)
     assert scores["n_psf_stars"] > 150 and scores["psf_star_purity"] >= 0.95
     # true galaxies with d' > 1 px and I < 25 away from the edges and the vignetted strip, detected and
     # kept: the issue's goal is 90%, not met; benchmarks/archival.py measures it on the six full-size
-    # pointings (0.869 of 1281, with its table of losses: faint galaxies below the pair's detection limit
-    # and close pairs, big galaxies whose 5 omega stamp crosses the chip edge, saturated stars' masks,
-    # cosmic rays in both exposures at the core).  Here 101 of 119 (0.849; binomial sigma 0.033): the
-    # bound is 3 sigma below
-    assert scores["n_galaxies_scored"] > 80 and scores["completeness_unmasked"] >= 0.75
+    # pointings (0.881 of 1281, with its table of losses: faint galaxies below the pair's detection limit
+    # and close pairs, big galaxies whose 5 omega stamp crosses the chip edge, saturated stars' masks and
+    # segments; 0.904 of the 1176 farther than 50 px from any saturated star).  Here 106 of 119 (0.891;
+    # binomial sigma 0.029; 101 before coincident cosmic rays were filled): the bound is 3 sigma below
+    assert scores["n_galaxies_scored"] > 80 and scores["completeness_unmasked"] >= 0.80
+    assert 0 < scores["n_clear"] <= scores["n_galaxies_scored"]
     assert scores["galaxy_purity"] >= 0.85
 
 

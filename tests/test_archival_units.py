@@ -12,8 +12,8 @@ from ksbcore import flags as F
 from ksbcore.archival.classify import MIN_STAR_R50, classify, stellar_locus
 from ksbcore.archival.crreject import combine_exposures
 from ksbcore.archival.detect import DETECT_THRESH, detect, detection_kernel
-from ksbcore.archival.masks import chip_mask, object_flags
-from ksbcore.archival.prepare import MAX_FILLED_CORE_PIXELS, _fill_bad, _filled_core_flags, sharp_defects
+from ksbcore.archival.masks import MAX_FILLED_CORE_PIXELS, chip_mask, filled_core_flags, object_flags
+from ksbcore.archival.prepare import _fill_bad, sharp_defects
 from ksbcore.archival.truth import MATCH_RADIUS_PX, match_to_truth
 from ksbcore.errors import DataError
 from ksbcore.moments import measure_moments
@@ -268,7 +268,7 @@ def test_filled_core_pixels_flag_a_star_at_one_and_a_galaxy_past_the_limit():
     n = MAX_FILLED_CORE_PIXELS
     detections = Table({"bad_core": [0, 1, 0, n, 1, 0], "coincident_core": [1, 0, n, 1, n, 0]})
     kind = np.array(["star", "star", "galaxy", "galaxy", "galaxy", "star"])
-    flags = _filled_core_flags(detections, kind)
+    flags = filled_core_flags(detections, kind)
     assert n == 2
     assert flags.tolist() == [F.COSMIC_RAY, F.DQ_BAD_PIXEL, 0, F.DQ_BAD_PIXEL | F.COSMIC_RAY,
                               F.DQ_BAD_PIXEL | F.COSMIC_RAY, 0]

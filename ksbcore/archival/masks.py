@@ -1,5 +1,7 @@
 """Pixel masks of a combined WFPC2 chip and the objects they touch.
 
+(Also the filled pixels of an object's core, :func:`filled_core_flags`.)
+
 A chip's mask is an integer image whose bits are the :mod:`ksbcore.flags`
 reasons themselves, so that an object's flags are the OR of the mask over
 its measurement stamp:
@@ -26,7 +28,8 @@ from scipy.ndimage import label
 from .. import flags as F
 from ..wfpc2 import VIGNETTED_EDGE_PX
 
-__all__ = ["chip_mask", "object_flags", "MASK_BITS", "masked_fraction"]
+__all__ = ["chip_mask", "object_flags", "MASK_BITS", "masked_fraction", "core_pixels", "filled_core_flags",
+           "MAX_FILLED_CORE_PIXELS"]
 
 MASK_BITS = (F.DQ_BAD_PIXEL, F.SATURATED, F.NEAR_SATURATED_STAR, F.BLEED_COLUMN, F.DIFFRACTION_SPIKE,
              F.CHIP_EDGE, F.VIGNETTED)
@@ -156,3 +159,37 @@ def object_flags(mask, x, y, half, bits=MASK_BITS):
 def masked_fraction(mask, bits=REJECT_BITS):
     """Fraction of the chip's pixels with any of ``bits`` set."""
     return float(np.mean((np.asarray(mask) & bits) != 0)) if np.size(mask) else 0.0
+
+
+def core_pixels(pixels, x, y):
+    """How many of the 3 x 3 core pixels of each object are set in ``pixels`` (0-9)."""
+    flagged = np.asarray(pixels, bool).astype(np.int64)
+    ny, nx = flagged.shape
+    ix = np.clip(np.rint(np.nan_to_num(x)).astype(int), 0, nx - 1)
+    iy = np.clip(np.rint(np.nan_to_num(y)).astype(int), 0, ny - 1)
+    padded = np.pad(flagged, 1)
+    return sum(padded[iy + 1 + dy, ix + 1 + dx] for dy in (-1, 0, 1) for dx in (-1, 0, 1))
+
+
+#: Filled pixels (no clean sample: DQ-bad in every exposure, or coincident
+#: cosmic rays) that a galaxy's 3 x 3 core may hold and still be measured.
+#: A pixel filled with the mean of its neighbours changes the omega = 2 px
+#: ellipticity of a Gaussian of sigma 1.2 px (d' ~ 1 px, the smallest of the
+#: lensing sample) by at most 0.016, of sigma 1.6 px by 0.006
+#: (tests/test_archival_units.py), in a direction set by where the pixel
+#: falls, not by the shear: noise of ~0.05 of the shape noise (0.3) per
+#: galaxy, adding 0.3% to its variance, and no bias.  More than two, the
+#: centroid itself is in doubt.  A star (sigma ~0.9 px: up to 0.03 a pixel,
+#: and the PSF model wants 1e-3) may hold none.
+MAX_FILLED_CORE_PIXELS = 2
+
+
+def filled_core_flags(detections, kind):
+    """``DQ_BAD_PIXEL`` / ``COSMIC_RAY`` for objects whose core holds filled
+    pixels of that cause: any for a star, more than
+    :data:`MAX_FILLED_CORE_PIXELS` in all for anything else."""
+    if "bad_core" not in detections.colnames:
+        return np.zeros(len(detections), np.int64)
+    bad, coincident = np.asarray(detections["bad_core"]), np.asarray(detections["coincident_core"])
+    spoilt = np.where(np.asarray(kind) == "star", bad + coincident > 0, bad + coincident > MAX_FILLED_CORE_PIXELS)
+    return np.where(spoilt & (bad > 0), F.DQ_BAD_PIXEL, 0) | np.where(spoilt & (coincident > 0), F.COSMIC_RAY, 0)

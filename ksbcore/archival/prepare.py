@@ -36,7 +36,7 @@ from .crreject import combine_exposures
 from .detect import (DETECT_KERNEL_SIGMA_PX, DETECT_MINAREA, DETECT_THRESH, DETECT_WIDE_KERNEL_SIGMA_PX,
                      DETECT_WIDE_THRESH, detect, sky_and_noise)
 from .headers import DQ_BAD, DQ_SATURATED, file_type, read_exposure
-from .masks import MASK_BITS, chip_mask, masked_fraction, object_flags
+from .masks import MASK_BITS, chip_mask, core_pixels, filled_core_flags, masked_fraction, object_flags
 
 __all__ = ["PrepareOptions", "prepare", "find_dq_file", "group_exposures", "sharp_defects", "REJECT_BITS",
            "SCIENCE_MIN_PX"]
@@ -252,10 +252,10 @@ def _process_chip(members, chip, options):
     centre = object_flags(mask, x, y, 0.0, bits=(F.VIGNETTED,))
     flags = near | edge | centre
     # filled pixels of the 3 x 3 core: bad ones and those of coincident cosmic rays; whether they spoil
-    # the object depends on its class (_classify_field, MAX_FILLED_CORE_PIXELS)
-    detections["bad_core"] = _core_pixels(result.no_data, x, y)
-    detections["coincident_core"] = _core_pixels(result.coincident & ~result.no_data, x, y)
-    detections["cr_core"] = _core_pixels(result.n_used < result.cosmic_rays.shape[0], x, y)
+    # the object depends on its class (.masks.filled_core_flags)
+    detections["bad_core"] = core_pixels(result.no_data, x, y)
+    detections["coincident_core"] = core_pixels(result.coincident & ~result.no_data, x, y)
+    detections["cr_core"] = core_pixels(result.n_used < result.cosmic_rays.shape[0], x, y)
     if np.isfinite(first.zeropoint_mag):
         with np.errstate(invalid="ignore"):
             flags |= np.where(~(np.asarray(detections["mag"], float) < options.mag_limit), F.FAINT, 0)
@@ -296,7 +296,7 @@ def _fill_bad(image, bad, passes=4):
     """Bad pixels replaced by the mean of their good 8-neighbours (IRAF
     ``fixpix``-like), repeated so short runs fill from their edges; any left
     (large holes) are 0, the sky.  Objects with filled pixels in their 3 x 3
-    core are flagged (:func:`_filled_core_flags`)."""
+    core are flagged (:func:`.masks.filled_core_flags`)."""
     image = np.where(bad, 0.0, image)
     todo = np.asarray(bad, bool).copy()
     ny, nx = image.shape
@@ -311,28 +311,6 @@ def _fill_bad(image, bad, passes=4):
         image[fill] = total[fill] / count[fill]
         todo &= ~fill
     return image
-
-
-def _core_pixels(pixels, x, y):
-    """How many of the 3 x 3 core pixels of each object are set in ``pixels`` (0-9)."""
-    flagged = np.asarray(pixels, bool).astype(np.int64)
-    ny, nx = flagged.shape
-    ix = np.clip(np.rint(np.nan_to_num(x)).astype(int), 0, nx - 1)
-    iy = np.clip(np.rint(np.nan_to_num(y)).astype(int), 0, ny - 1)
-    padded = np.pad(flagged, 1)
-    return sum(padded[iy + 1 + dy, ix + 1 + dx] for dy in (-1, 0, 1) for dx in (-1, 0, 1))
-
-
-#: Filled pixels (no clean sample: DQ-bad in every exposure, or coincident
-#: cosmic rays) that a galaxy's 3 x 3 core may hold and still be measured.
-#: A pixel filled with the mean of its neighbours changes the omega = 2 px
-#: ellipticity of a Gaussian of sigma 1.2 px (d' ~ 1 px, the smallest of the
-#: lensing sample) by at most 0.016, of sigma 1.6 px by 0.006
-#: (tests/test_archival_units.py), in a direction set by where the pixel
-#: falls, not by the shear: noise of ~0.05 of the shape noise (0.3) per
-#: galaxy, adding 0.3% to its variance, and no bias.  More than two, the centroid itself is in doubt.  A star
-#: (sigma ~0.9 px: 0.03 a pixel, and the PSF model wants 1e-3) may hold none.
-MAX_FILLED_CORE_PIXELS = 2
 
 
 #: A compact detection (r50 within this of the stellar locus, px) whose core
@@ -385,7 +363,7 @@ def _classify_field(chips):
         kind, flags, _ = classify(c.detections["r50"], c.detections["snr"], c.detections["saturated"], locus,
                                   sharp=c.detections["sharp"] if "sharp" in c.detections.colnames else None)
         c.detections["kind"] = kind
-        flags = flags | _filled_core_flags(c.detections, kind)
+        flags = flags | filled_core_flags(c.detections, kind)
         if locus.n > 0 and "cr_core" in c.detections.colnames:
             with np.errstate(invalid="ignore"):
                 residual = (np.asarray(c.detections["cr_core"]) >= CR_RESIDUAL_CORE_PIXELS) \
@@ -393,17 +371,6 @@ def _classify_field(chips):
             flags = flags | np.where(residual, F.COSMIC_RAY, 0)
         c.detections["flags"] = np.asarray(c.detections["flags"], np.int64) | flags
     return locus
-
-
-def _filled_core_flags(detections, kind):
-    """``DQ_BAD_PIXEL`` / ``COSMIC_RAY`` for objects whose core holds filled
-    pixels of that cause: any for a star, more than
-    :data:`MAX_FILLED_CORE_PIXELS` in all for anything else."""
-    if "bad_core" not in detections.colnames:
-        return np.zeros(len(detections), np.int64)
-    bad, coincident = np.asarray(detections["bad_core"]), np.asarray(detections["coincident_core"])
-    spoilt = np.where(np.asarray(kind) == "star", bad + coincident > 0, bad + coincident > MAX_FILLED_CORE_PIXELS)
-    return np.where(spoilt & (bad > 0), F.DQ_BAD_PIXEL, 0) | np.where(spoilt & (coincident > 0), F.COSMIC_RAY, 0)
 
 
 def _field_kind(name, chips, options):

@@ -18,7 +18,7 @@ from ..wfpc2 import VIGNETTED_EDGE_PX
 from .prepare import REJECT_BITS
 
 __all__ = ["match_to_truth", "selection_scores", "selection_losses", "loss_table_lines", "LOSS_CAUSES",
-           "MATCH_RADIUS_PX"]
+           "MATCH_RADIUS_PX", "SATURATED_CLEAR_PX"]
 
 #: Largest detection-input distance of a match, px: that of
 #: :func:`ksbcore.simulate.fields.match_detections`, which made the sample
@@ -45,8 +45,13 @@ def match_to_truth(x, y, truth, radius=MATCH_RADIUS_PX):
     return np.where(near.any(axis=1), np.argmin(mag, axis=1), -1)
 
 
+#: Distance from a saturated star beyond which its masks (halo, bleed
+#: columns, spikes) rarely reach a galaxy's stamp, px: ``completeness_clear``.
+SATURATED_CLEAR_PX = 50.0
+
+
 def selection_scores(simulation, prepared, stars_table=None, dprime_min=1.0, mag_max=25.0, margin_px=20,
-                     curated=None):
+                     curated=None, saturated_clear_px=SATURATED_CLEAR_PX):
     """Completeness and purity of the star and galaxy selection.
 
     Parameters
@@ -77,6 +82,11 @@ def selection_scores(simulation, prepared, stars_table=None, dprime_min=1.0, mag
         the ``CHIP_EDGE`` strip fit on the chip: ``ksbcore run`` cannot
         measure the others from any catalogue.
 
+    saturated_clear_px : float
+        ``completeness_clear`` is that of the scored, unmasked galaxies
+        farther than this from every saturated input star (a diagnostic: how
+        much of the loss the simulated field's saturated stars make).
+
     Returns
     -------
     dict
@@ -84,7 +94,8 @@ def selection_scores(simulation, prepared, stars_table=None, dprime_min=1.0, mag
         ``n_psf_stars``; ``completeness_unmasked``, ``completeness_all``,
         ``n_galaxies_scored``; ``detected_unmasked`` (of the scored unmasked
         galaxies, those any detection matches, kept or not: the detection's
-        share of the losses); ``galaxy_purity`` (kept galaxies that are true
+        share of the losses); ``completeness_clear``, ``n_clear`` (see
+        ``saturated_clear_px``); ``galaxy_purity`` (kept galaxies that are true
         galaxies), ``n_galaxies_kept``.
     """
     truth = read_catalogue(f"{simulation}/truth/objects.ecsv", required=("x", "y", "chip", "target", "kind"))
@@ -130,6 +141,13 @@ def selection_scores(simulation, prepared, stars_table=None, dprime_min=1.0, mag
                 ny, nx = images[chip].data.shape
             inner = (x >= max(VIGNETTED_EDGE_PX, margin_px)) & (y >= max(VIGNETTED_EDGE_PX, margin_px)) \
                 & (x < nx - margin_px) & (y < ny - margin_px)
+            clear = np.ones(x.size, bool)
+            if "saturated" in tc.colnames:
+                sat = np.asarray(tc["saturated"], bool) & (kind_true == "star")
+                for sx, sy in zip(x[sat], y[sat]):
+                    clear &= np.hypot(x - sx, y - sy) > saturated_clear_px
+            out["clear"] = out.get("clear", 0) + int((scored & inner & clear).sum())
+            out["clear_found"] = out.get("clear_found", 0) + int((scored & inner & clear & found).sum())
             out["scored"] += int(scored.sum())
             out["found"] += int((scored & found).sum())
             out["scored_unmasked"] += int((scored & inner).sum())
@@ -163,7 +181,8 @@ def selection_scores(simulation, prepared, stars_table=None, dprime_min=1.0, mag
             "completeness_vs_curated": ratio(out.get("curated_found", 0), out.get("curated", 0)),
             "n_curated_scored": out.get("curated", 0),
             "completeness_measurable": ratio(out.get("measurable_found", 0), out.get("measurable", 0)),
-            "n_measurable": out.get("measurable", 0)}
+            "n_measurable": out.get("measurable", 0),
+            "completeness_clear": ratio(out.get("clear_found", 0), out.get("clear", 0)), "n_clear": out.get("clear", 0)}
 
 
 #: Why a scored galaxy is not in the galaxy catalogue, in the order a
