@@ -24,6 +24,24 @@ NGC 6572, from the same seeds), with what a real archive adds:
   :mod:`ksbcore.archival.headers`), with a tangent-plane WCS per chip; the
   primary header says ``SIMULATE = T``.
 
+Where the scenes are not the real Groth strip (each makes the galaxy
+completeness of ``ksbcore prepare`` pessimistic, none optimistic):
+
+- the strip's F814W total is 2800 s in two exposures (the sample data's);
+  the real strip had 4400 s in F814W (2800 s in F606W; Groth et al., AAS
+  185th meeting, abstract 53.09, BAAS 26 no. 4), S/N 1.25 times higher at
+  the sky limit;
+- the field stars are dense to exercise the masks: ~6 saturated (I < 19)
+  and ~16 more per chip, where HST star counts at high latitude (Gould,
+  Bahcall & Maoz 1993, ApJS 88, 53: 273 stars in 166 WFPC fields to
+  V = 21.4) give well under one per chip to I ~ 20; their masks and
+  segments take ~3% of the scored galaxies
+  (``selection_scores(...)["completeness_clear"]``);
+- a star's image is cut at the PSF grid's 33 px, so the halo and spikes of
+  a saturated star end 16 px out, where the optical model's spike is still
+  above the sky noise at ~100 px for I = 14 (the masks of
+  :mod:`ksbcore.archival.masks` are not shortened to fit these).
+
 Written layout::
 
     raw/UKSBffeeT_c0m.fits, raw/UKSBffeeT_c1m.fits   ff field, ee exposure
