@@ -8,10 +8,23 @@ stamp size) and kept while its centroid converges; all objects of a chunk
 Newton steps together, so the Python work per centroid pass is a few calls
 per stamp size, not per object or per small chunk.  The weight is separable,
 so the 25 sums of a stamp are two small matrix products (:func:`_sums`).
+
+Bitwise the same whatever the BLAS thread count: a threaded BLAS splits a
+large product (OpenBLAS: a stamp side above about 300 pixels, omega above
+about 30 px) between its threads, which changes the order of the additions
+and so the last bit of a sum; a dask worker runs BLAS on one thread, an
+interactive process on as many as cores.  :func:`measure_all` therefore runs
+the products on one BLAS thread (:func:`single_blas_thread`), whatever the
+process's setting; products that small gain nothing from more threads.
 """
+
+import contextlib
+import functools
+import threading
 
 import numpy as np
 from numpy.lib.stride_tricks import sliding_window_view
+from threadpoolctl import ThreadpoolController
 
 from . import flags as F
 
@@ -30,6 +43,44 @@ _ALIAS_FREE_OMEGA = 1.5
 
 PIXEL_FLAGS = F.EDGE | F.MASKED | F.NONFINITE
 ORDER = 4  # moments up to 4th order: p, q = 0..4
+
+
+# --------------------------------------------------------------------------
+# One BLAS thread
+# --------------------------------------------------------------------------
+
+_blas_lock = threading.Lock()
+_blas_users = 0
+_blas_limiter = None
+
+
+@functools.cache
+def _blas_controller():
+    """The loaded BLAS libraries (looked up once: a scan of the process's libraries)."""
+    return ThreadpoolController()
+
+
+@contextlib.contextmanager
+def single_blas_thread():
+    """BLAS on one thread inside the block (and the process's setting back after).
+
+    The BLAS thread count is a process-wide setting, so concurrent blocks
+    (threads of one process) share one limit: the first in sets it, the last
+    out restores it.
+    """
+    global _blas_users, _blas_limiter
+    with _blas_lock:
+        if _blas_users == 0:
+            _blas_limiter = _blas_controller().limit(limits=1, user_api="blas")
+        _blas_users += 1
+    try:
+        yield
+    finally:
+        with _blas_lock:
+            _blas_users -= 1
+            if _blas_users == 0:
+                _blas_limiter.restore_original_limits()
+                _blas_limiter = None
 
 
 # --------------------------------------------------------------------------
@@ -262,8 +313,14 @@ def measure_all(image, mask, variance, x, y, omega, h, *, margin, max_iter, tol,
     x0, y0, M, V, flags, n_iter
         Centroids, the sums ``M[n, q, p] = sum dy^q dx^p w I`` (n, 5, 5) about
         them (unnormalised weight), the variance sums ``V`` or None, flags and
-        Newton steps made.
+        Newton steps made; the same bits whatever the BLAS thread count.
     """
+    with single_blas_thread():
+        return _measure_all(image, mask, variance, x, y, omega, h, margin=margin, max_iter=max_iter, tol=tol,
+                            recenter=recenter, chunk_pixels=chunk_pixels)
+
+
+def _measure_all(image, mask, variance, x, y, omega, h, *, margin, max_iter, tol, recenter, chunk_pixels):
     n = x.size
     x0, y0 = np.full(n, np.nan), np.full(n, np.nan)
     M = np.full((n, ORDER + 1, ORDER + 1), np.nan)
