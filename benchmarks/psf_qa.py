@@ -9,7 +9,8 @@ mean normalised residual image per chip and the median chi^2 of the stars
 (ksbcore.psfqa.chip_residuals); and the m, c table of the paper, improved and
 exact methods on one galaxy selection (ksbcore.method_bias).  Ellipticities
 are ksbcore's distortions (about twice the shear-like ones: every rho is about
-4 times the shear-convention value; ksbcore.rho).  The pixel model's fit and
+4 times the shear-convention value; ksbcore.rho); first the CPU seconds of the
+dashboard's on-request views (the pixel model's QA, the m, c table).  The pixel model's fit and
 the exact method's run take minutes on a loaded machine (they are cached
 within one run of this script).
 """
@@ -33,6 +34,14 @@ def main(argv=None):
     args = parser.parse_args(argv)
     pipe, params = Pipeline(args.data), Params()
     start = time.perf_counter()
+    pipe.fitted_psf(params)
+    # the dashboard's PSF QA: the moment model's at once, the pixel model's behind a button (its cost)
+    for which in MODELS:
+        cpu = time.process_time()
+        model_rho(pipe, params, errors=args.errors, models=(which,))
+        chip_residuals(pipe, params, which)
+        print(f"{which} model's QA (rho, residual images{', its fit' if which == 'pixel' else ''}): "
+              f"{time.process_time() - cpu:.1f} s CPU")
     rho = model_rho(pipe, params, errors=args.errors)
     print(f"rho statistics ({args.errors} errors; {rho.meta['n_stars']} stars; "
           f"{time.perf_counter() - start:.0f} s with the PSF fits)")
@@ -51,9 +60,10 @@ def main(argv=None):
             print(f"  {which:6s} chip {row['chip']}: {row['n']:4d} stars, rms {row['rms']:.2e} per px, "
                   f"peak |r| {np.nanmax(np.abs(row['residual'])):.2e}, median chi2 {row['median_chi2']:.2f}")
     if not args.no_bias:
-        start = time.perf_counter()
+        start, cpu = time.perf_counter(), time.process_time()
         bias = method_bias(pipe, params)
-        print(f"m and c per method ({bias.meta['selection']}; {time.perf_counter() - start:.0f} s)")
+        print(f"m and c per method ({bias.meta['selection']}; {time.perf_counter() - start:.0f} s, "
+              f"{time.process_time() - cpu:.1f} s CPU with the pixel model already fitted)")
         for row in bias:
             print(f"  {row['method']:8s} m = {row['m']:+.4f} +- {row['m_err']:.4f}  c1 = {row['c1']:+.5f} +- "
                   f"{row['c1_err']:.5f}  c2 = {row['c2']:+.5f} +- {row['c2_err']:.5f}  chi2/dof = "

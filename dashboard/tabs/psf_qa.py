@@ -64,7 +64,7 @@ def _selected(context, table, index):
     context.inspect(field, [int(table["row"][k]) for k in picked if str(table["field"][k]) == field])
 
 
-#: What the pixel-model button costs (measured on the shipped sample data: ``python benchmarks/psfqa_cost.py``).
+#: What the pixel-model button costs (measured on the shipped sample data: ``python benchmarks/psf_qa.py``).
 PIXEL_COST = ("fits the pixel PSF model (an oversampled effective PSF varying across each chip) to every PSF "
               "star: about 15 s of server CPU on the sample data the first time for these PSF settings (more on "
               "a busy server), then instant for every session")

@@ -28,7 +28,7 @@ def caption(shear):
     return markdown(f"Shear from {sample}; 1σ errors. {truth}")
 
 
-#: What the m, c button costs (measured on the shipped sample data: ``python benchmarks/psfqa_cost.py``).
+#: What the m, c button costs (measured on the shipped sample data: ``python benchmarks/psf_qa.py``).
 BIAS_COST = ("runs the paper, improved and exact chains on every galaxy; the exact one fits the pixel PSF model "
              "and deconvolves each galaxy through it: about 20 s of server CPU on the sample data the first "
              "time for these settings (15 s of it the pixel model, shared with the PSF QA tab), then instant "
