@@ -22,7 +22,7 @@ MODEL_COLORS = {"moment": PALETTE[0], "pixel": PALETTE[1]}
 #: Stamps drawn side by side at most.
 MAX_STAMPS = 6
 _SIDE = 2 * STAMP_HALF + 1
-_STAMP_PX = 84  # screen px per stamp
+_STAMP_PX = 68  # screen px per stamp: six side by side fit a 1024 px window beside the sidebar
 
 
 def rho_panel(table, rho, *, name):
@@ -41,7 +41,7 @@ def rho_panel(table, rho, *, name):
     hv.Overlay
         Per model a curve, points (hover: the model, the statistic's physical
         name with its value and error, the bin, the star pairs) and error bars;
-        a zero line.
+        a zero line; the title is the statistic's formula (its name is in the hover).
     """
     rdim = hv.Dimension("r", label="separation", unit="px")
     vdim = hv.Dimension("xip", label=f"rho{rho} (xi+)")
@@ -69,7 +69,7 @@ def rho_panel(table, rho, *, name):
                 hover_tooltips=[("PSF model", MODEL_LABELS[which]), (RHO_NAMES[rho], "@xip{0.00e0} ± @err{0.0e0}"),
                                 ("separation", "@r_min{0.0} - @r_max{0.0} px"), ("star pairs", "@npairs{0}")])]
     return hv.Overlay(layers).opts(hv.opts.Overlay(
-        title=RHO_NAMES[rho], width=430, height=300, logx=True, legend_position="top_right", show_grid=True,
+        title=RHO_NAMES[rho].split(":")[0], width=430, height=300, logx=True, legend_position="top_right", show_grid=True,
         hooks=[named(name)], fontsize={"title": 9}))
 
 

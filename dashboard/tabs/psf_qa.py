@@ -152,8 +152,9 @@ def qa_views(context):
     def chip_strip(which):
         def draw(value, chips):
             table = None if value is None else value["chips"]
-            return qa_plots.chip_residual_strip(table, chips, title=f"Mean (star - model) / flux per chip, "
-                                                f"{qa_plots.MODEL_LABELS[which]}", name=f"qa_chip_{which}")
+            # a short title: it must fit the strip of a single chip
+            return qa_plots.chip_residual_strip(table, chips, title=f"Mean residual, {which} model",
+                                                name=f"qa_chip_{which}")
         return dmap(draw, value=qa[which].param.value, chips=f.param.chips)
 
     def rho(n):
