@@ -23,7 +23,10 @@ page with Playwright:
    open.
 
 4. First visit of each tab in a fresh session (click to its first figure with
-   data and the document idle); the slowest counts.
+   data and the document idle); the slowest counts.  The server makes every
+   tab's data for the default settings in the background after its first page
+   (:mod:`dashboard.warmup`); every figure after the cold start is taken once
+   that is done (its log line, whose time is printed).
 5. Many users at once: ``--concurrent`` pages (default 8) opened together,
    each timed from its request to its first complete render; then 200
    control changes spread over them, the server's resident memory with those
@@ -38,7 +41,9 @@ second round (< 5 % more).
 """
 
 import argparse
+import re
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -239,7 +244,8 @@ def main(argv=None):
     with sync_playwright() as pw:
         browser = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
         start = time.perf_counter()
-        with serve(args.data, log=args.log, timeout=180) as (url, process):
+        log = Path(args.log) if args.log else Path(tempfile.mkdtemp(prefix="ksbcore-latency-")) / "panel.log"
+        with serve(args.data, log=log, timeout=180) as (url, process):
             page, errors = open_page(browser, url)
             cold = time.perf_counter() - start
             rss_one = rss_mb(process.pid)
@@ -248,6 +254,9 @@ def main(argv=None):
             warm = time.perf_counter() - t
             second.close()
             print(f"data: {args.data or 'shipped sample data'}")
+            # the server makes every tab's data for the defaults in the background (dashboard.warmup)
+            # after the first page: the figures below are of a server that has done so
+            print(f"warm-up (every tab's default data, in the background): {wait_for_warm_up(log):6.1f} s")
             if args.only_new:
                 page.close()
                 return new_goals(browser, url, process, args)
@@ -314,6 +323,18 @@ def main(argv=None):
 
 def _verdict(ok):
     return "ok" if ok else "ABOVE GOAL"
+
+
+def wait_for_warm_up(log, timeout=600.0):
+    """Seconds the server's warm-up took (its log line), once it is done (the file polled)."""
+    pattern = re.compile(r"warm-up of .* done in ([0-9.]+) s")
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        found = pattern.search(Path(log).read_text(errors="replace"))
+        if found:
+            return float(found.group(1))
+        time.sleep(0.2)
+    raise TimeoutError(f"the server's warm-up did not finish within {timeout:.0f} s (see {log})")
 
 
 def new_goals(browser, url, process, args):

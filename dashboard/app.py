@@ -259,4 +259,6 @@ def build_page(argv=None, location=None):
 
 if pn.state.served:
     serverlog.install()
+    # the server's own news (the warm-up's timing) in its log, whatever the root logger's level
+    logging.getLogger("dashboard").setLevel(logging.INFO)
     build_page(sys.argv, location=pn.state.location).servable(title=TITLE)

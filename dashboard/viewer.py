@@ -33,7 +33,7 @@ import param
 
 from ksbcore.errors import KsbcoreError
 
-from . import controls, data, export, presentation, tabs, views
+from . import controls, data, export, presentation, tabs, views, warmup
 from .feed import Feed, same as _same
 from .state import EXPENSIVE, PIPELINE_PARAMETERS, VIEWS, DashboardState
 from .text import literal
@@ -87,8 +87,6 @@ class Dashboard(pn.viewable.Viewer):
             self.url_notes += notes + self.state.apply(values, sync)
         #: per-result memo of the tabs' view data (:meth:`dashboard.tabs.Context.memo`)
         self.memo = {}
-        #: latest-key caches of view data that do not depend on the result (:meth:`~dashboard.tabs.Context.latest`)
-        self.kept = {}
         self._contexts = {}
         #: (changed parameter names, seconds) of each recomputation, newest last
         self.timings = []
@@ -301,9 +299,12 @@ class Dashboard(pn.viewable.Viewer):
     def __panel__(self):
         if not self._layout.objects:
             self._layout.objects = self._build()
+            doc = pn.state.curdoc
+            served = doc is not None and doc.session_context is not None
             if self.state.presentation:  # asked for by the link: once the page's figures exist
                 self._layout.css_classes = [presentation.CSS_CLASS]
-                doc = pn.state.curdoc
-                if doc is not None and doc.session_context is not None:
+                if served:
                     pn.state.onload(self._show_presentation)
+            if served:  # every tab's data for the defaults, once per data set, after this page is drawn
+                pn.state.onload(lambda: warmup.start(self.pipeline, DashboardState.for_dataset(self.dataset)))
         return self._layout

@@ -20,6 +20,7 @@ import pandas as pd
 from astropy.table import vstack
 
 from ksbcore import diagnostics, instrument, psf_quality
+from ksbcore.cache import LRUCache
 from ksbcore import flags as fl
 from ksbcore.products import stage_subsamples
 from ksbcore.reference import BESIDE_PAPER_COLUMNS, stats_beside_paper
@@ -243,33 +244,24 @@ def stats_latex(stats):
 
 # --- PSF QA -----------------------------------------------------------------------
 
-_RESIDUALS = {}
+#: PSF models and PSF settings whose QA tables are kept per process (the least recently used go).
+_QA_KEPT = 16
+# thread-safe: the background warm-up (dashboard.warmup) and the sessions share them
+_RESIDUALS = LRUCache(_QA_KEPT)
+_ORDER_SCANS = LRUCache(_QA_KEPT)
 
 
 def cached_residuals(model):
     """:func:`ksbcore.psf_quality.residual_tables` of the last few PSF models (keyed on the model
-    object, which the pipeline caches on its parameters)."""
-    key = id(model)
-    hit = _RESIDUALS.get(key)
-    if hit is None or hit[0] is not model:
-        if len(_RESIDUALS) >= _ORDER_SCANS_KEPT:
-            _RESIDUALS.pop(next(iter(_RESIDUALS)))
-        hit = _RESIDUALS[key] = (model, psf_quality.residual_tables(model))
-    return hit[1]
-
-
-_ORDER_SCANS = {}
-_ORDER_SCANS_KEPT = 16  # PSF settings whose order scan is kept per process
+    object, which the pipeline caches on its parameters; the entry holds the model, so its
+    ``id`` is not reused while it is kept)."""
+    return _RESIDUALS.get(id(model), lambda: (model, psf_quality.residual_tables(model)))[1]
 
 
 def cached_order_scan(key, fit_model, orders):
     """:func:`ksbcore.psf_quality.order_scan`, memoised per process on a small key (the PSF
-    parameters other than the fit order), the oldest forgotten first."""
-    if key not in _ORDER_SCANS:
-        if len(_ORDER_SCANS) >= _ORDER_SCANS_KEPT:
-            _ORDER_SCANS.pop(next(iter(_ORDER_SCANS)))
-        _ORDER_SCANS[key] = psf_quality.order_scan(fit_model, orders)
-    return _ORDER_SCANS[key]
+    parameters other than the fit order), the least recently used forgotten first."""
+    return _ORDER_SCANS.get(key, lambda: psf_quality.order_scan(fit_model, orders))
 
 
 def stamps(images, table, rows, half=10):

@@ -41,6 +41,12 @@ class Tab:
     controls : tuple of str
         The :class:`dashboard.state.DashboardState` parameters (sidebar
         controls) whose change changes this tab.
+    warm : callable, optional
+        ``warm(result, state)``: compute the tab's own expensive data (beyond
+        its ``pieces``) for these settings into the process-wide caches its
+        build reads, so that a first visit finds them made
+        (:mod:`dashboard.warmup` calls it in the background with the
+        defaults).  Returns nothing.
     """
 
     name: str
@@ -48,6 +54,7 @@ class Tab:
     build: Callable
     pieces: tuple = ()
     controls: tuple = ()
+    warm: Callable | None = None
 
     def __post_init__(self):
         unknown = [p for p in self.pieces if p not in PIECES]
@@ -62,7 +69,7 @@ class Context:
 
     One per tab and dashboard session.  It gives the tab its feed (the
     values its plots are bound to), the dashboard's controls, the current
-    result, the data set, and two small caches for the data a view derives
+    result, the data set, and a per-result cache for the data a view derives
     from the result.
 
     Attributes
@@ -102,14 +109,6 @@ class Context:
         if key not in memo:
             memo[key] = make()
         return memo[key]
-
-    def latest(self, slot, key, make):
-        """``make()`` for ``key``, keeping only the latest key of ``slot`` (across
-        results: for data that does not depend on the result, e.g. the what-if galaxy)."""
-        kept = self._dashboard.kept
-        if kept.get(slot, (None,))[0] != key:
-            kept[slot] = (key, make())
-        return kept[slot][1]
 
     def busy_link(self, widget, name):
         """``widget`` (of state parameter ``name``) showing the spinner at once

@@ -21,12 +21,23 @@ def residuals(fitted_psf):
 def order_scan(context):
     """RMS residuals against fit order for the current PSF settings (kept across results:
     it depends on the PSF parameters only, not on the fit order)."""
-    params = context.result.params
+    return order_scan_of(context.result)
+
+
+def order_scan_of(result):
+    """:func:`order_scan` of a result (a :class:`dashboard.views.LazyResult`)."""
+    params = result.params
 
     def fit(order):
-        return context.pipeline.fitted_psf(dataclasses.replace(params, fit_order=int(order)))
+        return result.pipeline.fitted_psf(dataclasses.replace(params, fit_order=int(order)))
     return views.cached_order_scan(dataclasses.replace(params, fit_order=0, e_max=1.0, radial_bins=1,
                                                        small_range=(0.0, 1.0), large_min=0.0), fit, ORDER_SCAN)
+
+
+def warm(result, state):
+    """The residual tables and the order scan of these settings (:attr:`Tab.warm`)."""
+    residuals(result.fitted_psf)
+    order_scan_of(result)
 
 
 def build(context):
@@ -59,5 +70,5 @@ def build(context):
                    dmap(against_order, fitted_psf=f.param.fitted_psf), sizing_mode="stretch_width"))
 
 
-TAB = Tab(name="psf_qa", title="PSF fit QA", build=build, pieces=("fitted_psf",),
+TAB = Tab(name="psf_qa", title="PSF fit QA", build=build, pieces=("fitted_psf",), warm=warm,
           controls=("star_field", "omega_star", "fit_order", "method", "distortion", "chips", "whisker_scale"))

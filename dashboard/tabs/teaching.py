@@ -3,6 +3,7 @@ every correction stage."""
 
 import panel as pn
 
+from ksbcore.cache import LRUCache
 from ksbcore.instrument import DISTORTION_NONE
 from ksbcore.shapes import ellipticity_from_rotated
 from ksbcore.vocabulary import moment_chain
@@ -16,12 +17,19 @@ from .helpers import dmap, markdown, table
 WHAT_IF = ("wi_d", "wi_e1", "wi_e2", "wi_g", "wi_pe1", "wi_pe2", "wi_gamma1", "wi_gamma2", "wi_camera")
 
 
-def what_if(context, d, e1, e2, g, pe1, pe2, gamma1, gamma2, camera, omega_star, method):
-    """:func:`ksbcore.whatif.what_if` of the controls' galaxy (the latest one kept: the image
-    and the stage table share it); the camera distortion is the instrument's default
-    solution at its reference position (:meth:`ksbcore.instrument.Instrument.reference_position`)."""
-    instrument = context.instrument
+#: What-if galaxies kept per process (every session's, and the warm-up's defaults).
+_WHAT_IFS = LRUCache(32)
 
+
+def what_if(context, **values):
+    """:func:`what_if_of` the data set's instrument and the controls' galaxy."""
+    return what_if_of(context.instrument, **values)
+
+
+def what_if_of(instrument, d, e1, e2, g, pe1, pe2, gamma1, gamma2, camera, omega_star, method):
+    """:func:`ksbcore.whatif.what_if` of a galaxy, kept per process (the image, the stage table
+    and the shear share it); the camera distortion is the instrument's default solution at its
+    reference position (:meth:`ksbcore.instrument.Instrument.reference_position`)."""
     def make():
         chip, x, y = instrument.reference_position()
         solution = instrument.default_distortion
@@ -29,7 +37,15 @@ def what_if(context, d, e1, e2, g, pe1, pe2, gamma1, gamma2, camera, omega_star,
                if camera and solution != DISTORTION_NONE else None)
         return what_if_galaxy(d, (e1, e2), g, (pe1, pe2), (gamma1, gamma2), phi=phi, omega_star=omega_star,
                               method=moment_chain(method))
-    return context.latest("whatif", (d, e1, e2, g, pe1, pe2, gamma1, gamma2, camera, omega_star, method), make)
+    key = (instrument.name, d, e1, e2, g, pe1, pe2, gamma1, gamma2, camera, omega_star, method)
+    return _WHAT_IFS.get(key, make)
+
+
+def warm(result, state):
+    """The what-if galaxy of these settings (:attr:`Tab.warm`)."""
+    what_if_of(result.instrument, d=state.wi_d, e1=state.wi_e1, e2=state.wi_e2, g=state.wi_g, pe1=state.wi_pe1,
+               pe2=state.wi_pe2, gamma1=state.wi_gamma1, gamma2=state.wi_gamma2, camera=state.wi_camera,
+               omega_star=state.omega_star, method=state.method)
 
 
 def shear_summary(out):
@@ -98,5 +114,5 @@ def build(context):
         numbers)
 
 
-TAB = Tab(name="teaching", title="Teaching", build=build, pieces=(),
+TAB = Tab(name="teaching", title="Teaching", build=build, pieces=(), warm=warm,
           controls=("omega_star", "method", *WHAT_IF))

@@ -54,5 +54,11 @@ def build(context):
                                                  name="errors_c", ylabel="h(e) δe")), sizing_mode="stretch_width"))
 
 
-TAB = Tab(name="validity", title="Validity (fig:errors)", build=build, pieces=("fitted_psf",),
+def warm(result, state):
+    """The fig:errors table of these settings (:attr:`Tab.warm`): a GalSim simulation, seconds."""
+    validity(result.fitted_psf, state.validity_psf, state.omega_star, state.method, state.omega_min,
+             result.instrument)
+
+
+TAB = Tab(name="validity", title="Validity (fig:errors)", build=build, pieces=("fitted_psf",), warm=warm,
           controls=("star_field", "omega_star", "fit_order", "method", "distortion", "omega_min", "validity_psf"))
