@@ -1,6 +1,6 @@
 """Latency, cold start and memory of the dashboard in a real headless browser.
 
-Run: ``python benchmarks/dashboard_latency.py [--data DIR] [--repeats 10] [--sessions 4]``
+Run: ``python benchmarks/dashboard_latency.py [--data DIR] [--workers N] [--repeats 10] [--sessions 4]``
 (default: the shipped sample data).  Needs Debian's ``/usr/bin/chromium``.
 
 It serves ``panel serve dashboard/app.py`` (as the README does) and drives the
@@ -55,8 +55,8 @@ GOALS = {"cheap_p95_ms": 300.0, "expensive_p95_ms": 1500.0, "cold_start_s": 10.0
 #: A figure each tab draws first: its first visit ends when it has data (the table tab has
 #: none: its visit ends when its table shows rows).
 TAB_FIGURE = {"distortion": "wf_shear", "psf": "psf_fit", "psf_qa": "residual_fit", "profiles": "inst_e1r",
-              "galaxies": "er_e1r", "corrections": "corr_e1r", "table": None, "validity": "errors_a",
-              "shear": "shear", "teaching": "whatif_image"}
+              "galaxies": "er_e1r", "corrections": "corr_e1r", "survey": "survey_every", "table": None,
+              "validity": "errors_a", "shear": "shear", "teaching": "whatif_image", "story": "story_wf_shear"}
 #: Cheap and expensive changes a round of users makes (control, property, values to cycle through).
 ROUND_CHANGES = (("e_max", "value", [0.9, 0.8, 0.7, 1.0]), ("radial_bins", "value", [6, 7, 9, 8]),
                  ("whisker_scale", "value", [50.0, 60.0, 40.0]), ("fit_order", "value", [4, 5]))
@@ -228,6 +228,9 @@ def main(argv=None):
     parser.add_argument("--repeats", type=int, default=10, help="changes per control")
     parser.add_argument("--sessions", type=int, default=4, help="extra browser sessions for the memory figure")
     parser.add_argument("--log", default=None, help="file for the server's output")
+    parser.add_argument("--workers", type=int, default=None,
+                        help="the server's expensive recomputes on a local dask cluster of N workers "
+                             "(panel serve ... --args --workers N; e.g. 2 for a 200-pointing survey)")
     parser.add_argument("--concurrent", type=int, default=8, help="pages opened at once (issue 9 section 6)")
     parser.add_argument("--changes", type=int, default=200, help="control changes per round of concurrent pages")
     parser.add_argument("--only-new", action="store_true",
@@ -239,7 +242,8 @@ def main(argv=None):
     with sync_playwright() as pw:
         browser = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
         start = time.perf_counter()
-        with serve(args.data, log=args.log, timeout=180) as (url, process):
+        app_args = [] if args.workers is None else ["--workers", args.workers]
+        with serve(args.data, log=args.log, timeout=180, app_args=app_args) as (url, process):
             page, errors = open_page(browser, url)
             cold = time.perf_counter() - start
             rss_one = rss_mb(process.pid)
@@ -247,7 +251,8 @@ def main(argv=None):
             second, _ = open_page(browser, url)
             warm = time.perf_counter() - t
             second.close()
-            print(f"data: {args.data or 'shipped sample data'}")
+            print(f"data: {args.data or 'shipped sample data'}"
+                  + ("" if args.workers is None else f", --workers {args.workers}"))
             if args.only_new:
                 page.close()
                 return new_goals(browser, url, process, args)

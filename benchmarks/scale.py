@@ -24,13 +24,15 @@ so) and a 200-pointing survey (``--survey``, default made here by
 ``ksbcore simulate --survey --pointings 200``) -- it fits the PSF model once,
 then times the per-pointing work (read, measure, correct every pointing)
 
-* serially in this process (:func:`ksbcore.distributed.pointing_task` in a
-  loop, as the serial pipeline does),
-* on a ``LocalCluster`` of 1, 2, ... worker processes (one thread each),
+* serially in this process (:func:`ksbcore.distributed.pointing_columns`
+  in a loop, stacked as the distributed run stacks them),
+* on a ``LocalCluster`` of 1, 2, ... worker processes (one thread each,
+  :func:`ksbcore.distributed.local_cluster`, as ``ksbcore run --workers N``),
   each cluster started fresh (its start-up not timed) so that its workers'
   peak memory is that run's,
 * against a scheduler and two workers started as separate processes
-  (``dask scheduler``, ``dask worker``), as a cluster is used,
+  (``dask scheduler``, ``dask worker`` with the profiler off, as the
+  docstring of :mod:`ksbcore.distributed` starts them), as a cluster is used,
 
 and prints wall time, time per pointing, parallel efficiency (serial time /
 (workers x distributed time)) and each worker's peak resident memory
@@ -57,9 +59,9 @@ import time
 from pathlib import Path
 
 import numpy as np
-from dask.distributed import Client, LocalCluster
+from dask.distributed import Client
 
-from ksbcore.distributed import PointingMapper, pointing_task
+from ksbcore.distributed import PointingMapper, local_cluster, pointing_columns, stack_pointings
 from ksbcore.io import load_dataset
 from ksbcore.pipeline import Params, Pipeline
 from ksbcore.simulate.survey import make_survey
@@ -102,11 +104,8 @@ def same_values(a, b):
 
 
 def serial_run(dataset, psf, params):
-    from astropy.table import vstack
-
     start, cpu = time.perf_counter(), cpu_seconds()
-    tables = [pointing_task(spec, psf, params) for spec in dataset.of_kind("galaxies")]
-    table = vstack(tables, metadata_conflicts="silent")
+    table = stack_pointings([pointing_columns(spec, psf, params) for spec in dataset.of_kind("galaxies")])
     return time.perf_counter() - start, cpu_seconds() - cpu, table
 
 
@@ -136,11 +135,12 @@ def separate_cluster(n_workers):
                 if time.monotonic() > deadline:
                     raise RuntimeError("the scheduler did not start")
                 time.sleep(0.05)
+            worker_env = {**os.environ, "DASK_DISTRIBUTED__WORKER__PROFILE__ENABLED": "False"}
             for _ in range(n_workers):
                 procs.append(subprocess.Popen(
                     [sys.executable, "-m", "distributed.cli.dask_worker", "--scheduler-file", str(scheduler_file),
                      "--nthreads", "1", "--no-dashboard", "--host", "127.0.0.1"],
-                    stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
+                    env=worker_env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
             address = json.loads(scheduler_file.read_text())["address"]
             with Client(address) as client:
                 client.wait_for_workers(n_workers, timeout=120)
@@ -187,8 +187,7 @@ def main():
             print(f"{label}: {n} pointings, {len(reference)} galaxies; serial {t_serial:.1f} s "
                   f"(this process's RSS {rss0:.0f} MiB before, peak {peak_rss_mib():.0f} MiB during, holding every table)", flush=True)
             for workers in args.workers:
-                with LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, host="127.0.0.1",
-                                  dashboard_address=None) as cluster, Client(cluster) as client:
+                with local_cluster(workers, dashboard_address=None) as cluster, Client(cluster) as client:
                     elapsed, cpu, table, peaks = distributed_run(client, dataset, psf, params)
                 rows.append((label, f"LocalCluster {workers}", n, elapsed, cpu, peaks, same_values(table, reference),
                              t_serial, cpu_serial))

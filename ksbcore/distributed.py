@@ -9,16 +9,27 @@ and catalogue, the fitted PSF model and the parameters.  So:
   run does) and sends it to the cluster once, as a task returning it
   (workers fetch it from each other, once each; unlike scattered data it is
   recomputed from the graph if the worker holding it dies);
-* each pointing is one task, :func:`pointing_task`, which reads that
-  pointing's images and catalogue on the worker (the data set must be
-  readable at the same path there: one machine, or a shared file system)
-  and returns its corrected catalogue; a worker holds one pointing at a
-  time, so its memory does not grow with the number of pointings;
+* each pointing is one task, :func:`pointing_columns`, which is sent the
+  pointing's paths (a :class:`ksbcore.io.FieldSpec`, under 1 KiB), reads its
+  images and catalogue on the worker (the data set must be readable at the
+  same path there: one machine, or a shared file system) and returns its
+  corrected catalogue as plain column arrays (an astropy ``Table`` costs 10
+  ms to unpickle, its arrays 0.1 ms); a worker holds one pointing at a time,
+  so its memory does not grow with the number of pointings;
 * a window of pointings is in flight (twice the workers), the next one
   submitted as one finishes; the client gathers the tables as they finish
   (releasing each one on the cluster at once) and stacks them in the data
   set's pointing order: every value is computed row by row, so the stacked
-  table is identical, bit for bit, to the serial run's.
+  table is identical, bit for bit, to the serial run's (the moment sums run
+  on one BLAS thread in every process, :mod:`ksbcore.moment_kernels`).
+
+Worker settings (:data:`WORKER_CONFIG`, applied by :func:`connect` to the
+workers it starts): dask's statistical profiler is off (it samples the
+task's stack every 10 ms, about 15 % more CPU on 0.1-s pointings), and the
+nanny does not set glibc's ``MALLOC_TRIM_THRESHOLD_`` (which turns off glibc's
+adaptive mmap threshold, so every array over 128 KiB is mapped and
+page-faulted afresh: about 20 % more CPU in the kernels); memory per worker
+still does not grow with the number of pointings (``benchmarks/scale.py``).
 
 A worker that dies mid-task (killed, out of memory) is dropped by the
 scheduler and its tasks are run again on the others (up to Dask's
@@ -30,10 +41,11 @@ Dask dashboard's address.
 "ksbcore[distributed]"``); without it the serial run is unaffected.
 
 A cluster started by hand (ksbcore importable on every worker; one
-single-threaded worker per core)::
+single-threaded worker per core; the profiler off, as :data:`WORKER_CONFIG`)::
 
     dask scheduler --host 127.0.0.1 --port 8786 &
-    dask worker tcp://127.0.0.1:8786 --nthreads 1 &     # as many as cores
+    DASK_DISTRIBUTED__WORKER__PROFILE__ENABLED=False \
+        dask worker tcp://127.0.0.1:8786 --nthreads 1 &     # as many as cores
     ksbcore run --data SURVEY --out OUT --scheduler tcp://127.0.0.1:8786
 
 or, on one machine, ``ksbcore run --data SURVEY --out OUT --workers 2``.
@@ -46,7 +58,7 @@ import sys
 import time
 
 import numpy as np
-from astropy.table import vstack
+from astropy.table import Table
 
 from .errors import DataError
 from . import instrument as instruments
@@ -54,11 +66,21 @@ from .pipeline import process_pointing
 from .wfpc2 import WFPC2
 
 try:  # optional dependency: the serial run never needs it
+    import dask
     from dask.distributed import Client, LocalCluster, as_completed
 except ImportError:  # pragma: no cover - exercised only without the extra
-    Client = LocalCluster = as_completed = None
+    dask = Client = LocalCluster = as_completed = None
 
-__all__ = ["pointing_task", "PointingMapper", "connect", "ProgressBar"]
+__all__ = ["pointing_task", "pointing_columns", "PointingMapper", "connect", "local_cluster", "ProgressBar",
+           "stack_pointings",
+           "WORKER_CONFIG"]
+
+#: dask settings of the workers :func:`connect` starts (see the module's notes).
+WORKER_CONFIG = {
+    "distributed.worker.profile.enabled": False,
+    # dask's default without MALLOC_TRIM_THRESHOLD_: one BLAS / OpenMP thread per single-threaded worker
+    "distributed.nanny.pre-spawn-environ": {"OMP_NUM_THREADS": 1, "MKL_NUM_THREADS": 1, "OPENBLAS_NUM_THREADS": 1},
+}
 
 _NEEDS_DASK = 'the distributed run needs dask.distributed: pip install "ksbcore[distributed]"'
 
@@ -85,6 +107,36 @@ def pointing_task(spec, psf_model, params, instrument=WFPC2):
     table = process_pointing(spec.read_images(), spec.read_catalogue(), psf_model, params, instrument)
     table.add_column(np.full(len(table), str(spec.meta.get("pointing", spec.name))), name="pointing", index=0)
     table.add_column(np.full(len(table), spec.name), name="field", index=1)
+    return table
+
+
+def pointing_columns(spec, psf_model, params, instrument=WFPC2):
+    """:func:`pointing_task` as plain arrays, what a worker sends back.
+
+    Returns
+    -------
+    dict
+        ``columns``: column name -> numpy array, in the table's order;
+        ``units``: column name -> unit string, for the columns that have one.
+    """
+    return _as_columns(pointing_task(spec, psf_model, params, instrument))
+
+
+def _as_columns(table):
+    return {"columns": {name: np.asarray(table[name]) for name in table.colnames},
+            "units": {name: table[name].unit.to_string() for name in table.colnames if table[name].unit is not None}}
+
+
+def stack_pointings(pieces):
+    """One table of the pointings' column arrays (:func:`pointing_columns`
+    outputs), in order (what
+    ``astropy.table.vstack`` of their tables gives, without its per-column
+    metadata merging: 0.9 s for 200 pointings)."""
+    first = pieces[0]
+    table = Table({name: np.concatenate([p["columns"][name] for p in pieces]) for name in first["columns"]},
+                  copy=False)
+    for name, unit in first["units"].items():
+        table[name].unit = unit
     return table
 
 
@@ -132,15 +184,15 @@ class PointingMapper:
     progress : file-like, False or None
         Where the progress bar goes (default stderr; False: none).
     task : callable, optional
-        The per-pointing function (default :func:`pointing_task`), same
-        signature; tests wrap it.
+        The per-pointing function (default :func:`pointing_columns`), same
+        signature, returning what it returns or a Table; tests wrap it.
     in_flight : int, optional
         Most pointings submitted and not yet gathered (default twice the
         workers, at least 4): what bounds the memory of the workers (and of
         the scheduler) whatever the number of pointings.
     """
 
-    def __init__(self, client, *, progress=None, task=pointing_task, in_flight=None):
+    def __init__(self, client, *, progress=None, task=pointing_columns, in_flight=None):
         if Client is None:
             raise DataError(_NEEDS_DASK)
         self.client, self.progress, self.task, self.in_flight = client, progress, task, in_flight
@@ -175,7 +227,8 @@ class PointingMapper:
         for future in finished:
             k = slot[future.key]
             if tables[k] is None:
-                tables[k] = future.result()
+                result = future.result()
+                tables[k] = _as_columns(result) if isinstance(result, Table) else result
                 done += 1
                 if bar is not None:
                     bar.update(done)
@@ -184,7 +237,7 @@ class PointingMapper:
                     finished.add(following)
             del future
         del psf
-        return vstack(tables, metadata_conflicts="silent")
+        return stack_pointings(tables)
 
 
 @contextlib.contextmanager
@@ -209,11 +262,20 @@ def connect(scheduler=None, workers=None, *, say=print):
         else:
             if int(workers) < 1:
                 raise DataError(f"--workers must be at least 1, got {workers}")
-            cluster = stack.enter_context(LocalCluster(
-                n_workers=int(workers), threads_per_worker=1, processes=True, host="127.0.0.1",
-                dashboard_address="127.0.0.1:0"))
+            cluster = stack.enter_context(local_cluster(int(workers)))
             client = stack.enter_context(Client(cluster))
             say(f"dask local cluster: {int(workers)} worker process(es)")
         if client.dashboard_link:
             say(f"dask dashboard: {client.dashboard_link}")
         yield client
+
+
+def local_cluster(workers, dashboard_address="127.0.0.1:0"):
+    """A :class:`~dask.distributed.LocalCluster` of ``workers`` single-threaded
+    processes on the loopback interface, with :data:`WORKER_CONFIG` (its
+    nannies keep it for the workers they restart)."""
+    if Client is None:
+        raise DataError(_NEEDS_DASK)
+    with dask.config.set(WORKER_CONFIG):
+        return LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, host="127.0.0.1",
+                            dashboard_address=dashboard_address)

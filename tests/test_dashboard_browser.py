@@ -24,6 +24,7 @@ TAB_FIGURES = {
     "Profiles (fig:inst)": ["inst_e1r", "inst_e2r"],
     "Galaxies vs model": ["er_e1r", "er_e2r"],
     "Corrections": ["corr_e1r", "corr_e2r"],
+    "Survey map": ["survey_cells", "survey_every"],
     "Validity (fig:errors)": ["errors_a", "errors_b", "errors_c"],
     "Recovered shear": ["shear"],
     "Teaching": ["whatif_image", "whatif_stages"],

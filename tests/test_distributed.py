@@ -41,6 +41,7 @@ def assert_same_table(got, expected):
     for name in names:
         a, b = np.asarray(got[name]), np.asarray(expected[name])
         assert a.dtype == b.dtype, name
+        assert got[name].unit == expected[name].unit, name
         if a.dtype.kind == "f":
             nan = np.isnan(a)
             assert np.array_equal(nan, np.isnan(b)), name

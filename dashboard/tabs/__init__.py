@@ -46,7 +46,8 @@ every registered tab (it builds, its pieces and controls exist, its figures
 pass Bokeh's validation) and ``tests/test_dashboard_browser.py`` renders them.
 """
 
-from . import corrections, distortion, galaxies, profiles, psf, psf_qa, shear, story, table, teaching, validity
+from . import (corrections, distortion, galaxies, profiles, psf, psf_qa, shear, story, survey, table, teaching,
+               validity)
 from .base import PIECES, Context, Tab
 
 __all__ = ["TABS", "Tab", "Context", "PIECES", "names", "get", "pieces_of"]
@@ -59,6 +60,7 @@ TABS = (
     profiles.TAB,
     galaxies.TAB,
     corrections.TAB,
+    survey.TAB,
     table.TAB,
     validity.TAB,
     shear.TAB,
