@@ -35,7 +35,8 @@ from ksbcore.vocabulary import Stage
 
 from . import plots
 
-__all__ = ["CELLS", "GALAXIES_PER_CELL", "MIN_PER_CELL", "cells_per_side", "RASTER_PIXELS", "sample_mask", "cell_means", "whisker_raster"]
+__all__ = ["CELLS", "GALAXIES_PER_CELL", "MIN_PER_CELL", "RASTER_PIXELS", "cells_per_side", "sample_mask",
+           "cell_means", "whisker_raster"]
 
 #: Cells per chip side of :func:`cell_means` (8 x 8 cells of 100 px on an 800-px chip).
 CELLS = 8
