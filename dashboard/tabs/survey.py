@@ -3,6 +3,7 @@ averaged in cells of each chip and rasterised (:mod:`dashboard.survey`), so
 that the page stays light whatever the number of pointings."""
 
 import holoviews as hv
+import numpy as np
 import panel as pn
 
 from ksbcore.vocabulary import Stage
@@ -47,9 +48,12 @@ def build(context):
         x_range, y_range = axes["xlim"], axes["ylim"]
         counts, _ = survey.whisker_raster(galaxies, mask, Stage.parse(stage).suffix, whisker_scale / KEY_GALAXY,
                                           instrument, x_range, y_range)
+        # log colours from one whisker up (fixed limits: an empty raster has none of its own)
+        top = float(np.nanmax(counts)) if np.isfinite(counts).any() else 1.0
         return hv.Image(counts[::-1].astype("float32"), bounds=(x_range[0], y_range[0], x_range[1], y_range[1]),
                         kdims=["X", "Y"], vdims=hv.Dimension("whiskers", label="galaxy whiskers per pixel")).opts(
-            cmap="Blues", cnorm="log", colorbar=True, clipping_colors={"NaN": (0, 0, 0, 0)}, tools=["hover"])
+            cmap="Blues", cnorm="log", clim=(1.0, max(top, 2.0)), colorbar=True,
+            clipping_colors={"NaN": (0, 0, 0, 0)})
 
     def outlines(whisker_scale, stage):
         return plots.whiskers(None, scale=whisker_scale / KEY_GALAXY, key_e=KEY_GALAXY,
