@@ -21,9 +21,9 @@ WHAT_IF = ("wi_d", "wi_e1", "wi_e2", "wi_g", "wi_pe1", "wi_pe2", "wi_gamma1", "w
 _WHAT_IFS = LRUCache(32)
 
 
-def what_if(context, **values):
+def what_if(context, *values, **named):
     """:func:`what_if_of` the data set's instrument and the controls' galaxy."""
-    return what_if_of(context.instrument, **values)
+    return what_if_of(context.instrument, *values, **named)
 
 
 def what_if_of(instrument, d, e1, e2, g, pe1, pe2, gamma1, gamma2, camera, omega_star, method):
