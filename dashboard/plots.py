@@ -7,7 +7,7 @@ the same layers whatever the data, so that a ``hv.DynamicMap`` built on it
 updates its Bokeh figure in place (zoom survives a control change).  The
 rotated-ellipticity profiles, which every cheap control changes, are plain
 Bokeh figures (:class:`dashboard.profiles.ProfileFigure`) whose data are
-replaced in place.
+replaced in place; so are the fig:e_rotate sketches, which never change.
 
 Conventions are those of :mod:`ksbcore.conventions`: chip pixels are 0-based
 ``(x, y)`` = (column, row); ``e1, e2`` are ellipticities (distortions), never
@@ -25,6 +25,7 @@ import numpy as np
 import holoviews as hv
 import holoviews.plotting.bokeh  # noqa: F401  (registers the Bokeh backend for .opts)
 import pandas as pd
+from bokeh.plotting import figure
 
 from ksbcore.shapes import axis_ratio
 
@@ -421,8 +422,9 @@ def validity_panel(table, column, *, title, name, ylabel):
 
 # --- teaching ----------------------------------------------------------------
 
-def e_rotate_pattern(e1r, e2r, *, title, rotate, chip_shape, name="e_rotate"):
-    """Ellipses around a chip centre with a given rotated ellipticity (fig:e_rotate).
+def e_rotate_ellipses(e1r, e2r, *, rotate, chip_shape):
+    """Outlines of ellipses on two rings around a chip centre, all with one rotated
+    ellipticity (fig:e_rotate).
 
     Parameters
     ----------
@@ -437,13 +439,13 @@ def e_rotate_pattern(e1r, e2r, *, title, rotate, chip_shape, name="e_rotate"):
 
     Returns
     -------
-    hv.Overlay
-        Ellipses (``hv.Path``) on two rings and the chip outline.
+    xs, ys : list of ndarray
+        One closed outline per ellipse (24: 8 on the inner ring, 16 on the outer), chip pixels.
     """
     nx, ny = chip_shape
     size = min(nx, ny)
     xc, yc = (nx - 1) / 2, (ny - 1) / 2
-    paths = []
+    xs, ys = [], []
     t = np.linspace(0, 2 * np.pi, 49)
     for radius, count in ((0.1875 * size, 8), (0.375 * size, 16)):
         p = np.arange(count) * 2 * np.pi / count
@@ -453,14 +455,30 @@ def e_rotate_pattern(e1r, e2r, *, title, rotate, chip_shape, name="e_rotate"):
             major = 0.0375 * size
             u, v = major * np.cos(t), major * ratio * np.sin(t)
             cx, cy = xc + radius * np.cos(pk), yc + radius * np.sin(pk)
-            paths.append(np.column_stack([cx + u * np.cos(angle) - v * np.sin(angle),
-                                          cy + u * np.sin(angle) + v * np.cos(angle)]))
-    box = hv.Bounds((-0.5, -0.5, nx - 0.5, ny - 0.5)).opts(color="#888888", line_dash="dotted")
-    centre = hv.Points([(xc, yc)]).opts(color="black", size=6, marker="x")
-    margin = 0.075 * size
-    return (box * centre * hv.Path(paths, kdims=["x", "y"]).opts(color=PALETTE[0], line_width=2)).opts(
-        hv.opts.Overlay(title=title, frame_width=220, frame_height=220, xaxis=None, yaxis=None, toolbar=None,
-                        xlim=(-margin, nx + margin), ylim=(-margin, ny + margin), hooks=[named(name)]))
+            xs.append(cx + u * np.cos(angle) - v * np.sin(angle))
+            ys.append(cy + u * np.sin(angle) + v * np.cos(angle))
+    return xs, ys
+
+
+def e_rotate_pattern(e1r, e2r, *, title, rotate, chip_shape, name="e_rotate"):
+    """The fig:e_rotate sketch: :func:`e_rotate_ellipses` in the chip's outline, its
+    centre marked.  A plain Bokeh figure: it never changes, and HoloViews' overlay of
+    three layers cost a session ~0.1 s a sketch to build (four on the teaching tab).
+
+    Parameters are :func:`e_rotate_ellipses`'s, and the figure's ``title`` and Bokeh ``name``.
+    """
+    nx, ny = chip_shape
+    margin = 0.075 * min(nx, ny)
+    fig = figure(title=title, name=name, frame_width=220, frame_height=220, toolbar_location=None,
+                 x_range=(-margin, nx + margin), y_range=(-margin, ny + margin), output_backend="canvas")
+    fig.axis.visible = False
+    fig.grid.visible = False
+    fig.line([-0.5, nx - 0.5, nx - 0.5, -0.5, -0.5], [-0.5, -0.5, ny - 0.5, ny - 0.5, -0.5], color="#888888",
+             line_dash="dotted")
+    fig.scatter([(nx - 1) / 2], [(ny - 1) / 2], marker="x", size=6, color="black")
+    xs, ys = e_rotate_ellipses(e1r, e2r, rotate=rotate, chip_shape=chip_shape)
+    fig.multi_line(xs, ys, color=PALETTE[0], line_width=2)
+    return fig
 
 
 def whatif_image(image, *, title, name):

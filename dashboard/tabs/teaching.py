@@ -76,7 +76,7 @@ def breakdown_alert(out):
 def build(context):
     f = context.feed
     shape = context.instrument.chip_shape(context.instrument.science_chips[0])
-    patterns = pn.FlexBox(*[pn.pane.HoloViews(plots.e_rotate_pattern(a, b, title=t, rotate=ellipticity_from_rotated,
+    patterns = pn.FlexBox(*[pn.pane.Bokeh(plots.e_rotate_pattern(a, b, title=t, rotate=ellipticity_from_rotated,
                                                                  chip_shape=shape, name=f"e_rotate_{i}"))
                         for i, (a, b, t) in enumerate(((0.4, 0, "e1r > 0: radial"), (-0.4, 0, "e1r < 0: tangential"),
                                                        (0, 0.4, "e2r > 0: anti-clockwise"),
