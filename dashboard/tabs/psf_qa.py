@@ -182,8 +182,14 @@ def qa_views(context):
     rho_box = pn.FlexBox(*(rho(n) for n in range(1, 6)), sizing_mode="stretch_width")
     qa["moment"].panes, qa["pixel"].panes, picks.panes = [moment_box, rho_box], [pixel_box], [moment_box, pixel_box]
 
+    # hints updated in place (a pane replaced on every change can reach the page after its successor)
+    stamp_hint, pixel_hint = markdown(""), markdown("")
+
     def visibility(*_):
         pixel = qa["pixel"]
+        stamp_hint.object = stamp_message(f.inspect, picks.message)
+        pixel_hint.object = pixel_message(pixel.state, pixel.message)
+        stamp_hint.visible, pixel_hint.visible = bool(stamp_hint.object), bool(pixel_hint.object)
         button.visible = pixel.state == "idle"
         pixel_box.visible = pixel.state != "idle" and not pixel.message
         pixel_stamps.visible = moment_stamps.visible = not stamp_message(f.inspect, picks.message)
@@ -204,11 +210,7 @@ def qa_views(context):
                  "divided by the star's flux), and the mean star - model of each chip. The moment model is "
                  "drawn as the elliptical Gaussian of its moments p11, p12, p22 (what the moment chain "
                  "assumes the PSF is); the pixel model as its effective PSF at the star.", styles=full_line),
-        pn.Column(pn.bind(lambda inspect, error: markdown(stamp_message(inspect, error)) if stamp_message(inspect, error)
-                          else None, f.param.inspect, picks.param.message),
-                  pn.Row(button, margin=0),
-                  pn.bind(lambda state, error: markdown(pixel_message(state, error)) if pixel_message(state, error)
-                          else None, qa["pixel"].param.state, qa["pixel"].param.message),
+        pn.Column(stamp_hint, pn.Row(button, margin=0), pixel_hint,
                   styles=full_line, sizing_mode="stretch_width", margin=0),
         empty.instead(moment_box, lambda error: f"No residual images: {literal(error)}" if error else "",
                       error=qa["moment"].param.message),
