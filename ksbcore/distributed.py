@@ -25,11 +25,14 @@ and catalogue, the fitted PSF model and the parameters.  So:
 
 Worker settings (:data:`WORKER_CONFIG`, applied by :func:`connect` to the
 workers it starts): dask's statistical profiler is off (it samples the
-task's stack every 10 ms, about 15 % more CPU on 0.1-s pointings), and the
-nanny does not set glibc's ``MALLOC_TRIM_THRESHOLD_`` (which turns off glibc's
-adaptive mmap threshold, so every array over 128 KiB is mapped and
-page-faulted afresh: about 20 % more CPU in the kernels); memory per worker
-still does not grow with the number of pointings (``benchmarks/scale.py``).
+task's stack every 10 ms: 10-16 % more CPU per worker process on the
+survey's 0.1-s pointings, measured), and the nanny does not set glibc's
+``MALLOC_TRIM_THRESHOLD_`` (setting it turns off glibc's adaptive mmap
+threshold, so every array over 128 KiB is mapped and page-faulted afresh:
+5 x the page faults and 9-25 % more CPU in the task's own thread, measured);
+memory per worker still does not grow with the number of pointings
+(``benchmarks/scale.py``).  A worker started by hand keeps dask's defaults
+unless told (below): slower, never different.
 
 A worker that dies mid-task (killed, out of memory) is dropped by the
 scheduler and its tasks are run again on the others (up to Dask's
@@ -270,12 +273,23 @@ def connect(scheduler=None, workers=None, *, say=print):
         yield client
 
 
-def local_cluster(workers, dashboard_address="127.0.0.1:0"):
+@contextlib.contextmanager
+def local_cluster(workers, dashboard_address="127.0.0.1:0", timeout=60.0):
     """A :class:`~dask.distributed.LocalCluster` of ``workers`` single-threaded
     processes on the loopback interface, with :data:`WORKER_CONFIG` (its
-    nannies keep it for the workers they restart)."""
+    nannies keep it for the workers they restart); closed on exit, its
+    workers before its scheduler (a worker whose scheduler goes first logs a
+    heartbeat traceback on its way out)."""
     if Client is None:
         raise DataError(_NEEDS_DASK)
     with dask.config.set(WORKER_CONFIG):
-        return LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, host="127.0.0.1",
-                            dashboard_address=dashboard_address)
+        cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, host="127.0.0.1",
+                               dashboard_address=dashboard_address)
+    try:
+        yield cluster
+    finally:
+        cluster.scale(0)
+        deadline = time.monotonic() + timeout
+        while cluster.workers and time.monotonic() < deadline:
+            time.sleep(0.05)
+        cluster.close()
