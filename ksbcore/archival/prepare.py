@@ -36,7 +36,7 @@ from .crreject import combine_exposures
 from .detect import (DETECT_KERNEL_SIGMA_PX, DETECT_MINAREA, DETECT_THRESH, DETECT_WIDE_KERNEL_SIGMA_PX,
                      DETECT_WIDE_THRESH, detect, sky_and_noise)
 from .headers import DQ_BAD, DQ_SATURATED, file_type, read_exposure
-from .masks import MASK_BITS, chip_mask, masked_fraction, object_flags
+from .masks import MASK_BITS, chip_mask, core_pixels, filled_core_flags, masked_fraction, object_flags
 
 __all__ = ["PrepareOptions", "prepare", "find_dq_file", "group_exposures", "sharp_defects", "REJECT_BITS",
            "SCIENCE_MIN_PX"]
@@ -219,7 +219,10 @@ def _process_chip(members, chip, options):
         sky, noise = sky_and_noise(result.data, mask=result.no_data | saturated)
     if not np.isfinite(sky):
         raise DataError(f"{first.path}: chip {chip} has no usable pixels")
-    image = _fill_bad(result.data - sky, result.no_data)
+    # pixels with no clean sample: bad in every exposure, or hit by cosmic rays side by side in two
+    # (crrej's fallback there is a hit's wing): filled from their neighbours, no weight in detection
+    filled = result.no_data | result.coincident
+    image = _fill_bad(result.data - sky, filled)
     # hot pixels not in the DQ file (warm pixels: the same in every exposure, so no CR rejection) and
     # double-hit cosmic-ray residuals, repaired before detection: on a galaxy they made it an "artefact"
     defects = sharp_defects(image, noise)
@@ -228,7 +231,7 @@ def _process_chip(members, chip, options):
     # n - k and its variance by n / (n - k).  Detection weights them so (ksbcore.archival.detect.snr_map):
     # with one noise for all, noise fluctuations of the rejected pixels passed for sources
     pixel_noise = noise * np.sqrt(n_exp / np.maximum(result.n_used, 1))
-    detections, segmentation = detect(image, pixel_noise, mask=result.no_data, exptime_s=result.exptime_s,
+    detections, segmentation = detect(image, pixel_noise, mask=filled, exptime_s=result.exptime_s,
                                       zeropoint_mag=first.zeropoint_mag, thresh=options.detect_thresh,
                                       minarea=options.detect_minarea,
                                       kernel_sigma_px=options.detect_kernel_sigma_px, isophote_noise=noise,
@@ -245,15 +248,14 @@ def _process_chip(members, chip, options):
     omega = np.maximum(2.0, np.sqrt(np.asarray(detections["area"], float) / np.pi))
     near = object_flags(mask, x, y, np.ceil(2 * omega), bits=(F.NEAR_SATURATED_STAR, F.BLEED_COLUMN,
                                                                F.DIFFRACTION_SPIKE))
-    # bad pixels are filled from their neighbours: only one in the core (3 x 3) spoils the moments
-    near |= object_flags(mask, x, y, 1.0, bits=(F.DQ_BAD_PIXEL,))
     edge = object_flags(mask, x, y, np.ceil(5 * omega), bits=(F.CHIP_EDGE,))
     centre = object_flags(mask, x, y, 0.0, bits=(F.VIGNETTED,))
     flags = near | edge | centre
-    # cosmic rays side by side in two exposures at the centre: likely a residual, not a source
-    coincident = np.where(result.coincident, F.COSMIC_RAY, 0).astype(np.int64)
-    flags |= object_flags(coincident, x, y, 1.0, bits=(F.COSMIC_RAY,))
-    detections["cr_core"] = _rejected_core_pixels(result, x, y)
+    # filled pixels of the 3 x 3 core: bad ones and those of coincident cosmic rays; whether they spoil
+    # the object depends on its class (.masks.filled_core_flags)
+    detections["bad_core"] = core_pixels(result.no_data, x, y)
+    detections["coincident_core"] = core_pixels(result.coincident & ~result.no_data, x, y)
+    detections["cr_core"] = core_pixels(result.n_used < result.cosmic_rays.shape[0], x, y)
     if np.isfinite(first.zeropoint_mag):
         with np.errstate(invalid="ignore"):
             flags |= np.where(~(np.asarray(detections["mag"], float) < options.mag_limit), F.FAINT, 0)
@@ -293,8 +295,8 @@ def sharp_defects(image, noise, nsigma=DEFECT_NSIGMA):
 def _fill_bad(image, bad, passes=4):
     """Bad pixels replaced by the mean of their good 8-neighbours (IRAF
     ``fixpix``-like), repeated so short runs fill from their edges; any left
-    (large holes) are 0, the sky.  Objects with a bad pixel in their 3 x 3
-    core are flagged DQ_BAD_PIXEL all the same."""
+    (large holes) are 0, the sky.  Objects with filled pixels in their 3 x 3
+    core are flagged (:func:`.masks.filled_core_flags`)."""
     image = np.where(bad, 0.0, image)
     todo = np.asarray(bad, bool).copy()
     ny, nx = image.shape
@@ -309,17 +311,6 @@ def _fill_bad(image, bad, passes=4):
         image[fill] = total[fill] / count[fill]
         todo &= ~fill
     return image
-
-
-def _rejected_core_pixels(result, x, y):
-    """Pixels of the 3 x 3 core of each object where some exposure was
-    rejected as a cosmic ray (0-9)."""
-    partial = (result.n_used < result.cosmic_rays.shape[0]).astype(np.int64)
-    ny, nx = partial.shape
-    ix = np.clip(np.rint(np.nan_to_num(x)).astype(int), 0, nx - 1)
-    iy = np.clip(np.rint(np.nan_to_num(y)).astype(int), 0, ny - 1)
-    padded = np.pad(partial, 1)
-    return sum(padded[iy + 1 + dy, ix + 1 + dx] for dy in (-1, 0, 1) for dx in (-1, 0, 1))
 
 
 #: A compact detection (r50 within this of the stellar locus, px) whose core
@@ -372,6 +363,7 @@ def _classify_field(chips):
         kind, flags, _ = classify(c.detections["r50"], c.detections["snr"], c.detections["saturated"], locus,
                                   sharp=c.detections["sharp"] if "sharp" in c.detections.colnames else None)
         c.detections["kind"] = kind
+        flags = flags | filled_core_flags(c.detections, kind)
         if locus.n > 0 and "cr_core" in c.detections.colnames:
             with np.errstate(invalid="ignore"):
                 residual = (np.asarray(c.detections["cr_core"]) >= CR_RESIDUAL_CORE_PIXELS) \
