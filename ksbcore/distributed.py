@@ -31,8 +31,14 @@ survey's 0.1-s pointings, measured), and the nanny does not set glibc's
 threshold, so every array over 128 KiB is mapped and page-faulted afresh:
 5 x the page faults and 9-25 % more CPU in the task's own thread, measured);
 memory per worker still does not grow with the number of pointings
-(``benchmarks/scale.py``).  A worker started by hand keeps dask's defaults
-unless told (below): slower, never different.
+(``benchmarks/scale.py``).  The event loops wake up less often (the
+tick's lag check every 1 s instead of 20 ms, the system and memory monitors
+every 5 s and 1 s): each wake-up takes the GIL from the running task, and on
+a loaded machine waits for a core first; measured on 40 survey pointings at
+load 9, the client's (scheduler's) CPU per pointing 25-28 -> 12-13 ms, the
+worker's 161-163 -> 135-151 ms (the serial run's 125-139 ms).  A worker
+started by hand keeps dask's defaults unless told (below): slower, never
+different.
 
 A worker that dies mid-task (killed, out of memory) is dropped by the
 scheduler and its tasks are run again on the others (up to Dask's
@@ -81,6 +87,12 @@ __all__ = ["pointing_task", "pointing_columns", "PointingMapper", "connect", "lo
 #: dask settings of the workers :func:`connect` starts (see the module's notes).
 WORKER_CONFIG = {
     "distributed.worker.profile.enabled": False,
+    # the event loops' periodic wake-ups (the scheduler's, in the client's process for a
+    # LocalCluster, and the workers'), which take the GIL from the running task: the tick's
+    # lag check every 20 ms, the system monitor every 500 ms, the memory monitor every 100 ms
+    "distributed.admin.tick.interval": "1s",
+    "distributed.admin.system-monitor.interval": "5s",
+    "distributed.worker.memory.monitor-interval": "1s",
     # dask's default without MALLOC_TRIM_THRESHOLD_: one BLAS / OpenMP thread per single-threaded worker
     "distributed.nanny.pre-spawn-environ": {"OMP_NUM_THREADS": 1, "MKL_NUM_THREADS": 1, "OPENBLAS_NUM_THREADS": 1},
 }
