@@ -21,9 +21,9 @@ WHAT_IF = ("wi_d", "wi_e1", "wi_e2", "wi_g", "wi_pe1", "wi_pe2", "wi_gamma1", "w
 _WHAT_IFS = LRUCache(32)
 
 
-def what_if(context, **values):
+def what_if(context, *values, **named):
     """:func:`what_if_of` the data set's instrument and the controls' galaxy."""
-    return what_if_of(context.instrument, **values)
+    return what_if_of(context.instrument, *values, **named)
 
 
 def what_if_of(instrument, d, e1, e2, g, pe1, pe2, gamma1, gamma2, camera, omega_star, method):
@@ -76,7 +76,7 @@ def breakdown_alert(out):
 def build(context):
     f = context.feed
     shape = context.instrument.chip_shape(context.instrument.science_chips[0])
-    patterns = pn.FlexBox(*[pn.pane.HoloViews(plots.e_rotate_pattern(a, b, title=t, rotate=ellipticity_from_rotated,
+    patterns = pn.FlexBox(*[pn.pane.Bokeh(plots.e_rotate_pattern(a, b, title=t, rotate=ellipticity_from_rotated,
                                                                  chip_shape=shape, name=f"e_rotate_{i}"))
                         for i, (a, b, t) in enumerate(((0.4, 0, "e1r > 0: radial"), (-0.4, 0, "e1r < 0: tangential"),
                                                        (0, 0.4, "e2r > 0: anti-clockwise"),
