@@ -25,11 +25,20 @@ and catalogue, the fitted PSF model and the parameters.  So:
 
 Worker settings (:data:`WORKER_CONFIG`, applied by :func:`connect` to the
 workers it starts): dask's statistical profiler is off (it samples the
-task's stack every 10 ms, about 15 % more CPU on 0.1-s pointings), and the
-nanny does not set glibc's ``MALLOC_TRIM_THRESHOLD_`` (which turns off glibc's
-adaptive mmap threshold, so every array over 128 KiB is mapped and
-page-faulted afresh: about 20 % more CPU in the kernels); memory per worker
-still does not grow with the number of pointings (``benchmarks/scale.py``).
+task's stack every 10 ms: 10-16 % more CPU per worker process on the
+survey's 0.1-s pointings, measured), and the nanny does not set glibc's
+``MALLOC_TRIM_THRESHOLD_`` (setting it turns off glibc's adaptive mmap
+threshold, so every array over 128 KiB is mapped and page-faulted afresh:
+5 x the page faults and 9-25 % more CPU in the task's own thread, measured);
+memory per worker still does not grow with the number of pointings
+(``benchmarks/scale.py``).  The event loops wake up less often (the
+tick's lag check every 1 s instead of 20 ms, the system and memory monitors
+every 5 s and 1 s): each wake-up takes the GIL from the running task, and on
+a loaded machine waits for a core first; measured on 40 survey pointings at
+load 9, the client's (scheduler's) CPU per pointing 25-28 -> 12-13 ms, the
+worker's 161-163 -> 135-151 ms (the serial run's 125-139 ms).  A worker
+started by hand keeps dask's defaults unless told (below): slower, never
+different.
 
 A worker that dies mid-task (killed, out of memory) is dropped by the
 scheduler and its tasks are run again on the others (up to Dask's
@@ -78,6 +87,12 @@ __all__ = ["pointing_task", "pointing_columns", "PointingMapper", "connect", "lo
 #: dask settings of the workers :func:`connect` starts (see the module's notes).
 WORKER_CONFIG = {
     "distributed.worker.profile.enabled": False,
+    # the event loops' periodic wake-ups (the scheduler's, in the client's process for a
+    # LocalCluster, and the workers'), which take the GIL from the running task: the tick's
+    # lag check every 20 ms, the system monitor every 500 ms, the memory monitor every 100 ms
+    "distributed.admin.tick.interval": "1s",
+    "distributed.admin.system-monitor.interval": "5s",
+    "distributed.worker.memory.monitor-interval": "1s",
     # dask's default without MALLOC_TRIM_THRESHOLD_: one BLAS / OpenMP thread per single-threaded worker
     "distributed.nanny.pre-spawn-environ": {"OMP_NUM_THREADS": 1, "MKL_NUM_THREADS": 1, "OPENBLAS_NUM_THREADS": 1},
 }
@@ -270,12 +285,23 @@ def connect(scheduler=None, workers=None, *, say=print):
         yield client
 
 
-def local_cluster(workers, dashboard_address="127.0.0.1:0"):
+@contextlib.contextmanager
+def local_cluster(workers, dashboard_address="127.0.0.1:0", timeout=60.0):
     """A :class:`~dask.distributed.LocalCluster` of ``workers`` single-threaded
     processes on the loopback interface, with :data:`WORKER_CONFIG` (its
-    nannies keep it for the workers they restart)."""
+    nannies keep it for the workers they restart); closed on exit, its
+    workers before its scheduler (a worker whose scheduler goes first logs a
+    heartbeat traceback on its way out)."""
     if Client is None:
         raise DataError(_NEEDS_DASK)
     with dask.config.set(WORKER_CONFIG):
-        return LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, host="127.0.0.1",
-                            dashboard_address=dashboard_address)
+        cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, host="127.0.0.1",
+                               dashboard_address=dashboard_address)
+    try:
+        yield cluster
+    finally:
+        cluster.scale(0)
+        deadline = time.monotonic() + timeout
+        while cluster.workers and time.monotonic() < deadline:
+            time.sleep(0.05)
+        cluster.close()
