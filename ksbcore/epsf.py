@@ -69,6 +69,7 @@ from astropy.table import Table
 from . import flags as fl
 from .errors import DataError, FitError
 from .moments import _as_image, _as_mask, _as_positions, _as_variance, measure_moments
+from .epsf_stamps import CENTROID_OMEGA, _cut, _weighted_centroid
 from .psffield import _design, polynomial_terms
 
 __all__ = ["PixelPSFField", "DEFAULT_OVERSAMPLING", "DEFAULT_SIZE", "CENTROID_OMEGA",
@@ -78,15 +79,17 @@ DEFAULT_OVERSAMPLING = 4
 #: Default stamp side, pixels (3.2" on the WF chips: the core, the first
 #: rings and the brightest part of the spikes).
 DEFAULT_SIZE = 32
-#: Gaussian weight width (pixels) of the centroid that defines the PSF's centre.
-CENTROID_OMEGA = 2.0
 #: Usable stars needed per unknown of each frequency (``N^2 T``): below it the
 #: fit follows the noise of individual stars.
 MIN_STARS_PER_UNKNOWN = 2.0
 #: Robust standard deviations of the per-star reduced chi^2 beyond which a
 #: star is rejected (a cosmic ray, a neighbour, a galaxy).
 CLIP_SIGMA = 5.0
+#: Gauss-Newton steps of the star positions (at most; the fit stops when they converge).
 _N_ITER = 6
+#: Rounds of outlier rejection at most (each re-solves the PSF without moving the stars;
+#: a cap, because a star near the threshold can flip in and out).
+_MAX_CLIP_ROUNDS = 8
 #: Star positions have converged when no Gauss-Newton step exceeds this, pixels.
 _POSITION_TOL = 1e-4
 #: Band limit of the PSF model, cycles/px along each axis.  Undersampled stars
@@ -106,67 +109,6 @@ def _alias_indices(N, S):
     a = np.arange(-(N // 2), N - N // 2)[:, None]
     j = np.arange(S)[None, :]
     return (j + a * S) % (N * S), j / S + a
-
-
-def _cut(image, mask, variance, x, y, S):
-    """S x S stamps (wrapped offset order) about the nearest pixels; flags; noise per stamp."""
-    ny, nx = image.shape
-    K = x.size
-    flags = np.zeros(K, dtype=np.int64)
-    finite_pos = np.isfinite(x) & np.isfinite(y)
-    with np.errstate(invalid="ignore"):
-        on = finite_pos & (x >= -0.5) & (x < nx - 0.5) & (y >= -0.5) & (y < ny - 0.5)
-    flags[~on] |= fl.OFF_IMAGE
-    bx = np.floor(np.where(on, x, 0.0) + 0.5).astype(int)
-    by = np.floor(np.where(on, y, 0.0) + 0.5).astype(int)
-    offs = np.fft.fftfreq(S, d=1.0 / S).astype(int)
-    xs, ys = bx[:, None] + offs, by[:, None] + offs
-    inside = (xs.min(1) >= 0) & (xs.max(1) < nx) & (ys.min(1) >= 0) & (ys.max(1) < ny)
-    flags[on & ~inside] |= fl.EDGE
-    yi, xi = np.clip(ys, 0, ny - 1)[:, :, None], np.clip(xs, 0, nx - 1)[:, None, :]
-    stamps = image[yi, xi].astype(float)
-    bad = ~np.isfinite(stamps)
-    if mask is not None:
-        masked = mask[yi, xi]
-        flags[on & inside & masked.any((1, 2))] |= fl.MASKED
-        bad |= masked
-    flags[on & inside & ~np.isfinite(stamps).all((1, 2))] |= fl.NONFINITE
-    if variance is None:
-        noise = np.ones(K)
-    elif np.ndim(variance) == 0:
-        noise = np.full(K, float(variance))
-    else:
-        v = variance[yi, xi]
-        with np.errstate(invalid="ignore"):
-            noise = np.nanmean(np.where(bad, np.nan, v), (1, 2))
-        flags[on & inside & ~np.isfinite(v).all((1, 2))] |= fl.NONFINITE
-    stamps[bad] = 0.0
-    delta = np.stack([np.where(on, x, 0.0) - bx, np.where(on, y, 0.0) - by], -1)
-    return stamps, flags, noise, np.stack([bx, by], -1), delta
-
-
-def _weighted_centroid(images, N, omega=CENTROID_OMEGA, n_iter=4):
-    """Gaussian-weighted centroid (eq:centroid) of fine images (K, M, M), centre index M//2; pixels."""
-    M = images.shape[-1]
-    u = (np.arange(M) - M // 2) / N
-    c = np.zeros((len(images), 2))
-    for _ in range(n_iter):
-        dx = u[None, :] - c[:, :1]  # (K, M) along x
-        dy = u[None, :] - c[:, 1:]
-        wx, wy = np.exp(-dx**2 / (2 * omega**2)), np.exp(-dy**2 / (2 * omega**2))
-        # separable weight: sums of dy^q dx^p w I as two contractions
-        Ax = np.stack([wx, wx * dx, wx * dx**2], 1)  # (K, 3, M)
-        Ay = np.stack([wy, wy * dy, wy * dy**2], 1)
-        s = np.matmul(np.matmul(Ay, images), np.swapaxes(Ax, 1, 2))  # (K, q, p)
-        f = s[:, 0, 0]
-        mx, my = s[:, 0, 1] / f, s[:, 1, 0] / f
-        cxx = s[:, 0, 2] / f - mx**2
-        cxy = s[:, 1, 1] / f - mx * my
-        cyy = s[:, 2, 0] / f - my**2
-        a, b, d = 1 - cxx / omega**2, -cxy / omega**2, 1 - cyy / omega**2
-        det = a * d - b * b
-        c = c + np.stack([(d * mx - b * my) / det, (a * my - b * mx) / det], -1)
-    return c
 
 
 class PixelPSFField:
@@ -215,7 +157,7 @@ class PixelPSFField:
     @classmethod
     def fit(cls, image, x, y, *, order=0, oversampling=DEFAULT_OVERSAMPLING, size=None, variance=None,
             mask=None, clip_sigma=CLIP_SIGMA, n_iter=_N_ITER, use=None, band_limit=DEFAULT_BAND_LIMIT,
-            positions_fitted=False):
+            positions_fitted=False, gain=None):
         """Fit the effective PSF and its variation to the stars of one image.
 
         Parameters
@@ -232,17 +174,27 @@ class PixelPSFField:
             Stamp side ``S``, pixels (default :data:`DEFAULT_SIZE`); ``N S``
             must be even.
         variance : float or (ny, nx) array_like, optional
-            Pixel noise variance (image units^2): stars are weighted by it and
-            ``chi2`` is a reduced chi^2.
+            Pixel noise variance (image units^2) of the background: stars are
+            weighted by it and ``chi2`` is a reduced chi^2.
+        gain : float, optional
+            Electrons per image unit (e.g. WFPC2's ``ATODGAIN``, e-/DN): the
+            star's own photon noise, ``flux / gain`` spread over its stamp,
+            joins ``variance`` (without it, a bright star's chi^2 grows with
+            its flux, its weight is too high and the clipping below rejects
+            the brightest stars for their photon noise).  Needs ``variance``.
         mask : (ny, nx) array_like of bool, optional
             True at bad pixels; a star with one in its stamp is not used.
         clip_sigma : float or None
             With ``variance``, reject stars whose ``chi2`` exceeds the median
             by this many robust standard deviations (None: no rejection;
             without ``variance`` no star is rejected: an outlier is only one
-            against the noise).
+            against the noise).  Rejection starts after the first step of the
+            star positions (at the starting centroids a bright star's chi^2
+            is its position error, not an outlier's) and takes at most
+            :data:`_MAX_CLIP_ROUNDS` rounds, which do not count in ``n_iter``.
         n_iter : int
-            Passes of (PSF fit, star positions and fluxes).
+            Gauss-Newton steps of the star positions and fluxes at most (each
+            followed by a PSF fit); fewer when the positions converge.
         use : (K,) bool array, optional
             Stars allowed in the fit (the others are fitted for flux and
             position only: held-out stars for cross-validation).
@@ -290,6 +242,11 @@ class PixelPSFField:
         K = x.size
         if not 0 < float(band_limit) <= N / 2:
             raise DataError(f"band_limit: must be in (0, {N / 2}] cycles/px for oversampling {N}, got {band_limit!r}")
+        if gain is not None:
+            if variance is None:
+                raise DataError("gain: the stars' photon noise joins the background variance; give variance too")
+            if isinstance(gain, bool) or not np.isscalar(gain) or not np.isfinite(gain) or gain <= 0:
+                raise DataError(f"gain: must be a positive number (electrons per image unit), got {gain!r}")
         usable = flags == 0
         if variance is not None:
             usable &= np.isfinite(noise) & (noise > 0)
@@ -303,12 +260,17 @@ class PixelPSFField:
         spec = np.fft.fft2(stamps)  # (K, S, S) coarse spectra
         flux = np.where(usable, spec[:, 0, 0].real, 1.0)
         flux = np.where(flux > 0, flux, 1.0)
-        weight = np.where(usable, 1.0 / np.where(noise > 0, noise, 1.0), 0.0)
+        background = noise
         L = model._basis(base[:, 0] + delta[:, 0], base[:, 1] + delta[:, 1])
         fitted = usable.copy()
         live = flags == 0  # stars whose flux and position are fitted (held-out ones too)
         chi2 = np.full(K, np.nan)
-        for it in range(n_iter + 1):
+        steps = clip_rounds = 0
+        converged = False
+        while True:
+            if gain is not None:  # the star's photon noise, mean over its stamp (the weights are per stamp)
+                noise = background + np.maximum(flux, 0.0) / (float(gain) * S * S)
+            weight = np.where(usable, 1.0 / np.where(noise > 0, noise, 1.0), 0.0)
             model._solve(spec[fitted], delta[fitted], flux[fitted], weight[fitted], L[fitted])
             # fluxes in the convention of the unit-integral PSF at each star
             dc = (L @ model._spectra[:, 0, 0]).real / N**2
@@ -322,9 +284,9 @@ class PixelPSFField:
             chi2[live] = rss / (noise[live] if variance is not None else 1.0) / dof
             if variance is None:
                 chi2[live] /= np.median(chi2[fitted])
-            if it == n_iter:
+            if steps >= n_iter or converged:
                 break
-            if clip_sigma is not None and variance is not None:
+            if clip_sigma is not None and variance is not None and steps >= 1 and clip_rounds < _MAX_CLIP_ROUNDS:
                 ref = chi2[fitted]
                 med = np.median(ref)
                 scale = max(_MAD_TO_SIGMA * np.median(np.abs(ref - med)), 1e-3 * med)
@@ -333,6 +295,7 @@ class PixelPSFField:
                     raise FitError(f"{int(new.sum())} stars left after rejecting outliers; needs {needed}")
                 if not np.array_equal(new, fitted):
                     fitted = new
+                    clip_rounds += 1
                     continue
             f_unit = flux[fitted] / dc[fitted]
             f_new, d_new = model._joint_step(spec[fitted], delta[fitted], f_unit, weight[fitted], L[fitted])
@@ -347,8 +310,9 @@ class PixelPSFField:
             # the centre: shift every star by its PSF's weighted centroid
             delta[live] += _weighted_centroid(model._images(L[live]), N)
             L = model._basis(base[:, 0] + delta[:, 0], base[:, 1] + delta[:, 1])
-            if moved < _POSITION_TOL and it >= 1:
-                n_iter = it + 1  # one more solve at the converged positions, then stop
+            steps += 1
+            # converged: one more solve at these positions, then stop
+            converged = moved < _POSITION_TOL and steps >= 2
         flags[usable & ~fitted] |= fl.STAR_REJECTED
         pos = base + delta
         bad = flags & ~fl.STAR_REJECTED != 0
@@ -439,7 +403,19 @@ class PixelPSFField:
             Es = E[:, :, jy][:, :, :, jx].reshape(3 * K, -1)
             G = (Es.conj() @ Es.T).reshape(K, 3, K, 3)
             full -= (H[:, None, :, None] * G).real
-        step = np.linalg.lstsq(full.reshape(3 * K, 3 * K), b.ravel(), rcond=1e-10)[0].reshape(K, 3)
+        # The gauge: shifting (or scaling) every star by a polynomial of the field's order in
+        # position, with the PSF field shifted (scaled) back, changes the pixels only at second
+        # order -- exactly not at all for order 0, nearly not for order >= 1, where Gauss-Newton
+        # would take large steps along it that the centroid condition below undoes.  The PSF's
+        # normalisation and centroid fix the gauge: the step is kept orthogonal to it.
+        gauge = np.zeros((K, 3, 3, T))
+        gauge[:, 0, 0] = flux[:, None] * L
+        gauge[:, 1, 1] = L
+        gauge[:, 2, 2] = L
+        Q, _ = np.linalg.qr(gauge.reshape(3 * K, 3 * T))
+        project = np.eye(3 * K) - Q @ Q.T
+        full = project @ full.reshape(3 * K, 3 * K) @ project
+        step = (project @ np.linalg.lstsq(full, project @ b.ravel(), rcond=1e-10)[0]).reshape(K, 3)
         step[:, 1:] = np.clip(step[:, 1:], -max_shift, max_shift)
         return flux + step[:, 0], delta + step[:, 1:]
 

@@ -81,15 +81,31 @@ def _field_image(images, chip):
     return image - sky, sky, sigma
 
 
-def _star_moments(images, oversampling, omega_star):
-    """``measure_moments`` of effective-PSF images ``(n, N S, N S)`` as stars at a pixel centre:
-    such a star samples the effective PSF every ``N``-th sample from the centre, times ``N^2``
-    (the convention of :func:`ksbcore.build_psf_image`)."""
+def _star_moments(images, oversampling, omega_star, phase=None):
+    """``measure_moments`` of effective-PSF images ``(n, N S, N S)`` as stars at sub-pixel
+    offsets ``phase`` (n, 2) from a pixel centre (default 0): such a star samples the effective
+    PSF shifted by its offset every ``N``-th sample from the centre, times ``N^2`` (the
+    convention of :func:`ksbcore.build_psf_image`).
+
+    The offset matters: at WF sampling a star's weighted moments depend on where it falls in
+    its pixel (by ~8% in size and ~0.04 in e for the M4 stars of chip 3 against their model
+    measured at the pixel centre), so the model is compared with a star at the star's own
+    offset."""
     N = int(oversampling)
+    n = images.shape[0]
+    phase = np.zeros((n, 2)) if phase is None else np.asarray(phase, float)
+    if np.any(phase != 0):
+        # P(u - delta): an exact shift of the band-limited samples
+        M = images.shape[-1]
+        nu = np.fft.fftfreq(M, d=1.0 / N)
+        spectra = np.fft.fft2(np.fft.ifftshift(images, axes=(-2, -1)))
+        spectra *= np.exp(-2j * np.pi * (nu[None, None, :] * phase[:, 0, None, None]
+                                         + nu[None, :, None] * phase[:, 1, None, None]))
+        images = np.fft.fftshift(np.fft.ifft2(spectra).real, axes=(-2, -1))
     pixels = images[:, ::N, ::N] * N**2
-    n, S = pixels.shape[0], pixels.shape[-1]
+    S = pixels.shape[-1]
     mosaic = pixels.transpose(1, 0, 2).reshape(S, n * S)
-    return measure_moments(mosaic, S // 2 + S * np.arange(n), np.full(n, S // 2), omega_star)
+    return measure_moments(mosaic, S // 2 + S * np.arange(n) + phase[:, 0], S // 2 + phase[:, 1], omega_star)
 
 
 @register
@@ -188,9 +204,13 @@ class PixelField(PSFField):
         star = Table({name: np.full(n, np.nan) for name in ("j11", "j12", "j22", "j1111", "j1112", "j1122",
                                                              "j1222", "j2222")})
         star["flags"] = np.full(n, fl.PSF_INVALID, np.int64)
-        # where a chip's PSF does not vary (order 0), its moments are measured once, at the
-        # chip centre, and given to every position on the chip (off-chip positions stay invalid)
+        # The model is measured as a star at (x, y) would be: at that position's sub-pixel
+        # offset from its pixel centre (_star_moments).  Where a chip's PSF does not vary
+        # (order 0), the image is that of the chip centre for every position on the chip
+        # (off-chip positions stay invalid).
         where = np.arange(n)
+        with np.errstate(invalid="ignore"):
+            offset = np.stack([x - np.floor(x + 0.5), y - np.floor(y + 0.5)], -1)
         sample_x, sample_y = x.copy(), y.copy()
         for c, field in self.model.fields.items():
             if field.order == 0:
@@ -203,11 +223,12 @@ class PixelField(PSFField):
         good = where[on]
         for start in range(0, good.size, _CHUNK):
             rows = good[start:start + _CHUNK]
-            pairs = np.stack([np.asarray(chip[rows], float), sample_x[rows], sample_y[rows]], -1)
+            pairs = np.stack([np.asarray(chip[rows], float), sample_x[rows], sample_y[rows],
+                              offset[rows, 0], offset[rows, 1]], -1)
             unique, inverse = np.unique(pairs, axis=0, return_inverse=True)
             images, _ = self.model.evaluate(unique[:, 0].astype(int), unique[:, 1], unique[:, 2])
             measured = _star_moments(images, next(iter(self.model.fields.values())).oversampling,
-                                     self.omega_star)
+                                     self.omega_star, unique[:, 3:5])
             for name in star.colnames:
                 star[name][rows] = np.asarray(measured[name])[inverse.ravel()]
         from .pointing import camera_phi  # pointing -> params -> strategies -> here: a cycle at import

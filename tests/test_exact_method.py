@@ -19,6 +19,7 @@ three chips: the pixel PSF fit (about 5 s a chip) is most of its time.
 """
 
 import numpy as np
+from numpy.testing import assert_allclose
 import pytest
 from astropy.table import Table, vstack
 
@@ -216,3 +217,32 @@ def test_the_pixel_model_evaluates_psf_moments(run):
     stars = result.stars["M4"]
     sel = np.asarray(stars["selected"], bool)
     assert abs(np.mean(stars["e1_da"][sel])) < 3e-3 and abs(np.mean(stars["e1"][sel]) - 0.05) < 0.02
+
+
+def test_the_pixel_model_is_measured_at_each_star_s_sub_pixel_offset():
+    """A star's weighted moments at WF sampling depend on where it falls in its pixel; the
+    pixel model's PSF moments at (x, y) are those of a star drawn there: here the exact
+    effective PSF of a pixel-integrated elliptical Gaussian (sigma 0.5, 0.65 px: undersampled) against
+    ``psf_moments`` of stars rendered at four sub-pixel offsets, to 1e-6 -- while the
+    model measured at the pixel centre (what it was) differs by > 1e-3 in e1 and g."""
+    from test_epsf import _pixel_gaussian
+
+    from ksbcore.moments import measure_moments
+    from ksbcore.psf import psf_moments
+
+    N, S, side = 4, 32, 200
+    u = (np.arange(N * S) - N * S // 2) / N
+    U, V = np.meshgrid(u, u)
+    fine = _pixel_gaussian(U, V, 0.5, 0.65)
+    field = PixelPSFField((fine / fine.sum())[None], 0, N, S, (side, side))
+    model = PixelField(PixelPSFModel({2: field}), 2.0, "none")
+    x = np.array([60.0, 80.3, 100.45, 120.0])
+    y = np.array([60.0, 79.8, 100.1, 119.5])
+    yy, xx = np.mgrid[:side, :side].astype(float)
+    image = sum(1e4 * _pixel_gaussian(xx, yy, 0.5, 0.65, a, b) for a, b in zip(x, y))
+    stars = psf_moments(measure_moments(image, x, y, 2.0), 2.0, method="improved")
+    got = model.evaluate(2, x, y)
+    for name in ("p11", "p22", "p12", "g", "e1", "e2"):
+        assert_allclose(got[name], stars[name], atol=1e-6, rtol=1e-6, err_msg=name)
+    centre = model.evaluate(2, np.round(x), np.round(y))
+    assert np.all(np.abs(centre["e1"][1:] - stars["e1"][1:]) + np.abs(centre["g"][1:] - stars["g"][1:]) > 1e-3)

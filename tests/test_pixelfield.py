@@ -21,12 +21,15 @@ SPACING = 24
 G1, G2 = (0.9, 1.1), (1.4, 0.85)
 
 
-def _mixture(xx, yy, a, b, width):
-    w = a / width
+def _mixture(xx, yy, a, b, width, linear=True):
+    w = a / width if linear else 0.4
     return (1 - w) * _pixel_gaussian(xx, yy, *G1, a, b) + w * _pixel_gaussian(xx, yy, *G2, a, b)
 
 
-def _field(n_side, seed, sigma=0.0):
+def _field(n_side, seed, sigma=0.0, linear=True, flux=(5e3, 3e4), gain=None):
+    """Stars of the mixture PSF (linear across the image, or constant), fluxes uniform in
+    ``flux`` (log-uniform when it spans more than a decade); pixel noise ``sigma`` and, with
+    ``gain``, the stars' photon noise (Poisson in electrons)."""
     rng = np.random.default_rng(seed)
     g = np.arange(n_side) * SPACING + SPACING
     gx, gy = np.meshgrid(g, g)
@@ -35,8 +38,11 @@ def _field(n_side, seed, sigma=0.0):
     side = (n_side + 1) * SPACING
     yy, xx = np.mgrid[:side, :side].astype(float)
     image = np.zeros((side, side))
-    for a, b, f in zip(x, y, rng.uniform(5e3, 3e4, x.size)):
-        image += f * _mixture(xx, yy, a, b, side)
+    fluxes = rng.uniform(*flux, x.size) if flux[1] < 10 * flux[0] else np.exp(rng.uniform(*np.log(flux), x.size))
+    for a, b, f in zip(x, y, fluxes):
+        image += f * _mixture(xx, yy, a, b, side, linear)
+    if gain is not None:
+        image = rng.poisson(np.maximum(image, 0) * gain) / gain
     return image + rng.normal(0, sigma, image.shape) if sigma else image, x, y, side
 
 
@@ -106,3 +112,63 @@ def test_model_of_several_chips_keeps_every_star():
     assert list(flags) == [0, fl.PSF_INVALID] and np.isnan(images[1]).all()
     back = PixelPSFModel.from_table(model.to_table())
     assert_allclose(back.evaluate([2], [50.0], [60.0])[0], images[:1], atol=1e-15)
+
+
+def test_cross_validation_picks_order_zero_for_a_constant_psf():
+    """The same stars and noise with a PSF that does not vary: order 1 only adds
+    the noise of its extra unknowns (held-out chi^2 ~ 1 + 12/36 against 1 + 4/36),
+    so order 0 is chosen."""
+    image, x, y, _ = _field(7, 2, sigma=3.0, linear=False)
+    options = dict(oversampling=2, size=16, band_limit=0.75, variance=9.0)
+    best, scores = select_pixel_order(image, x, y, orders=(0, 1), k=4, **options)
+    s = dict(zip(scores["order"], scores["score"]))
+    assert best == 0, scores
+    assert 1.0 < s[0] < 1 + 4 / 36 + 0.2 and s[0] < s[1]
+
+
+def test_outlier_rejection_leaves_the_positions_fitted():
+    """Cosmic rays on three stars: they are rejected, and the rejection rounds do
+    not use up the position steps (they did: every pass a rejection round, the
+    stars stayed at their starting centroids and the in-sample chi^2 was twice the
+    held-out one on the M4 stars).  The fitted positions are the true ones to the
+    noise (the mixture is symmetric: its weighted centroid is its centre), and each
+    star's held-out chi^2 is no better than its in-sample one."""
+    image, x, y, _ = _field(7, 4, sigma=3.0)
+    for k in (3, 17, 30):
+        image[int(round(y[k])) + 2, int(round(x[k])) - 1] += 4000.0
+    options = dict(oversampling=2, size=16, band_limit=0.75, variance=9.0)
+    start_x = x + np.random.default_rng(5).normal(0, 0.2, x.size)
+    start_y = y + np.random.default_rng(6).normal(0, 0.2, x.size)
+    fit = PixelPSFField.fit(image, start_x, start_y, order=1, **options)
+    stars = fit.stars
+    assert all(stars["flags"][[3, 17, 30]] == fl.STAR_REJECTED)
+    used = np.asarray(stars["used"])
+    assert used.sum() >= x.size - 5
+    err = np.hypot(stars["x"] - x, stars["y"] - y)[used]
+    assert np.sqrt(np.mean(err**2)) < 0.004 and err.max() < 0.015
+    cv = cross_validate(image, start_x, start_y, 1, k=4, **options)
+    ok = np.isfinite(cv["chi2_heldout"])
+    assert np.median(cv["chi2_heldout"][ok] / cv["chi2"][ok]) > 1.0
+
+
+def test_the_stars_photon_noise_weights_them():
+    """Stars of 2e3-1e6 e- on a sky of 3 e- rms: without ``gain`` a bright star's
+    chi^2 is its photon noise (grows with flux: the brightest are rejected as
+    outliers); with ``gain`` every star's reduced chi^2 is ~1 (less its leverage) and none
+    is rejected."""
+    image, x, y, _ = _field(7, 7, sigma=3.0, linear=False, flux=(2e3, 1e6), gain=1.0)
+    options = dict(order=0, oversampling=2, size=16, band_limit=0.75, variance=9.0)
+    plain = PixelPSFField.fit(image, x, y, **options).stars
+    weighted = PixelPSFField.fit(image, x, y, gain=1.0, **options).stars
+    bright = np.argsort(-np.asarray(weighted["flux"]))[:10]
+    assert np.median(plain["chi2"][bright]) > 5.0
+    assert not plain["used"][bright].all()
+    assert weighted["used"].all()
+    # in-sample, a bright star's chi^2 is 1 - h: its leverage h on the PSF, ~N^2 / 10 for
+    # the ten stars that carry most of the light
+    assert 0.5 < np.median(weighted["chi2"][bright]) < 1.1
+    assert_allclose(np.median(weighted["chi2"]), 1.0, atol=0.1)
+    with pytest.raises(Exception, match="give variance too"):
+        PixelPSFField.fit(image, x, y, order=0, oversampling=2, size=16, band_limit=0.75, gain=1.0)
+    with pytest.raises(Exception, match="positive number"):
+        PixelPSFField.fit(image, x, y, gain=-1.0, **options)

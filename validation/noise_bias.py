@@ -1,0 +1,150 @@
+"""Where the noise bias of the exact method at S/N 20 comes from (issue 11 section 5).
+
+    python validation/noise_bias.py [--psf A] [--pairs 8] [--snr 20]
+
+The grid (``grid_summary.py``) measures ``m(S/N 20) - m(noiseless)``; this
+splits it for the small galaxies (``1 < d' < 1.5``) of one PSF orientation,
+for ``built`` (``build_psf_image`` + ``measure_deconvolved``), on the same
+rings, shears and noise pairs (``+n, -n``) as ``shear_recovery.py --noise``:
+
+``total``
+    ``<e_noisy> / G_noisy`` against the noiseless ``<e> / G``, each sample
+    after its own flags (as the grid does).
+``common``
+    the same with one sample: galaxies flagged in a realisation are left out
+    of the noiseless estimate too.  ``total - common`` is what the flags do.
+``numerator``
+    ``<e_noisy> / G_noiseless`` (common sample): the bias of the mean
+    ellipticity; ``total - numerator`` is the bias of the susceptibility G
+    (its ``e^2``, ``lambda``, ``mu`` terms measured on noisy moments).
+``moments``
+    ``e(<j>) / G_noiseless``, ``e`` of each galaxy's noise-averaged moments
+    ``j11, j12, j22``: what a bias of the moments themselves does (the
+    centroid's noise: moments about a noisy centre are biased at second
+    order; the weight's dependence on the centre).  ``numerator - moments``
+    is the ratio's own bias (``e = (j11 - j22)/(j11 + j22)`` is a ratio of
+    noisy numbers: ``E[N/D] - N/D = (N Var D - D Cov(N, D)) / D^3`` at second
+    order), and ``predicted`` is that expansion with each galaxy's covariance
+    of ``N, D`` over the realisations.
+
+m is fitted per component over the four shears (one PSF orientation:
+``c`` holds the PSF leakage, ``m`` does not need the rotated PSF); errors
+are the scatter over the noise pairs divided by sqrt(pairs).
+"""
+
+import argparse
+import time
+
+import numpy as np
+from shear_recovery import N_ORIENT, PSFS, SHEARS, SIZES, Setup, run_setup
+from study_results import write
+
+SMALL = {"exp": (1.0, 1.4, 2.0), "deV": (0.9, 1.4)}  # the hlr whose rings have 1 < d' < 1.5 (grid log)
+
+
+def _m(gamma):
+    """m per component from gamma_hat (4, 2) over SHEARS."""
+    return np.array([np.polyfit(SHEARS[:, k], gamma[:, k], 1)[0] - 1 for k in range(2)])
+
+
+def _susceptibility(t):
+    e1, e2 = t["e1"], t["e2"]
+    return 2.0 - (e1**2 + e2**2) - 0.5 * t["lam"] - 0.5 * (e1 * t["mu1"] + e2 * t["mu2"])
+
+
+def _columns(table):
+    return {c: np.asarray(table[c], float) for c in ("e1", "e2", "lam", "mu1", "mu2", "j11", "j22", "j12")}
+
+
+def decompose(clean, noisy, shear_index, n_real):
+    """m of every variant (module docstring) per noise pair: dict name -> (pairs, 2)."""
+    n = len(shear_index)
+    c = _columns(clean)
+    z = {k: v.reshape(n_real, n) for k, v in _columns(noisy).items()}
+    ok_clean = (np.asarray(clean["flags"]) == 0) & np.isfinite(c["e1"]) & np.isfinite(c["e2"])
+    ok = ((np.asarray(noisy["flags"]).reshape(n_real, n) == 0) & np.isfinite(z["e1"]) & np.isfinite(z["e2"])
+          & ok_clean[None])
+    g_clean = _susceptibility(c)
+    g_noisy = _susceptibility(z)
+    # noise-averaged moments per galaxy (over the realisations where it is measured)
+    w = ok.astype(float)
+    cnt = np.maximum(w.sum(0), 1)
+    jm = {k: np.where(ok, z[k], 0).sum(0) / cnt for k in ("j11", "j22", "j12")}
+    tr = jm["j11"] + jm["j22"]
+    e_mom = np.stack([(jm["j11"] - jm["j22"]) / tr, 2 * jm["j12"] / tr], -1)
+    # second-order prediction of E[N/D] - N/D from each galaxy's covariance over realisations
+    N1, N2, D = z["j11"] - z["j22"], 2 * z["j12"], z["j11"] + z["j22"]
+    pred = []
+    for num in (N1, N2):
+        mn = np.where(ok, num, 0).sum(0) / cnt
+        md = np.where(ok, D, 0).sum(0) / cnt
+        var_d = np.where(ok, (D - md) ** 2, 0).sum(0) / np.maximum(cnt - 1, 1)
+        cov = np.where(ok, (num - mn) * (D - md), 0).sum(0) / np.maximum(cnt - 1, 1)
+        pred.append(mn / md + (mn * var_d - md * cov) / md**3)
+    e_pred = np.stack(pred, -1)
+    pairs = n_real // 2
+    out = {k: [] for k in ("total", "common", "numerator", "moments", "predicted")}
+    for p in range(pairs):
+        rows = [2 * p, 2 * p + 1]
+        gam = {k: np.zeros((len(SHEARS), 2)) for k in out}
+        for s in range(len(SHEARS)):
+            on = shear_index == s
+            own = ok[rows][:, on]
+            e_n = np.stack([z["e1"][rows][:, on], z["e2"][rows][:, on]], -1)
+            g_n = g_noisy[rows][:, on]
+            e_c = np.stack([c["e1"][on], c["e2"][on]], -1)
+            g_c = g_clean[on]
+            own_clean = ok_clean[on]
+            ref = e_c[own_clean].mean(0) / g_c[own_clean].mean()
+            ref_common = np.stack([e_c] * 2)[own].mean(0) / np.stack([g_c] * 2)[own].mean()
+            gam["total"][s] = e_n[own].mean(0) / g_n[own].mean() - ref
+            gam["common"][s] = e_n[own].mean(0) / g_n[own].mean() - ref_common
+            gam["numerator"][s] = e_n[own].mean(0) / np.stack([g_c] * 2)[own].mean() - ref_common
+            gam["moments"][s] = np.stack([e_mom[on]] * 2)[own].mean(0) / np.stack([g_c] * 2)[own].mean() - ref_common
+            gam["predicted"][s] = np.stack([e_pred[on]] * 2)[own].mean(0) / np.stack([g_c] * 2)[own].mean() \
+                - ref_common
+        for k in out:
+            # gamma_hat(noisy) - gamma_hat(noiseless) is linear in gamma: its slope is the noise bias of m
+            out[k].append(_m(gam[k] + SHEARS))
+    return {k: np.array(v) for k, v in out.items()}
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--psf", default="A", choices=sorted(PSFS))
+    ap.add_argument("--pairs", type=int, default=8)
+    ap.add_argument("--snr", type=float, default=20.0)
+    ap.add_argument("--seed", type=int, default=2000)
+    args = ap.parse_args()
+    t0 = time.time()
+    rng = np.random.default_rng(args.seed)
+    # the grid's ring offsets (same seed, same draw order as shear_recovery.py over all SIZES)
+    offsets = {(kind, hlr, k): rng.uniform(-0.25, 0.25, 2)
+               for kind, hlrs in SIZES.items() for hlr in hlrs for k in range(N_ORIENT)}
+    _, chip, x, y, focus = PSFS[args.psf]
+    setup = Setup(chip, x, y, focus, False, False, np.random.default_rng(args.seed + 1))
+    rows = []
+    print(__doc__.split("\n")[0])
+    print(f"PSF {args.psf} ({PSFS[args.psf][0]}), S/N {args.snr:g}, {args.pairs} pairs; m(S/N) - m(noiseless):")
+    for kind, hlrs in SMALL.items():
+        data = run_setup(setup, {kind: hlrs}, offsets, ["built"], noise=(args.snr, args.pairs, args.seed + 3))
+        noisy = data["noisy"]["built"]
+        n_real = len(noisy) // len(data["shear"])
+        parts = decompose(data["built"], noisy, data["shear"], n_real)
+        dprime = float(np.mean(data["dprime"]))
+        for name, per_pair in parts.items():
+            mean, err = per_pair.mean(0), per_pair.std(0, ddof=1) / np.sqrt(len(per_pair))
+            print(f"  {kind:<4} d'={dprime:.2f} {name:<10} dm1 {mean[0]:+.4f} +- {err[0]:.4f}   "
+                  f"dm2 {mean[1]:+.4f} +- {err[1]:.4f}")
+            rows.append({"psf": args.psf, "profile": kind, "dprime_mean": dprime, "variant": name,
+                         "dm1": mean[0], "dm2": mean[1], "dm1_err": err[0], "dm2_err": err[1],
+                         "pairs": args.pairs, "snr": args.snr})
+        n_flag = int((np.asarray(noisy["flags"]) != 0).sum())
+        print(f"  {kind:<4} flagged in the noisy realisations: {n_flag} of {len(noisy)}")
+    print(f"total time {time.time() - t0:.0f} s")
+    write(f"noise_bias_{args.psf}", rows, description="noise bias of built at S/N 20, small galaxies, split "
+          "into flags, susceptibility, moments (centroid) and the ratio's second-order bias")
+
+
+if __name__ == "__main__":
+    main()
