@@ -308,7 +308,13 @@ class PixelPSFField:
             moved = np.abs(d_new - delta[fitted]).max() if fitted.any() else 0.0
             flux[fitted], delta[fitted] = f_new * dc[fitted], d_new
             # the centre: shift every star by its PSF's weighted centroid
-            delta[live] += _weighted_centroid(model._images(L[live]), N)
+            with np.errstate(invalid="ignore", divide="ignore"):
+                centre = _weighted_centroid(model._images(L[live]), N)
+            if not np.isfinite(centre).all():
+                raise FitError(f"order {order}: the PSF field has no weighted centroid at "
+                               f"{int((~np.isfinite(centre).all(1)).sum())} star(s) (its flux vanishes there): "
+                               "the stars do not constrain this order")
+            delta[live] += centre
             L = model._basis(base[:, 0] + delta[:, 0], base[:, 1] + delta[:, 1])
             steps += 1
             # converged: one more solve at these positions, then stop

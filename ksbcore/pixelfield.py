@@ -151,7 +151,7 @@ class PixelPSFModel:
         self.scores = scores or {}
 
     @classmethod
-    def fit(cls, images, stars, *, order="cv", orders=(0, 1, 2), k=5, variances=None, masks=None,
+    def fit(cls, images, stars, *, order="cv", orders=(0, 1, 2), k=5, variances=None, masks=None, gains=None,
             chip_col="chip", x_col="x", y_col="y", **fit_options):
         """Fit every chip's field.
 
@@ -165,7 +165,10 @@ class PixelPSFModel:
             Polynomial order of every chip, or chosen per chip by
             :func:`select_pixel_order` among ``orders`` (k folds).
         variances, masks : dict, optional
-            chip -> variance (scalar or map) / bad-pixel mask.
+            chip -> background variance (scalar or map) / bad-pixel mask.
+        gains : dict, optional
+            chip -> electrons per image unit: the stars' photon noise joins
+            their variance (:meth:`ksbcore.epsf.PixelPSFField.fit`'s ``gain``).
         """
         missing = [c for c in (chip_col, x_col, y_col) if c not in stars.colnames]
         if missing:
@@ -181,7 +184,8 @@ class PixelPSFModel:
             sel = np.flatnonzero(chip == c)
             ok = in_flags[sel] == 0
             xs, ys = np.where(ok, x[sel], np.nan), np.where(ok, y[sel], np.nan)
-            options = dict(fit_options, variance=(variances or {}).get(int(c)), mask=(masks or {}).get(int(c)))
+            options = dict(fit_options, variance=(variances or {}).get(int(c)), mask=(masks or {}).get(int(c)),
+                           gain=(gains or {}).get(int(c)))
             chosen = order
             if order == "cv":
                 chosen, scores[int(c)] = select_pixel_order(images[int(c)], xs, ys, orders, k=k, **options)

@@ -20,6 +20,10 @@ PSFs have been run into ``results/shear_recovery_grid.ecsv`` and prints the
 worst ``|m|, |c|, |alpha|`` per method and size bin, the noise bias ``m(S/N
 20) - m(noiseless)`` with its error (the scatter of the pairs), and the pull
 rms of ``e1_err, e2_err``, against the goals.
+
+Where the noise bias comes from: ``noise_bias.py`` (the same rings split
+into flags, the susceptibility's terms, the moments' bias and the ratio's
+second-order bias).
 """
 
 from pathlib import Path

@@ -1,9 +1,9 @@
 """Where the noise bias of the exact method at S/N 20 comes from (issue 11 section 5).
 
-    python validation/noise_bias.py [--psf A] [--pairs 8] [--snr 20]
+    python validation/noise_bias.py [--psf A] [--bin small|large] [--pairs 8] [--snr 20]
 
 The grid (``grid_summary.py``) measures ``m(S/N 20) - m(noiseless)``; this
-splits it for the small galaxies (``1 < d' < 1.5``) of one PSF orientation,
+splits it for the galaxies of one size bin and one PSF orientation,
 for ``built`` (``build_psf_image`` + ``measure_deconvolved``), on the same
 rings, shears and noise pairs (``+n, -n``) as ``shear_recovery.py --noise``:
 
@@ -26,10 +26,18 @@ rings, shears and noise pairs (``+n, -n``) as ``shear_recovery.py --noise``:
     noisy numbers: ``E[N/D] - N/D = (N Var D - D Cov(N, D)) / D^3`` at second
     order), and ``predicted`` is that expansion with each galaxy's covariance
     of ``N, D`` over the realisations.
+``G: lambda`` and ``G: e, mu``
+    ``<e_noiseless> / G`` with only ``lambda`` (the isotropic fourth-order
+    term), or only ``e`` and ``mu``, of G taken from the noisy galaxies: which
+    term of the susceptibility carries its bias.
 
 m is fitted per component over the four shears (one PSF orientation:
 ``c`` holds the PSF leakage, ``m`` does not need the rotated PSF); errors
-are the scatter over the noise pairs divided by sqrt(pairs).
+are the scatter over the noise pairs divided by sqrt(pairs) (for ``moments``
+and ``predicted``, built from every realisation's mean, that scatter is not
+their noise: take the ``numerator``'s error for them).  The "G:" variants
+keep the noiseless ``e``, so their errors are small: only G is noisy there.
+Results: ``results/noise_bias_<PSF>_<bin>.ecsv``.
 """
 
 import argparse
@@ -39,7 +47,8 @@ import numpy as np
 from shear_recovery import N_ORIENT, PSFS, SHEARS, SIZES, Setup, run_setup
 from study_results import write
 
-SMALL = {"exp": (1.0, 1.4, 2.0), "deV": (0.9, 1.4)}  # the hlr whose rings have 1 < d' < 1.5 (grid log)
+#: the hlr whose rings fall in each size bin (the grid's log: 1 < d' < 1.5 small, d' > 1.5 large)
+BINS = {"small": {"exp": (1.0, 1.4, 2.0), "deV": (0.9, 1.4)}, "large": {"exp": (3.0,), "deV": (2.0, 3.0, 4.5)}}
 
 
 def _m(gamma):
@@ -83,7 +92,9 @@ def decompose(clean, noisy, shear_index, n_real):
         pred.append(mn / md + (mn * var_d - md * cov) / md**3)
     e_pred = np.stack(pred, -1)
     pairs = n_real // 2
-    out = {k: [] for k in ("total", "common", "numerator", "moments", "predicted")}
+    g_lam = 2.0 - (c["e1"]**2 + c["e2"]**2) - 0.5 * z["lam"] - 0.5 * (c["e1"] * c["mu1"] + c["e2"] * c["mu2"])
+    g_emu = 2.0 - (z["e1"]**2 + z["e2"]**2) - 0.5 * c["lam"] - 0.5 * (z["e1"] * z["mu1"] + z["e2"] * z["mu2"])
+    out = {k: [] for k in ("total", "common", "numerator", "moments", "predicted", "G: lambda", "G: e, mu")}
     for p in range(pairs):
         rows = [2 * p, 2 * p + 1]
         gam = {k: np.zeros((len(SHEARS), 2)) for k in out}
@@ -103,6 +114,8 @@ def decompose(clean, noisy, shear_index, n_real):
             gam["moments"][s] = np.stack([e_mom[on]] * 2)[own].mean(0) / np.stack([g_c] * 2)[own].mean() - ref_common
             gam["predicted"][s] = np.stack([e_pred[on]] * 2)[own].mean(0) / np.stack([g_c] * 2)[own].mean() \
                 - ref_common
+            for name, g in (("G: lambda", g_lam), ("G: e, mu", g_emu)):
+                gam[name][s] = np.stack([e_c] * 2)[own].mean(0) / g[rows][:, on][own].mean() - ref_common
         for k in out:
             # gamma_hat(noisy) - gamma_hat(noiseless) is linear in gamma: its slope is the noise bias of m
             out[k].append(_m(gam[k] + SHEARS))
@@ -115,6 +128,7 @@ def main():
     ap.add_argument("--pairs", type=int, default=8)
     ap.add_argument("--snr", type=float, default=20.0)
     ap.add_argument("--seed", type=int, default=2000)
+    ap.add_argument("--bin", default="small", choices=sorted(BINS), help="size bin (default small)")
     args = ap.parse_args()
     t0 = time.time()
     rng = np.random.default_rng(args.seed)
@@ -125,8 +139,9 @@ def main():
     setup = Setup(chip, x, y, focus, False, False, np.random.default_rng(args.seed + 1))
     rows = []
     print(__doc__.split("\n")[0])
-    print(f"PSF {args.psf} ({PSFS[args.psf][0]}), S/N {args.snr:g}, {args.pairs} pairs; m(S/N) - m(noiseless):")
-    for kind, hlrs in SMALL.items():
+    print(f"PSF {args.psf} ({PSFS[args.psf][0]}), {args.bin} galaxies, S/N {args.snr:g}, {args.pairs} pairs; "
+          "m(S/N) - m(noiseless):")
+    for kind, hlrs in BINS[args.bin].items():
         data = run_setup(setup, {kind: hlrs}, offsets, ["built"], noise=(args.snr, args.pairs, args.seed + 3))
         noisy = data["noisy"]["built"]
         n_real = len(noisy) // len(data["shear"])
@@ -136,13 +151,14 @@ def main():
             mean, err = per_pair.mean(0), per_pair.std(0, ddof=1) / np.sqrt(len(per_pair))
             print(f"  {kind:<4} d'={dprime:.2f} {name:<10} dm1 {mean[0]:+.4f} +- {err[0]:.4f}   "
                   f"dm2 {mean[1]:+.4f} +- {err[1]:.4f}")
-            rows.append({"psf": args.psf, "profile": kind, "dprime_mean": dprime, "variant": name,
+            rows.append({"psf": args.psf, "size_bin": args.bin, "profile": kind, "dprime_mean": dprime, "variant": name,
                          "dm1": mean[0], "dm2": mean[1], "dm1_err": err[0], "dm2_err": err[1],
                          "pairs": args.pairs, "snr": args.snr})
         n_flag = int((np.asarray(noisy["flags"]) != 0).sum())
         print(f"  {kind:<4} flagged in the noisy realisations: {n_flag} of {len(noisy)}")
+        rows[-1]["n_flagged"] = n_flag
     print(f"total time {time.time() - t0:.0f} s")
-    write(f"noise_bias_{args.psf}", rows, description="noise bias of built at S/N 20, small galaxies, split "
+    write(f"noise_bias_{args.psf}_{args.bin}", rows, description="noise bias of built at S/N 20, small galaxies, split "
           "into flags, susceptibility, moments (centroid) and the ratio's second-order bias")
 
 
