@@ -33,7 +33,7 @@ import param
 
 from ksbcore.errors import KsbcoreError
 
-from . import controls, data, export, tabs, views
+from . import controls, data, export, presentation, tabs, views, warmup
 from .feed import Feed, same as _same
 from .state import EXPENSIVE, PIPELINE_PARAMETERS, VIEWS, DashboardState
 from .text import literal
@@ -71,7 +71,7 @@ class Dashboard(pn.viewable.Viewer):
     def __init__(self, pipeline, *, location=None, **params):
         super().__init__(**params)
         # the page's main column, filled on first view; expensive changes mark it as loading
-        self._layout = pn.Column(sizing_mode="stretch_width", name="dashboard")
+        self._layout = pn.Column(sizing_mode="stretch_width", name="dashboard", stylesheets=[presentation.STYLESHEET])
         # the indicator of quick changes: empty, pinned to the window's top right corner
         self._spinner = pn.pane.HTML("", width=36, height=36, margin=0, css_classes=["busy-spinner"],
                                      styles={"position": "fixed", "top": "64px", "right": "24px", "z-index": "1000"})
@@ -87,8 +87,6 @@ class Dashboard(pn.viewable.Viewer):
             self.url_notes += notes + self.state.apply(values, sync)
         #: per-result memo of the tabs' view data (:meth:`dashboard.tabs.Context.memo`)
         self.memo = {}
-        #: latest-key caches of view data that do not depend on the result (:meth:`~dashboard.tabs.Context.latest`)
-        self.kept = {}
         self._contexts = {}
         #: (changed parameter names, seconds) of each recomputation, newest last
         self.timings = []
@@ -121,6 +119,7 @@ class Dashboard(pn.viewable.Viewer):
         self.export_bars = {}
         self.param.watch(lambda event: self._refresh_exports(), "result")
         self.param.watch(lambda event: self._sync_feed(), "inspect")
+        self.state.param.watch(lambda event: self._show_presentation(), "presentation")
 
     def _first_result(self):
         result = views.LazyResult(self.pipeline, self.state.to_params())
@@ -235,6 +234,18 @@ class Dashboard(pn.viewable.Viewer):
                                    visible=self.param.message.rx.bool(), name="error_alert"))
         return items
 
+    def _show_presentation(self, views=None):
+        """Large type on the page or back to normal (:mod:`dashboard.presentation`), on the
+        tabs built so far (or on ``views``); a tab built later gets it when it is built."""
+        large = self.state.presentation
+        doc = pn.state.curdoc
+        presentation.set_document(doc, large)
+        self._layout.css_classes = [presentation.CSS_CLASS] if large else []
+        for view in views or VIEWS:
+            holder = self._holders.get(view) if hasattr(self, "_holders") else None
+            if holder is not None and holder.objects:
+                presentation.style_models([model for model, _ in list(holder._models.values())], large)
+
     def _ensure_built(self, view, defer=True):
         """Build a tab's content the first time it is shown (a session pays only
         for what it opens).  On a server the tab first shows the loading
@@ -251,6 +262,8 @@ class Dashboard(pn.viewable.Viewer):
                 self.export_bars[view] = export.attach(content, context,
                                                        warnings=lambda: data.warnings_of(self.pipeline))
                 holder.objects = [content]
+                if self.state.presentation:
+                    self._show_presentation([view])
                 # once drawn, the figures' names are known: now in a page already shown, else when it loads
                 self._refresh_exports(view)
                 if doc is not None and doc.session_context is not None and not self._layout.objects:
@@ -286,4 +299,12 @@ class Dashboard(pn.viewable.Viewer):
     def __panel__(self):
         if not self._layout.objects:
             self._layout.objects = self._build()
+            doc = pn.state.curdoc
+            served = doc is not None and doc.session_context is not None
+            if self.state.presentation:  # asked for by the link: once the page's figures exist
+                self._layout.css_classes = [presentation.CSS_CLASS]
+                if served:
+                    pn.state.onload(self._show_presentation)
+            if served:  # every tab's data for the defaults, once per data set, after this page is drawn
+                pn.state.onload(lambda: warmup.start(self.pipeline, DashboardState.for_dataset(self.dataset)))
         return self._layout

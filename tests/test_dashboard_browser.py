@@ -24,6 +24,7 @@ TAB_FIGURES = {
     "Profiles (fig:inst)": ["inst_e1r", "inst_e2r"],
     "Galaxies vs model": ["er_e1r", "er_e2r"],
     "Corrections": ["corr_e1r", "corr_e2r"],
+    "Survey map": ["survey_cells", "survey_every"],
     "Validity (fig:errors)": ["errors_a", "errors_b", "errors_c"],
     "Recovered shear": ["shear"],
     "Teaching": ["whatif_image", "whatif_stages"],
@@ -324,7 +325,7 @@ TITLES_CLIPPED_JS = """() => {
         const t = m.title;
         if (!t || !t.text || m.inner_width === undefined || !m.inner_width) continue;
         ctx.font = `${t.text_font_style} ${t.text_font_size} ${t.text_font}`;
-        const width = ctx.measureText(t.text).width;
+        const width = Math.max(...t.text.split('\\n').map((line) => ctx.measureText(line).width));
         if (width > m.inner_width) clipped.push([m.name, t.text, Math.round(width), m.inner_width]);
     }
     return clipped;
