@@ -13,16 +13,26 @@ Two pieces, plugged into the seams of :mod:`ksbcore.strategies` and
     pixel values is :data:`PIXEL_ORDER` (0: one effective PSF per chip), the
     order cross-validation picks on the sample data: the moment model's
     ``fit_order`` (5 by default) is far beyond what a few hundred stars carry
-    at ``N^2 = 16`` unknowns per frequency and term, and
-    :func:`ksbcore.pixelfield.select_pixel_order` over orders (0, 1, 2) with 5
-    folds on the 335 M4 stars of chip 3 gives mean held-out chi^2 43 +- 10
-    (order 0), 956 +- 324 (order 1; 48 unknowns per frequency from ~170
-    training stars: the bright stars see its noise) and no order 2 (too few
-    stars left after clipping), in 34 s of CPU per chip and star field --
-    too slow to run in every ``ksbcore run`` for the answer it gives.
-    :meth:`PixelField.evaluate` measures the model's PSF images as a star at a
-    pixel centre would be measured (every ``N``-th sample, weight
-    ``omega_star``), inverts them with the improved chain
+    at ``N^2 = 16`` unknowns per frequency and term.  On the 157 selected M4
+    stars of chip 3, :func:`ksbcore.pixelfield.select_pixel_order` with 5
+    folds (background variance plus the stars' photon noise, ``gain`` 7)
+    gives a mean held-out chi^2 of 18.9 +- 8.1 for order 0 (122 stars used;
+    the mean is the bright stars' model error) and no score for order 1 (its
+    PSF field degenerates at some stars: they do not carry 48 unknowns per
+    frequency).  The earlier 43 +- 10 (order 0) and 956 +- 324 (order 1) were
+    measured on all 335 catalogue stars (the saturated and crowded ones the
+    selection rejects included) with a fit whose rejection rounds used up its
+    position steps (the stars never left their starting centroids); on a
+    simulated chip of 169 such stars order 1 wins for a PSF varying linearly
+    (held-out chi^2 1.24 +- 0.06 against 14.3 +- 3.6) and order 0 for a
+    constant one (0.98 +- 0.02 against 4.5 +- 2.0).  The scan costs tens of s
+    of CPU per chip and star field: too slow to run in every ``ksbcore run``.
+    :meth:`PixelField.evaluate` measures the model's PSF images as a star at
+    that position would be measured (shifted to its sub-pixel offset, every
+    ``N``-th sample, weight ``omega_star``: at the pixel centre they were
+    offset from the M4 stars by <de2> = +0.042 +- 0.006 and 7.7% in size,
+    the rho2/rho5 signal; at the stars' offsets by -0.002 +- 0.004,
+    +0.003 +- 0.006 and -2.3% +- 0.5%), inverts them with the improved chain
     (:func:`ksbcore.psf.psf_moments`) and removes the camera distortion as
     for the stars (:func:`ksbcore.psf.correct_psf_distortion`): a
     ``psf_moments`` table, so the star residuals, whiskers, PSF grid and the

@@ -154,8 +154,10 @@ def test_outlier_rejection_leaves_the_positions_fitted():
 def test_the_stars_photon_noise_weights_them():
     """Stars of 2e3-1e6 e- on a sky of 3 e- rms: without ``gain`` a bright star's
     chi^2 is its photon noise (grows with flux: the brightest are rejected as
-    outliers); with ``gain`` every star's reduced chi^2 is ~1 (less its leverage) and none
-    is rejected."""
+    outliers); with ``gain`` a star's reduced chi^2 no longer grows with its flux and none
+    is rejected.  (It is below 1 where photon noise dominates a star's core: the weight is
+    uniform over a stamp, and the star's flux and position take up more than their share of
+    the noise of its brightest pixels.)"""
     image, x, y, _ = _field(7, 7, sigma=3.0, linear=False, flux=(2e3, 1e6), gain=1.0)
     options = dict(order=0, oversampling=2, size=16, band_limit=0.75, variance=9.0)
     plain = PixelPSFField.fit(image, x, y, **options).stars
@@ -165,9 +167,10 @@ def test_the_stars_photon_noise_weights_them():
     assert not plain["used"][bright].all()
     assert weighted["used"].all()
     # in-sample, a bright star's chi^2 is 1 - h: its leverage h on the PSF, ~N^2 / 10 for
-    # the ten stars that carry most of the light
+    # the ten stars that carry most of the light; it no longer grows with the flux
+    faint = np.argsort(np.asarray(weighted["flux"]))[:10]
     assert 0.5 < np.median(weighted["chi2"][bright]) < 1.1
-    assert_allclose(np.median(weighted["chi2"]), 1.0, atol=0.1)
+    assert 0.5 < np.median(weighted["chi2"][bright]) / np.median(weighted["chi2"][faint]) < 1.5
     with pytest.raises(Exception, match="give variance too"):
         PixelPSFField.fit(image, x, y, order=0, oversampling=2, size=16, band_limit=0.75, gain=1.0)
     with pytest.raises(Exception, match="positive number"):
