@@ -22,7 +22,10 @@ Two pieces, plugged into the seams of :mod:`ksbcore.strategies` and
     frequency).  The earlier 43 +- 10 (order 0) and 956 +- 324 (order 1) were
     measured on all 335 catalogue stars (the saturated and crowded ones the
     selection rejects included) with a fit whose rejection rounds used up its
-    position steps (the stars never left their starting centroids); on a
+    position steps (the stars never left their starting centroids); fixed,
+    the same 335 give 15.9 +- 1.9 and 749 +- 310: the crowded and saturated
+    stars do not carry order 1 either (the held-out evaluation is not the
+    cause: the order-1 fit follows those stars' outliers).  On a
     simulated chip of 169 such stars order 1 wins for a PSF varying linearly
     (held-out chi^2 1.24 +- 0.06 against 14.3 +- 3.6) and order 0 for a
     constant one (0.98 +- 0.02 against 4.5 +- 2.0).  The scan costs tens of s
