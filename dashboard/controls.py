@@ -105,9 +105,5 @@ def sidebar(state, spinner):
     state.param.watch(lambda event: follow(event.new), "view")
     cards = [pn.Card(*[shown[n] for n in names], title=title, sizing_mode="stretch_width", collapsible=True)
              for title, names in GROUPS]
-    # every tab's: never greyed
-    large = pn.widgets.Checkbox.from_param(state.param.presentation, css_classes=["ctl-presentation"],
-                                           sizing_mode="stretch_width", margin=(8, 10, 0, 10))
-    large = pn.Row(large, pn.widgets.TooltipIcon(value=state.param.presentation.doc, margin=(8, 4, 0, 0)),
-                   sizing_mode="stretch_width")
+    large, _ = control(state, "presentation", pn.widgets.Checkbox, spinner)  # every tab's: never greyed
     return pn.Column(large, note, *cards, sizing_mode="stretch_width")

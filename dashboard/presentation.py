@@ -21,7 +21,7 @@ mode is kept here, by document, so the hook needs no reference to a session.
 import weakref
 
 import panel as pn
-from bokeh.models import ColorBar, Legend, Plot, Title
+from bokeh.models import Axis, ColorBar, Legend, Plot, Title
 
 __all__ = ["PAGE_STYLES", "CSS_CLASS", "STYLESHEET", "FIGURE_FONTS", "set_document", "is_large", "wrapped", "style_figure", "style_models"]
 
@@ -40,8 +40,8 @@ FIGURE_FONTS = {"title": "15pt", "axis_label": "15pt", "major_label": "13pt", "l
 
 #: The Bokeh properties each entry of :data:`FIGURE_FONTS` sets, by model type.
 _PROPERTIES = ((Title, "text_font_size", "title"),
-               ("axis", "axis_label_text_font_size", "axis_label"),
-               ("axis", "major_label_text_font_size", "major_label"),
+               (Axis, "axis_label_text_font_size", "axis_label"),
+               (Axis, "major_label_text_font_size", "major_label"),
                (Legend, "label_text_font_size", "legend"),
                (Legend, "title_text_font_size", "legend"),
                (ColorBar, "major_label_text_font_size", "major_label"),
@@ -71,12 +71,9 @@ def is_large(doc=None):
 def _text_models(plot):
     """(model, property, FIGURE_FONTS key) of the text of one figure: its own models, no walk of
     the document (``Plot.select`` visits every model a figure references)."""
-    axes = [*plot.left, *plot.right, *plot.above, *plot.below]
-    parts = [plot.title, *axes, *plot.center]
-    for model in parts:
+    for model in (plot.title, *plot.left, *plot.right, *plot.above, *plot.below, *plot.center):
         for kind, prop, key in _PROPERTIES:
-            is_axis = kind == "axis" and hasattr(model, "axis_label_text_font_size")
-            if model is not None and (is_axis or (kind != "axis" and isinstance(model, kind))):
+            if isinstance(model, kind):
                 yield model, prop, key
 
 

@@ -115,6 +115,8 @@ class Dashboard(pn.viewable.Viewer):
         display = [n for n in self.state.param if n not in PIPELINE_PARAMETERS and n != "name"]
         self.state.param.watch(self._on_display_change, display)
         self.param.watch(lambda event: self.memo.clear(), "result")
+        #: tab name -> the column its content is built into (:meth:`_build`, on first view)
+        self._holders = {}
         #: tab name -> its figures' and tables' export bars (dashboard.export), once built
         self.export_bars = {}
         self.param.watch(lambda event: self._refresh_exports(), "result")
@@ -242,7 +244,7 @@ class Dashboard(pn.viewable.Viewer):
         presentation.set_document(doc, large)
         self._layout.css_classes = [presentation.CSS_CLASS] if large else []
         for view in views or VIEWS:
-            holder = self._holders.get(view) if hasattr(self, "_holders") else None
+            holder = self._holders.get(view)
             if holder is not None and holder.objects:
                 presentation.style_models([model for model, _ in list(holder._models.values())], large)
 

@@ -16,6 +16,7 @@ than the defaults are computed when first asked for, as before.
 import logging
 import threading
 import time
+import weakref
 
 from ksbcore.errors import KsbcoreError
 
@@ -24,7 +25,7 @@ from .tabs.base import PIECES
 
 log = logging.getLogger(__name__)
 
-_STARTED = set()  # id of each pipeline warmed (a pipeline lives as long as the server)
+_STARTED = weakref.WeakSet()  # the pipelines warmed
 _LOCK = threading.Lock()
 
 
@@ -52,9 +53,9 @@ def warm(pipeline, state):
 def start(pipeline, state):
     """:func:`warm` in a daemon thread, once per pipeline (later calls do nothing)."""
     with _LOCK:
-        if id(pipeline) in _STARTED:
+        if pipeline in _STARTED:
             return None
-        _STARTED.add(id(pipeline))
+        _STARTED.add(pipeline)
 
     def run():
         seconds = warm(pipeline, state)

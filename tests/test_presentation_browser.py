@@ -65,6 +65,8 @@ def test_presentation_mode_makes_the_page_large_and_back(browser, app_url, size)
         page.goto(app_url + "?view=teaching", timeout=120000)
         wait_for_data(page, ["whatif_image"])
         wait_for_idle(page)
+        # the paragraph is laid out (a height) a little after the figures have data
+        page.wait_for_function(f"() => ({TEXT_SIZE_JS})('A Gaussian galaxy, lensed') !== null")
         normal_text = page.evaluate(TEXT_SIZE_JS, "A Gaussian galaxy, lensed")
         normal_fonts = page.evaluate(FIGURE_FONTS_JS, "whatif_image")
         assert normal_text and normal_fonts and normal_fonts != LARGE, (normal_text, normal_fonts)

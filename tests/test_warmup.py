@@ -49,7 +49,7 @@ def test_a_tab_that_cannot_be_made_is_skipped_and_logged(tiny_dataset, caplog, m
 def test_a_pipeline_is_warmed_once(tiny_dataset):
     pipeline = data.get_pipeline(tiny_dataset)
     state = DashboardState.for_dataset(pipeline.dataset)
-    warmup._STARTED.discard(id(pipeline))
+    warmup._STARTED.discard(pipeline)
     thread = warmup.start(pipeline, state)
     assert thread is not None and warmup.start(pipeline, state) is None
     thread.join(timeout=600)

@@ -17,6 +17,11 @@ from .helpers import dmap, markdown, table
 WHAT_IF = ("wi_d", "wi_e1", "wi_e2", "wi_g", "wi_pe1", "wi_pe2", "wi_gamma1", "wi_gamma2", "wi_camera")
 
 
+#: :func:`what_if_of`'s arguments: the state parameter each is read from (the tab's plots are
+#: bound to the feed's, the warm-up reads the state's).
+ARGUMENTS = {"d": "wi_d", "e1": "wi_e1", "e2": "wi_e2", "g": "wi_g", "pe1": "wi_pe1", "pe2": "wi_pe2",
+             "gamma1": "wi_gamma1", "gamma2": "wi_gamma2", "camera": "wi_camera", "omega_star": "omega_star",
+             "method": "method"}
 #: What-if galaxies kept per process (every session's, and the warm-up's defaults).
 _WHAT_IFS = LRUCache(32)
 
@@ -43,9 +48,7 @@ def what_if_of(instrument, d, e1, e2, g, pe1, pe2, gamma1, gamma2, camera, omega
 
 def warm(result, state):
     """The what-if galaxy of these settings (:attr:`Tab.warm`)."""
-    what_if_of(result.instrument, d=state.wi_d, e1=state.wi_e1, e2=state.wi_e2, g=state.wi_g, pe1=state.wi_pe1,
-               pe2=state.wi_pe2, gamma1=state.wi_gamma1, gamma2=state.wi_gamma2, camera=state.wi_camera,
-               omega_star=state.omega_star, method=state.method)
+    what_if_of(result.instrument, **{arg: getattr(state, name) for arg, name in ARGUMENTS.items()})
 
 
 def shear_summary(out):
@@ -84,9 +87,7 @@ def build(context):
                           sizing_mode="stretch_width")
     controls = pn.Param(context.state, parameters=list(WHAT_IF), show_name=False, width=300,
                         widgets={n: pn.widgets.FloatSlider for n in WHAT_IF if n != "wi_camera"})
-    bound = dict(d=f.param.wi_d, e1=f.param.wi_e1, e2=f.param.wi_e2, g=f.param.wi_g, pe1=f.param.wi_pe1,
-                 pe2=f.param.wi_pe2, gamma1=f.param.wi_gamma1, gamma2=f.param.wi_gamma2, camera=f.param.wi_camera,
-                 omega_star=f.param.omega_star, method=f.param.method)
+    bound = {arg: f.param[name] for arg, name in ARGUMENTS.items()}
 
     def image(**values):
         out = what_if(context, **values)
