@@ -1,13 +1,17 @@
-"""Pure plot functions: tables in, HoloViews objects out.
+"""Pure plot functions: tables in, HoloViews objects (or the columns a plain Bokeh
+figure draws) out.
 
 No state, no physics: every number plotted comes from :mod:`ksbcore` through
 :mod:`dashboard.views`; the only computation here is drawing geometry (where a
 whisker starts and ends).  Each function returns an element or an overlay with
 the same layers whatever the data, so that a ``hv.DynamicMap`` built on it
 updates its Bokeh figure in place (zoom survives a control change).  The
-rotated-ellipticity profiles, which every cheap control changes, are plain
-Bokeh figures (:class:`dashboard.profiles.ProfileFigure`) whose data are
-replaced in place; so are the fig:e_rotate sketches, which never change.
+figures every page or the PSF tabs draw many of are plain Bokeh figures whose
+data are replaced in place, drawn from the columns made here: the whisker
+plots and the stamp strip (:mod:`dashboard.figures`, from :func:`whisker_frame`,
+:func:`star_point_frame` and :func:`stamp_image`), the rotated-ellipticity
+profiles, which every cheap control changes
+(:class:`dashboard.profiles.ProfileFigure`), and the fig:e_rotate sketches.
 
 Conventions are those of :mod:`ksbcore.conventions`: chip pixels are 0-based
 ``(x, y)`` = (column, row); ``e1, e2`` are ellipticities (distortions), never
@@ -148,9 +152,9 @@ _OUTLINE_COLOR, _OUTLINE_WIDTH = "#999999", 1.0
 _KEY_AT = (0.75, 0.73)
 
 
-def whiskers(table, *, scale, key_e, title, name, instrument, chips, e1="e1", e2="e2", color=PALETTE[0],
-             label="whiskers", tooltips=WHISKER_TOOLTIPS):
-    """Whisker plot of an ellipticity field on the WF chevron (fig:wf_shear style).
+def whisker_frame(table, *, scale, key_e, instrument, chips, e1="e1", e2="e2", color=PALETTE[0]):
+    """What a whisker plot of an ellipticity field on the WF chevron draws
+    (fig:wf_shear style): its segments and its text.
 
     Parameters
     ----------
@@ -162,26 +166,24 @@ def whiskers(table, *, scale, key_e, title, name, instrument, chips, e1="e1", e2
         Whisker length per unit ``|e|``, plot pixels.
     key_e : float
         Ellipticity of the scale key whisker.
-    title, name : str
-        Plot title (names the paper's figure) and Bokeh figure name.
-    color : str
-        Whisker colour.
     instrument : ksbcore.instrument.Instrument
         Places the chips (:meth:`~ksbcore.instrument.Instrument.chip_to_mosaic`).
     chips : sequence of int
         Chips drawn (outlines always show every science chip).
-    tooltips : list of (str, str)
-        Hover text (:data:`WHISKER_TOOLTIPS`, or :data:`RESIDUAL_TOOLTIPS`
-        for residuals).
+    e1, e2 : str
+        The ellipticity columns.
+    color : str
+        Whisker colour.
 
     Returns
     -------
-    hv.Overlay
-        One ``hv.Segments`` (the whiskers, then the chip edges and the scale
-        key, told apart by the ``kind`` column: "whisker", "edge", "key";
-        hover shows chip, x, y, e1, e2, ``|e|``) and one ``hv.Labels`` (chip
-        names and the key's value).  Two layers only, so that an update is
-        cheap.
+    segments, labels : dict of ndarray
+        ``segments``: the whiskers, then the chip edges and the scale key, told
+        apart by the ``kind`` column ("whisker", "edge", "key"); start ``X, Y``
+        and end ``X1, Y1`` in the plot frame, ``chip, x, y, e1, e2, e``
+        (``|e|``; NaN for edges and key), ``color`` and ``width`` (line width,
+        screen px).  ``labels``: ``X, Y, text, tcolor`` of the chip names and
+        the key's value.
     """
     if table is None or len(table) == 0:
         chip = x = y = a = b = np.zeros(0)
@@ -193,12 +195,12 @@ def whiskers(table, *, scale, key_e, title, name, instrument, chips, e1="e1", e2
     seg = whisker_segments(chip, x, y, a, b, scale, instrument=instrument)
     edges, names = _chip_outlines(instrument, instrument.science_chips)
     axes = mosaic_axes(instrument, instrument.science_chips)
-    (lo, hi), side = axes["xlim"], axes["xlim"][1] - axes["xlim"][0]
+    lo, side = axes["xlim"][0], axes["xlim"][1] - axes["xlim"][0]
     key_x, key_y = lo + _KEY_AT[0] * side, axes["ylim"][0] + _KEY_AT[1] * side
     length = key_e * scale
     n, m = len(seg["X0"]), len(edges)
     nan = np.full(m + 1, np.nan)
-    frame = pd.DataFrame({
+    segments = {
         "X": np.concatenate([seg["X0"], edges[:, 0], [key_x - length / 2]]),
         "Y": np.concatenate([seg["Y0"], edges[:, 1], [key_y]]),
         "X1": np.concatenate([seg["X1"], edges[:, 2], [key_x + length / 2]]),
@@ -206,42 +208,55 @@ def whiskers(table, *, scale, key_e, title, name, instrument, chips, e1="e1", e2
         "chip": np.concatenate([np.asarray(chip, float), nan]), "x": np.concatenate([x, nan]),
         "y": np.concatenate([y, nan]), "e1": np.concatenate([a, nan]), "e2": np.concatenate([b, nan]),
         "e": np.concatenate([seg["e"], nan]),
-        "kind": ["whisker"] * n + ["edge"] * m + ["key"],
-        "color": [color] * n + [_OUTLINE_COLOR] * m + ["#000000"],
+        "kind": np.array(["whisker"] * n + ["edge"] * m + ["key"]),
+        "color": np.array([color] * n + [_OUTLINE_COLOR] * m + ["#000000"]),
         "width": np.concatenate([np.full(n, 1.6), np.full(m, _OUTLINE_WIDTH), [2.5]]),
-    })
+    }
+    labels = {"X": np.array([v[0] for v in names] + [key_x]),
+              "Y": np.array([v[1] for v in names] + [key_y + 0.05 * side]),
+              "text": np.array([v[2] for v in names] + [f"|e| = {key_e:g}"]),
+              "tcolor": np.array(["#bbbbbb"] * len(names) + ["#000000"])}
+    return segments, labels
+
+
+def whiskers(table, *, scale, key_e, title, name, instrument, chips, e1="e1", e2="e2", color=PALETTE[0],
+             label="whiskers", tooltips=WHISKER_TOOLTIPS):
+    """:func:`whisker_frame` as a HoloViews overlay, for a plot that overlays it on another
+    HoloViews element (the survey's raster); every other whisker plot is a
+    :class:`dashboard.figures.WhiskerFigure` (plain Bokeh, ten times cheaper to build).
+
+    Parameters are those of :func:`whisker_frame`, and ``title, name`` (plot title, which names
+    the paper's figure, and Bokeh figure name), ``label`` (the segments' layer) and
+    ``tooltips`` (hover text: :data:`WHISKER_TOOLTIPS`, or :data:`RESIDUAL_TOOLTIPS`).
+
+    Returns
+    -------
+    hv.Overlay
+        One ``hv.Segments`` and one ``hv.Labels`` (two layers only, so that an update is cheap).
+    """
+    segments, text = whisker_frame(table, scale=scale, key_e=key_e, instrument=instrument, chips=chips, e1=e1,
+                                   e2=e2, color=color)
+    axes = mosaic_axes(instrument, instrument.science_chips)
     dims = _mosaic_dimensions(instrument)
-    segments = hv.Segments(frame, kdims=[*dims, "X1", "Y1"],
+    segments = hv.Segments(pd.DataFrame(segments), kdims=[*dims, "X1", "Y1"],
                            vdims=["chip", "x", "y", "e1", "e2", "e", "kind", "color", "width"], label=label).opts(
         color="color", line_width="width", tools=["hover"], hover_tooltips=tooltips)
-    text = pd.DataFrame({"X": [v[0] for v in names] + [key_x], "Y": [v[1] for v in names] + [key_y + 0.05 * side],
-                         "text": [v[2] for v in names] + [f"|e| = {key_e:g}"],
-                         "tcolor": ["#bbbbbb"] * len(names) + ["#000000"]})
-    labels = hv.Labels(text, kdims=list(dims), vdims=["text", "tcolor"]).opts(
+    labels = hv.Labels(pd.DataFrame(text), kdims=list(dims), vdims=["text", "tcolor"]).opts(
         text_color="tcolor", text_font_size="13pt")
     return (segments * labels).opts(
         hv.opts.Overlay(title=title, frame_width=MOSAIC_FRAME, frame_height=MOSAIC_FRAME, show_legend=False,
                         hooks=[named(name)], toolbar="right", **axes))
 
 
-def star_points(table, *, instrument, chips):
-    """Selectable markers at star positions (the ``row`` column indexes ``table``).
-
-    Returns
-    -------
-    hv.Points
-        In the chevron frame; tap or box-select them to inspect the stars.
-    """
+def star_point_frame(table, *, instrument, chips):
+    """Where the selectable star markers go: ``X, Y`` (plot frame), ``chip`` and
+    ``row`` (the star's row of ``table``), for the stars of ``table`` on ``chips``."""
     if table is None or len(table) == 0:
-        frame = pd.DataFrame({"X": [], "Y": [], "row": [], "chip": []})
-    else:
-        rows = np.flatnonzero(np.isin(np.asarray(table["chip"]), list(chips)))
-        X, Y = instrument.chip_to_mosaic(np.asarray(table["chip"])[rows], _column(table, "x")[rows],
-                                         _column(table, "y")[rows])
-        frame = pd.DataFrame({"X": X, "Y": Y, "row": rows, "chip": np.asarray(table["chip"])[rows]})
-    return hv.Points(frame, kdims=list(_mosaic_dimensions(instrument)), vdims=["row", "chip"]).opts(
-        size=5, alpha=0.25, color="#444444", tools=["tap", "box_select"], selection_alpha=1.0,
-        selection_color="#D55E00", nonselection_alpha=0.15)
+        return {"X": np.zeros(0), "Y": np.zeros(0), "row": np.zeros(0, int), "chip": np.zeros(0, int)}
+    rows = np.flatnonzero(np.isin(np.asarray(table["chip"]), list(chips)))
+    chip = np.asarray(table["chip"])[rows]
+    X, Y = instrument.chip_to_mosaic(chip, _column(table, "x")[rows], _column(table, "y")[rows])
+    return {"X": X, "Y": Y, "row": rows, "chip": chip}
 
 
 # --- PSF QA ------------------------------------------------------------------
@@ -310,33 +325,33 @@ def order_curve(table, *, title, name):
 
 # --- stamps of selected stars -----------------------------------------------
 
-def stamp_strip(stamps, *, title, name, size=21):
-    """Selected star stamps side by side in one image (updates in place).
+#: Stamps in a strip (:func:`stamp_image`) and their size, pixels.
+STRIP_STAMPS, STAMP_SIZE = 8, 21
+
+
+def stamp_image(stamps, size=STAMP_SIZE):
+    """Selected star stamps side by side in one image.
 
     Parameters
     ----------
     stamps : sequence of 2-D arrays
         Cut-outs, ``data[y, x]``, each ``size x size`` pixels; at most the first
-        8 are drawn.  Each is divided by its peak.
+        :data:`STRIP_STAMPS` are drawn.  Each is divided by its peak.
 
     Returns
     -------
-    hv.Image
-        ``size`` rows by ``8 * size`` columns, stamp ``k`` at columns
-        ``k * size`` to ``(k + 1) * size``; 0 where no star is selected (an
-        all-NaN image stops BokehJS painting the page).
+    ndarray
+        ``size`` rows by ``STRIP_STAMPS * size`` columns (row 0 at the bottom, as
+        the stamps' ``y``), stamp ``k`` at columns ``k * size`` to ``(k + 1) * size``;
+        0 where no star is selected (an all-NaN image stops BokehJS painting the page).
     """
-    n = 8
-    strip = np.zeros((size, n * size))
-    for k, stamp in enumerate(list(stamps)[:n]):
+    strip = np.zeros((size, STRIP_STAMPS * size))
+    for k, stamp in enumerate(list(stamps)[:STRIP_STAMPS]):
         stamp = np.asarray(stamp, float)
         peak = np.nanmax(stamp) if stamp.size and np.isfinite(stamp).any() else 1.0
         h, w = min(stamp.shape[0], size), min(stamp.shape[1], size)
         strip[:h, k * size:k * size + w] = stamp[:h, :w] / (peak if peak > 0 else 1.0)
-    bounds = (-0.5, -0.5, n * size - 0.5, size - 0.5)
-    return hv.Image(strip[::-1], bounds=bounds, kdims=["column", "row"], vdims=hv.Dimension("f", label="flux / peak")).opts(
-        cmap="viridis", frame_width=8 * 56, frame_height=56, title=title, hooks=[named(name)], clim=(0, 1),
-        yaxis=None, tools=["hover"], hover_tooltips=[("x in the strip", "$x{0} px"), ("flux / peak", "@image{0.000}")])
+    return strip
 
 
 # --- shear -------------------------------------------------------------------

@@ -347,7 +347,9 @@ def test_table_shows_the_papers_values_beside_ours():
 
 def test_selecting_stars_shows_stamps_and_the_model(dash):
     dash.state.view = "psf"
-    helpers.select_stars(dash.context("psf"), "M4", [0, 1])
+    # a tap on the first two markers of the M4 star plot, as the browser sends it
+    markers = next(s for s in sources(figure(dash, "stars_0")) if "row" in s.data)
+    markers.selected.indices = [0, 1]
     field, rows = dash.inspect
     assert field == "M4" and rows == [0, 1]
     image = next(s.data for s in sources(figure(dash, "stamps")) if "image" in s.data)["image"][0]

@@ -15,13 +15,19 @@ Adding a tab
 
        from .. import plots                      # figures; data from dashboard.views / ksbcore
        from .base import Tab
-       from .helpers import dmap, markdown, refs
+       from .helpers import dmap, markdown, refs, whisker_plot
 
        def build(context):
            f = context.feed                      # bind plots to f.param.<piece or control>
-           def draw(stars, chips):
-               return plots.whiskers(...)        # redrawn in place when a bound value changes
-           return pn.Column(markdown("What this shows."), dmap(draw, **refs(f, "stars", "chips")))
+           def draw(psf_grid, fit_order):        # a whisker plot: (table, title)
+               return psf_grid, f"PSF model, order {fit_order}"
+           def curve(stars):                     # any other figure: a HoloViews element
+               return plots.residual_scatter(...)
+           return pn.Column(markdown("What this shows."),
+                            # both redrawn in place when a bound value changes
+                            whisker_plot(context, "my_psf", draw, refs(f, "psf_grid", "fit_order"),
+                                         key_e=0.1, color=plots.PALETTE[2]),
+                            dmap(curve, **refs(f, "stars")))
 
        TAB = Tab(name="<name>", title="Title in the tab bar", build=build,
                  pieces=("stars",),              # dashboard.tabs.base.PIECES it shows

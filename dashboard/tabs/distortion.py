@@ -2,24 +2,22 @@
 
 import panel as pn
 
-from .. import empty, plots
+from .. import empty
 from .base import Tab
 from ..text import literal
-from .helpers import KEY_SMALL, WHISKER_WIDTH, dmap, markdown, refs
+from .helpers import KEY_SMALL, WHISKER_WIDTH, markdown, refs, whisker_plot
 
 
 def build(context):
     f = context.feed
 
-    def draw(distortion_grid, whisker_scale, chips, distortion_solution):
-        return plots.whiskers(distortion_grid, scale=whisker_scale / KEY_SMALL, key_e=KEY_SMALL, chips=chips,
-                              instrument=context.instrument,
-                              title=f"fig:wf_shear: camera distortion e^φ = 2γ ({distortion_solution})",
-                              name="wf_shear", color="#000000")
+    def draw(distortion_grid, distortion_solution):
+        return distortion_grid, f"fig:wf_shear: camera distortion e^φ = 2γ ({distortion_solution})"
     text = (f"The ellipticity the {literal(context.instrument.name)} camera distortion gives an intrinsically "
             f"round source (eq:epsilon_phi). {context.instrument.mosaic_note} Whiskers are spin 2: angle "
             "atan2(e2, e1)/2, length ∝ |e|.")
-    plot = dmap(draw, **refs(f, "distortion_grid", "whisker_scale", "chips"), distortion_solution=f.param.distortion)
+    plot = whisker_plot(context, "wf_shear", draw, {**refs(f, "distortion_grid"), "distortion_solution": f.param.distortion},
+                        key_e=KEY_SMALL, color="#000000")
     return pn.Column(markdown(text), empty.instead(
         plot, lambda chips, distortion: empty.first(empty.no_distortion(distortion), empty.no_chip(chips)),
         width=WHISKER_WIDTH, **refs(f, "chips", "distortion")))

@@ -15,6 +15,7 @@ import panel as pn
 from ksbcore.selection import used_for_psf
 
 from .. import empty, plots, profiles, views
+from ..figures import StampStrip, WhiskerFigure
 
 #: |e| of the scale key: PSF whiskers and their residuals (star - model: same scale, so
 #: comparable), and the camera distortion (ten times smaller).
@@ -71,6 +72,60 @@ def refs(feed, *names):
     return {n: feed.param[n] for n in names}
 
 
+def _values(references):
+    """The current values of bound parameters, by keyword."""
+    return {k: getattr(ref.owner, ref.name) for k, ref in references.items()}
+
+
+def whisker_plot(context, name, draw, references, *, key_e, color, tooltips=plots.WHISKER_TOOLTIPS, e1="e1",
+                 e2="e2", limits=None, points=None, point_references=None, on_select=None):
+    """A whisker figure (:class:`dashboard.figures.WhiskerFigure`) redrawn in place when
+    a bound value, the whisker scale or the ticked chips change.
+
+    Parameters
+    ----------
+    context : dashboard.tabs.Context
+        Gives the feed (``whisker_scale``, ``chips``) and the instrument.
+    name : str
+        Bokeh figure name.
+    draw : callable
+        ``draw(**values) -> (table, title)``, values of ``references``: the table of
+        ``chip, x, y`` and the ellipticity columns ``e1, e2``, and the figure's title.
+    references : dict of param.Parameter
+        Bound values (feed parameters) of ``draw``.
+    key_e : float
+        Ellipticity of the scale key: the whisker scale control says how long it is.
+    color, tooltips, e1, e2, limits
+        As :class:`~dashboard.figures.WhiskerFigure`.
+    points : callable, optional
+        ``points(**values) -> table`` of stars (``chip, x, y``), values of
+        ``point_references``: selectable markers at them; ``on_select(rows)`` gets
+        the selected rows of that table.
+
+    Returns
+    -------
+    pn.pane.Bokeh
+    """
+    f = context.feed
+    fig = WhiskerFigure(name=name, instrument=context.instrument, key_e=key_e, color=color, tooltips=tooltips,
+                        e1=e1, e2=e2, selectable=points is not None, limits=limits)
+
+    def redraw(whisker_scale, chips, **values):
+        table, title = draw(**values)
+        fig.update(table, scale=whisker_scale / key_e, chips=chips, title=title)
+    bound = {"whisker_scale": f.param.whisker_scale, "chips": f.param.chips, **references}
+    redraw(**_values(bound))
+    pn.bind(redraw, watch=True, **bound)
+    if points is not None:
+        def place(chips, **values):
+            fig.show_points(points(**values), chips=chips)
+        bound = {"chips": f.param.chips, **(point_references or {})}
+        place(**_values(bound))
+        pn.bind(place, watch=True, **bound)
+        fig.on_select(on_select)
+    return pn.pane.Bokeh(fig.figure)
+
+
 def no_chip(plot, feed):
     """``plot``, or a message in its place while no chip is ticked."""
     return empty.instead(plot, empty.no_chip, width=WHISKER_WIDTH, chips=feed.param.chips)
@@ -106,7 +161,7 @@ def profile_pair(context, curves_of, title, name, **references):
         heading = title(**values) if callable(title) else title
         for fig in figures:
             fig.update(curves, f"{heading}: <{fig.component}>")
-    draw(**{k: getattr(ref.owner, ref.name) for k, ref in references.items()})
+    draw(**_values(references))
     pn.bind(draw, watch=True, **references)
     return [pn.pane.Bokeh(fig.figure, sizing_mode="stretch_width", min_width=plots.PROFILE_MIN_WIDTH,
                           styles=plots.FLEX_ITEM) for fig in figures]
@@ -121,38 +176,18 @@ def subsample_selector(context):
 def star_whiskers(context, field, index):
     """Whiskers of the stars of ``field`` that the PSF model uses, over every star
     (grey, selectable: a selection sets ``context.inspect``)."""
-    feed = context.feed
     figure = {0: "fig:m4ellipt", 1: "fig:ngc6572"}.get(index, "stars")
 
-    def draw(stars, whisker_scale, chips):
+    def draw(stars):
         table = stars.get(field)
         if table is not None:  # whiskers of the stars the PSF model uses, as the paper's figures
             table = table[used_for_psf(table)]
-        return plots.whiskers(table, scale=whisker_scale / KEY_PSF, key_e=KEY_PSF, chips=chips,
-                              instrument=context.instrument, title="", name=f"stars_{index}",
-                              color=plots.PALETTE[index % 2])
-
-    def points(stars, chips):  # every star, rejected ones too, can be selected
-        return plots.star_points(stars.get(field), instrument=context.instrument, chips=chips)
-    whiskers = dmap(draw, **refs(feed, "stars", "whisker_scale", "chips"))
-    markers = dmap(points, **refs(feed, "stars", "chips"))
-    selection = hv.streams.Selection1D(source=markers)
-    selection.param.watch(lambda event: select_stars(context, field, event.new), "index")
-    # the overlay of the two DynamicMaps takes its plot options here (its own win over the layers')
-    return no_chip((whiskers * markers).opts(hv.opts.Overlay(
-        hooks=[plots.named(f"stars_{index}")], frame_width=plots.MOSAIC_FRAME, frame_height=plots.MOSAIC_FRAME,
-        show_legend=False, **plots.mosaic_axes(context.instrument, context.instrument.science_chips),
-        title=f"{figure}: stars {field} (raw, weighted with ω*; grey: all stars)")),
-        feed)
-
-
-def select_stars(context, field, index):
-    """Points ``index`` of a star plot (the stars of ``field`` on the ticked chips) -> table rows."""
-    table = context.result.stars.get(field)
-    if table is None:
-        return
-    on_chips = np.flatnonzero(np.isin(np.asarray(table["chip"]), list(context.state.chips)))
-    context.inspect(field, [int(on_chips[i]) for i in index if 0 <= i < on_chips.size])
+        return table, f"{figure}: stars {field} (raw, weighted with ω*; grey: all stars)"
+    plot = whisker_plot(context, f"stars_{index}", draw, refs(context.feed, "stars"), key_e=KEY_PSF,
+                        color=plots.PALETTE[index % 2], points=lambda stars: stars.get(field),
+                        point_references=refs(context.feed, "stars"),
+                        on_select=lambda rows: context.inspect(field, rows))  # every star, rejected too
+    return no_chip(plot, context.feed)
 
 
 def field_images(context, field):
@@ -163,14 +198,22 @@ def field_images(context, field):
     return context.dataset.field(field).read_images()
 
 
-def stamps(context, inspect):
-    """The stamp strip of the selected stars (``inspect`` = (field, rows) or None)."""
-    if not inspect or not inspect[1]:
-        return plots.stamp_strip([], title="Select stars (tap or box select) on a star whisker plot",
-                                 name="stamps")
-    field, rows = inspect
-    return plots.stamp_strip(views.stamps(field_images(context, field), context.result.stars[field], rows[:8]),
-                             title=f"{field}: {len(rows)} star(s) selected (first 8 shown)", name="stamps")
+def stamp_strip(context):
+    """The stamp strip of the selected stars (``context.feed.inspect`` = (field, rows) or None),
+    redrawn when the selection changes."""
+    strip = StampStrip(name="stamps")
+
+    def draw(inspect):
+        if not inspect or not inspect[1]:
+            strip.update([], "Select stars (tap or box select) on a star whisker plot")
+            return
+        field, rows = inspect
+        strip.update(views.stamps(field_images(context, field), context.result.stars[field],
+                                  rows[:plots.STRIP_STAMPS]),
+                     f"{field}: {len(rows)} star(s) selected (first {plots.STRIP_STAMPS} shown)")
+    draw(context.feed.inspect)
+    pn.bind(draw, watch=True, inspect=context.feed.param.inspect)
+    return pn.pane.Bokeh(strip.figure)
 
 
 def selection_frame(inspect, stars, fitted_psf):

@@ -5,8 +5,8 @@ import panel as pn
 
 from .. import empty, plots
 from .base import Tab
-from .helpers import (KEY_PSF, WHISKER_WIDTH, dmap, markdown, no_chip, placeholder, refs, selection_frame,
-                      stamps, star_whiskers, table)
+from .helpers import (KEY_PSF, WHISKER_WIDTH, markdown, no_chip, placeholder, refs, selection_frame,
+                      stamp_strip, star_whiskers, table, whisker_plot)
 
 
 def build(context):
@@ -14,19 +14,14 @@ def build(context):
     fields = [spec.name for spec in context.dataset.of_kind("stars")]
     stars = [star_whiskers(context, field, i) for i, field in enumerate(fields)]
 
-    def fitted(psf_grid, whisker_scale, chips, fit_order):
-        return plots.whiskers(psf_grid, scale=whisker_scale / KEY_PSF, key_e=KEY_PSF, chips=chips,
-                              instrument=context.instrument,
-                              title=f"fig:m4sm: fitted PSF ({'+'.join(context.result.params.star_fields)}, "
-                                    f"order {fit_order}; weight- and camera-corrected)",
-                              name="psf_fit", color=plots.PALETTE[2])
+    def fitted(psf_grid, fit_order):
+        return psf_grid, (f"fig:m4sm: fitted PSF ({'+'.join(context.result.params.star_fields)}, "
+                          f"order {fit_order}; weight- and camera-corrected)")
 
-    def model(model_psf_by_focus, focus, whisker_scale, chips):
-        return plots.whiskers(model_psf_by_focus.get(focus), scale=whisker_scale / KEY_PSF, key_e=KEY_PSF,
-                              chips=chips, instrument=context.instrument,
-                              title=f"fig:tt: model PSF at focus {focus} (with camera distortion)",
-                              name="model_psf", color=plots.PALETTE[3])
-    strip = dmap(lambda inspect: stamps(context, inspect), inspect=f.param.inspect)
+    def model(model_psf_by_focus, focus):
+        return (model_psf_by_focus.get(focus),
+                f"fig:tt: model PSF at focus {focus} (with camera distortion)")
+    strip = stamp_strip(context)
     # the moments table is made at the first selection (a Tabulator costs the page a fair part of
     # a second to set up, and it is empty until then)
     moments = placeholder()
@@ -43,10 +38,12 @@ def build(context):
                  "stamps, moments and the fitted PSF there."),
         # the stamps sit inside the FlexBox: a figure after a FlexBox leaves the FlexBox's
         # figures unpainted (Panel 1.9 / Bokeh 3.9)
-        pn.FlexBox(*stars, no_chip(dmap(fitted, **refs(f, "psf_grid", "whisker_scale", "chips", "fit_order")), f),
+        pn.FlexBox(*stars, no_chip(whisker_plot(context, "psf_fit", fitted, refs(f, "psf_grid", "fit_order"),
+                                                key_e=KEY_PSF, color=plots.PALETTE[2]), f),
                    empty.instead(
                        pn.Column(pn.widgets.Select.from_param(context.state.param.focus, width=200),
-                                 dmap(model, **refs(f, "model_psf_by_focus", "focus", "whisker_scale", "chips"))),
+                                 whisker_plot(context, "model_psf", model, refs(f, "model_psf_by_focus", "focus"),
+                                              key_e=KEY_PSF, color=plots.PALETTE[3])),
                        lambda model_psf_by_focus, chips: empty.first(empty.no_model_psf(model_psf_by_focus),
                                                                      empty.no_chip(chips)),
                        width=WHISKER_WIDTH, **refs(f, "model_psf_by_focus", "chips")),

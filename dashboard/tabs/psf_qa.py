@@ -6,7 +6,6 @@ the selected stars, the mean residual image per chip, and rho1-rho5 (ksbcore.rho
 import dataclasses
 import functools
 
-import holoviews as hv
 import numpy as np
 import panel as pn
 from astropy.table import vstack
@@ -17,7 +16,7 @@ from .. import deferred, empty, plots, qa_plots, views
 from ..deferred import Deferred
 from ..text import literal
 from .base import Tab
-from .helpers import KEY_PSF, WRAP_TAB_BAR, dmap, markdown, no_chip, placeholder, refs
+from .helpers import KEY_PSF, WRAP_TAB_BAR, dmap, markdown, no_chip, placeholder, refs, whisker_plot
 
 ORDER_SCAN = range(0, 8)  # PSF fit orders of the residual-vs-order view
 
@@ -80,11 +79,9 @@ def fit_stars(context, fitted_psf):
     return table
 
 
-def _selected(context, table, index):
-    """Points ``index`` of the selectable layer (stars of ``table`` on the ticked chips) ->
-    ``context.inspect``: the first selected star's field and the selected rows in it."""
-    on = np.flatnonzero(np.isin(np.asarray(table["chip"]), list(context.state.chips)))
-    picked = [int(on[i]) for i in index if 0 <= i < on.size]
+def _selected(context, table, picked):
+    """Rows ``picked`` of ``table`` (the selected stars) -> ``context.inspect``: the first
+    selected star's field and the selected rows in it."""
     if not picked:
         context.inspect(None, [])
         return
@@ -260,22 +257,16 @@ def build(context):
     f = context.feed
 
     def residual_whiskers(which, name, title, color):
-        def draw(fitted_psf, whisker_scale, chips):
-            return plots.whiskers(residuals(fitted_psf)[which], e1="de1", e2="de2", chips=chips,
-                                  instrument=context.instrument,
-                                  scale=whisker_scale / KEY_PSF, key_e=KEY_PSF, name=name, color=color,
-                                  title=title, tooltips=plots.RESIDUAL_TOOLTIPS)
+        options = dict(key_e=KEY_PSF, color=color, tooltips=plots.RESIDUAL_TOOLTIPS, e1="de1", e2="de2")
         if which:
-            return no_chip(dmap(draw, **refs(f, "fitted_psf", "whisker_scale", "chips")), f)
+            return no_chip(whisker_plot(context, name, lambda fitted_psf: (residuals(fitted_psf)[which], title),
+                                        refs(f, "fitted_psf"), **options), f)
         # the fitted stars can be selected: their images below
-        points = dmap(lambda fitted_psf, chips: plots.star_points(fit_stars(context, fitted_psf), instrument=context.instrument, chips=chips),
-                      **refs(f, "fitted_psf", "chips"))
-        selection = hv.streams.Selection1D(source=points)
-        selection.param.watch(lambda event: _selected(context, fit_stars(context, f.fitted_psf), event.new), "index")
-        return no_chip((dmap(draw, **refs(f, "fitted_psf", "whisker_scale", "chips")) * points).opts(
-            hv.opts.Overlay(hooks=[plots.named(name)], frame_width=plots.MOSAIC_FRAME,
-                            frame_height=plots.MOSAIC_FRAME, show_legend=False, xlim=(-900, 900),
-                            ylim=(-900, 900), title=title + " (tap or box-select stars)")), f)
+        return no_chip(whisker_plot(
+            context, name, lambda fitted_psf: (residuals(fitted_psf)[which], title + " (tap or box-select stars)"),
+            refs(f, "fitted_psf"), limits=900, points=lambda fitted_psf: fit_stars(context, fitted_psf),
+            point_references=refs(f, "fitted_psf"),
+            on_select=lambda rows: _selected(context, fit_stars(context, f.fitted_psf), rows), **options), f)
 
     def against_mag(fitted_psf):
         held = residuals(fitted_psf)[1]

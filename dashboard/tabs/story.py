@@ -23,7 +23,8 @@ from .base import Tab
 from .corrections import curves as correction_curves
 from .galaxies import SUBSAMPLE, SUBSAMPLE_CONTROLS
 from .galaxies import curves as galaxy_curves
-from .helpers import KEY_PSF, KEY_SMALL, WHISKER_WIDTH, dmap, markdown, profile_pair, refs, subsample_selector
+from .helpers import (KEY_PSF, KEY_SMALL, WHISKER_WIDTH, dmap, markdown, profile_pair, refs, subsample_selector,
+                      whisker_plot)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -41,11 +42,10 @@ class Step:
 def _distortion(context):
     f = context.feed
 
-    def draw(distortion_grid, whisker_scale, chips):
-        return plots.whiskers(distortion_grid, scale=whisker_scale / KEY_SMALL, key_e=KEY_SMALL, chips=chips,
-                              instrument=context.instrument, title="Camera distortion e^φ = 2γ, per chip (fig:wf_shear)",
-                              name="story_wf_shear", color="#000000")
-    return empty.instead(dmap(draw, **refs(f, "distortion_grid", "whisker_scale", "chips")),
+    plot = whisker_plot(context, "story_wf_shear",
+                        lambda distortion_grid: (distortion_grid, "Camera distortion e^φ = 2γ, per chip (fig:wf_shear)"),
+                        refs(f, "distortion_grid"), key_e=KEY_SMALL, color="#000000")
+    return empty.instead(plot,
                          lambda chips, distortion: empty.first(empty.no_distortion(distortion), empty.no_chip(chips)),
                          width=WHISKER_WIDTH, **refs(f, "chips", "distortion"))
 
@@ -55,27 +55,24 @@ def _stars(context):
     fields = [spec.name for spec in context.dataset.of_kind("stars")]
     field = fields[0] if fields else None
 
-    def draw(stars, whisker_scale, chips):
+    def draw(stars):
         table = stars.get(field) if field is not None else None
         if table is not None:  # the stars the PSF model uses, as the paper's figure
             table = table[used_for_psf(table)]
-        return plots.whiskers(table, scale=whisker_scale / KEY_PSF, key_e=KEY_PSF, chips=chips,
-                              instrument=context.instrument,
-                              title=f"Stars of {field}, raw, weighted with ω* (fig:m4ellipt)", name="story_stars",
-                              color=plots.PALETTE[0])
-    return empty.instead(dmap(draw, **refs(f, "stars", "whisker_scale", "chips")), empty.no_chip,
+        return table, f"Stars of {field}, raw, weighted with ω* (fig:m4ellipt)"
+    plot = whisker_plot(context, "story_stars", draw, refs(f, "stars"), key_e=KEY_PSF, color=plots.PALETTE[0])
+    return empty.instead(plot, empty.no_chip,
                          width=WHISKER_WIDTH, chips=f.param.chips)
 
 
 def _psf_model(context):
     f = context.feed
 
-    def draw(psf_grid, whisker_scale, chips, fit_order):
-        return plots.whiskers(psf_grid, scale=whisker_scale / KEY_PSF, key_e=KEY_PSF, chips=chips,
-                              instrument=context.instrument,
-                              title=f"The PSF model: a polynomial of order {fit_order} per chip (fig:m4sm)",
-                              name="story_psf_fit", color=plots.PALETTE[2])
-    return empty.instead(dmap(draw, **refs(f, "psf_grid", "whisker_scale", "chips", "fit_order")), empty.no_chip,
+    def draw(psf_grid, fit_order):
+        return psf_grid, f"The PSF model: a polynomial of order {fit_order} per chip (fig:m4sm)"
+    plot = whisker_plot(context, "story_psf_fit", draw, refs(f, "psf_grid", "fit_order"), key_e=KEY_PSF,
+                        color=plots.PALETTE[2])
+    return empty.instead(plot, empty.no_chip,
                          width=WHISKER_WIDTH, chips=f.param.chips)
 
 

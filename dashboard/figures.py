@@ -1,0 +1,139 @@
+"""Plain Bokeh figures updated in place: whisker plots of an ellipticity field on
+the WF chevron (fig:wf_shear, fig:m4ellipt, fig:m4sm, fig:tt style) and the
+selected stars' stamps.
+
+A HoloViews overlay of the same whiskers costs ~0.15 s of server CPU to build
+into a session's page (its plot objects, options and hooks), a plain Bokeh
+figure ~0.01 s (measured: ``benchmarks/dashboard_build.py``); the first page
+and the PSF tab draw six of them.  The figure is built once; :meth:`update`
+replaces its data and title in place, so zoom and pan survive a control
+change, as a ``hv.DynamicMap`` update did.
+
+What is drawn comes from :func:`dashboard.plots.whisker_frame` (the same
+columns the HoloViews version draws, so the ECSV download is unchanged); the
+stars that can be selected from :func:`dashboard.plots.star_point_frame`; the
+stamps from :func:`dashboard.plots.stamp_image`.
+"""
+
+import numpy as np
+from bokeh.models import ColumnDataSource, HoverTool, LinearColorMapper, Range1d
+from bokeh.plotting import figure
+
+from . import plots, presentation
+
+__all__ = ["WhiskerFigure", "StampStrip"]
+
+#: Selectable star markers: grey, the selection in the palette's vermilion (as before).
+_POINTS = {"size": 5, "alpha": 0.25, "color": "#444444", "selection_alpha": 1.0, "selection_color": "#D55E00",
+           "nonselection_alpha": 0.15}
+
+
+class WhiskerFigure:
+    """One whisker plot, a Bokeh figure whose data are replaced in place.
+
+    Parameters
+    ----------
+    name : str
+        Bokeh figure name (tests, benchmarks and the export's file names find it by name).
+    instrument : ksbcore.instrument.Instrument
+        Places the chips; the plot range holds every science chip.
+    key_e : float
+        Ellipticity of the scale key whisker.
+    color : str
+        Whisker colour.
+    tooltips : list of (str, str)
+        Hover text (:data:`dashboard.plots.WHISKER_TOOLTIPS` or
+        :data:`~dashboard.plots.RESIDUAL_TOOLTIPS`).
+    e1, e2 : str
+        The table's ellipticity columns.
+    selectable : bool
+        Draw markers at star positions (:meth:`show_points`) that can be tapped or
+        box-selected: :meth:`on_select` gets the selected rows.
+    limits : float, optional
+        Plot range ``-limits .. limits`` on both axes (mosaic units); default the
+        range that holds the science chips.
+    """
+
+    def __init__(self, *, name, instrument, key_e, color=plots.PALETTE[0], tooltips=plots.WHISKER_TOOLTIPS,
+                 e1="e1", e2="e2", selectable=False, limits=None):
+        self.instrument, self.key_e, self.color, self.e1, self.e2 = instrument, key_e, color, e1, e2
+        axes = plots.mosaic_axes(instrument, instrument.science_chips)
+        xlim, ylim = ((-limits, limits), (-limits, limits)) if limits else (axes["xlim"], axes["ylim"])
+        tools = "pan,wheel_zoom,box_zoom,reset,save" + (",tap,box_select" if selectable else "")
+        self.figure = figure(name=name, frame_width=plots.MOSAIC_FRAME, frame_height=plots.MOSAIC_FRAME,
+                             x_range=Range1d(*xlim), y_range=Range1d(*ylim), x_axis_label=axes["xlabel"],
+                             y_axis_label=axes["ylabel"], tools=tools, toolbar_location="right",
+                             output_backend="canvas")
+        self.figure.xgrid.visible = self.figure.ygrid.visible = False
+        segments, labels = plots.whisker_frame(None, scale=1.0, key_e=key_e, instrument=instrument, chips=(),
+                                               color=color)
+        self.segments = ColumnDataSource(segments)
+        self.labels = ColumnDataSource(labels)
+        drawn = self.figure.segment("X", "Y", "X1", "Y1", source=self.segments, line_color="color",
+                                    line_width="width")
+        self.figure.text("X", "Y", text="text", source=self.labels, text_color="tcolor", text_font_size="13pt",
+                         text_align="center", text_baseline="middle")
+        self.figure.add_tools(HoverTool(renderers=[drawn], tooltips=tooltips))
+        self.points = None
+        if selectable:
+            self.points = ColumnDataSource(plots.star_point_frame(None, instrument=instrument, chips=()))
+            self.figure.scatter("X", "Y", source=self.points, **_POINTS)
+
+    def update(self, table, *, scale, chips, title):
+        """Draw the whiskers of ``table`` (rows on ``chips``) at ``scale`` plot pixels per
+        unit ``|e|`` under ``title``."""
+        segments, labels = plots.whisker_frame(table, scale=scale, key_e=self.key_e, instrument=self.instrument,
+                                               chips=chips, e1=self.e1, e2=self.e2, color=self.color)
+        self.segments.data, self.labels.data = segments, labels
+        self._title(title)
+
+    def show_points(self, table, *, chips):
+        """Put the selectable markers at the stars of ``table`` on ``chips`` (its ``row``
+        column: each marker's row of ``table``); the selection is cleared."""
+        self.points.selected.indices = []
+        self.points.data = plots.star_point_frame(table, instrument=self.instrument, chips=chips)
+
+    def on_select(self, callback):
+        """``callback(rows)`` when the selection changes: the selected markers' rows of the
+        table given to :meth:`show_points`."""
+        def selected(_attr, _old, indices):
+            row = np.asarray(self.points.data["row"], int)
+            callback([int(row[i]) for i in indices if 0 <= i < row.size])
+        self.points.selected.on_change("indices", selected)
+
+    def _title(self, title):
+        self.figure.title.text = title
+        if presentation.is_large(self.figure.document):  # a long title is broken into lines there
+            presentation.style_figure(self.figure, True)
+
+
+class StampStrip:
+    """The selected stars' stamps side by side (:func:`dashboard.plots.stamp_image`), each
+    divided by its peak, in one Bokeh image whose data are replaced in place.
+
+    Parameters
+    ----------
+    name : str
+        Bokeh figure name.
+    """
+
+    def __init__(self, *, name):
+        n, size = plots.STRIP_STAMPS, plots.STAMP_SIZE
+        self.figure = figure(name=name, frame_width=n * 56, frame_height=56, x_range=Range1d(-0.5, n * size - 0.5),
+                             y_range=Range1d(-0.5, size - 0.5), tools="pan,wheel_zoom,box_zoom,reset,save",
+                             toolbar_location="right", output_backend="canvas")
+        self.figure.yaxis.visible = False
+        self.figure.xgrid.visible = self.figure.ygrid.visible = False
+        self.figure.xaxis.axis_label = "column"
+        self.source = ColumnDataSource({"image": [plots.stamp_image([])]})
+        image = self.figure.image("image", source=self.source, x=-0.5, y=-0.5, dw=n * size, dh=size,
+                                  color_mapper=LinearColorMapper(palette="Viridis256", low=0.0, high=1.0))
+        self.figure.add_tools(HoverTool(renderers=[image], tooltips=[("x in the strip", "$x{0} px"),
+                                                                     ("flux / peak", "@image{0.000}")]))
+
+    def update(self, stamps, title):
+        """Show ``stamps`` (2-D arrays, the first :data:`~dashboard.plots.STRIP_STAMPS`) under ``title``."""
+        self.source.data = {"image": [plots.stamp_image(stamps)]}
+        self.figure.title.text = title
+        if presentation.is_large(self.figure.document):
+            presentation.style_figure(self.figure, True)
