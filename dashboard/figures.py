@@ -28,6 +28,13 @@ _POINTS = {"size": 5, "alpha": 0.25, "color": "#444444", "selection_alpha": 1.0,
            "nonselection_alpha": 0.15}
 
 
+def _new_figure(**options):
+    fig = figure(toolbar_location="right", output_backend="canvas", **options)
+    fig.toolbar.logo = None
+    fig.xgrid.visible = fig.ygrid.visible = False
+    return fig
+
+
 class WhiskerFigure:
     """One whisker plot, a Bokeh figure whose data are replaced in place.
 
@@ -60,11 +67,9 @@ class WhiskerFigure:
         axes = plots.mosaic_axes(instrument, instrument.science_chips)
         xlim, ylim = ((-limits, limits), (-limits, limits)) if limits else (axes["xlim"], axes["ylim"])
         tools = "pan,wheel_zoom,box_zoom,reset,save" + (",tap,box_select" if selectable else "")
-        self.figure = figure(name=name, frame_width=plots.MOSAIC_FRAME, frame_height=plots.MOSAIC_FRAME,
-                             x_range=Range1d(*xlim), y_range=Range1d(*ylim), x_axis_label=axes["xlabel"],
-                             y_axis_label=axes["ylabel"], tools=tools, toolbar_location="right",
-                             output_backend="canvas")
-        self.figure.xgrid.visible = self.figure.ygrid.visible = False
+        self.figure = _new_figure(name=name, frame_width=plots.MOSAIC_FRAME, frame_height=plots.MOSAIC_FRAME,
+                                  x_range=Range1d(*xlim), y_range=Range1d(*ylim), x_axis_label=axes["xlabel"],
+                                  y_axis_label=axes["ylabel"], tools=tools)
         segments, labels = plots.whisker_frame(None, scale=1.0, key_e=key_e, instrument=instrument, chips=(),
                                                color=color)
         self.segments = ColumnDataSource(segments)
@@ -85,7 +90,7 @@ class WhiskerFigure:
         segments, labels = plots.whisker_frame(table, scale=scale, key_e=self.key_e, instrument=self.instrument,
                                                chips=chips, e1=self.e1, e2=self.e2, color=self.color)
         self.segments.data, self.labels.data = segments, labels
-        self._title(title)
+        presentation.set_title(self.figure, title)
 
     def show_points(self, table, *, chips):
         """Put the selectable markers at the stars of ``table`` on ``chips`` (its ``row``
@@ -101,10 +106,6 @@ class WhiskerFigure:
             callback([int(row[i]) for i in indices if 0 <= i < row.size])
         self.points.selected.on_change("indices", selected)
 
-    def _title(self, title):
-        self.figure.title.text = title
-        if presentation.is_large(self.figure.document):  # a long title is broken into lines there
-            presentation.style_figure(self.figure, True)
 
 
 class StampStrip:
@@ -119,11 +120,10 @@ class StampStrip:
 
     def __init__(self, *, name):
         n, size = plots.STRIP_STAMPS, plots.STAMP_SIZE
-        self.figure = figure(name=name, frame_width=n * 56, frame_height=56, x_range=Range1d(-0.5, n * size - 0.5),
-                             y_range=Range1d(-0.5, size - 0.5), tools="pan,wheel_zoom,box_zoom,reset,save",
-                             toolbar_location="right", output_backend="canvas")
+        self.figure = _new_figure(name=name, frame_width=n * 56, frame_height=56,
+                                  x_range=Range1d(-0.5, n * size - 0.5), y_range=Range1d(-0.5, size - 0.5),
+                                  tools="pan,wheel_zoom,box_zoom,reset,save")
         self.figure.yaxis.visible = False
-        self.figure.xgrid.visible = self.figure.ygrid.visible = False
         self.figure.xaxis.axis_label = "column"
         self.source = ColumnDataSource({"image": [plots.stamp_image([])]})
         image = self.figure.image("image", source=self.source, x=-0.5, y=-0.5, dw=n * size, dh=size,
@@ -134,6 +134,4 @@ class StampStrip:
     def update(self, stamps, title):
         """Show ``stamps`` (2-D arrays, the first :data:`~dashboard.plots.STRIP_STAMPS`) under ``title``."""
         self.source.data = {"image": [plots.stamp_image(stamps)]}
-        self.figure.title.text = title
-        if presentation.is_large(self.figure.document):
-            presentation.style_figure(self.figure, True)
+        presentation.set_title(self.figure, title)

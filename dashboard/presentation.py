@@ -23,7 +23,8 @@ import weakref
 import panel as pn
 from bokeh.models import Axis, ColorBar, Legend, Plot, Title
 
-__all__ = ["PAGE_STYLES", "CSS_CLASS", "STYLESHEET", "FIGURE_FONTS", "set_document", "is_large", "wrapped", "style_figure", "style_models"]
+__all__ = ["PAGE_STYLES", "CSS_CLASS", "STYLESHEET", "FIGURE_FONTS", "set_document", "is_large", "wrapped", "set_title", "style_figure",
+           "style_models", "NORMAL_TITLE_PT"]
 
 #: CSS custom properties of the dashboard's root in presentation mode: the Fast design's base
 #: type ramp (14 px / 20 px normally) at 1.5x, read by every Panel component below.
@@ -47,8 +48,12 @@ _PROPERTIES = ((Title, "text_font_size", "title"),
                (ColorBar, "major_label_text_font_size", "major_label"),
                (ColorBar, "title_text_font_size", "axis_label"))
 
+#: Size of a figure title in the page's theme (1.15 em of 14 px), pt.
+NORMAL_TITLE_PT = 12.0
+
 _LARGE = weakref.WeakSet()  # the Bokeh documents in presentation mode
 _NORMAL = weakref.WeakKeyDictionary()  # model -> {property: its value before presentation mode}
+_PLAIN = weakref.WeakKeyDictionary()  # title of a figure whose title set_title broke into lines -> its text
 
 
 def set_document(doc, large):
@@ -120,6 +125,22 @@ def _normal_value(model, prop, own):
     return themed.get(prop, model.lookup(prop).class_default(type(model)))
 
 
+def set_title(plot, text):
+    """Set a plain Bokeh figure's title, broken into lines that fit the figure at the page's
+    title size, or at :data:`FIGURE_FONTS`' in presentation mode (Bokeh titles do not wrap:
+    a long one is cut off at the figure's edge); :func:`style_figure` breaks it again when
+    the mode changes."""
+    _PLAIN[plot.title] = text
+    _fit_title(plot, is_large(plot.document))
+
+
+def _fit_title(plot, large):
+    size = float(FIGURE_FONTS["title"].rstrip("pt")) if large else NORMAL_TITLE_PT
+    text = wrapped(_PLAIN[plot.title], size, _title_width(plot))
+    if plot.title.text != text:
+        plot.title.text = text
+
+
 def style_figure(plot, large):
     """Set one Bokeh figure's fonts for presentation mode (``large``) or back to what they
     were.  A title too long for the figure at the large size is broken into lines (Bokeh
@@ -135,6 +156,9 @@ def style_figure(plot, large):
         elif prop in normal:
             setattr(model, prop, _normal_value(model, prop, normal.pop(prop)))
     title = plot.title
+    if title is not None and title in _PLAIN:
+        _fit_title(plot, large)
+        return
     if title is None or not title.text:
         return
     normal = _NORMAL.setdefault(title, {})

@@ -63,3 +63,28 @@ def test_documents_are_marked_one_by_one(large):
     assert not presentation.is_large(other)
     presentation.set_document(doc, False)
     assert not presentation.is_large(doc)
+
+
+def _fits(text, size_pt, width_px):
+    per_line = int(width_px / (presentation._CHAR_EM * size_pt * 4 / 3))
+    return all(len(line) <= per_line for line in text.split("\n"))
+
+
+def test_set_title_breaks_a_long_title_to_fit_at_either_size():
+    # a star field's whisker title at the page's size was cut off at the figure's edge (Bokeh
+    # titles do not wrap): a figure titled through set_title gets it in lines that fit, normal
+    # or large, and back
+    fig = figure(frame_width=430, frame_height=430)
+    text = "fig:ngc6572: stars NGC6572 (raw, weighted with ω*; grey: all stars)"
+    presentation.set_title(fig, text)
+    normal = fig.title.text
+    assert normal.count("\n") == 1 and normal.replace("\n", " ") == text
+    assert _fits(normal, presentation.NORMAL_TITLE_PT, 430)
+    presentation.style_figure(fig, True)
+    large = fig.title.text
+    assert large != normal and large.replace("\n", " ") == text
+    assert _fits(large, float(FIGURE_FONTS["title"].rstrip("pt")), 430)
+    presentation.style_figure(fig, False)
+    assert fig.title.text == normal
+    presentation.set_title(fig, "short")
+    assert fig.title.text == "short"
