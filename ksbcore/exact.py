@@ -87,7 +87,8 @@ from .exact_kernels import (FFT_DTYPE, ORDER, coarse_spectra, cut_stamps, deconv
 from .moment_kernels import measure_all, single_blas_thread
 from .moments import (CHUNK_PIXELS, DEFAULT_CENTROID_TOL, DEFAULT_MAX_ITER, STAMP_MARGIN, TRUNCATION_K, _as_image,
                       _as_mask, _as_omega, _as_positions, _as_variance, _table)
-from .noise_bias import NOISE_BIAS_COLUMNS, deconvolved_bias
+from .noise_bias import NOISE_BIAS_COLUMNS, correction_name, deconvolved_bias
+from .renoise import RENOISE_SEED, estimator_terms, renoise_bias
 
 __all__ = ["measure_deconvolved", "psf_radius2", "MIN_STAMP_OMEGA", "AUTO_STAMP_OMEGA", "OUT_OF_BAND_TOLERANCE"]
 
@@ -244,7 +245,8 @@ class _Transfer:
 
 
 def measure_deconvolved(image, x, y, omega, psf_image, *, oversampling=4, variance=None, mask=None,
-                        omega_t=None, stamp_size=None, noise_bias=False):
+                        omega_t=None, stamp_size=None, noise_bias=False, seed=RENOISE_SEED,
+                        unit_noise=None):
     """Intrinsic (PSF-free) Gaussian-weighted moments of galaxies through an effective PSF.
 
     Parameters
@@ -276,11 +278,19 @@ def measure_deconvolved(image, x, y, omega, psf_image, *, oversampling=4, varian
         The intrinsic weight width itself, pixels (overrides ``omega``).
     stamp_size : int, optional
         Stamp side, pixels, for every object (default: from ``omega_t``).
-    noise_bias : bool
-        With ``variance``: add each galaxy's second-order noise bias of
-        ``e1, e2`` and of its term ``G_i`` of the shear susceptibility, the
-        centroid's noise included (:mod:`ksbcore.noise_bias`), as columns
-        ``e1_noise_bias, e2_noise_bias, G_noise_bias`` (zero for zero noise).
+    noise_bias : bool or {"none", "second_order", "renoise"}
+        With ``variance``: add each galaxy's noise bias of ``e1, e2`` and of
+        its term ``G_i`` of the shear susceptibility, the centroid's noise
+        included, as columns ``e1_noise_bias, e2_noise_bias, G_noise_bias``
+        (zero for zero noise): ``"second_order"`` (or True) the second-order
+        series (:mod:`ksbcore.noise_bias`), ``"renoise"`` the extrapolation
+        to zero noise of copies of the pixels with more noise
+        (:mod:`ksbcore.renoise`: four more measurements of each galaxy).
+    seed : int or sequence of int
+        Of the ``"renoise"`` copies' noise (``numpy.random.default_rng``).
+    unit_noise : (ny, nx) array, optional
+        That noise over the pixel sigma itself, instead of the draw from ``seed``
+        (:func:`ksbcore.renoise.renoise_bias`).
 
     Returns
     -------
@@ -324,18 +334,35 @@ def measure_deconvolved(image, x, y, omega, psf_image, *, oversampling=4, varian
         if S_all[0] < transfer.side or S_all[0] % 2:
             raise DataError(f"stamp_size: must be even and at least the PSF's side ({transfer.side} px), "
                             f"got {stamp_size}")
-    if noise_bias and variance is None:
+    correction = correction_name(noise_bias)
+    if correction != "none" and variance is None:
         raise DataError("noise_bias: needs the pixel noise variance (variance=...)")
     with single_blas_thread():  # the same bits whatever the process's BLAS threads (large bands thread)
         x0, y0, M, V, flags, n_iter, bias = _measure_groups(stamp_image(image), mask, variance, x, y, w_t, S_all,
-                                                            transfer, noise_bias)
+                                                            transfer, correction == "second_order")
         min_omega = transfer.min_omega()
-    with np.errstate(over="ignore", invalid="ignore"):
-        table = _table(x, y, w_t, x0, y0, M, None, flags, n_iter, True)
     unresolved = (S_all < MIN_STAMP_OMEGA * w_t) | (w_t < min_omega)
-    table["flags"] = np.asarray(table["flags"], np.int64) | np.where(unresolved, fl.DECONVOLUTION_UNRESOLVED, 0)
+
+    def finish(x0, y0, M, flags, n_iter):
+        with np.errstate(over="ignore", invalid="ignore"):
+            table = _table(x, y, w_t, x0, y0, M, None, flags, n_iter, True)
+        table["flags"] = np.asarray(table["flags"], np.int64) | np.where(unresolved, fl.DECONVOLUTION_UNRESOLVED, 0)
+        return table
+
+    table = finish(x0, y0, M, flags, n_iter)
     if V is not None:
         _errors(table, V)
+    if correction == "renoise":
+        def measure_copy(copy):  # as the data: same start, stamps, band and flags
+            with single_blas_thread():
+                x0c, y0c, Mc, _, flags_c, n_c, _ = _measure_groups(stamp_image(copy), mask, None, x, y, w_t,
+                                                                   S_all, transfer)
+            copy_table = finish(x0c, y0c, Mc, flags_c, n_c)
+            # every finite outcome counts (a flag on a copy is not a selection of the data)
+            return estimator_terms(copy_table)
+
+        bias = renoise_bias(measure_copy, image, variance, estimator_terms(table), seed=seed,
+                            unit_noise=unit_noise)
     if bias is not None:
         for name, values in zip(NOISE_BIAS_COLUMNS, bias.T):
             table[name] = values

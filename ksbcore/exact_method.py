@@ -82,6 +82,7 @@ from .exact import measure_deconvolved
 from .measure import _image_arrays, measure_field, sky_and_noise
 from .moments import measure_moments
 from .noise_bias import NOISE_BIAS_COLUMNS
+from .renoise import RENOISE_SEED
 from .pixelfield import PixelPSFModel
 from .psf import PSF_COLUMNS, correct_psf_distortion, psf_moments
 from .psfmodel import PSFField, register
@@ -303,8 +304,9 @@ class ExactStrategy(CorrectionStrategy):
     measures_through_psf = True
 
     def measure(self, images, catalogue, omega, name, *, psf_model=None, noise_bias=False):
-        """As the base class; ``noise_bias`` adds each galaxy's second-order noise bias
-        (:func:`ksbcore.measure_deconvolved`, ``Params.noise_bias``)."""
+        """As the base class; ``noise_bias`` (False, True or a ``Params.noise_bias`` value) adds
+        each galaxy's noise bias (:func:`ksbcore.measure_deconvolved`; ``"renoise"`` seeded
+        ``(RENOISE_SEED, chip)``, :mod:`ksbcore.renoise`)."""
         if not isinstance(psf_model, PixelField):
             raise DataError(f"method='exact' measures through the pixel PSF model, got {type(psf_model).__name__}")
 
@@ -312,7 +314,7 @@ class ExactStrategy(CorrectionStrategy):
             field = psf_model.field(chip)
             if field is not None:
                 return measure_deconvolved(image, x, y, omega, field, oversampling=field.oversampling,
-                                           variance=variance, noise_bias=noise_bias)
+                                           variance=variance, noise_bias=noise_bias, seed=(RENOISE_SEED, int(chip)))
             # no PSF model on this chip: flagged, never measured with another's
             table = Table({"x": np.full(x.size, np.nan), "y": np.full(x.size, np.nan)})
             for col in ("flux", "j11", "j12", "j22", "j1111", "j1112", "j1122", "j1222", "j2222", "d2",

@@ -104,9 +104,11 @@ What it does not include, and where it is not enough
 import numpy as np
 
 from .errors import DataError
+from .renoise import RENOISE_SEED, RENOISE_STEPS
 
 __all__ = ["NOISE_BIAS_COLUMNS", "CORRECTIONS", "in_effect", "bias_columns", "BIAS_NAMES", "MONOMIALS", "TERMS", "index", "axis_transforms",
-           "fourier_sums", "fourier_noise_covariance", "second_order_bias", "deconvolved_bias"]
+           "fourier_sums", "fourier_noise_covariance", "second_order_bias", "deconvolved_bias", "correction_name",
+           "describe"]
 
 #: Highest order of the image sums the centroid's second-order terms need.
 SUM_ORDER = 6
@@ -122,8 +124,29 @@ _DIPOLE = ((1, 0), (0, 1))
 BIAS_NAMES = ("e1", "e2", "G")
 #: Their columns in a measured table (:func:`ksbcore.measure_deconvolved` with ``noise_bias=True``).
 NOISE_BIAS_COLUMNS = tuple(f"{name}_noise_bias" for name in BIAS_NAMES)
-#: Values of ``Params.noise_bias`` and of :func:`ksbcore.shear.shear`'s ``noise_bias``.
-CORRECTIONS = ("none", "second_order")
+#: Values of ``Params.noise_bias`` and of :func:`ksbcore.shear.shear`'s ``noise_bias``: ``"renoise"``
+#: measures the same columns by re-noising the pixels (:mod:`ksbcore.renoise`).
+CORRECTIONS = ("none", "second_order", "renoise")
+
+
+def correction_name(noise_bias):
+    """``noise_bias`` of :func:`ksbcore.measure_deconvolved` as one of :data:`CORRECTIONS`
+    (``True`` is ``"second_order"``, ``False`` ``"none"``); a one-line error for another value."""
+    if noise_bias is True or noise_bias is False:
+        return "second_order" if noise_bias else "none"
+    if noise_bias not in CORRECTIONS:
+        raise DataError(f"noise_bias: expected one of {', '.join(CORRECTIONS)}, got {noise_bias!r}")
+    return noise_bias
+
+
+def describe(correction, seed=None):
+    """One line for a product's metadata: what ``correction`` subtracted (and the seed of ``"renoise"``)."""
+    if correction == "renoise":
+        where = f"seed {seed}" if seed is not None else f"seed (RENOISE_SEED={RENOISE_SEED}, chip)"
+        return (f"renoise: each galaxy's pixel-noise bias of e and G_i, extrapolated to zero noise from copies "
+                f"with added variance {', '.join(f'{k:g}' for k in RENOISE_STEPS)} sigma^2 ({where}; "
+                "ksbcore.renoise), subtracted")
+    return f"{correction}: each galaxy's second-order pixel-noise bias of e and G_i subtracted (ksbcore.noise_bias)"
 
 
 def in_effect(params):

@@ -200,7 +200,9 @@ class Params:
         choices=NOISE_BIAS_CORRECTIONS, active_if=("method", "exact"), record_default=False,
         help="'second_order': subtract each galaxy's second-order pixel-noise bias of e and of its term of "
              "the shear susceptibility G, the centroid's noise included (ksbcore.noise_bias), from the "
-             "shear; method 'exact' only (the other methods measure no such bias). 'none': the plain "
+             "shear; method 'exact' only (the other methods measure no such bias). 'renoise': the same "
+             "biases measured on the pixels themselves, extrapolating copies with more noise to zero noise "
+             "(ksbcore.renoise; five measurements of each galaxy, seeded per chip). 'none': the plain "
              "<e>/G.")
     # --- instrument -------------------------------------------------------------------
     # defaults are WFPC2's (the paper's camera); for another instrument the pipeline

@@ -87,7 +87,7 @@ def measure_pointing(images, catalogue, params, psf_model=None):
         ``noise`` (pixel rms), ``dprime = sqrt(d2)`` (pixels), in catalogue order.
     """
     # the noise-bias columns are measured only where the option is on (method "exact")
-    options = {"noise_bias": True} if in_effect(params) != "none" else {}
+    options = {"noise_bias": in_effect(params)} if in_effect(params) != "none" else {}
     table = strategies.get(params.method).measure(images, catalogue, galaxy_omega(catalogue, params),
                                                   "galaxy catalogue", psf_model=psf_model, **options)
     with np.errstate(invalid="ignore"):  # NaN for a non-positive d2 (flagged)

@@ -20,7 +20,9 @@ in the pixels, so pixel noise biases ``<e>`` and ``G`` at second order
 (``m`` of -1% to -2% at S/N 20 for the exact method); each galaxy's bias
 ``e1_noise_bias, e2_noise_bias, G_noise_bias``, derived from its moments'
 noise covariance (:mod:`ksbcore.noise_bias`), is subtracted from ``e`` and
-``G_i`` before they are averaged.  Conventions: :mod:`ksbcore.conventions`.
+``G_i`` before they are averaged; ``noise_bias="renoise"`` measures the same
+columns by extrapolating copies of the pixels with more noise to zero noise
+(:mod:`ksbcore.renoise`).  Conventions: :mod:`ksbcore.conventions`.
 """
 
 import numpy as np
@@ -30,7 +32,7 @@ from . import arguments
 from . import flags as F
 from ._callable import make_callable
 from .errors import DataError
-from .noise_bias import CORRECTIONS, NOISE_BIAS_COLUMNS, bias_columns
+from .noise_bias import CORRECTIONS, NOISE_BIAS_COLUMNS, bias_columns, describe
 
 __all__ = ["shear", "shear_table", "compare_to_truth", "SHEAR_KEYS", "SHEAR_TABLE_COLUMNS"]
 
@@ -63,11 +65,13 @@ def shear(corrected, *, weights=None, noise_bias="none"):
     weights : array_like, optional
         Per-galaxy weights (default equal).  Rows with non-finite or negative
         weights are rejected.
-    noise_bias : {"none", "second_order"}
-        ``"second_order"``: subtract each galaxy's second-order noise bias of
+    noise_bias : {"none", "second_order", "renoise"}
+        Otherwise than ``"none"``: subtract each galaxy's noise bias of
         ``e1, e2`` and ``G_i`` (columns ``e1_noise_bias, e2_noise_bias,
-        G_noise_bias`` of :func:`ksbcore.measure_deconvolved` with
-        ``noise_bias=True``; a row where one is not finite is rejected).
+        G_noise_bias`` of :func:`ksbcore.measure_deconvolved` measured with
+        that ``noise_bias``: the second-order series or the re-noising
+        extrapolation, :mod:`ksbcore.renoise`; a row where one is not finite
+        is rejected).
 
     Returns
     -------
@@ -231,7 +235,7 @@ def shear_table(galaxies, *, chips, e_max, sample="large", truth=None, noise_bia
         shear): adds those columns and, in ``meta``, the fit of
         :func:`compare_to_truth` as ``truth_fit`` (or why there is none as
         ``truth_fit_error``).
-    noise_bias : {"none", "second_order"}
+    noise_bias : {"none", "second_order", "renoise"}
         As :func:`shear` (``galaxies`` then needs the noise-bias columns);
         recorded in ``meta["noise_bias"]`` when not ``"none"``.
 
@@ -278,8 +282,7 @@ def shear_table(galaxies, *, chips, e_max, sample="large", truth=None, noise_bia
             table.meta["truth_fit_error"] = str(exc)
     table.meta["sample"] = f"{sample} galaxies, stage d,a,i, |e| < {e_max}"
     if noise_bias != "none":
-        table.meta["noise_bias"] = f"{noise_bias}: each galaxy's second-order pixel-noise bias of e and G_i " \
-                                   "subtracted (ksbcore.noise_bias)"
+        table.meta["noise_bias"] = describe(noise_bias)
     return table
 
 

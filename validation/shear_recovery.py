@@ -347,7 +347,7 @@ def run_setup(setup, sizes, rng_offsets, methods, noise=None, noise_options=None
 
 
 def _noise_runs(setup, image, raw, omegas, phi, clean, methods, snr, pairs, seed, noise_bias=False,
-                common_noise=False):
+                common_noise=False, renoise=False):
     """The galaxies with pixel noise at weighted S/N ``snr`` (``flux / flux_err`` of measure_moments
     at their omega), ``pairs`` times ``+n`` and ``-n`` (a pair's mean cancels the terms linear in
     the noise, keeps the noise bias): per method the corrected tables of every realisation
@@ -355,7 +355,11 @@ def _noise_runs(setup, image, raw, omegas, phi, clean, methods, snr, pairs, seed
     ``noise_bias``: ``built`` also measures each galaxy's second-order noise bias
     (``measure_deconvolved(noise_bias=True)``, columns kept through stage d).
     ``common_noise``: the same noise stamp for the galaxy under each of the SHEARS (consecutive
-    rows), so that the noise largely cancels in the slope m (its expectation is unchanged)."""
+    rows), so that the noise largely cancels in the slope m (its expectation is unchanged).
+    ``renoise``: ``built`` also with the re-noising extrapolation (``noise_bias="renoise"``,
+    :mod:`ksbcore.renoise`) on the same realisations, as method ``built+rn``; its copies' noise
+    is drawn from ``(seed, pair)`` (common to the four shears with ``common_noise``, and to
+    ``+n`` and ``-n``)."""
     from astropy.table import vstack
     from ksbcore import measure_deconvolved
     from ksbcore.correct import correct
@@ -375,16 +379,23 @@ def _noise_runs(setup, image, raw, omegas, phi, clean, methods, snr, pairs, seed
     variance = smap**2
     rng = np.random.default_rng(seed)
     tables = {m: [] for m in methods}
+    if renoise and "built" in methods:
+        tables["built+rn"] = []
     pulls = []
     psf_star = {m: _stack([setup.psf_at(OMEGA_STAR, m)] * n) for m in methods if m in ("paper", "improved")}
-    for pair in range(pairs):
-        noise = rng.standard_normal(image.shape)
+    def draw(generator):
+        field = generator.standard_normal(image.shape)
         if common_noise:
-            tiles = rng.standard_normal((n // len(SHEARS), STAMP, STAMP)).repeat(len(SHEARS), axis=0)
+            tiles = generator.standard_normal((n // len(SHEARS), STAMP, STAMP)).repeat(len(SHEARS), axis=0)
             for k in range(n):
                 r0, c0 = PAD + (k // cols) * STAMP, PAD + (k % cols) * STAMP
-                noise[r0:r0 + STAMP, c0:c0 + STAMP] = tiles[k]
-        noise *= smap
+                field[r0:r0 + STAMP, c0:c0 + STAMP] = tiles[k]
+        return field
+
+    for pair in range(pairs):
+        noise = draw(rng) * smap
+        # the copies' own noise: a separate stream, so the data's realisations are those without --renoise
+        unit_copy = draw(np.random.default_rng((seed, pair))) if "built+rn" in tables else None
         for sign in (1.0, -1.0):
             noisy = image + sign * noise
             meas = measure_moments(noisy, x_in, y_in, omegas, variance=variance)
@@ -398,6 +409,14 @@ def _noise_runs(setup, image, raw, omegas, phi, clean, methods, snr, pairs, seed
                     table = correct(deconv, stages="d", phi=phi)
                     for c in NOISE_BIAS_COLUMNS if noise_bias else ():
                         table[c] = deconv[c]
+                    if unit_copy is not None:
+                        renoised = measure_deconvolved(noisy, meas["x"], meas["y"], omegas, setup.built_psf(),
+                                                       variance=variance, noise_bias="renoise", unit_noise=unit_copy)
+                        extra = correct(renoised, stages="d", phi=phi)
+                        for c in NOISE_BIAS_COLUMNS:
+                            extra[c] = renoised[c]
+                        extra["pair"] = np.full(n, pair)
+                        tables["built+rn"].append(extra)
                 else:
                     table = correct(meas, psf_star[method], phi=phi, method=method)
                 table["pair"] = np.full(n, pair)
@@ -501,6 +520,9 @@ def main():
     ap.add_argument("--noise-bias", action="store_true",
                     help="with --noise: also built with its second-order noise-bias correction (ksbcore.noise_bias), "
                          "rows built+nb@SNR on the same realisations")
+    ap.add_argument("--renoise", action="store_true",
+                    help="with --noise: also built with the re-noising extrapolation (ksbcore.renoise), rows "
+                         "built+rn@SNR on the same realisations")
     ap.add_argument("--common-noise", action="store_true",
                     help="with --noise: one noise stamp per galaxy for all four shears (m's noise cancels)")
     args = ap.parse_args()
@@ -522,7 +544,7 @@ def main():
     summary = {}
     rows = []
     noise = None if args.noise is None else (args.noise, args.pairs)
-    noise_options = {"noise_bias": args.noise_bias, "common_noise": args.common_noise}
+    noise_options = {"noise_bias": args.noise_bias, "common_noise": args.common_noise, "renoise": args.renoise}
     tasks = [(label, rotate, sizes, offsets, methods, args.camera, args.control, args.seed, noise, noise_options)
              for label in labels for rotate in (False, True)]
     if args.jobs > 1:
@@ -576,13 +598,15 @@ def main():
                     pairs = np.unique(noisy[0]["pair"])
                     sel_n = [np.tile(sel0, 2 * pairs.size)] * 2
                     base_row = rows[-1]
-                    variants = [("", "none")] + ([("+nb", "second_order")] if method == "built" and args.noise_bias
-                                                  else [])
-                    for suffix, nb in variants:
-                        est = [_estimate(d, method, s, nb) for d, s in zip(noisy, sel_n)]
+                    variants = [("", "none", method)] + ([("+nb", "second_order", method)] if method == "built"
+                                                          and args.noise_bias else []) \
+                        + ([("+rn", "renoise", "built+rn")] if method == "built" and args.renoise else [])
+                    for suffix, nb, key in variants:
+                        views = [_noisy_view(d, key) for d in data]
+                        est = [_estimate(d, key, s, nb) for d, s in zip(views, sel_n)]
                         mn, cn, an = _fit(est[0][0], est[1][0], e_psf)
-                        per_pair = np.array([_fit(*[_estimate(d, method, s & (d["pair"] == k), nb)[0]
-                                                    for d, s in zip(noisy, sel_n)], e_psf)[0] for k in pairs])
+                        per_pair = np.array([_fit(*[_estimate(d, key, s & (d["pair"] == k), nb)[0]
+                                                    for d, s in zip(views, sel_n)], e_psf)[0] for k in pairs])
                         m_err = per_pair.std(axis=0, ddof=1) / np.sqrt(pairs.size)
                         bias = mn - m
                         n_rej = est[0][1] + est[1][1]
@@ -621,6 +645,8 @@ def main():
     write("shear_recovery" + ("_control" if args.control else "") + ("_camera" if args.camera else "")
           + (f"_snr{args.noise:g}" if args.noise else "") + (f"_{args.out_suffix}" if args.out_suffix else ""), rows,
           quick=bool(args.quick),
+          **({"renoise_seed": "built+rn copies: numpy.random.default_rng((noise seed, pair)), noise seed = --seed "
+                              "+ 3 + 2 * PSF index + (1 if rotated)"} if args.renoise else {}),
           description="m, c per PSF, profile, size bin and method: gamma_hat = (1 + m) gamma + c")
 
 

@@ -158,7 +158,7 @@ def shear_catalogue(galaxies, dataset, small_range=(1.0, 1.5), large_min=1.5, e_
         For the images' headers (WCS).
     e_max, distortion
         As the run's parameters.
-    noise_bias : {"none", "second_order"}
+    noise_bias : {"none", "second_order", "renoise"}
         ``"second_order"``: each galaxy's second-order noise bias of ``e1, e2``
         and of its term of G (columns ``e1_noise_bias, e2_noise_bias,
         G_noise_bias``, :mod:`ksbcore.noise_bias`) is subtracted, as

@@ -1,0 +1,147 @@
+"""The pixel-noise bias by re-noising and extrapolation to zero noise (``noise_bias="renoise"``).
+
+Why
+    The second-order series of :mod:`ksbcore.noise_bias` is an expansion in
+    the relative noise of the deconvolved moments.  For galaxies not much
+    larger than the PSF the deconvolution raises that noise (21% on the
+    size ``T = S_20 + S_02`` at a Gaussian sigma of 1 px through a 1 px PSF)
+    and the series converges too slowly: the second-order term over-predicts
+    the bias of ``<e>`` and of ``G`` (module docstring there).  Re-noising
+    measures the dependence of the estimator on the noise variance on the
+    data themselves, to every order at once, and needs no model of the
+    galaxies and no simulation: only the pixel variance the pipeline already
+    has (``variance``).
+
+Derivation
+    Let ``d = t + n`` be the pixels, ``t`` the noiseless image, ``n`` Gaussian
+    with the known variance ``sigma^2`` per pixel (a map or a number), and
+    ``F(d)`` one of the estimator's per-galaxy terms: ``e1, e2``
+    (eq:epsilon_def, the deconvolved weighted moments of :mod:`ksbcore.exact`
+    taken about the centroid of eq:centroid) or the term of the shear
+    susceptibility ``G_i = 2 - e^2 - lambda/2 - e . mu / 2``
+    (eq:epsilon_gamma), whose means give ``gamma = <e> / G``
+    (eq:gamma_epsilon).  Write ``mu(s) = E[F(t + n_s)]`` for noise of
+    variance ``s sigma^2``.  Expanding ``F`` about ``t`` and averaging over
+    Gaussian noise keeps only even orders, the ``2k``-th of which is
+    proportional to ``sigma^(2k) s^k``:
+
+    .. math::
+        \\mu(s) = F(t) + a_1 s + a_2 s^2 + a_3 s^3 + \\dots
+
+    (``a_1`` is the second-order bias of :mod:`ksbcore.noise_bias`).  A copy
+    ``d_k = d + sqrt(k) n'`` with ``n'`` independent of ``n`` and of the same
+    variance has Gaussian noise of variance ``(1 + k) sigma^2``, so
+    ``E[F(d_k)] = mu(1 + k)`` *exactly*: the copies sample the curve
+    ``mu(s)`` at ``s_j = 1, 1 + k_1, 1 + k_2`` (:data:`RENOISE_STEPS`).  The
+    polynomial through those points, evaluated at ``s = 0``, is
+
+    .. math::
+        \\hat F = \\sum_j w_j F(d_{k_j}),\\qquad
+        w_j = \\prod_{l \\ne j} \\frac{s_l}{s_l - s_j},\\qquad \\sum_j w_j = 1,
+
+    with ``E[F^] = F(t) + a_3 s_1 s_2 s_3 + O(a_4)``: the first two orders
+    of the bias are removed whatever their size, and what is left is the
+    third, ``1.875`` times its value in the data for ``s = 1, 1.25, 1.5``
+    (``sum_j w_j s_j^3 = prod_j s_j``; the weights are 15, -24, 10).  Because
+    the weights sum to one, ``F^ - F(d) = sum_j w_j (F(d_k_j) - F(d))``: the
+    galaxy's intrinsic shape cancels, and the per-galaxy bias written to
+    ``e1_noise_bias, e2_noise_bias, G_noise_bias`` is ``F(d) - F^``
+    (subtracted by :func:`ksbcore.shear.shear` as for ``"second_order"``).
+
+    Each copy is measured twice, with ``+sqrt(k) n'`` and ``-sqrt(k) n'``,
+    and the two averaged: that cancels every term odd in ``n'``, so the
+    added noise enters ``F^`` only through its even terms (their mean is the
+    signal, their scatter is of second order) and the large weights cost
+    little: on the closed-form Gaussians (tests/test_noise_bias.py) the
+    per-galaxy scatter of ``F^`` is that of ``F(d)`` to 1%.  Why small steps
+    (``s <= 1.5``): the curve ``mu(s)`` of a small galaxy is far from a
+    polynomial at large ``s`` (the deconvolved ``T`` nears zero, where
+    ``1/T`` has a heavy tail): with ``s = 1, 2, 3`` the extrapolation of
+    those Gaussians at sigma 1 px diverged (``G`` scattered by 200 per
+    galaxy), with ``1, 1.25, 1.5`` it is as noisy as the data.
+
+    The centroid is refitted on every copy (from the same starting
+    positions), so its noise is in ``F`` as in the data.  The random numbers
+    come from ``numpy.random.default_rng(seed)``; the pipeline's seed is
+    ``(RENOISE_SEED, chip)``, recorded in ``shear.ecsv``'s ``meta``.
+
+What it does not include
+    A copy's flags do not select: ``E[F(d_k)] = mu(1 + k)`` holds for the
+    mean over every outcome, so a copy flagged ``NOT_POSITIVE_DEFINITE`` at
+    its higher noise (1%-3% of the copies of a 1 px Gaussian at S/N 20)
+    keeps its finite ``e, G_i``; rejecting the galaxies with a flagged copy
+    selected 5.7% of them by their noise and moved ``<e>`` by -3.4% there.
+    Only a copy whose terms are not finite leaves its galaxy without an
+    extrapolation (NaN: :func:`ksbcore.shear.shear` rejects and counts it).
+    The flags of the noisy data themselves (a selection on noisy values)
+    are not corrected, nor is the noise of the PSF model.  Cost: four more
+    measurements of each galaxy (five in all).
+"""
+
+import numpy as np
+
+__all__ = ["RENOISE_STEPS", "RENOISE_SEED", "estimator_terms", "extrapolation_weights", "renoise_bias"]
+
+#: Added noise variances of the copies, in units of the pixel variance (total ``s = 1, 1.25, 1.5``).
+RENOISE_STEPS = (0.25, 0.5)
+#: Seed of the copies' noise in the pipeline (with the chip: ``default_rng((RENOISE_SEED, chip))``).
+RENOISE_SEED = 20001
+
+
+def estimator_terms(table):
+    """``e1, e2`` and ``G_i = 2 - e^2 - lambda/2 - e . mu / 2`` (eq:epsilon_gamma) of a moments
+    table (columns ``e1, e2, lam, mu1, mu2``): ``(G, 3)``."""
+    e1, e2, lam, mu1, mu2 = (np.asarray(table[c], float) for c in ("e1", "e2", "lam", "mu1", "mu2"))
+    return np.stack([e1, e2, 2.0 - (e1**2 + e2**2) - 0.5 * lam - 0.5 * (e1 * mu1 + e2 * mu2)], 1)
+
+
+def extrapolation_weights(levels):
+    """Weights ``w_j = prod_(l != j) s_l / (s_l - s_j)`` of the polynomial through the noise
+    levels ``s_j`` evaluated at ``s = 0`` (module docstring); they sum to one."""
+    s = np.asarray(levels, float)
+    return np.array([np.prod([s[l] / (s[l] - s[j]) for l in range(s.size) if l != j]) for j in range(s.size)])
+
+
+def renoise_bias(measure, image, variance, terms, *, seed, steps=RENOISE_STEPS, unit_noise=None):
+    """Per-galaxy noise bias ``F(d) - F^`` of ``e1, e2, G_i`` by re-noising (module docstring).
+
+    Parameters
+    ----------
+    measure : callable
+        ``measure(image) -> (G, 3)`` the :func:`estimator_terms` of every galaxy measured on
+        ``image`` as the data were measured (whatever the copy's flags).
+    image : (ny, nx) array
+        The pixels ``d`` (background-subtracted).
+    variance : float or (ny, nx) array
+        Their noise variance, ``sigma^2`` per pixel (a non-finite or negative value: no noise
+        added there).
+    terms : (G, 3) array
+        ``F(d)``, the terms measured on the data.
+    seed : int, sequence of int or numpy.random.SeedSequence
+        Of the copies' noise ``n'`` (``numpy.random.default_rng(seed)``).
+    steps : sequence of float
+        Added variances ``k_j`` of the copies, units of ``sigma^2`` (positive, distinct).
+    unit_noise : (ny, nx) array, optional
+        ``n' / sigma`` itself, standard normal, instead of a draw from ``seed`` (a simulation's
+        common random numbers: the same ``n'`` for one galaxy under several shears).
+
+    Returns
+    -------
+    (G, 3) array
+        ``F(d) - F^``, zero where ``variance`` is zero; NaN where a copy's terms are not finite.
+    """
+    image = np.asarray(image, float)
+    variance = np.broadcast_to(np.asarray(variance, float), image.shape)
+    with np.errstate(invalid="ignore"):
+        sigma = np.sqrt(np.where(np.isfinite(variance) & (variance > 0), variance, 0.0))
+    if unit_noise is None:
+        unit_noise = np.random.default_rng(seed).standard_normal(image.shape)
+    extra = np.asarray(unit_noise, float) * sigma
+    weights = extrapolation_weights([1.0, *(1.0 + np.asarray(steps, float))])
+    terms = np.asarray(terms, float)
+    shift = np.zeros_like(terms)
+    for w, k in zip(weights[1:], steps):
+        # the antithetic pair cancels the copy's terms odd in n'
+        copy = 0.5 * (measure(image + np.sqrt(k) * extra) + measure(image - np.sqrt(k) * extra))
+        shift += w * (copy - terms)
+    return -shift
