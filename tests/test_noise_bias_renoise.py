@@ -118,3 +118,30 @@ def test_renoise_removes_the_noise_bias_of_small_gaussians():
             assert rel[2] > 0.015 and e_bias > 0.015
         else:
             assert abs(rel[2]) < 0.005 and abs(e_bias) < 0.01
+
+
+# ``ksbcore run --method exact --noise-bias renoise`` on the closed-form data set of test_exact_method
+from test_exact_method import exact_dataset  # noqa: E402, F401  (a module fixture, shared)
+
+
+def test_pipeline_renoise_is_measured_seeded_and_recorded(exact_dataset, tmp_path):
+    from astropy.table import Table
+
+    from ksbcore.cli import main
+    from ksbcore.renoise import RENOISE_SEED
+
+    out = tmp_path / "out"
+    status = main(["run", "--data", str(exact_dataset), "--out", str(out), "--quiet", "--method", "exact",
+                   "--distortion", "none", "--star-fields", "M4", "--noise-bias", "renoise"])
+    assert status == 0
+    written = Table.read(out / "shear.ecsv")
+    assert written.meta["noise_bias"].startswith("renoise") and f"RENOISE_SEED={RENOISE_SEED}" in \
+        written.meta["noise_bias"]
+    assert Table.read(out / "stats.ecsv").meta["params"]["noise_bias"] == "renoise"
+    galaxies = Table.read(out / "galaxies.fits")
+    good = np.asarray(galaxies["flags"]) == 0
+    bias = np.stack([np.asarray(galaxies[c], float)[good] for c in NOISE_BIAS_COLUMNS])
+    assert np.all(np.isfinite(bias)) and np.all(np.any(bias != 0, 1))
+    # the chips' copies differ (seeded (RENOISE_SEED, chip)): no two chips share their biases' bits
+    chips = np.asarray(galaxies["chip"])[good]
+    assert len({float(np.mean(bias[0][chips == c])) for c in np.unique(chips)}) == np.unique(chips).size

@@ -1,6 +1,6 @@
 """The benchmark grid of the exact method: the per-PSF runs of ``shear_recovery.py`` in one table.
 
-    python validation/grid_summary.py [--runs grid|nb]
+    python validation/grid_summary.py [--runs grid|nb|rn]
 
 The grid (issue 11 section 5) is run one PSF at a time, each on 2 cores at
 ``nice -n 10`` (a PSF's two orientations in parallel)::
@@ -26,6 +26,13 @@ rms of ``e1_err, e2_err``, against the goals.
 --noise-bias --common-noise --out-suffix nbP``, rows ``built@20`` and
 ``built+nb@20``) into ``results/shear_recovery_nb.ecsv``.
 
+``--runs rn`` stacks the re-noising extrapolation's runs (``ksbcore.renoise``:
+``shear_recovery.py --psfs P --methods built --noise 20 --pairs K
+--noise-bias --renoise --common-noise --out-suffix rnP``, rows ``built@20``,
+``built+nb@20`` and ``built+rn@20`` on the same realisations) into
+``results/shear_recovery_rn.ecsv``, and prints per size bin the mean noise
+bias over the PSFs, profiles and components of each variant with its error.
+
 Where the noise bias comes from: ``noise_bias.py`` (the same rings split
 into flags, the susceptibility's terms, the moments' bias and the ratio's
 second-order bias).
@@ -43,7 +50,7 @@ GOALS = {"large": 0.005, "small": 0.015}  # |m|; large also |c| <= 5e-4, |alpha|
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--runs", default="grid", choices=("grid", "nb"), help="which runs to stack (default grid)")
+    ap.add_argument("--runs", default="grid", choices=("grid", "nb", "rn"), help="which runs to stack (default grid)")
     runs = ap.parse_args().runs
     files = sorted(Path(RESULTS).glob(f"shear_recovery_snr20_{runs}*.ecsv"))
     if not files:
@@ -74,10 +81,16 @@ def main():
                     line += f"; |c| <= 5e-4: {'met' if c <= 5e-4 else 'NOT met'}; " \
                             f"|alpha| <= 0.005: {'met' if a <= 0.005 else 'NOT met'}"
             print(line)
+            if "@" in method and runs == "rn":
+                # the mean over PSFs, profiles and components (their errors independent)
+                print(f"{'':<12} {size:<5} mean noise bias {bias.mean():+.4f} +- "
+                      f"{np.sqrt(np.sum(err**2)) / err.size:.4f} over {err.size} (PSF, profile, component)")
     write(f"shear_recovery_{runs}", table, psfs=psfs,
           description="the exact method's benchmark grid: shear_recovery.py per PSF, stacked (grid_summary.py)"
           if runs == "grid" else "the S/N 20 noise bias of built without and with the second-order correction, "
-          "per PSF, stacked (grid_summary.py --runs nb)")
+          "per PSF, stacked (grid_summary.py --runs nb)" if runs == "nb" else "the S/N 20 noise bias of built "
+          "without correction, with the second-order one and with the re-noising extrapolation, per PSF, stacked "
+          "(grid_summary.py --runs rn)")
 
 
 if __name__ == "__main__":
