@@ -285,7 +285,8 @@ def measure_deconvolved(image, x, y, omega, psf_image, *, oversampling=4, varian
         (zero for zero noise): ``"second_order"`` (or True) the second-order
         series (:mod:`ksbcore.noise_bias`), ``"renoise"`` the extrapolation
         to zero noise of copies of the pixels with more noise
-        (:mod:`ksbcore.renoise`: four more measurements of each galaxy).
+        (:mod:`ksbcore.renoise`: four more measurements of each galaxy; the
+        second-order series for a galaxy with a flagged copy).
     seed : int or sequence of int
         Of the ``"renoise"`` copies' noise (``numpy.random.default_rng``).
     unit_noise : (ny, nx) array, optional
@@ -339,7 +340,7 @@ def measure_deconvolved(image, x, y, omega, psf_image, *, oversampling=4, varian
         raise DataError("noise_bias: needs the pixel noise variance (variance=...)")
     with single_blas_thread():  # the same bits whatever the process's BLAS threads (large bands thread)
         x0, y0, M, V, flags, n_iter, bias = _measure_groups(stamp_image(image), mask, variance, x, y, w_t, S_all,
-                                                            transfer, correction == "second_order")
+                                                            transfer, correction != "none")
         min_omega = transfer.min_omega()
     unresolved = (S_all < MIN_STAMP_OMEGA * w_t) | (w_t < min_omega)
 
@@ -358,11 +359,13 @@ def measure_deconvolved(image, x, y, omega, psf_image, *, oversampling=4, varian
                 x0c, y0c, Mc, _, flags_c, n_c, _ = _measure_groups(stamp_image(copy), mask, None, x, y, w_t,
                                                                    S_all, transfer)
             copy_table = finish(x0c, y0c, Mc, flags_c, n_c)
-            # every finite outcome counts (a flag on a copy is not a selection of the data)
-            return estimator_terms(copy_table)
+            # a flagged copy (the galaxy at its limit with more noise) has no usable terms
+            return np.where((np.asarray(copy_table["flags"]) == 0)[:, None], estimator_terms(copy_table), np.nan)
 
-        bias = renoise_bias(measure_copy, image, variance, estimator_terms(table), seed=seed,
-                            unit_noise=unit_noise)
+        renoised = renoise_bias(measure_copy, image, variance, estimator_terms(table), seed=seed,
+                                unit_noise=unit_noise)
+        # where a copy is flagged the extrapolation has no curve to follow: the second-order series there
+        bias = np.where(np.all(np.isfinite(renoised), 1)[:, None], renoised, bias)
     if bias is not None:
         for name, values in zip(NOISE_BIAS_COLUMNS, bias.T):
             table[name] = values

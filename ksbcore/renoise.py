@@ -65,17 +65,28 @@ Derivation
     come from ``numpy.random.default_rng(seed)``; the pipeline's seed is
     ``(RENOISE_SEED, chip)``, recorded in ``shear.ecsv``'s ``meta``.
 
+Where a copy is flagged
+    A copy flagged at its higher noise (e.g. ``NOT_POSITIVE_DEFINITE``: the
+    deconvolved ``T`` of a small galaxy near zero) is a galaxy at the edge of
+    the regime where ``mu(s)`` is smooth: its terms there have a heavy tail
+    (``|e| > 1``, ``G_i`` of order 100), and one such copy weighted 24 ruins
+    the sample's mean.  Measured on PSF A's small exp galaxies (S/N 20, 6
+    pairs, the 369 of 384 galaxies never flagged in the data), keeping the
+    flagged copies' values left ``G`` +7% +- 7%; rejecting the galaxies with
+    a flagged copy instead selects them by their noise (on the 1 px
+    Gaussians: 5.7% of them, ``<e>`` moved by -3.4%).  So where a copy is
+    flagged (or its terms are not finite) :func:`ksbcore.measure_deconvolved`
+    keeps the second-order series of :mod:`ksbcore.noise_bias` for that
+    galaxy (``renoise_bias`` returns NaN there): on those small galaxies
+    ``G``'s bias went from +3.0% (uncorrected) and -0.72% +- 0.12%
+    (second order) to -0.11% +- 0.28%, the slope of ``<e>`` from +2.0% and
+    -0.8% to +0.3% and -0.1% (+- 0.2%, 0.6%).
+
 What it does not include
-    A copy's flags do not select: ``E[F(d_k)] = mu(1 + k)`` holds for the
-    mean over every outcome, so a copy flagged ``NOT_POSITIVE_DEFINITE`` at
-    its higher noise (1%-3% of the copies of a 1 px Gaussian at S/N 20)
-    keeps its finite ``e, G_i``; rejecting the galaxies with a flagged copy
-    selected 5.7% of them by their noise and moved ``<e>`` by -3.4% there.
-    Only a copy whose terms are not finite leaves its galaxy without an
-    extrapolation (NaN: :func:`ksbcore.shear.shear` rejects and counts it).
-    The flags of the noisy data themselves (a selection on noisy values)
-    are not corrected, nor is the noise of the PSF model.  Cost: four more
-    measurements of each galaxy (five in all).
+    The flags of the noisy data themselves (a selection of galaxies by
+    their noisy values: not measured, they cannot be re-noised), the noise
+    of the PSF model.  Cost: four more measurements of each galaxy (five in
+    all) and the second-order series.
 """
 
 import numpy as np
@@ -109,7 +120,7 @@ def renoise_bias(measure, image, variance, terms, *, seed, steps=RENOISE_STEPS, 
     ----------
     measure : callable
         ``measure(image) -> (G, 3)`` the :func:`estimator_terms` of every galaxy measured on
-        ``image`` as the data were measured (whatever the copy's flags).
+        ``image`` as the data were measured (NaN where the copy is flagged).
     image : (ny, nx) array
         The pixels ``d`` (background-subtracted).
     variance : float or (ny, nx) array

@@ -88,8 +88,8 @@ def test_renoise_removes_the_noise_bias_of_small_gaussians():
     """Galaxies of sigma 1.2 px through a round 1 px PSF at S/N 20 (the deconvolved size's
     relative noise ~15%), 80 pairs of realisations of 64 galaxies: uncorrected, G is 2.5%
     high and <e> 2.3% high (their ratio, what m measures, only -0.2%: the two cancel here,
-    not in the simulations' small bins); the extrapolation leaves G +0.18% +- 0.06% and
-    <e> +0.3% +- 0.3% (second order, for comparison, -0.12% and -0.4%), inside bounds of
+    not in the simulations' small bins); the extrapolation leaves G +0.19% +- 0.08% and
+    <e> +0.24% +- 0.30% (second order, for comparison, -0.12% and -0.4%), inside bounds of
     0.5% on G and 1% on <e> that the uncorrected values fail."""
     image, x, y, psf = _scene(sigma=1.2, psf_cov=((1.0, 0.0), (0.0, 1.0)))
     omega = 2.0
@@ -145,3 +145,26 @@ def test_pipeline_renoise_is_measured_seeded_and_recorded(exact_dataset, tmp_pat
     # the chips' copies differ (seeded (RENOISE_SEED, chip)): no two chips share their biases' bits
     chips = np.asarray(galaxies["chip"])[good]
     assert len({float(np.mean(bias[0][chips == c])) for c in np.unique(chips)}) == np.unique(chips).size
+
+
+def test_a_flagged_copy_falls_back_to_the_second_order_series():
+    """renoise_bias: NaN for a galaxy whose copy the measurement flags (NaN terms); through
+    measure_deconvolved, small galaxies at S/N 8 (some copies non-positive-definite): those rows
+    hold the second-order bias bit for bit, the others the extrapolation."""
+    def measure(image):
+        return np.array([[np.nan, np.nan, np.nan], [image.sum(), 0.0, 0.0]])
+
+    out = renoise_bias(measure, np.ones((4, 4)), 1.0, measure(np.ones((4, 4))), seed=1)
+    assert np.all(np.isnan(out[0])) and np.all(np.isfinite(out[1]))
+    image, x, y, psf = _scene(sigma=1.0, psf_cov=((1.0, 0.0), (0.0, 1.0)))
+    unit = measure_moments(image, x, y, 2.0, variance=1.0)
+    sigma = float(np.mean(unit["flux"] / unit["flux_err"])) / 8.0
+    fallback = 0
+    for k in range(4):
+        noisy = image + np.random.default_rng(k).standard_normal(image.shape) * sigma
+        rn = measure_deconvolved(noisy, x, y, 2.0, psf, variance=sigma**2, noise_bias="renoise", seed=k)
+        so = measure_deconvolved(noisy, x, y, 2.0, psf, variance=sigma**2, noise_bias="second_order")
+        same = np.all(_bias(rn) == _bias(so), 1) & (np.asarray(so["flags"]) == 0)
+        fallback += int(same.sum())
+        assert not np.all(same[np.asarray(so["flags"]) == 0])
+    assert fallback > 0
