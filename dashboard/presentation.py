@@ -129,9 +129,13 @@ def set_title(plot, text):
     """Set a plain Bokeh figure's title, broken into lines that fit the figure at the page's
     title size, or at :data:`FIGURE_FONTS`' in presentation mode (Bokeh titles do not wrap:
     a long one is cut off at the figure's edge); :func:`style_figure` breaks it again when
-    the mode changes."""
+    the mode changes.  In presentation mode it sets the figure's large fonts too (a figure
+    drawn after the switch, e.g. the story's next step)."""
     _PLAIN[plot.title] = text
-    _fit_title(plot, is_large(plot.document))
+    if is_large(plot.document):
+        style_figure(plot, True)
+    else:
+        _fit_title(plot, False)
 
 
 def _fit_title(plot, large):

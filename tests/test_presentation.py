@@ -88,3 +88,14 @@ def test_set_title_breaks_a_long_title_to_fit_at_either_size():
     assert fig.title.text == normal
     presentation.set_title(fig, "short")
     assert fig.title.text == "short"
+
+
+def test_a_figure_titled_in_presentation_mode_gets_the_large_fonts():
+    doc = Document()
+    presentation.set_document(doc, True)
+    fig = figure(frame_width=430, frame_height=430)
+    doc.add_root(fig)
+    presentation.set_title(fig, "The story's next step")
+    assert fig.title.text_font_size == FIGURE_FONTS["title"]
+    assert fig.xaxis[0].axis_label_text_font_size == FIGURE_FONTS["axis_label"]
+    presentation.set_document(doc, False)
