@@ -1,6 +1,6 @@
 """Plain Bokeh figures updated in place: whisker plots of an ellipticity field on
-the WF chevron (fig:wf_shear, fig:m4ellipt, fig:m4sm, fig:tt style) and the
-selected stars' stamps.
+the WF chevron (fig:wf_shear, fig:m4ellipt, fig:m4sm, fig:tt style), the
+selected stars' stamps and the rho statistics of the PSF-field models.
 
 A HoloViews overlay of the same whiskers costs ~0.15 s of server CPU to build
 into a session's page (its plot objects, options and hooks), a plain Bokeh
@@ -12,16 +12,21 @@ change, as a ``hv.DynamicMap`` update did.
 What is drawn comes from :func:`dashboard.plots.whisker_frame` (the same
 columns the HoloViews version draws, so the ECSV download is unchanged); the
 stars that can be selected from :func:`dashboard.plots.star_point_frame`; the
-stamps from :func:`dashboard.plots.stamp_image`.
+stamps from :func:`dashboard.plots.stamp_image`; the rho points from
+:func:`dashboard.qa_plots.rho_points` (five rho figures cost the PSF QA tab's
+second view ~1.5 s of server CPU as HoloViews overlays).
 """
 
 import numpy as np
-from bokeh.models import ColumnDataSource, HoverTool, LinearColorMapper, Range1d
+from bokeh.models import ColumnDataSource, HoverTool, LinearColorMapper, Range1d, Span
 from bokeh.plotting import figure
 
-from . import plots, presentation
+from ksbcore.psfqa import MODELS
+from ksbcore.rho import RHO_NAMES
 
-__all__ = ["WhiskerFigure", "StampStrip"]
+from . import plots, presentation, qa_plots
+
+__all__ = ["WhiskerFigure", "StampStrip", "RhoFigure"]
 
 #: Selectable star markers: grey, the selection in the palette's vermilion (as before).
 _POINTS = {"size": 5, "alpha": 0.25, "color": "#444444", "selection_alpha": 1.0, "selection_color": "#D55E00",
@@ -135,3 +140,51 @@ class StampStrip:
         """Show ``stamps`` (2-D arrays, the first :data:`~dashboard.plots.STRIP_STAMPS`) under ``title``."""
         self.source.data = {"image": [plots.stamp_image(stamps)]}
         presentation.set_title(self.figure, title)
+
+
+class RhoFigure:
+    """rho_n (xi_+) against separation for both PSF-field models, with 1-sigma bars: per
+    model a line, error bars and points (hover: the model, the statistic's physical name with
+    its value and error, the bin, the star pairs), on a log separation axis with a zero line;
+    the title is the statistic's formula (its name is in the hover).
+
+    Parameters
+    ----------
+    rho : int
+        1 ... 5.
+    name : str
+        Bokeh figure name.
+    """
+
+    def __init__(self, rho, *, name):
+        self.rho = rho
+        self.figure = _new_figure(name=name, width=430, height=300, x_axis_type="log",
+                                  tools="pan,wheel_zoom,box_zoom,reset,save", x_axis_label="separation (px)",
+                                  y_axis_label=f"rho{rho} (xi+)")
+        self.figure.xgrid.visible = self.figure.ygrid.visible = True
+        self.figure.add_layout(Span(location=0, dimension="width", line_color="#999999", line_width=1))
+        self.lines, self.bars, self.points = {}, {}, {}
+        for which in MODELS:
+            color, label = qa_plots.MODEL_COLORS[which], qa_plots.MODEL_LABELS[which]
+            self.lines[which] = ColumnDataSource({"r": [], "xip": []})
+            self.bars[which] = ColumnDataSource({"r": [], "low": [], "high": []})
+            self.points[which] = ColumnDataSource(qa_plots.rho_points(None, rho, which))
+            self.figure.line("r", "xip", source=self.lines[which], color=color, line_width=2, legend_label=label)
+            self.figure.segment("r", "low", "r", "high", source=self.bars[which], color=color)
+            points = self.figure.scatter("r", "xip", source=self.points[which], color=color, size=6)
+            self.figure.add_tools(HoverTool(renderers=[points], tooltips=[
+                ("PSF model", label), (RHO_NAMES[rho], "@xip{0.00e0} ± @err{0.0e0}"),
+                ("separation", "@r_min{0.0} - @r_max{0.0} px"), ("star pairs", "@npairs{0}")]))
+        self.figure.legend.location = "top_right"
+        self.figure.legend.label_text_font_size = "8pt"
+        self.figure.title.text_font_size = "9pt"
+        presentation.set_title(self.figure, RHO_NAMES[rho].split(":")[0])
+
+    def update(self, table):
+        """Draw the rows of ``table`` (:func:`ksbcore.psfqa.model_rho`, or None: nothing)."""
+        for which in MODELS:
+            points = qa_plots.rho_points(table, self.rho, which)
+            self.points[which].data = points
+            self.lines[which].data = {"r": points["r"], "xip": points["xip"]}
+            self.bars[which].data = {"r": points["r"], "low": points["xip"] - points["err"],
+                                     "high": points["xip"] + points["err"]}

@@ -1,8 +1,9 @@
 """Plots of the PSF-model QA (ksbcore.psfqa, ksbcore.rho) and of the per-method shear bias.
 
-Pure functions, tables in, HoloViews objects (or a DataFrame) out, with the
-same layers whatever the data so that a ``hv.DynamicMap`` on them updates in
-place (:mod:`dashboard.plots`).  Every number comes from ksbcore; the only
+Pure functions, tables in, HoloViews objects (or a DataFrame, or the columns a
+plain Bokeh figure draws: :func:`rho_points` for :class:`dashboard.figures.RhoFigure`)
+out, with the same layers whatever the data so that a ``hv.DynamicMap`` on them
+updates in place (:mod:`dashboard.plots`).  Every number comes from ksbcore; the only
 arithmetic here lays stamps side by side and scales them by the fitted flux
 for display.
 """
@@ -11,8 +12,7 @@ import holoviews as hv
 import numpy as np
 import pandas as pd
 
-from ksbcore.psfqa import MODELS, STAMP_HALF
-from ksbcore.rho import RHO_NAMES
+from ksbcore.psfqa import STAMP_HALF
 
 from .plots import PALETTE, named
 
@@ -25,52 +25,36 @@ _SIDE = 2 * STAMP_HALF + 1
 _STAMP_PX = 68  # screen px per stamp: six side by side fit a 1024 px window beside the sidebar
 
 
-def rho_panel(table, rho, *, name):
-    """rho_n (xi_+) against separation for both PSF-field models, with 1-sigma bars.
+def rho_points(table, rho, which):
+    """The points of rho_n (xi_+) against separation of one PSF-field model.
 
     Parameters
     ----------
     table : astropy.table.Table or None
         :func:`ksbcore.psfqa.model_rho` rows (``model, rho, r_nom, r_min,
-        r_max, npairs, xip, xip_err``); None: empty axes.
+        r_max, npairs, xip, xip_err``); None: no points.
     rho : int
         1 ... 5.
+    which : str
+        The model (:data:`ksbcore.psfqa.MODELS`).
 
     Returns
     -------
-    hv.Overlay
-        Per model a curve, points (hover: the model, the statistic's physical
-        name with its value and error, the bin, the star pairs) and error bars;
-        a zero line; the title is the statistic's formula (its name is in the hover).
+    dict of ndarray
+        ``r`` (the bin's nominal separation, px), ``xip`` and its 1-sigma
+        ``err`` (0 where unknown), the bin's ``r_min, r_max`` (px) and its star
+        pairs ``npairs``: the bins with a finite value.
     """
-    rdim = hv.Dimension("r", label="separation", unit="px")
-    vdim = hv.Dimension("xip", label=f"rho{rho} (xi+)")
-    layers = [hv.HLine(0).opts(color="#999999", line_width=1)]
-    for which in MODELS:
-        if table is not None and len(table):
-            rows = table[(np.asarray(table["model"]) == which) & (np.asarray(table["rho"]) == rho)]
-        else:
-            rows = None
-        n = 0 if rows is None else len(rows)
-        frame = pd.DataFrame({
-            "r": np.asarray(rows["r_nom"], float) if n else np.zeros(0),
-            "xip": np.asarray(rows["xip"], float) if n else np.zeros(0),
-            "err": np.nan_to_num(np.asarray(rows["xip_err"], float)) if n else np.zeros(0),
-            "r_min": np.asarray(rows["r_min"], float) if n else np.zeros(0),
-            "r_max": np.asarray(rows["r_max"], float) if n else np.zeros(0),
-            "npairs": np.asarray(rows["npairs"], float) if n else np.zeros(0)})
-        frame = frame[np.isfinite(frame["xip"])]
-        color = MODEL_COLORS[which]
-        layers += [
-            hv.Curve(frame, rdim, vdim, label=MODEL_LABELS[which]).opts(color=color, line_width=2),
-            hv.ErrorBars(frame, rdim, [vdim, "err"]).opts(color=color),
-            hv.Scatter(frame, rdim, [vdim, "err", "r_min", "r_max", "npairs"]).opts(
-                color=color, size=6, tools=["hover"],
-                hover_tooltips=[("PSF model", MODEL_LABELS[which]), (RHO_NAMES[rho], "@xip{0.00e0} ± @err{0.0e0}"),
-                                ("separation", "@r_min{0.0} - @r_max{0.0} px"), ("star pairs", "@npairs{0}")])]
-    return hv.Overlay(layers).opts(hv.opts.Overlay(
-        title=RHO_NAMES[rho].split(":")[0], width=430, height=300, logx=True, legend_position="top_right", show_grid=True,
-        hooks=[named(name)], fontsize={"title": 9}))
+    names = ("r", "xip", "err", "r_min", "r_max", "npairs")
+    if table is None or not len(table):
+        return {k: np.zeros(0) for k in names}
+    rows = table[(np.asarray(table["model"]) == which) & (np.asarray(table["rho"]) == rho)]
+    xip = np.asarray(rows["xip"], float)
+    keep = np.isfinite(xip)
+    return {"r": np.asarray(rows["r_nom"], float)[keep], "xip": xip[keep],
+            "err": np.nan_to_num(np.asarray(rows["xip_err"], float))[keep],
+            "r_min": np.asarray(rows["r_min"], float)[keep], "r_max": np.asarray(rows["r_max"], float)[keep],
+            "npairs": np.asarray(rows["npairs"], float)[keep]}
 
 
 def stamp_strip(stamps, scale):

@@ -703,7 +703,9 @@ def test_views_made_after_the_build_get_export_buttons_named_like_the_others(tin
     dash.state.view = "psf_qa"
     labels = lambda: [bar.figure_label() for bar in dash.export_bars["psf_qa"]]  # noqa: E731
     views = next(t for t in dash._holders["psf_qa"].select(pn.Tabs) if t.name == "psf_qa_views")
-    assert "rho1" not in labels() and "qa_stamps_moment" not in " ".join(labels())  # not drawn yet
+    # not drawn yet: the rho figures (plain Bokeh, named from the start) are not in the page
+    assert not [m for m in dash.root.references() if getattr(m, "name", None) == "rho1"]
+    assert "qa_stamps_moment" not in " ".join(labels())
     n_bars = len(labels())
     views.active = 1
     assert len(labels()) == n_bars  # the second view's buttons were made with the tab: now they have names

@@ -14,6 +14,7 @@ from ksbcore import psfqa
 
 from .. import deferred, empty, plots, qa_plots, views
 from ..deferred import Deferred
+from ..figures import RhoFigure
 from ..text import literal
 from .base import Tab
 from .helpers import KEY_PSF, WRAP_TAB_BAR, dmap, markdown, no_chip, placeholder, refs, whisker_plot
@@ -188,8 +189,11 @@ def qa_views(context):
         return dmap(draw, value=qa[which].param.value, chips=f.param.chips)
 
     def rho(n):
-        return dmap(lambda moment, pixel: qa_plots.rho_panel(_rho_of(moment, pixel), n, name=f"rho{n}"),
-                    moment=qa["moment"].param.value, pixel=qa["pixel"].param.value)
+        figure = RhoFigure(n, name=f"rho{n}")
+        bound = {"moment": qa["moment"].param.value, "pixel": qa["pixel"].param.value}
+        pn.bind(lambda moment, pixel: figure.update(_rho_of(moment, pixel)), watch=True, **bound)
+        figure.update(_rho_of(qa["moment"].value, qa["pixel"].value))
+        return pn.pane.Bokeh(figure.figure)
 
     button = pn.widgets.Button(label="Fit the pixel model and compare", color="primary",
                                css_classes=["pixel-qa-button"], description=f"The button {PIXEL_COST}.")
