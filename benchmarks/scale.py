@@ -73,10 +73,12 @@ import time
 from pathlib import Path
 
 import numpy as np
-from dask.distributed import Client, get_task_stream
+from threadpoolctl import threadpool_limits
+from dask.distributed import Client, get_task_stream, get_worker
 
 from ksbcore.distributed import (PointingMapper, local_cluster, pointing_columns, stack_pointings,
                                  worker_environment)
+from ksbcore import instrument as instruments
 from ksbcore.io import load_dataset
 from ksbcore.pipeline import Params, Pipeline
 from ksbcore.simulate.survey import make_survey
@@ -253,6 +255,100 @@ def process_pool_run(dataset, psf, params, workers):
         return up - start, time.perf_counter() - up, table
 
 
+class _Pointings:
+    """A data set seen through some of its galaxy fields (what the mapper reads of it)."""
+
+    def __init__(self, dataset, specs):
+        self.path, self.instrument, self._specs = dataset.path, dataset.instrument, specs
+
+    def of_kind(self, kind):
+        return list(self._specs) if kind == "galaxies" else []
+
+
+_LOCAL_STATS = []
+
+
+def _stats_sink():
+    """Where :func:`timed_columns` keeps its figures: on the dask worker running
+    it, else in this process."""
+    try:
+        worker = get_worker()
+    except ValueError:  # not in a worker: the serial side
+        return _LOCAL_STATS
+    if not hasattr(worker, "ksbcore_pointing_stats"):
+        worker.ksbcore_pointing_stats = []
+    return worker.ksbcore_pointing_stats
+
+
+def _drain_stats(dask_worker=None):
+    """The figures :func:`timed_columns` kept (on a worker: ``client.run`` passes it), emptied."""
+    sink = _LOCAL_STATS if dask_worker is None else getattr(dask_worker, "ksbcore_pointing_stats", [])
+    out = list(sink)
+    sink.clear()
+    return out
+
+
+def timed_columns(spec, psf_model, params, instrument):
+    """:func:`ksbcore.distributed.pointing_columns`, keeping the CPU time of the
+    thread that ran it (s) and its minor page faults (:func:`_drain_stats`)."""
+    faults, cpu = resource.getrusage(resource.RUSAGE_THREAD).ru_minflt, time.thread_time()
+    out = pointing_columns(spec, psf_model, params, instrument)
+    _stats_sink().append((time.thread_time() - cpu, resource.getrusage(resource.RUSAGE_THREAD).ru_minflt - faults))
+    return out
+
+
+def paired_run(dataset, psf, params, block):
+    """One worker against the serial run, interleaved: blocks of ``block``
+    pointings, each done serially in this process (on one BLAS / OpenMP
+    thread, as the worker: the fair comparison for one core; and with the
+    process's default threads) and on a one-worker ``LocalCluster`` (which
+    goes first rotates), so that a load that changes during the run weighs
+    on every side alike.  Returns, per side (``serial``, ``serial, BLAS
+    default``, ``worker``), sums over the blocks: ``wall`` (s), ``task_cpu``
+    (the CPU of the thread that ran each pointing, inside the worker or here,
+    s), ``cpu`` (every process's: the serial run's; the worker's and this
+    client's with its scheduler, s), ``faults`` (minor page faults in the
+    pointings' threads); ``n`` and the 1-minute ``loads`` seen."""
+    specs = dataset.of_kind("galaxies")
+    instrument = instruments.get(dataset.instrument)
+    sides = ("serial", "serial, BLAS default", "worker")
+    out = {side: dict(wall=0.0, task_cpu=0.0, cpu=0.0, faults=0) for side in sides}
+    loads = [os.getloadavg()[0]]
+    with local_cluster(1, dashboard_address=None) as cluster, Client(cluster) as client:
+        client.wait_for_workers(1)
+        mapper = PointingMapper(client, progress=False, task=timed_columns)
+        mapper(_Pointings(dataset, specs[:1]), psf, params)  # each side's first pointing (imports, caches)
+        timed_columns(specs[0], psf, params, instrument)
+        client.run(_drain_stats), _drain_stats()
+        for k in range(0, len(specs), block):
+            part = specs[k:k + block]
+            turn = (k // block) % len(sides)
+            for side in sides[turn:] + sides[:turn]:
+                before = client.run(cpu_seconds) if side == "worker" else {}
+                start, cpu = time.perf_counter(), cpu_seconds()
+                if side != "worker":
+                    # one BLAS / OpenMP thread, as in the worker (its nanny sets OMP_NUM_THREADS=1 ...)
+                    with threadpool_limits(limits=1) if side == "serial" else contextlib.nullcontext():
+                        stack_pointings([timed_columns(spec, psf, params, instrument) for spec in part])
+                else:
+                    mapper(_Pointings(dataset, part), psf, params)
+                wall, used = time.perf_counter() - start, cpu_seconds() - cpu
+                if side == "worker":
+                    after = client.run(cpu_seconds)
+                    used += sum(after[w] - before[w] for w in after if w in before)
+                    stats = [row for rows in client.run(_drain_stats).values() for row in rows]
+                else:
+                    stats = _drain_stats()
+                totals = out[side]
+                totals["wall"] += wall
+                totals["cpu"] += used
+                totals["task_cpu"] += sum(cpu for cpu, _ in stats)
+                totals["faults"] += sum(faults for _, faults in stats)
+            loads.append(os.getloadavg()[0])
+    out["n"], out["loads"] = len(specs), loads
+    return out
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--strip", default=None, help="the 28-pointing strip data set, from `ksbcore simulate "
@@ -263,6 +359,8 @@ def main():
     ap.add_argument("--no-separate", action="store_true", help="skip the separately started scheduler")
     ap.add_argument("--strip-only", action="store_true", help="the strip alone (no survey, no memory comparison)")
     ap.add_argument("--no-pool", action="store_true", help="skip the plain process pool (no dask) reference")
+    ap.add_argument("--paired-block", type=int, default=20, help="pointings per block of the interleaved 1-worker "
+                    "against serial comparison (default 20; 0 skips it)")
     args = ap.parse_args()
     params = Params()
     print(f"load average before: {os.getloadavg()}, {os.cpu_count()} cores; {autogroup_note()}")
@@ -275,6 +373,7 @@ def main():
         if not args.strip_only:
             sets["survey (200)"] = Path(args.survey) if args.survey else make_survey(Path(tmp) / "survey200", 200)
         rows = []
+        paired = {}
         for label, path in sets.items():
             dataset = load_dataset(path)
             n = len(dataset.of_kind("galaxies"))
@@ -310,6 +409,9 @@ def main():
                 rows.append(dict(base, run="ProcessPool 2 (no dask)", k=2, startup=startup, elapsed=elapsed,
                                  cpu=float("nan"), peaks=[], same=same_values(table, reference), phases=None))
                 print(f"  process pool of 2 (no dask): start-up {startup:.1f} s, run {elapsed:.1f} s", flush=True)
+            if args.paired_block > 0:
+                paired[label] = paired_run(dataset, psf, params, args.paired_block)
+                print(f"  1 worker against serial, interleaved: done", flush=True)
     print(f"load average after: {os.getloadavg()}")
     print(f"\n{'data set':16s} {'run':31s} {'N':>4s} {'start s':>7s} {'wall s':>7s} {'s/pointing':>10s} "
           f"{'eff.':>5s} {'eff.+start':>10s} {'CPU s':>6s} {'CPU eff.':>8s} {'peak RSS/worker MiB':>19s} same")
@@ -358,6 +460,26 @@ def main():
             r = by[(label, "LocalCluster 1")]
             print(f"  {label}: 1 worker {r['elapsed'] / r['n']:.3f} s/pointing vs serial {r['t_serial'] / r['n']:.3f}: "
                   f"{100 * (r['elapsed'] / r['t_serial'] - 1):+.1f} %")
+    if paired:
+        print_paired(paired, args.paired_block)
+
+
+def print_paired(paired, block):
+    print(f"\n1 worker against serial, interleaved in blocks of {block} pointings (ms per pointing; the serial "
+          "side on one BLAS thread, as the worker, and with the default threads):")
+    print(f"{'data set':16s} {'side':22s} {'wall':>7s} {'vs serial':>9s} {'task CPU':>8s} {'vs serial':>9s} "
+          f"{'all CPU':>8s} {'vs serial':>9s} {'faults/pointing':>15s}   1-min load during")
+    for label, out in paired.items():
+        n, base = out["n"], out["serial"]
+        for side in ("serial", "serial, BLAS default", "worker"):
+            r = out[side]
+            print(f"{label:16s} {side:22s} {1000 * r['wall'] / n:7.1f} {100 * (r['wall'] / base['wall'] - 1):+8.1f}% "
+                  f"{1000 * r['task_cpu'] / n:8.1f} {100 * (r['task_cpu'] / base['task_cpu'] - 1):+8.1f}% "
+                  f"{1000 * r['cpu'] / n:8.1f} {100 * (r['cpu'] / base['cpu'] - 1):+8.1f}% {r['faults'] / n:15.0f}"
+                  f"   {min(out['loads']):.1f}-{max(out['loads']):.1f}")
+    print("(wall: the side's blocks; task CPU: the thread that ran each pointing, in the worker or here; all CPU: "
+          "the serial process's, or the worker's and the client's with its scheduler; the goal is on the wall: "
+          "1 worker within 20 % of serial)")
 
 
 if __name__ == "__main__":

@@ -159,29 +159,36 @@ def pointing_task(spec, psf_model, params, instrument=WFPC2):
 
 
 def pointing_columns(spec, psf_model, params, instrument=WFPC2):
-    """:func:`pointing_task` as plain arrays, what a worker sends back.
+    """:func:`pointing_task` as one plain array, what a worker sends back.
 
     Returns
     -------
     dict
-        ``columns``: column name -> numpy array, in the table's order;
+        ``rows``: a structured array, one field per column in the table's
+        order (one buffer: dask sends each array of a result as a frame of
+        its own, and 50 column arrays cost the client and the worker 2-3 ms
+        more CPU per pointing than one, measured);
         ``units``: column name -> unit string, for the columns that have one.
     """
     return _as_columns(pointing_task(spec, psf_model, params, instrument))
 
 
 def _as_columns(table):
-    return {"columns": {name: np.asarray(table[name]) for name in table.colnames},
+    rows = np.empty(len(table), dtype=[(name, np.asarray(table[name]).dtype, np.shape(table[name])[1:])
+                                       for name in table.colnames])
+    for name in table.colnames:
+        rows[name] = np.asarray(table[name])
+    return {"rows": rows,
             "units": {name: table[name].unit.to_string() for name in table.colnames if table[name].unit is not None}}
 
 
 def stack_pointings(pieces):
-    """One table of the pointings' column arrays (:func:`pointing_columns`
-    outputs), in order (what
-    ``astropy.table.vstack`` of their tables gives, without its per-column
-    metadata merging: 0.9 s for 200 pointings)."""
+    """One table of the pointings' rows (:func:`pointing_columns` outputs),
+    in order, each column contiguous (what ``astropy.table.vstack`` of their
+    tables gives, without its per-column metadata merging: 0.9 s for 200
+    pointings)."""
     first = pieces[0]
-    table = Table({name: np.concatenate([p["columns"][name] for p in pieces]) for name in first["columns"]},
+    table = Table({name: np.concatenate([p["rows"][name] for p in pieces]) for name in first["rows"].dtype.names},
                   copy=False)
     for name, unit in first["units"].items():
         table[name].unit = unit
