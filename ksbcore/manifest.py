@@ -312,14 +312,38 @@ def _area_warnings(dataset):
         if spec.kind != "galaxies":
             continue
         try:
-            fmt = "ascii.ecsv" if str(spec.catalogue).lower().endswith(".ecsv") else "fits"
-            columns = Table.read(spec.catalogue, format=fmt).colnames
+            columns = catalogue_columns(spec.catalogue)
         except Exception:  # noqa: BLE001 - an unreadable catalogue is reported when it is read
             continue
         if "area" not in columns:
             lines.append(f"{dataset.path / 'dataset.toml'}: field {spec.name}: catalogue {spec.catalogue.name} has "
                          "no area column: with the rrg weight rule every galaxy gets omega_min")
     return lines
+
+
+def catalogue_columns(path):
+    """A catalogue's column names, from its header alone (what
+    ``Table.read(path).colnames`` gives, without reading its rows: a
+    200-pointing survey's catalogues read whole cost the dashboard's first
+    page seconds).
+
+    An ECSV file's YAML header and its line of names are read by astropy as
+    a table of no rows; a FITS file's first table HDU gives its columns from
+    its header (the data are not read).
+    """
+    if str(path).lower().endswith(".ecsv"):
+        header = []
+        with open(path, encoding="utf-8") as f:
+            for line in f:
+                header.append(line)
+                if line.strip() and not line.lstrip().startswith("#"):
+                    break  # the line of column names ends the header
+        return Table.read(header, format="ascii.ecsv").colnames
+    with fits.open(path, lazy_load_hdus=True) as hdul:
+        for hdu in hdul:
+            if isinstance(hdu, (fits.BinTableHDU, fits.TableHDU)):
+                return list(hdu.columns.names)
+    return Table.read(path, format="fits").colnames  # no table HDU: astropy's own error
 
 
 def _truth_warnings(dataset):

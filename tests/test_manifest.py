@@ -14,7 +14,10 @@ from hypothesis import strategies as st
 
 from ksbcore import io
 from ksbcore.errors import DataError
-from ksbcore.manifest import FIELD_KEYS, TOP_KEYS, dataset_warnings, parse_manifest, schema_markdown
+from astropy.io import fits
+
+from ksbcore.manifest import (FIELD_KEYS, TOP_KEYS, catalogue_columns, dataset_warnings, parse_manifest,
+                              schema_markdown)
 
 GOOD_FIELD = "[[fields]]\nname = 'M4'\nkind = 'stars'\nimage = 's.fits'\ncatalogue = 's.ecsv'\nsaturation_dn = 4000.0\n"
 GALAXY = "[[fields]]\nname = 'p01'\nkind = 'galaxies'\npointing = '01'\nimage = 's.fits'\ncatalogue = 's.ecsv'\n"
@@ -136,6 +139,20 @@ def test_a_pointing_missing_from_the_truth_is_reported(tmp_path, files):
     (tmp_path / "dataset.toml").write_text("truth = 'truth.ecsv'\n" + GOOD_FIELD + GALAXY)
     lines = dataset_warnings(io.load_dataset(tmp_path))
     assert len(lines) == 1 and "no area column" in lines[0], lines  # s.ecsv has no area; the pointing matches
+
+
+def test_catalogue_columns_come_from_the_header_as_a_full_read_gives_them(tmp_path):
+    """The area warning reads only a catalogue's header: the same names, in order, as reading it whole,
+    for ECSV (names with a space, a quoted name line) and for FITS (the first table HDU after an image)."""
+    table = Table({"x": [1.0, 2.0], "y": [3.0, 4.0], "chip": [2, 3], "flux err": [0.5, 0.25], "area": [9.0, 1.0]})
+    io.write_table(table, tmp_path / "c.ecsv")
+    assert catalogue_columns(tmp_path / "c.ecsv") == Table.read(tmp_path / "c.ecsv").colnames == table.colnames
+    fits.HDUList([fits.PrimaryHDU(np.zeros((4, 4))), fits.BinTableHDU(table[["chip", "area", "x"]]),
+                  fits.BinTableHDU(table[["y"]])]).writeto(tmp_path / "c.fits")
+    assert catalogue_columns(tmp_path / "c.fits") == ["chip", "area", "x"]
+    assert Table.read(tmp_path / "c.fits", hdu=1).colnames == ["chip", "area", "x"]
+    io.write_table(Table({"x": [], "y": []}), tmp_path / "empty.ecsv")  # no rows: the names all the same
+    assert catalogue_columns(tmp_path / "empty.ecsv") == ["x", "y"]
 
 
 def test_cli_run_prints_the_warning(tmp_path, files, capsys):
