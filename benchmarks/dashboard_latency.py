@@ -1,6 +1,6 @@
 """Latency, cold start and memory of the dashboard in a real headless browser.
 
-Run: ``python benchmarks/dashboard_latency.py [--data DIR] [--workers N] [--repeats 10] [--sessions 4]``
+Run: ``python benchmarks/dashboard_latency.py [--data DIR] [--workers N] [--repeats 10] [--sessions 4] [--skip-new]``
 (default: the shipped sample data).  Needs Debian's ``/usr/bin/chromium``.
 
 It serves ``panel serve dashboard/app.py`` (as the README does) and drives the
@@ -247,6 +247,9 @@ def main(argv=None):
                              "(panel serve ... --args --workers N; e.g. 2 for a 200-pointing survey)")
     parser.add_argument("--concurrent", type=int, default=8, help="pages opened at once (issue 9 section 6)")
     parser.add_argument("--changes", type=int, default=200, help="control changes per round of concurrent pages")
+    parser.add_argument("--skip-new", action="store_true",
+                        help="skip the tab visits and the concurrent rounds (sections 4-5): sections 1-3 only, "
+                             "e.g. on a large survey")
     parser.add_argument("--only-new", action="store_true",
                         help="measure only the tab visits and the concurrent rounds (sections 4-5)")
     args = parser.parse_args(argv)
@@ -329,7 +332,7 @@ def main(argv=None):
             for e in errors[:5]:
                 print("  ", e)
             page.close()
-            figures = new_goals(browser, url, process, args)
+            figures = {} if args.skip_new else new_goals(browser, url, process, args)
         browser.close()
     return {"cold_start_s": cold, "cheap_p95_ms": cheap_p95, "expensive_p95_ms": expensive_p95,
             "session_mb": per, **figures}

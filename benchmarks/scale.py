@@ -359,8 +359,8 @@ def main():
     ap.add_argument("--no-separate", action="store_true", help="skip the separately started scheduler")
     ap.add_argument("--strip-only", action="store_true", help="the strip alone (no survey, no memory comparison)")
     ap.add_argument("--no-pool", action="store_true", help="skip the plain process pool (no dask) reference")
-    ap.add_argument("--paired-block", type=int, default=20, help="pointings per block of the interleaved 1-worker "
-                    "against serial comparison (default 20; 0 skips it)")
+    ap.add_argument("--paired-block", type=int, default=10, help="pointings per block of the interleaved 1-worker "
+                    "against serial comparison (default 10; 0 skips it)")
     args = ap.parse_args()
     params = Params()
     print(f"load average before: {os.getloadavg()}, {os.cpu_count()} cores; {autogroup_note()}")

@@ -8,9 +8,11 @@ once per process and shared by every browser session.
 page has a data-set selector (:func:`choices`).  ``--scheduler`` (a running
 ``dask.distributed`` scheduler) or ``--workers`` (a ``LocalCluster`` of N
 processes, started with the first session) sends the expensive recomputes of
-the galaxies, one task per pointing, to the cluster
-(:class:`ksbcore.distributed.PointingMapper`); without either they run in
-the server's process.
+the galaxies, their measurement (a weight rule), one task per pointing, to
+the cluster (:func:`ksbcore.distributed.moment_mapper`); their corrections
+(a new PSF: omega*, fit order) are cheap and run in the server, from the
+moments it holds; without either option everything runs in the server's
+process.
 
 The caches are keyed on small things only (the resolved data path and the
 manifest's modification time), never on hashes of big arrays, so that a
@@ -38,7 +40,7 @@ __all__ = ["Arguments", "Choice", "arguments", "data_argument", "choices", "get_
 _PIPELINES = {}
 _WARNINGS = {}
 _LOCK = threading.Lock()
-_CLUSTER = {}  # (scheduler, workers) -> PointingMapper, for the life of the process
+_CLUSTER = {}  # (scheduler, workers) -> moment_mapper, for the life of the process
 _CLUSTER_LOCK = threading.Lock()
 _CLUSTER_STACK = contextlib.ExitStack()
 # The cluster's client is opened and closed in a context of its own: a dask Client records
@@ -195,19 +197,19 @@ def _key(path):
     return (str(resolved), mtime)
 
 
-def _pointing_map(args):
-    """The process's :class:`ksbcore.distributed.PointingMapper` for ``args``
+def _moment_map(args):
+    """The process's :func:`ksbcore.distributed.moment_mapper` for ``args``
     (connected or started once, closed when the process exits), or None."""
     if args is None or not args.cluster:
         return None
-    from ksbcore.distributed import PointingMapper, connect  # optional dependency (dask)
+    from ksbcore.distributed import connect, moment_mapper  # optional dependency (dask)
 
     key = (args.scheduler, args.workers)
     with _CLUSTER_LOCK:
         if key not in _CLUSTER:
             client = _CLUSTER_CONTEXT.run(_CLUSTER_STACK.enter_context,
                                           connect(args.scheduler, args.workers, say=lambda m: None))
-            _CLUSTER[key] = PointingMapper(client, progress=False)
+            _CLUSTER[key] = moment_mapper(client)
         return _CLUSTER[key]
 
 
@@ -219,8 +221,9 @@ def get_pipeline(path=None, args=None):
     path : str or Path, optional
         Data set directory; None for the shipped sample data.
     args : Arguments, optional
-        With a scheduler or workers, the pipeline corrects the galaxies on
-        that cluster (one task per pointing); otherwise in this process.
+        With a scheduler or workers, the pipeline measures the galaxies on
+        that cluster (one task per pointing) and corrects them here;
+        otherwise it does both here.
 
     Raises
     ------
@@ -228,12 +231,12 @@ def get_pipeline(path=None, args=None):
         Missing or invalid data set, or an unreachable scheduler (a one-line
         message for the page).
     """
-    pointing_map = _pointing_map(args)
-    key = (*_key(path), pointing_map is not None)
+    moment_map = _moment_map(args)
+    key = (*_key(path), moment_map is not None)
     with _LOCK:
         pipeline = _PIPELINES.get(key)
         if pipeline is None:
-            pipeline = Pipeline(path, pointing_map=pointing_map)
+            pipeline = Pipeline(path, moment_map=moment_map)
             _PIPELINES[key] = pipeline
     return pipeline
 

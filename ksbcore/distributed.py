@@ -78,7 +78,7 @@ from astropy.table import Table
 
 from .errors import DataError
 from . import instrument as instruments
-from .pipeline import process_pointing
+from .pipeline import measure_pointing, process_pointing
 from .wfpc2 import WFPC2
 
 try:  # optional dependency: the serial run never needs it
@@ -87,7 +87,7 @@ try:  # optional dependency: the serial run never needs it
 except ImportError:  # pragma: no cover - exercised only without the extra
     dask = Client = LocalCluster = as_completed = None
 
-__all__ = ["pointing_task", "pointing_columns", "PointingMapper", "connect", "local_cluster", "ProgressBar",
+__all__ = ["pointing_task", "pointing_columns", "moment_columns", "moment_mapper", "PointingMapper", "connect", "local_cluster", "ProgressBar",
            "stack_pointings", "worker_environment", "WORKER_CONFIG"]
 
 #: dask settings of the workers :func:`connect` starts (see the module's notes).
@@ -168,9 +168,34 @@ def pointing_columns(spec, psf_model, params, instrument=WFPC2):
         order (one buffer: dask sends each array of a result as a frame of
         its own, and 50 column arrays cost the client and the worker 2-3 ms
         more CPU per pointing than one, measured);
-        ``units``: column name -> unit string, for the columns that have one.
+        ``units``: column name -> unit string, for the columns that have one;
+        ``meta``: the table's meta.
     """
     return _as_columns(pointing_task(spec, psf_model, params, instrument))
+
+
+def moment_columns(spec, psf_model, params, instrument=WFPC2):
+    """One pointing's measured galaxy moments
+    (:func:`ksbcore.pipeline.measure_pointing`, with ``pointing`` and
+    ``field`` last, as :meth:`ksbcore.pipeline.Pipeline.galaxy_moments`
+    makes them), as :func:`pointing_columns` returns its table.
+
+    ``psf_model`` is None unless the method measures through the PSF model;
+    ``instrument`` is not used (the signature of :func:`pointing_columns`).
+    """
+    table = measure_pointing(spec.read_images(), spec.read_catalogue(), params, psf_model)
+    table["pointing"] = np.full(len(table), str(spec.meta.get("pointing", spec.name)))
+    table["field"] = np.full(len(table), spec.name)
+    return _as_columns(table)
+
+
+def moment_mapper(client, *, progress=False):
+    """A :class:`PointingMapper` of :func:`moment_columns`: the pipeline's
+    ``moment_map`` (:class:`ksbcore.pipeline.Pipeline`), which measures every
+    pointing's galaxies on the cluster and corrects them in the calling
+    process (what a dashboard wants: a new PSF re-corrects the moments it
+    holds, in a fraction of a second)."""
+    return PointingMapper(client, progress=progress, task=moment_columns)
 
 
 def _as_columns(table):
@@ -178,18 +203,18 @@ def _as_columns(table):
                                        for name in table.colnames])
     for name in table.colnames:
         rows[name] = np.asarray(table[name])
-    return {"rows": rows,
+    return {"rows": rows, "meta": dict(table.meta),
             "units": {name: table[name].unit.to_string() for name in table.colnames if table[name].unit is not None}}
 
 
 def stack_pointings(pieces):
     """One table of the pointings' rows (:func:`pointing_columns` outputs),
-    in order, each column contiguous (what ``astropy.table.vstack`` of their
+    in order, each column contiguous, with the first one's meta (what ``astropy.table.vstack`` of their
     tables gives, without its per-column metadata merging: 0.9 s for 200
     pointings)."""
     first = pieces[0]
     table = Table({name: np.concatenate([p["rows"][name] for p in pieces]) for name in first["rows"].dtype.names},
-                  copy=False)
+                  meta=first.get("meta"), copy=False)
     for name, unit in first["units"].items():
         table[name].unit = unit
     return table
@@ -251,8 +276,11 @@ class PointingMapper:
         if Client is None:
             raise DataError(_NEEDS_DASK)
         self.client, self.progress, self.task, self.in_flight = client, progress, task, in_flight
+        #: how many times the pointings were mapped (tests, profiling)
+        self.calls = 0
 
     def __call__(self, dataset, psf_model, params):
+        self.calls += 1
         specs = dataset.of_kind("galaxies")
         if not specs:
             raise DataError(f"{dataset.path}: no galaxy fields in the data set")

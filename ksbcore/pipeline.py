@@ -76,6 +76,15 @@ class Pipeline:
         chain computes, computed elsewhere, e.g. one task per pointing on a
         dask cluster (:class:`ksbcore.distributed.PointingMapper`).  The PSF
         model is still fitted here, once.  Default: in process.
+    moment_map : callable, optional
+        ``moment_map(dataset, psf_model, params)`` returns every pointing's
+        measured galaxy moments (:meth:`galaxy_moments`), stacked in manifest
+        order, computed elsewhere (a dask cluster:
+        :func:`ksbcore.distributed.moment_mapper`); they are corrected here.
+        For a dashboard: a new weight rule re-measures on the cluster, a new
+        PSF (omega*, fit order) only re-corrects the cached moments here (0.4
+        s for 67,000 galaxies, where the whole pointings sent again took
+        tens of seconds).  Not with ``pointing_map``.
 
     Raises
     ------
@@ -83,7 +92,9 @@ class Pipeline:
         No sample data shipped (None given), or a bad data set.
     """
 
-    def __init__(self, data=None, *, pointing_map=None):
+    def __init__(self, data=None, *, pointing_map=None, moment_map=None):
+        if pointing_map is not None and moment_map is not None:
+            raise DataError("give a pipeline a pointing_map or a moment_map, not both")
         if data is None:
             path = sample_data_path()
             if not (path / "dataset.toml").is_file():
@@ -100,6 +111,8 @@ class Pipeline:
         #: ``pointing_map(dataset, psf_model, params)``: every pointing measured and
         #: corrected elsewhere (:class:`ksbcore.distributed.PointingMapper`); None: here
         self.pointing_map = pointing_map
+        #: ``moment_map(dataset, psf_model, params)``: every pointing measured elsewhere; None: here
+        self.moment_map = moment_map
 
     # -- cache plumbing
     def _cached(self, kind, key, make):
@@ -244,6 +257,8 @@ class Pipeline:
         def make():
             pieces = []
             psf_model = self.fitted_psf(params) if through_psf else None
+            if self.moment_map is not None:  # the same table, pointing by pointing on a cluster
+                return self.moment_map(self.dataset, psf_model, params)
             for spec in self.dataset.of_kind("galaxies"):
                 images, catalogue = self._field_inputs(spec.name)  # read once, kept for re-measuring
                 self.calls["measure_galaxies"] += 1

@@ -148,6 +148,16 @@ def test_one_data_set_has_no_selector_and_no_dataset_in_the_url():
     assert page.dashboard.dataset.path == sample_data_path()
 
 
+def assert_same_galaxies(got, expected):
+    assert got.colnames == expected.colnames and len(got) == len(expected) > 0
+    for name in expected.colnames:
+        a, b = np.asarray(got[name]), np.asarray(expected[name])
+        if a.dtype.kind == "f":
+            np.testing.assert_array_equal(a, b, err_msg=name)  # NaN where NaN, bit for bit otherwise
+        else:
+            assert np.array_equal(a, b), name
+
+
 def test_the_dashboard_on_a_local_cluster_gives_the_in_process_result(tiny_dataset):
     pytest.importorskip("dask.distributed")
     location = "?distortion=none&fit_order=4"
@@ -156,18 +166,17 @@ def test_the_dashboard_on_a_local_cluster_gives_the_in_process_result(tiny_datas
     try:
         there = build_page(["app.py", "--data", str(tiny_dataset), "--workers", "1"],
                            location=Location(search=location)).dashboard
-        assert there.pipeline.pointing_map is not None and here.pipeline.pointing_map is None
+        assert there.pipeline.moment_map is not None and here.pipeline.moment_map is None
         got, expected = there.result.galaxies, here.result.galaxies
         assert there.pipeline.calls["measure_galaxies"] == 0  # measured on the cluster, not here
-        assert got.colnames == expected.colnames and len(got) == len(expected) > 0
-        for name in expected.colnames:
-            a, b = np.asarray(got[name]), np.asarray(expected[name])
-            if a.dtype.kind == "f":
-                np.testing.assert_array_equal(a, b, err_msg=name)  # NaN where NaN, bit for bit otherwise
-            else:
-                assert np.array_equal(a, b), name
+        assert there.pipeline.moment_map.calls == 1
+        assert_same_galaxies(got, expected)
         for name in ("e1r", "e1", "n"):
             np.testing.assert_array_equal(np.asarray(there.result.stats[name]), np.asarray(here.result.stats[name]))
+        # a new PSF (omega*) re-corrects the moments the server holds: the cluster is not asked again
+        there.state.omega_star = here.state.omega_star = 2.5
+        assert_same_galaxies(there.result.galaxies, here.result.galaxies)
+        assert there.pipeline.moment_map.calls == 1 and there.pipeline.calls["measure_galaxies"] == 0
     finally:
         data.clear()
 

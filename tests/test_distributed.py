@@ -17,8 +17,8 @@ import pytest
 
 distributed = pytest.importorskip("dask.distributed")
 
-from ksbcore.distributed import (PointingMapper, ProgressBar, connect, pointing_task,  # noqa: E402
-                                 worker_environment)
+from ksbcore.distributed import (PointingMapper, ProgressBar, connect, moment_mapper,  # noqa: E402
+                                 pointing_task, worker_environment)
 from ksbcore.errors import DataError  # noqa: E402
 from ksbcore.pipeline import Params, Pipeline  # noqa: E402
 
@@ -91,8 +91,12 @@ def test_local_cluster_is_bitwise_the_serial_run(serial, capsys):
         psf = pipe.fitted_psf(params)
         got = PointingMapper(client)(pipe.dataset, psf, params)
         one_at_a_time = PointingMapper(client, in_flight=1, progress=False)(pipe.dataset, psf, params)
+        # the dashboard's map: the galaxies' moments on the cluster (corrected where they are gathered)
+        moments = moment_mapper(client)(pipe.dataset, None, params)
     assert_same_table(got, expected)
     assert_same_table(one_at_a_time, expected)
+    assert_same_table(moments, pipe.galaxy_moments(params))
+    assert moments.meta == pipe.galaxy_moments(params).meta
     out = capsys.readouterr()
     assert "dask dashboard: http://127.0.0.1:" in out.out
     assert "pointings 6/6" in out.err
