@@ -18,10 +18,12 @@ Paths (``image``, ``catalogue``, ``truth``) are relative to the data set's
 directory, which they may not leave (no ``..`` out of it), unless absolute.
 """
 
+import csv
 import dataclasses
 import difflib
 import math
 import os
+import re
 from pathlib import Path, PurePath
 
 from astropy.io import fits
@@ -327,23 +329,33 @@ def catalogue_columns(path):
     200-pointing survey's catalogues read whole cost the dashboard's first
     page seconds).
 
-    An ECSV file's YAML header and its line of names are read by astropy as
-    a table of no rows; a FITS file's first table HDU gives its columns from
-    its header (the data are not read).
+    An ECSV file's names are its first line that is not a comment, split at
+    its header's ``delimiter`` (a space unless it says otherwise; names may
+    be quoted), as astropy reads them; parsing its YAML header would cost
+    3.5 ms a catalogue.  A FITS file's first table HDU gives its columns
+    from its header (the data are not read).
     """
     if str(path).lower().endswith(".ecsv"):
-        header = []
+        delimiter = " "
         with open(path, encoding="utf-8") as f:
             for line in f:
-                header.append(line)
-                if line.strip() and not line.lstrip().startswith("#"):
-                    break  # the line of column names ends the header
-        return Table.read(header, format="ascii.ecsv").colnames
+                text = line.strip()
+                if text.startswith("#"):
+                    found = _ECSV_DELIMITER.match(text)
+                    delimiter = found.group(1) if found else delimiter
+                elif text:
+                    return next(csv.reader([text], delimiter=delimiter, quotechar='"',
+                                           skipinitialspace=delimiter == " "))
+        return Table.read(path, format="ascii.ecsv").colnames  # no line of names: astropy's own answer
     with fits.open(path, lazy_load_hdus=True) as hdul:
         for hdu in hdul:
             if isinstance(hdu, (fits.BinTableHDU, fits.TableHDU)):
                 return list(hdu.columns.names)
     return Table.read(path, format="fits").colnames  # no table HDU: astropy's own error
+
+
+#: An ECSV header's delimiter line (``# delimiter: ','``).
+_ECSV_DELIMITER = re.compile(r"#\s*delimiter:\s*['\"]?([^'\"\s])['\"]?\s*$")
 
 
 def _truth_warnings(dataset):

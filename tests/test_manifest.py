@@ -151,6 +151,8 @@ def test_catalogue_columns_come_from_the_header_as_a_full_read_gives_them(tmp_pa
                   fits.BinTableHDU(table[["y"]])]).writeto(tmp_path / "c.fits")
     assert catalogue_columns(tmp_path / "c.fits") == ["chip", "area", "x"]
     assert Table.read(tmp_path / "c.fits", hdu=1).colnames == ["chip", "area", "x"]
+    table.write(tmp_path / "comma.ecsv", format="ascii.ecsv", delimiter=",")
+    assert catalogue_columns(tmp_path / "comma.ecsv") == Table.read(tmp_path / "comma.ecsv").colnames == table.colnames
     io.write_table(Table({"x": [], "y": []}), tmp_path / "empty.ecsv")  # no rows: the names all the same
     assert catalogue_columns(tmp_path / "empty.ecsv") == ["x", "y"]
 
