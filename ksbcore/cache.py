@@ -6,12 +6,17 @@ at the same time wait for the one computation, while callers of other keys go
 on in parallel (one lock per key being computed, not one lock for the cache),
 so dashboard sessions asking for different parameters are not serialised.
 A computation that raises caches nothing; the next caller tries again.
+With ``max_bytes`` it also keeps the arrays' total under that many bytes
+(the newest entry always stays): the galaxies of a 200-pointing survey take
+about 40 MB a table, where the sample data's take 1.
 """
 
 import collections
 import threading
 
-__all__ = ["LRUCache"]
+import numpy as np
+
+__all__ = ["LRUCache", "nbytes"]
 
 
 class LRUCache:
@@ -21,6 +26,9 @@ class LRUCache:
     ----------
     maxsize : int
         Entries kept (>= 1).
+    max_bytes : int, optional
+        Most bytes of array data kept (:func:`nbytes`); the least recently
+        used go first, the newest entry stays whatever its size.
 
     Attributes
     ----------
@@ -28,11 +36,13 @@ class LRUCache:
         Lookups answered from the cache, and computations run.
     """
 
-    def __init__(self, maxsize):
+    def __init__(self, maxsize, max_bytes=None):
         if int(maxsize) < 1:
             msg = f"maxsize={maxsize!r}: a cache keeps at least one entry"
             raise ValueError(msg)
         self.maxsize = int(maxsize)
+        self.max_bytes = max_bytes
+        self._sizes = {}  # key -> nbytes(value), with max_bytes
         self._values = collections.OrderedDict()
         self._lock = threading.Lock()  # guards _values and _pending only, never held while computing
         self._pending = {}  # key -> lock held by the thread computing it
@@ -56,12 +66,16 @@ class LRUCache:
                 pass
         try:
             value = make()
+            size = nbytes(value) if self.max_bytes is not None else 0
             with self._lock:
                 self.misses += 1
                 self._values[key] = value
                 self._values.move_to_end(key)
-                while len(self._values) > self.maxsize:
-                    self._values.popitem(last=False)
+                self._sizes[key] = size
+                while len(self._values) > self.maxsize or (
+                        len(self._values) > 1 and self.max_bytes is not None
+                        and sum(self._sizes.values()) > self.max_bytes):
+                    self._sizes.pop(self._values.popitem(last=False)[0], None)
             return value
         finally:
             with self._lock:
@@ -80,3 +94,20 @@ class LRUCache:
         """Forget every entry (computations under way still finish)."""
         with self._lock:
             self._values.clear()
+            self._sizes.clear()
+
+
+def nbytes(value):
+    """Bytes of array data in ``value``: a numpy array's, an astropy Table's
+    columns', or those of a dict's, list's or tuple's items; 0 for anything
+    else."""
+    if isinstance(value, np.ndarray):
+        return value.nbytes
+    columns = getattr(value, "columns", None)
+    if columns is not None and hasattr(columns, "values"):  # an astropy Table
+        return sum(np.asarray(c).nbytes for c in columns.values())
+    if isinstance(value, dict):
+        return sum(nbytes(v) for v in value.values())
+    if isinstance(value, (list, tuple)):
+        return sum(nbytes(v) for v in value)
+    return 0

@@ -56,10 +56,14 @@ from .tables import stack
 
 __all__ = ["Params", "Pipeline", "Result", "measure_pointing", "correct_pointing", "process_pointing",
            "galaxy_omega", "select_stars", "neighbour_contamination", "sky_and_noise", "run_to_directory",
-           "sample_data_path", "DISTORTION_NONE", "CACHE_PER_KIND"]
+           "sample_data_path", "DISTORTION_NONE", "CACHE_PER_KIND", "CACHE_BYTES_PER_KIND"]
 
 #: Entries kept per kind of cached intermediate (least recently used dropped).
 CACHE_PER_KIND = 16
+#: ... and at most this many bytes of arrays per kind (the newest kept whatever its size): 16
+#: galaxy tables of a 200-pointing survey are 700 MB (a dashboard server at 970 MB RSS), of
+#: the sample data 16 MB.
+CACHE_BYTES_PER_KIND = 256 * 2**20
 
 
 class Pipeline:
@@ -121,7 +125,7 @@ class Pipeline:
         with self._caches_lock:
             cache = self._caches.get(kind)
             if cache is None:
-                cache = self._caches[kind] = LRUCache(CACHE_PER_KIND)
+                cache = self._caches[kind] = LRUCache(CACHE_PER_KIND, CACHE_BYTES_PER_KIND)
         return cache.get(key, make)
 
     def derived(self, kind, key, make):

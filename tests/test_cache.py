@@ -3,9 +3,11 @@ key, and no lock held across computations of different keys."""
 
 import threading
 
+import numpy as np
 import pytest
+from astropy.table import Table
 
-from ksbcore.cache import LRUCache
+from ksbcore.cache import LRUCache, nbytes
 
 
 def test_least_recently_used_goes_first():
@@ -73,3 +75,24 @@ def test_different_keys_compute_at_the_same_time():
     assert cache.get("b", make_b) == "b"
     thread.join(30)
     assert outcome["a_saw_b"] and cache.get("a", lambda: "again") == "a"
+
+
+def test_a_byte_budget_drops_the_least_recently_used_and_keeps_the_newest():
+    cache = LRUCache(16, max_bytes=3 * 800)
+    for key in range(3):
+        cache.get(key, lambda: np.zeros(100))  # 800 bytes each: all three fit
+    assert len(cache) == 3
+    cache.get(0, lambda: None)  # 0 is the most recent now
+    cache.get(3, lambda: np.zeros(100))  # over the budget: 1, the least recently used, goes
+    assert 1 not in cache and all(k in cache for k in (0, 2, 3))
+    cache.get(4, lambda: np.zeros(1000))  # alone over the budget: kept, every other goes
+    assert len(cache) == 1 and 4 in cache
+    cache.get("small", lambda: "no arrays")  # 0 bytes, the newest: the big one is over the budget and goes
+    assert 4 not in cache and "small" in cache and len(cache) == 1
+
+
+def test_nbytes_counts_arrays_tables_and_containers():
+    table = Table({"a": np.zeros(10), "b": np.zeros(10, np.int32)})
+    assert nbytes(table) == 80 + 40
+    assert nbytes({"t": table, "x": [np.zeros(2), (np.zeros(3),)]}) == 120 + 16 + 24
+    assert nbytes("text") == nbytes(None) == 0
