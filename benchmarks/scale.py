@@ -34,6 +34,14 @@ then times the per-pointing work (read, measure, correct every pointing)
 * on a plain ``ProcessPoolExecutor`` of 2 processes (no dask, the PSF model
   sent to each at its start): what the machine itself gives two processes,
   the reference for what dask adds,
+* one worker against serial, interleaved (``--paired-block``): blocks of
+  pointings done in turn serially (on one BLAS thread, as the worker: the
+  fair comparison for one core; and with the default threads) and on a
+  one-worker cluster, so that a load that changes during the run (another
+  session's) weighs on every side alike: the 1-worker goal's figure on a
+  shared machine, with the CPU of the thread that ran each pointing (the
+  worker's against the serial process's), every process's CPU (dask's own
+  per task) and the page faults,
 
 and prints each cluster's start-up (started to workers connected: what
 ``ksbcore run --workers N`` also spends, though there the workers start
