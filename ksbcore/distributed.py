@@ -43,29 +43,32 @@ started by hand keeps dask's defaults unless told (below): slower, never
 different.
 
 One worker against the serial run (``benchmarks/scale.py``'s interleaved
-comparison: blocks of pointings done in turn serially and on the worker,
-so that the other sessions' load weighs on both alike; 200 survey
-pointings at load 10-20): the pointing itself costs the worker's thread
-the CPU it costs the serial process (-1.3 %), so nothing inside the
-worker slows it.  Tested one by one: (a) BLAS threads: the serial process
-runs every product that could thread on one BLAS thread already
-(:func:`ksbcore.moment_kernels.single_blas_thread`), its CPU is its main
-thread's, and with the default threads it is no faster (+4 %); the fair
+comparison: blocks of pointings done in turn serially and on the worker, so
+that the other sessions' load weighs on both alike; 200 survey pointings at
+load 9-22, two runs): the 1-worker wall is +4.4 % and +3.8 % of the serial
+run's (goal: within 20 %; the same runs' one-after-the-other figures were
++206 % and +37 %: the load moved in between), and the pointing itself costs
+the worker's thread the CPU it costs the serial process (-1.3 %, +1.2 %), so
+nothing inside the worker slows it. Tested one by one: (a) BLAS threads: the
+serial process runs every product that could thread on one BLAS thread
+already (:func:`ksbcore.moment_kernels.single_blas_thread`), its CPU is its
+main thread's, and with the default threads it is no faster; the fair
 comparison for one worker, one core, is the serial run on one thread, the
-one shown first; (b) the worker's task runs in a thread beside the event
-loop's: the same work in a non-main thread of the serial process costs
-no more (5-12 % less, fewer page faults: glibc gives it an arena of its
-own), the switch interval is 5 ms on both sides; (c) memory: the worker's
-thread takes 3,200 minor page faults a pointing, the serial main thread
-3,600 (at about 1 us each, 1-3 % of a 130-ms pointing either way); (d)
-both sides may run on both cores, at nice 0, in one session (autogroup).
-What the one-worker run adds is dask's own CPU per task, outside the
-task: about 10 % of the CPU (15-20 ms a pointing at load 10-20: the
-scheduler and the client, which gathers each result, and the worker's
-event loop), on another core when one is free; on a busy machine with
-autogroup it comes out of the same session's share as the worker's, so
-the wall grows with it.  A result of one structured array, not 50 column
-arrays, saves 2-3 ms of that a pointing (dask sends each array as a frame).
+one shown first (the default threads: +4 %, +1 % CPU, +12 %, +5 % wall); (b)
+the worker's task runs in a thread beside the event loop's: the same work in
+a non-main thread of the serial process costs no more (5-12 % less, fewer
+page faults: glibc gives it an arena of its own), the switch interval is 5
+ms on both sides; (c) memory: the worker's thread takes 3,200 minor page
+faults a pointing, the serial main thread 3,600 (at about 1 us each, 1-3 %
+of a 130-ms pointing either way); (d) both sides may run on both cores, at
+nice 0, in one session (autogroup). What the one-worker run adds is dask's
+own CPU per task, outside the task: 10-13 % of the CPU (15-25 ms a pointing
+at load 9-22: the scheduler and the client, which gathers each result, and
+the worker's event loop), on another core when one is free; on a busy
+machine with autogroup it comes out of the same session's share as the
+worker's, so the wall grows with it. A result of one structured array, not
+50 column arrays, saves 2-3 ms of that a pointing (dask sends each array as
+a frame).
 
 A worker that dies mid-task (killed, out of memory) is dropped by the
 scheduler and its tasks are run again on the others (up to Dask's
