@@ -419,7 +419,7 @@ def main():
                 print(f"  process pool of 2 (no dask): start-up {startup:.1f} s, run {elapsed:.1f} s", flush=True)
             if args.paired_block > 0:
                 paired[label] = paired_run(dataset, psf, params, args.paired_block)
-                print(f"  1 worker against serial, interleaved: done", flush=True)
+                print("  1 worker against serial, interleaved: done", flush=True)
     print(f"load average after: {os.getloadavg()}")
     print(f"\n{'data set':16s} {'run':31s} {'N':>4s} {'start s':>7s} {'wall s':>7s} {'s/pointing':>10s} "
           f"{'eff.':>5s} {'eff.+start':>10s} {'CPU s':>6s} {'CPU eff.':>8s} {'peak RSS/worker MiB':>19s} same")

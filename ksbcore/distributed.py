@@ -115,8 +115,8 @@ try:  # optional dependency: the serial run never needs it
 except ImportError:  # pragma: no cover - exercised only without the extra
     dask = Client = LocalCluster = as_completed = None
 
-__all__ = ["pointing_task", "pointing_columns", "moment_columns", "moment_mapper", "PointingMapper", "connect", "local_cluster", "ProgressBar",
-           "stack_pointings", "worker_environment", "WORKER_CONFIG"]
+__all__ = ["pointing_task", "pointing_columns", "moment_columns", "moment_mapper", "PointingMapper", "connect",
+           "local_cluster", "ProgressBar", "stack_pointings", "worker_environment", "WORKER_CONFIG"]
 
 #: dask settings of the workers :func:`connect` starts (see the module's notes).
 WORKER_CONFIG = {
