@@ -99,6 +99,11 @@ What it does not include, and where it is not enough
       differences over the 9 sums) turns the residuals to +1.0% (e) and +0.6%
       (G): the series does not converge fast enough there to help, so it is
       not used.
+
+    ``noise_bias="renoise"`` (:mod:`ksbcore.renoise`) measures the same
+    columns without the series, by re-noising the pixels and extrapolating
+    to zero noise; where it too leaves the small galaxies short (the
+    selection by the noisy data's flags) is measured there.
 """
 
 import numpy as np

@@ -82,11 +82,42 @@ Where a copy is flagged
     (second order) to -0.11% +- 0.28%, the slope of ``<e>`` from +2.0% and
     -0.8% to +0.3% and -0.1% (+- 0.2%, 0.6%).
 
-What it does not include
+What it does not include, and what limits the small galaxies
     The flags of the noisy data themselves (a selection of galaxies by
     their noisy values: not measured, they cannot be re-noised), the noise
     of the PSF model.  Cost: four more measurements of each galaxy (five in
     all) and the second-order series.
+
+    The selection is what is left for galaxies not much larger than the PSF.
+    On PSF A's small galaxies at S/N 20 (``python validation/noise_bias.py
+    --psf A --bin small --pairs 12 --noise-bias --renoise --common-noise``,
+    ``results/noise_bias_A_small_corrected_renoise.ecsv``; m1, m2, errors
+    0.4%-0.9%), ``m(S/N 20) - m(noiseless)``:
+
+    ======================  =============  =============
+    variant                 exp (d' 1.27)  deV (d' 1.17)
+    ======================  =============  =============
+    none                    -2.9%, -2.3%   -4.2%, -4.3%
+    second order            -2.0%, -1.5%   -3.1%, -2.8%
+    renoise                 -1.7%, -1.3%   -2.8%, -2.3%
+    renoise: G alone        +0.16%, +0.17% -1.0%, -1.0%
+    renoise: e alone        -1.5%, -1.2%   -1.2%, -1.2%
+    ======================  =============  =============
+
+    (second order: ``G`` alone +0.8%, +1.0%; ``e`` alone -2.4% to -3.6%).
+    The galaxies the data never flag are corrected: on the 369 of PSF A's
+    384 small exp galaxies unflagged in all of 12 realisations (6 pairs),
+    the bias goes from -0.9%, -1.0% (+- 0.5%, 0.4%) to -0.04%, -0.16%
+    (second order; +- 0.3%) and +0.39%, -0.02% (renoise; +- 0.4%, 0.5%),
+    ``G``'s part from +3.0% to -0.72% and -0.11%.  The 15 flagged in some
+    realisations carry the rest: with each realisation's own unflagged
+    galaxies (the shear's sample) the same pairs give -2.0%, -2.0% (none),
+    -1.2%, -1.1% (second order), -0.5%, -0.9% (renoise; +- 0.5% to 0.9%),
+    and the flagged rows themselves -0.4% to -0.6% more (``total`` against
+    ``common`` there).  A galaxy near the flag's threshold (the deconvolved
+    quadrupole not positive definite) is kept in the realisations where the
+    noise moved it away from it: the mean of its kept ``e`` is not the
+    unconditional mean that either correction estimates.
 """
 
 import numpy as np

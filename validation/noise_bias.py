@@ -1,7 +1,7 @@
 """Where the noise bias of the exact method at S/N 20 comes from (issue 11 section 5).
 
     python validation/noise_bias.py [--psf A] [--bin small|large] [--pairs 8] [--snr 20] [--noise-bias]
-                                    [--common-noise]
+                                    [--renoise] [--common-noise]
 
 The grid (``grid_summary.py``) measures ``m(S/N 20) - m(noiseless)``; this
 splits it for the galaxies of one size bin and one PSF orientation,
@@ -33,6 +33,14 @@ rings, shears and noise pairs (``+n, -n``) as ``shear_recovery.py --noise``:
     "second_order"``), on the same realisations; ``corrected: e`` is
     ``numerator`` with ``e``'s correction, ``corrected: G`` is ``<e_noiseless>
     / G`` with ``G`` noisy and corrected: what is left of each part.
+``corrected: common`` (with ``--noise-bias``)
+    ``corrected`` on the common sample (``common`` corrected): what the
+    correction leaves without the flags' selection.
+``renoise``, ``renoise: e``, ``renoise: G``, ``renoise: common`` (with ``--renoise``)
+    the same four with the re-noising extrapolation (:mod:`ksbcore.renoise`,
+    ``Params.noise_bias = "renoise"``) instead of the second-order series,
+    on the same realisations (its copies' noise seeded ``(noise seed,
+    pair)``, common to the four shears with ``--common-noise``).
 ``G: lambda`` and ``G: e, mu``
     ``<e_noiseless> / G`` with only ``lambda`` (the isotropic fourth-order
     term), or only ``e`` and ``mu``, of G taken from the noisy galaxies: which
@@ -44,7 +52,7 @@ are the scatter over the noise pairs divided by sqrt(pairs) (for ``moments``
 and ``predicted``, built from every realisation's mean, that scatter is not
 their noise: take the ``numerator``'s error for them).  The "G:" variants
 keep the noiseless ``e``, so their errors are small: only G is noisy there.
-Results: ``results/noise_bias_<PSF>_<bin>.ecsv``.
+Results: ``results/noise_bias_<PSF>_<bin>[_corrected][_renoise].ecsv``.
 """
 
 import argparse
@@ -72,8 +80,9 @@ def _columns(table):
     return {c: np.asarray(table[c], float) for c in ("e1", "e2", "lam", "mu1", "mu2", "j11", "j22", "j12")}
 
 
-def decompose(clean, noisy, shear_index, n_real):
-    """m of every variant (module docstring) per noise pair: dict name -> (pairs, 2)."""
+def decompose(clean, noisy, shear_index, n_real, renoised=None):
+    """m of every variant (module docstring) per noise pair: dict name -> (pairs, 2); ``renoised``
+    (the same realisations measured with ``noise_bias="renoise"``) adds the "renoise" variants."""
     n = len(shear_index)
     c = _columns(clean)
     z = {k: v.reshape(n_real, n) for k, v in _columns(noisy).items()}
@@ -106,7 +115,11 @@ def decompose(clean, noisy, shear_index, n_real):
     if corrected:
         bias = {k: np.asarray(noisy[f"{k}_noise_bias"], float).reshape(n_real, n) for k in ("e1", "e2", "G")}
         ok &= np.isfinite(bias["e1"]) & np.isfinite(bias["e2"]) & np.isfinite(bias["G"])
-        names += ["corrected", "corrected: e", "corrected: G"]
+        names += ["corrected", "corrected: e", "corrected: G", "corrected: common"]
+    if renoised is not None:
+        rbias = {k: np.asarray(renoised[f"{k}_noise_bias"], float).reshape(n_real, n) for k in ("e1", "e2", "G")}
+        ok &= np.isfinite(rbias["e1"]) & np.isfinite(rbias["e2"]) & np.isfinite(rbias["G"])
+        names += ["renoise", "renoise: e", "renoise: G", "renoise: common"]
     out = {k: [] for k in names}
     for p in range(pairs):
         rows = [2 * p, 2 * p + 1]
@@ -129,6 +142,14 @@ def decompose(clean, noisy, shear_index, n_real):
                 # each half of the correction alone (common sample): numerator with e's, G with G's
                 gam["corrected: e"][s] = (e_n - b_e)[own].mean(0) / np.stack([g_c] * 2)[own].mean() - ref_common
                 gam["corrected: G"][s] = np.stack([e_c] * 2)[own].mean(0) / (g_n - b_g)[own].mean() - ref_common
+                gam["corrected: common"][s] = (e_n - b_e)[own].mean(0) / (g_n - b_g)[own].mean() - ref_common
+            if renoised is not None:
+                r_e = np.stack([rbias["e1"][rows][:, on], rbias["e2"][rows][:, on]], -1)
+                r_g = rbias["G"][rows][:, on]
+                gam["renoise"][s] = (e_n - r_e)[own].mean(0) / (g_n - r_g)[own].mean() - ref
+                gam["renoise: e"][s] = (e_n - r_e)[own].mean(0) / np.stack([g_c] * 2)[own].mean() - ref_common
+                gam["renoise: G"][s] = np.stack([e_c] * 2)[own].mean(0) / (g_n - r_g)[own].mean() - ref_common
+                gam["renoise: common"][s] = (e_n - r_e)[own].mean(0) / (g_n - r_g)[own].mean() - ref_common
             gam["common"][s] = e_n[own].mean(0) / g_n[own].mean() - ref_common
             gam["numerator"][s] = e_n[own].mean(0) / np.stack([g_c] * 2)[own].mean() - ref_common
             gam["moments"][s] = np.stack([e_mom[on]] * 2)[own].mean(0) / np.stack([g_c] * 2)[own].mean() - ref_common
@@ -150,6 +171,8 @@ def main():
     ap.add_argument("--seed", type=int, default=2000)
     ap.add_argument("--bin", default="small", choices=sorted(BINS), help="size bin (default small)")
     ap.add_argument("--noise-bias", action="store_true", help="also the second-order correction ('corrected')")
+    ap.add_argument("--renoise", action="store_true",
+                    help="also the re-noising extrapolation (ksbcore.renoise): the 'renoise' variants")
     ap.add_argument("--common-noise", action="store_true",
                     help="one noise stamp per galaxy for the four shears (shear_recovery.py --common-noise)")
     args = ap.parse_args()
@@ -166,10 +189,11 @@ def main():
           "m(S/N) - m(noiseless):")
     for kind, hlrs in BINS[args.bin].items():
         data = run_setup(setup, {kind: hlrs}, offsets, ["built"], noise=(args.snr, args.pairs, args.seed + 3),
-                         noise_options={"noise_bias": args.noise_bias, "common_noise": args.common_noise})
+                         noise_options={"noise_bias": args.noise_bias, "common_noise": args.common_noise,
+                                        "renoise": args.renoise})
         noisy = data["noisy"]["built"]
         n_real = len(noisy) // len(data["shear"])
-        parts = decompose(data["built"], noisy, data["shear"], n_real)
+        parts = decompose(data["built"], noisy, data["shear"], n_real, data["noisy"].get("built+rn"))
         dprime = float(np.mean(data["dprime"]))
         for name, per_pair in parts.items():
             mean, err = per_pair.mean(0), per_pair.std(0, ddof=1) / np.sqrt(len(per_pair))
@@ -182,7 +206,8 @@ def main():
         print(f"  {kind:<4} flagged in the noisy realisations: {n_flag} of {len(noisy)}")
         rows[-1]["n_flagged"] = n_flag
     print(f"total time {time.time() - t0:.0f} s")
-    write(f"noise_bias_{args.psf}_{args.bin}" + ("_corrected" if args.noise_bias else ""), rows, description="noise bias of built at S/N 20, small galaxies, split "
+    write(f"noise_bias_{args.psf}_{args.bin}" + ("_corrected" if args.noise_bias else "")
+          + ("_renoise" if args.renoise else ""), rows, description="noise bias of built at S/N 20, small galaxies, split "
           "into flags, susceptibility, moments (centroid) and the ratio's second-order bias")
 
 
