@@ -104,7 +104,7 @@ What it does not include, and what limits the small galaxies
     renoise: e alone        -1.5%, -1.2%   -1.2%, -1.2%
     ======================  =============  =============
 
-    (second order: ``G`` alone +0.8%, +1.0%; ``e`` alone -2.4% to -3.6%).
+    (second order: ``G`` alone +0.8%, +1.0%; ``e`` alone -2.0% to -3.6%).
     The galaxies the data never flag are corrected: on the 369 of PSF A's
     384 small exp galaxies unflagged in all of 12 realisations (6 pairs),
     the bias goes from -0.9%, -1.0% (+- 0.5%, 0.4%) to -0.04%, -0.16%
