@@ -3,13 +3,19 @@ grouped, and the spinner link of the slow ones.
 
 Each widget carries the css class ``ctl-<name>`` (tests find it by that) and
 its parameter's label and help (declared once, in :mod:`ksbcore.params` or
-:mod:`dashboard.state`).
+:mod:`dashboard.state`).  A pipeline control that does not matter with the
+other settings (its declared :attr:`ksbcore.params.Spec.active_if`, e.g. the
+noise-bias correction, method ``exact`` only) is disabled, with a note under
+it that says what it needs.
 """
 
 import panel as pn
 
+from ksbcore import params as kp
+
 from . import tabs
-from .state import EXPENSIVE
+from .state import EXPENSIVE, MIRRORED
+from .text import literal
 
 #: Controls whose change shows the loading spinner at once (:func:`busy_link`):
 #: those that re-measure or re-fit, and the validity simulation's PSF.
@@ -23,13 +29,13 @@ target.css_classes = [...target.css_classes.filter((c) => !extra.includes(c)), .
 _SLIDER, _BUTTONS = pn.widgets.FloatSlider, pn.widgets.RadioButtonGroup
 #: The widget of each sidebar control.
 WIDGETS = {"star_field": pn.widgets.Select, "omega_star": _SLIDER, "fit_order": pn.widgets.IntSlider,
-           "method": _BUTTONS, "distortion": pn.widgets.Select, "weight_rule": _BUTTONS,
+           "method": _BUTTONS, "noise_bias": _BUTTONS, "distortion": pn.widgets.Select, "weight_rule": _BUTTONS,
            "omega_min": _SLIDER, "omega_fixed": _SLIDER, "small_range": pn.widgets.RangeSlider,
            "large_min": _SLIDER, "large_min_figures": _SLIDER, "e_max": _SLIDER,
            "stages": pn.widgets.CheckButtonGroup, "chips": pn.widgets.CheckButtonGroup,
            "radial_bins": pn.widgets.IntSlider, "whisker_scale": _SLIDER}
 #: The sidebar's cards: (title, control names).
-GROUPS = (("PSF from stars", ("star_field", "omega_star", "fit_order", "method", "distortion")),
+GROUPS = (("PSF from stars", ("star_field", "omega_star", "fit_order", "method", "noise_bias", "distortion")),
           ("Galaxies", ("weight_rule", "omega_min", "omega_fixed", "small_range", "large_min",
                         "large_min_figures", "e_max")),
           ("Display", ("stages", "chips", "radial_bins", "whisker_scale")))
@@ -79,6 +85,38 @@ def control(state, name, kind, spinner):
 
 #: css class of the sidebar's note on the controls of the tab in view (tests find it by this).
 NOTE_CLASS = "controls-note"
+#: css class of the note under a control that does not matter with the other settings (and
+#: ``<INACTIVE_CLASS>-<name>`` for that control's).
+INACTIVE_CLASS = "control-inactive"
+
+
+def inactive_notes(state, widgets):
+    """Disable each control whose pipeline parameter does not matter with the other settings
+    (:attr:`ksbcore.params.Spec.active_if`, as :meth:`ksbcore.params.Params.is_active` decides
+    for the pipeline) and say why under it; kept up to date as those settings change.
+
+    Returns
+    -------
+    dict
+        Control name -> its note (a Markdown pane, empty while the control matters).
+    """
+    conditions = {n: kp.spec(n).active_if for n in widgets if n in MIRRORED and kp.spec(n).active_if}
+    notes = {n: pn.pane.Markdown("", css_classes=[INACTIVE_CLASS, f"{INACTIVE_CLASS}-{n}"], margin=(-6, 10, 0, 10),
+                                 sizing_mode="stretch_width", styles={"font-size": "0.85em", "color": "#555555"})
+             for n in conditions}
+
+    def follow(*_):
+        for n, (other, value) in conditions.items():
+            current = getattr(state, other)
+            widgets[n].disabled = current != value
+            notes[n].object = ("" if current == value else
+                               f"{literal(kp.spec(n).label)}: only with {literal(kp.spec(other).label.lower())} "
+                               f"{literal(repr(value))} (now {literal(repr(current))}).")
+            notes[n].visible = current != value
+    follow()
+    if conditions:
+        state.param.watch(follow, sorted({other for other, _ in conditions.values()}))
+    return notes
 
 
 def sidebar(state, spinner):
@@ -103,7 +141,9 @@ def sidebar(state, spinner):
         note.object = (f"Greyed out: controls that do not change the *{tab.title}* tab." if off else "")
     follow(state.view)
     state.param.watch(lambda event: follow(event.new), "view")
-    cards = [pn.Card(*[shown[n] for n in names], title=title, sizing_mode="stretch_width", collapsible=True)
+    inactive = inactive_notes(state, widgets)
+    cards = [pn.Card(*[item for n in names for item in (shown[n], inactive.get(n)) if item is not None], title=title,
+                     sizing_mode="stretch_width", collapsible=True)
              for title, names in GROUPS]
     large, _ = control(state, "presentation", pn.widgets.Checkbox, spinner)  # every tab's: never greyed
     return pn.Column(large, note, *cards, sizing_mode="stretch_width")

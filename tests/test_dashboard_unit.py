@@ -15,11 +15,12 @@ from bokeh.models import ColumnDataSource, Plot, SaveTool
 from numpy.testing import assert_allclose
 from panel.io.location import Location
 
-from dashboard import data, plots, profiles, urlstate, views
+from dashboard import controls, data, plots, profiles, urlstate, views
 from dashboard.app import build_page
 from dashboard.state import DashboardState
 from dashboard.tabs import helpers, teaching, validity
 from dashboard.viewer import Dashboard
+from ksbcore import params as kp
 from ksbcore import psf_quality, wfpc2
 from ksbcore import validity as simulation
 from ksbcore.rho import RHO_NAMES
@@ -742,6 +743,33 @@ def test_the_sidebar_greys_out_the_controls_that_do_not_change_the_tab(dash):
         helps = [w.value for w in sidebar.select(pn.widgets.TooltipIcon)] + \
                 [w.description for w in sidebar.select(pn.widgets.Widget) if getattr(w, "description", None)]
         assert doc and doc in helps, name
+
+
+def test_a_control_that_does_not_apply_is_disabled_with_a_note():
+    """The rule of each pipeline control's declared active_if (ksbcore.params.Spec), as the pipeline
+    applies it (Params.is_active): the noise-bias correction with method exact only, each galaxy
+    weight width with its weight rule only."""
+    state = DashboardState()
+    sidebar = controls.sidebar(state, pn.pane.HTML(""))
+
+    def widget(name):
+        return next(w for w in sidebar.select(pn.widgets.Widget) if f"ctl-{name}" in w.css_classes)
+
+    def note(name):
+        return next(m for m in sidebar.select(pn.pane.Markdown) if f"{controls.INACTIVE_CLASS}-{name}" in m.css_classes)
+
+    conditional = [n for n in controls.WIDGETS if n in kp.specs() and kp.spec(n).active_if]
+    assert {"noise_bias", "omega_min", "omega_fixed"} <= set(conditional)
+    for method, weight_rule in (("improved", "rrg"), ("exact", "fixed"), ("paper", "fixed"), ("exact", "rrg")):
+        state.param.update(method=method, weight_rule=weight_rule)
+        params = state.to_params()
+        for name in conditional:
+            active = params.is_active(name)
+            assert widget(name).disabled == (not active), (name, method, weight_rule)
+            assert note(name).visible == (not active) and bool(note(name).object) == (not active), name
+    state.param.update(method="paper")
+    assert note("noise_bias").object == "Noise&#45;bias correction: only with method &#39;exact&#39; (now &#39;paper&#39;)."
+    assert list(widget("noise_bias").options) == list(kp.spec("noise_bias").allowed())
 
 
 # --- teaching: the what-if galaxy's shear and breakdown; the story -----------------------------

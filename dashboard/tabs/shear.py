@@ -98,5 +98,5 @@ def build(context):
 
 
 TAB = Tab(name="shear", title="Recovered shear", build=build, pieces=("shear",),
-          controls=("star_field", "omega_star", "fit_order", "method", "distortion", "weight_rule", "omega_min",
-                    "omega_fixed", "small_range", "large_min", "e_max", "chips", "shear_sample"))
+          controls=("star_field", "omega_star", "fit_order", "method", "noise_bias", "distortion", "weight_rule",
+                    "omega_min", "omega_fixed", "small_range", "large_min", "e_max", "chips", "shear_sample"))

@@ -206,4 +206,4 @@ def build(context):
 
 TAB = Tab(name="story", title="Story", build=build,
           pieces=("distortion_grid", "stars", "psf_grid", "galaxies", "shear"),
-          controls=("story_step", *SUBSAMPLE_CONTROLS, "whisker_scale", "shear_sample"))
+          controls=("story_step", *SUBSAMPLE_CONTROLS, "noise_bias", "whisker_scale", "shear_sample"))
