@@ -161,6 +161,7 @@ def bias_frame(table):
         return pd.DataFrame({"method": []})
     return pd.DataFrame({
         "method": [str(m) for m in table["method"]],
+        "noise bias": [str(c) for c in table["noise_bias"]],
         "galaxies": [int(v) for v in table["n_galaxies"]],
         "chips": [int(v) for v in table["n_chips"]],
         "m": [f"{m:+.4f} ± {e:.4f}" for m, e in zip(table["m"], table["m_err"])],

@@ -11,6 +11,11 @@ made for every method: the shear sample (``params.shear_sample``) by the
 without a ``BAD_MOMENTS`` flag and with final ``|e| < e_max``.  Each method's
 run comes from the pipeline's cache (the exact one is the costly one: its
 pixel PSF model and the deconvolution of every galaxy), and so does the table.
+
+Each method's shear takes the noise-bias correction its own run takes
+(:func:`ksbcore.noise_bias.in_effect`: ``params.noise_bias`` for the exact
+method, ``"none"`` for the others, which measure no such bias), as
+``shear.ecsv`` does; the table's ``noise_bias`` column says which.
 """
 
 import dataclasses
@@ -20,6 +25,7 @@ from astropy.table import Table
 
 from . import flags as F
 from .errors import DataError
+from .noise_bias import in_effect
 from .shear import shear_table
 from .vocabulary import Method
 
@@ -28,7 +34,7 @@ __all__ = ["method_bias", "METHODS", "BIAS_COLUMNS"]
 #: The methods compared, in the table's order.
 METHODS = (Method.PAPER.value, Method.IMPROVED.value, Method.EXACT.value)
 #: Columns of :func:`method_bias`.
-BIAS_COLUMNS = ("method", "n_galaxies", "n_chips", "m", "m_err", "c1", "c1_err", "c2", "c2_err", "chi2", "dof")
+BIAS_COLUMNS = ("method", "noise_bias", "n_galaxies", "n_chips", "m", "m_err", "c1", "c1_err", "c2", "c2_err", "chi2", "dof")
 
 
 def _usable(galaxies, params):
@@ -55,7 +61,7 @@ def method_bias(pipeline, params, methods=METHODS, *, reference=Method.IMPROVED.
     -------
     astropy.table.Table
         :data:`BIAS_COLUMNS`, one row per method in ``methods`` order:
-        ``n_galaxies`` (the selection, the same for every row), ``n_chips``
+        ``noise_bias`` (the correction of its shear, :func:`ksbcore.noise_bias.in_effect`), ``n_galaxies`` (the selection, the same for every row), ``n_chips``
         (pointing-chip shears fitted), ``m, m_err, c1, c1_err, c2, c2_err``
         (errors from the shears' quoted errors), ``chi2`` and ``dof`` of the
         recovered against the input shear (no free parameter, as
@@ -93,13 +99,14 @@ def method_bias(pipeline, params, methods=METHODS, *, reference=Method.IMPROVED.
             keep &= np.asarray(ref[params.shear_sample], bool)
         rows = []
         for m in methods:
+            correction = in_effect(runs[m])
             shear = shear_table(galaxies[m][keep], chips=runs[m].chips, e_max=runs[m].e_max, sample="all",
-                                truth=pipeline.dataset.read_truth())
+                                truth=pipeline.dataset.read_truth(), noise_bias=correction)
             fit = shear.meta.get("truth_fit")
             if fit is None:
                 raise DataError(f"method {m!r}: {shear.meta.get('truth_fit_error', 'no fit against the input shear')}")
-            rows.append((m, int(keep.sum()), fit["n"], *(fit[k] for k in BIAS_COLUMNS[3:])))
-        table = Table(rows=rows, names=BIAS_COLUMNS, dtype=(str, int, int, *([float] * 7), int))
+            rows.append((m, correction, int(keep.sum()), fit["n"], *(fit[k] for k in BIAS_COLUMNS[4:])))
+        table = Table(rows=rows, names=BIAS_COLUMNS, dtype=(str, str, int, int, *([float] * 7), int))
         table.meta["selection"] = (f"{int(keep.sum())} galaxies: {params.shear_sample} by the {reference} method's "
                                    f"d', measured by every method with no bad-moment flag and |e| < {params.e_max} "
                                    "at the final stage")

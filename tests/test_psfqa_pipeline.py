@@ -112,6 +112,37 @@ def test_method_bias_on_the_same_galaxies(pipe):
     assert method_bias(pipe, PARAMS) is table  # cached
 
 
+def test_the_noise_bias_correction_changes_the_exact_row_and_only_that_row(pipe):
+    """m, c per method follow ``noise_bias`` as shear.ecsv does: the exact method's shear loses its
+    galaxies' second-order noise bias (ksbcore.noise_bias.in_effect), the moment chains' do not."""
+    plain = method_bias(pipe, PARAMS)
+    params = dataclasses.replace(PARAMS, noise_bias="second_order")
+    corrected = method_bias(pipe, params)
+    assert list(plain["noise_bias"]) == ["none", "none", "none"]
+    assert list(corrected["noise_bias"]) == ["none", "none", "second_order"]
+    assert list(plain["n_galaxies"]) == list(corrected["n_galaxies"])  # the same galaxies
+    numbers = BIAS_COLUMNS[BIAS_COLUMNS.index("n_chips"):]
+    for before, after in zip(plain, corrected):
+        changed = [name for name in numbers if before[name] != after[name]]
+        if before["method"] == "exact":
+            assert {"m", "c1", "c2"} <= set(changed), changed
+        else:
+            assert changed == [], (before["method"], changed)
+    # the exact row is the fit of the exact run's shear with each galaxy's bias subtracted
+    runs = {m: pipe.galaxies(dataclasses.replace(params, method=m)) for m in corrected["method"]}
+    keep = np.asarray(runs["improved"]["large"], bool)
+    for galaxies in runs.values():
+        keep &= (np.asarray(galaxies["flags"]) & F.BAD_MOMENTS) == 0
+        keep &= np.hypot(np.asarray(galaxies["e1_dai"]), np.asarray(galaxies["e2_dai"])) < PARAMS.e_max
+    exact = runs["exact"][keep]
+    assert np.all(np.isfinite(np.asarray(exact["G_noise_bias"]))) and np.any(np.asarray(exact["G_noise_bias"]) != 0)
+    fit = compare_to_truth(shear_table(exact, chips=PARAMS.chips, e_max=PARAMS.e_max, sample="all",
+                                       truth=pipe.dataset.read_truth(), noise_bias="second_order"))
+    row = corrected[corrected["method"] == "exact"][0]
+    for name in ("m", "m_err", "c1", "c2", "chi2"):
+        assert row[name] == pytest.approx(fit[name], rel=1e-12, abs=1e-15), name
+
+
 def test_method_bias_needs_a_truth(pipe, tmp_path):
     root = tmp_path / "no_truth"
     shutil.copytree(pipe.dataset.path, root)
