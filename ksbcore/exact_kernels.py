@@ -44,7 +44,7 @@ from . import flags as fl
 from .moment_kernels import _RUNAWAY, _newton_step
 
 __all__ = ["cut_stamps", "coarse_spectra", "field_cache", "deconvolved_spectra", "stamp_image", "Band", "stamp_band",
-           "fourier_moments", "FFT_DTYPE", "ORDER"]
+           "axis_profiles", "fourier_moments", "FFT_DTYPE", "ORDER"]
 
 #: Complex dtype of the stamps' spectra and of the moment products (see Precision).
 FFT_DTYPE = np.complex64
@@ -126,29 +126,33 @@ def coarse_spectra(images, oversampling, band, cache=None):
     return cache[key]
 
 
-def _axis_profiles(nu, omega):
-    """``r_p = (2 pi)^-p d^p/dnu^p [sqrt(2 pi) omega exp(-2 pi^2 omega^2 nu^2)]``, p = 0..4:
-    the transforms of ``x^p exp(-x^2 / 2 omega^2)`` are ``i^p r_p(nu)``; (G, 5, len(nu)) real.
+def axis_profiles(nu, omega, order=ORDER):
+    """Real factors ``r_p(nu)`` of the transforms ``i^p r_p`` of ``x^p exp(-x^2 / 2 omega^2)``
+    (eq:w_Gaussian unnormalised), ``p = 0..order``: ``r_p = (2 pi)^-p d^p/dnu^p [sqrt(2 pi) omega
+    exp(-c nu^2)]``, ``c = 2 pi^2 omega^2``; ``(G, order + 1, len(nu))`` for ``G`` widths ``omega``.
 
-    The derivatives of ``exp(-c nu^2)`` over ``exp(-c nu^2)`` are Hermite polynomials in
-    ``nu``, written through ``t = c nu^2``."""
+    The derivatives of ``exp(-c nu^2)`` are ``H_p(nu) exp(-c nu^2)`` with the (Hermite)
+    polynomials ``H_0 = 1``, ``H_1 = -2 c nu``, ``H_(p+1) = -2 c (nu H_p + p H_(p-1))``: the one
+    definition of the weight's profiles, to 4th order for the moments (:func:`fourier_moments`)
+    and to 6th for the noise bias (:func:`ksbcore.noise_bias.axis_transforms`)."""
+    omega = np.atleast_1d(np.asarray(omega, float))
     c = (2 * np.pi**2 * omega**2)[:, None]
-    v = nu[None, :]
-    t = c * (v * v)
-    out = np.empty((omega.size, ORDER + 1, nu.size))
-    out[:, 0] = np.sqrt(2 * np.pi) * omega[:, None] * np.exp(-t)
-    g = out[:, 0]
-    out[:, 1] = (-2 / (2 * np.pi)) * c * v * g
-    out[:, 2] = (2 / (2 * np.pi) ** 2) * c * (2 * t - 1) * g
-    out[:, 3] = (-4 / (2 * np.pi) ** 3) * c * c * v * (2 * t - 3) * g
-    out[:, 4] = (4 / (2 * np.pi) ** 4) * c * c * ((4 * t - 12) * t + 3) * g
+    v = np.asarray(nu, float)[None, :]
+    g = np.sqrt(2 * np.pi) * omega[:, None] * np.exp(-c * v * v)
+    out = np.empty((omega.size, order + 1, v.shape[1]))
+    out[:, 0] = g
+    previous, h = np.ones_like(g), -2 * c * v
+    for p in range(1, order + 1):
+        if p > 1:
+            previous, h = h, -2 * c * (v * h + (p - 1) * previous)
+        out[:, p] = h * g / (2 * np.pi) ** p
     return out
 
 
 def _axis_factors(nu, omega):
     """``(i/2 pi)^p d^p/dnu^p [sqrt(2 pi) omega exp(-2 pi^2 omega^2 nu^2)]``, p = 0..4:
     the transforms of ``x^p exp(-x^2 / 2 omega^2)``; (G, 5, len(nu)) complex."""
-    return _axis_profiles(nu, omega) * (1j ** np.arange(ORDER + 1))[:, None]
+    return axis_profiles(nu, omega) * (1j ** np.arange(ORDER + 1))[:, None]
 
 
 #: ``Re((-i)^(p + q) Z)`` as ``Re(Z) a + Im(Z) b`` for the (q, p) sums of :func:`fourier_moments`.
@@ -232,11 +236,11 @@ def fourier_moments(spectra, band, u, v, omega, *, max_iter, tol):
         Newton steps made, as :func:`ksbcore.measure_moments` iterates them.
     """
     G = u.size
-    # the weights' transforms are i^p r_p (real r_p, _axis_profiles): the products run on the
+    # the weights' transforms are i^p r_p (real r_p, axis_profiles): the products run on the
     # real profiles laid out (G, 5, rows) and (G, cols, 5) for contiguous operands, and the
     # conjugated phase (-i)^(p + q) is applied to the (5, 5) sums at the end
-    rx = np.swapaxes(_axis_profiles(band.nu_x, omega) * band.twice, 1, 2).astype(spectra.real.dtype)
-    ry = _axis_profiles(band.nu_y, omega).astype(spectra.real.dtype)
+    rx = np.swapaxes(axis_profiles(band.nu_x, omega) * band.twice, 1, 2).astype(spectra.real.dtype)
+    ry = axis_profiles(band.nu_y, omega).astype(spectra.real.dtype)
     u0, v0 = u.astype(float), v.astype(float)
     M = np.full((G, ORDER + 1, ORDER + 1), np.nan)
     flags = np.zeros(G, dtype=np.int64)

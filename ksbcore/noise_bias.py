@@ -104,6 +104,7 @@ What it does not include, and where it is not enough
 import numpy as np
 
 from .errors import DataError
+from .exact_kernels import axis_profiles
 
 __all__ = ["NOISE_BIAS_COLUMNS", "CORRECTIONS", "in_effect", "bias_columns", "BIAS_NAMES", "MONOMIALS", "TERMS", "index", "axis_transforms",
            "fourier_sums", "fourier_noise_covariance", "second_order_bias", "deconvolved_bias"]
@@ -169,17 +170,9 @@ _UP, _DOWN = _shift_operators()
 
 def axis_transforms(nu, omega, order=SUM_ORDER):
     """Real factors ``r_p(nu)`` of the transforms ``i^p r_p`` of ``x^p exp(-x^2 / 2 omega^2)``,
-    ``p = 0..order``: ``(2 pi)^-p sqrt(2 pi) omega H_p(nu) exp(-c nu^2)``, ``c = 2 pi^2
-    omega^2``, ``H_p`` the derivatives' polynomials (``H_(p+1) = -2 c (nu H_p + p
-    H_(p-1))``); ``(G, order + 1, len(nu))``."""
-    omega = np.atleast_1d(np.asarray(omega, float))
-    c = (2 * np.pi**2 * omega**2)[:, None]
-    v = np.asarray(nu, float)[None, :]
-    g = np.sqrt(2 * np.pi) * omega[:, None] * np.exp(-c * v * v)
-    h = [np.ones_like(g), -2 * c * v]
-    for p in range(1, order):
-        h.append(-2 * c * (v * h[p] + p * h[p - 1]))
-    return np.stack([h[p] * g / (2 * np.pi) ** p for p in range(order + 1)], 1)
+    ``p = 0..order`` (to 6th order by default): :func:`ksbcore.exact_kernels.axis_profiles`, the
+    profiles the moments are summed with; ``(G, order + 1, len(nu))``."""
+    return axis_profiles(nu, omega, order)
 
 
 def fourier_sums(spectra, band, u, v, omega):
