@@ -68,6 +68,7 @@ from astropy.table import Table
 
 from . import flags as fl
 from .errors import DataError, FitError
+from .moment_kernels import one_blas_thread
 from .moments import _as_image, _as_mask, _as_positions, _as_variance, measure_moments
 from .epsf_stamps import CENTROID_OMEGA, _cut, _weighted_centroid
 from .psffield import _design, polynomial_terms
@@ -155,6 +156,7 @@ class PixelPSFField:
     # -- fitting --------------------------------------------------------------
 
     @classmethod
+    @one_blas_thread  # the same bits whatever the process's BLAS threads, as measure_deconvolved
     def fit(cls, image, x, y, *, order=0, oversampling=DEFAULT_OVERSAMPLING, size=None, variance=None,
             mask=None, clip_sigma=CLIP_SIGMA, n_iter=_N_ITER, use=None, band_limit=DEFAULT_BAND_LIMIT,
             positions_fitted=False, gain=None):
@@ -418,6 +420,10 @@ class PixelPSFField:
         gauge[:, 0, 0] = flux[:, None] * L
         gauge[:, 1, 1] = L
         gauge[:, 2, 2] = L
+        # Known defect (tests/test_exact_blas_threads.py): fluxes (counts) and positions (px) differ in
+        # scale by ~flux^2 here, dozens of flux modes sit at 1e-10 .. 1e-6 of the largest singular value,
+        # about the cutoff, and the step moves by up to 1e-3 with the last bit of a product.  Solved in
+        # scaled unknowns it does not, but the fit then converges worse in its n_iter steps.
         Q, _ = np.linalg.qr(gauge.reshape(3 * K, 3 * T))
         project = np.eye(3 * K) - Q @ Q.T
         full = project @ full.reshape(3 * K, 3 * K) @ project

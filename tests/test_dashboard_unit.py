@@ -768,7 +768,8 @@ def test_a_control_that_does_not_apply_is_disabled_with_a_note():
             assert widget(name).disabled == (not active), (name, method, weight_rule)
             assert note(name).visible == (not active) and bool(note(name).object) == (not active), name
     state.param.update(method="paper")
-    assert note("noise_bias").object == "Noise&#45;bias correction: only with method &#39;exact&#39; (now &#39;paper&#39;)."
+    assert note("noise_bias").object == ("Noise&#45;bias correction: only with method &#39;exact&#39; "
+                                         "(now &#39;paper&#39;).")
     assert list(widget("noise_bias").options) == list(kp.spec("noise_bias").allowed())
 
 

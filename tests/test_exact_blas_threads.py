@@ -1,4 +1,4 @@
-"""measure_deconvolved (the exact method) gives the same bits whatever the BLAS thread count.
+"""The exact method (measure_deconvolved, the pixel PSF fit) gives the same bits whatever the BLAS thread count.
 
 As for ``measure_moments`` (tests/test_blas_threads.py): an interactive
 process runs OpenBLAS on as many threads as cores, a dask worker on one, and a
@@ -8,17 +8,25 @@ method's moment products stay small (a band of ~40 x 20 frequencies whatever
 omega_t), but a stamp side given by the caller makes them large: the case below
 (a 512-px stamp at omega_t = 2.5 px, a band of about 500 x 250 frequencies) takes the
 threaded path, as the first test checks, so that the second cannot pass for
-want of exercising it.
+want of exercising it.  The pixel PSF fit's solves differ on two threads for
+any star field (the third test); pinned, the fit is the same bit for bit (the
+fourth).  The fifth records a known defect (strict xfail: it fails once fixed):
+the fit amplifies those last bits about 1e10-fold.
 """
 
 import numpy as np
+import pytest
 from threadpoolctl import threadpool_limits
 
 from closed_forms import covariance
 from ksbcore import exact, exact_kernels as ek
 from ksbcore import measure_deconvolved
+from ksbcore.epsf import PixelPSFField
+from ksbcore.params import Params
+from ksbcore.pipeline import Pipeline
 from test_blas_threads import blas_threads, two_threads  # noqa: F401 - the fixture, shared
 from test_deconvolve import _observed
+from test_epsf import SX, SY, _pixel_gaussian, _star_field
 from test_exact import _psf
 
 OMEGA_T = 2.5  # px
@@ -75,3 +83,58 @@ def test_measure_deconvolved_is_the_same_on_one_and_two_blas_threads(two_threads
     assert np.all(np.asarray(tables[1]["flags"]) == 0)
     assert np.all(np.isfinite(np.asarray(tables[1]["e1_err"])))
     assert_same_bits(tables[2], tables[1])
+
+
+@pytest.fixture(scope="module")
+def star_field():
+    """The 49 stars of test_epsf's Gaussian field (fluxes 2e3-2e4) in Gaussian noise of variance 9."""
+    image, x, y, _ = _star_field(7, np.random.default_rng(11),
+                                 lambda xx, yy, a, b: _pixel_gaussian(xx, yy, SX, SY, a, b))
+    return image + np.random.default_rng(3).normal(scale=3.0, size=image.shape), x, y
+
+
+def unpinned_fits(star_field):
+    image, x, y = star_field
+    fits = {}
+    for threads in (1, 2):
+        with threadpool_limits(threads, user_api="blas"):
+            fits[threads] = PixelPSFField.fit.__wrapped__(PixelPSFField, image, x, y, size=20, variance=9.0)
+    return fits
+
+
+def test_the_pixel_fit_takes_the_threaded_blas_path(two_threads, star_field):
+    """Without the pin (the undecorated fit), the fitted PSF differs between one and two threads."""
+    fits = unpinned_fits(star_field)
+    assert np.count_nonzero(fits[1].terms_images != fits[2].terms_images) > 0
+
+
+def test_the_pixel_fit_is_the_same_on_one_and_two_blas_threads(two_threads, star_field):
+    image, x, y = star_field
+    fits = {}
+    for threads in (2, 1):
+        with threadpool_limits(threads, user_api="blas"):
+            fits[threads] = PixelPSFField.fit(image, x, y, size=20, variance=9.0)
+            assert blas_threads() == threads  # the process's setting is back after the call
+    assert np.array_equal(fits[1].terms_images.view(np.int64), fits[2].terms_images.view(np.int64))
+    assert_same_bits(fits[2].stars, fits[1].stars)
+
+
+@pytest.mark.xfail(strict=True, reason="known defect: the pixel fit's Gauss-Newton step is solved in unscaled "
+                   "unknowns (ksbcore.epsf.PixelPSFField._joint_step)")
+def test_the_pixel_fit_does_not_amplify_the_last_bits(two_threads, tiny_dataset, monkeypatch):
+    """Unpinned, the pixel model of the tiny data set's chip 4 (the exact method's, through the
+    pipeline) should move with the last bits of its products at the level of the rounding.  It
+    moves by 4.4e-6 of its peak (the PSF QA's pixel-model rho by 1.3e-4 relative): the cutoff of
+    the step's pseudo-inverse falls among the badly scaled flux modes.  Solved in unknowns scaled
+    to a unit diagonal it moved by 2.8e-11, but the fit then converged worse in its 6 steps
+    (test_epsf's noisy builds: 10% of the peak from the truth against 1.2-1.6%)."""
+    monkeypatch.setattr(PixelPSFField, "fit", classmethod(PixelPSFField.__dict__["fit"].__func__.__wrapped__))
+    pipe = Pipeline(tiny_dataset)
+    params = Params(method="exact", distortion="none", chips=(4,))
+    terms = {}
+    for threads in (1, 2):
+        pipe.clear_cache()
+        with threadpool_limits(threads, user_api="blas"):
+            terms[threads] = pipe.fitted_psf(params).field(4).terms_images
+    assert np.count_nonzero(terms[1] != terms[2]) > 0  # the threaded path was taken
+    assert np.abs(terms[1] - terms[2]).max() <= 1e-9 * np.abs(terms[1]).max()
