@@ -68,7 +68,6 @@ from astropy.table import Table
 
 from . import flags as fl
 from .errors import DataError, FitError
-from .moment_kernels import one_blas_thread
 from .moments import _as_image, _as_mask, _as_positions, _as_variance, measure_moments
 from .epsf_stamps import CENTROID_OMEGA, _cut, _weighted_centroid
 from .psffield import _design, polynomial_terms
@@ -156,7 +155,6 @@ class PixelPSFField:
     # -- fitting --------------------------------------------------------------
 
     @classmethod
-    @one_blas_thread  # the same bits whatever the process's BLAS threads, as measure_deconvolved
     def fit(cls, image, x, y, *, order=0, oversampling=DEFAULT_OVERSAMPLING, size=None, variance=None,
             mask=None, clip_sigma=CLIP_SIGMA, n_iter=_N_ITER, use=None, band_limit=DEFAULT_BAND_LIMIT,
             positions_fitted=False, gain=None):

@@ -83,16 +83,6 @@ def single_blas_thread():
                 _blas_limiter = None
 
 
-def one_blas_thread(function):
-    """``function`` run inside :func:`single_blas_thread` (a decorator: e.g. the pixel PSF fit,
-    :meth:`ksbcore.epsf.PixelPSFField.fit`; the unpinned one is its ``__wrapped__``)."""
-    @functools.wraps(function)
-    def pinned(*args, **kwargs):
-        with single_blas_thread():
-            return function(*args, **kwargs)
-    return pinned
-
-
 # --------------------------------------------------------------------------
 # Stamps
 # --------------------------------------------------------------------------

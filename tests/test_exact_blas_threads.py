@@ -8,11 +8,21 @@ method's moment products stay small (a band of ~40 x 20 frequencies whatever
 omega_t), but a stamp side given by the caller makes them large: the case below
 (a 512-px stamp at omega_t = 2.5 px, a band of about 500 x 250 frequencies) takes the
 threaded path, as the first test checks, so that the second cannot pass for
-want of exercising it.  The pixel PSF fit's solves differ on two threads for
-any star field (the third test); pinned, the fit is the same bit for bit (the
-fourth).  The fifth records a known defect (strict xfail: it fails once fixed):
-the fit amplifies those last bits about 1e10-fold.
+want of exercising it.
+
+The pixel PSF fit is not pinned (as on main), for two known defects recorded
+as strict xfails (each fails once fixed): the fit amplifies the last bits of its
+products about 1e10-fold (the fourth test), and :func:`single_blas_thread`
+does not pin a worker thread (the fifth: a pinned fit run in a
+``threading.Thread`` gives the two-thread bits, in the main thread the
+one-thread bits) -- so a pinned fit computed in a thread in one process and
+in the main thread in another differs by what the first defect makes of one
+ulp: test_psfqa_browser's pixel-model rho by 1.9e-7 (5e-5 relative), the
+figure of 1 against 2 threads.  The third test: unpinned, the fit's bits
+differ between one and two threads.
 """
+
+import threading
 
 import numpy as np
 import pytest
@@ -22,6 +32,7 @@ from closed_forms import covariance
 from ksbcore import exact, exact_kernels as ek
 from ksbcore import measure_deconvolved
 from ksbcore.epsf import PixelPSFField
+from ksbcore.moment_kernels import single_blas_thread
 from ksbcore.params import Params
 from ksbcore.pipeline import Pipeline
 from test_blas_threads import blas_threads, two_threads  # noqa: F401 - the fixture, shared
@@ -98,37 +109,49 @@ def unpinned_fits(star_field):
     fits = {}
     for threads in (1, 2):
         with threadpool_limits(threads, user_api="blas"):
-            fits[threads] = PixelPSFField.fit.__wrapped__(PixelPSFField, image, x, y, size=20, variance=9.0)
+            fits[threads] = PixelPSFField.fit(image, x, y, size=20, variance=9.0)
     return fits
 
 
 def test_the_pixel_fit_takes_the_threaded_blas_path(two_threads, star_field):
-    """Without the pin (the undecorated fit), the fitted PSF differs between one and two threads."""
+    """Unpinned, the fitted PSF differs between one and two threads."""
     fits = unpinned_fits(star_field)
     assert np.count_nonzero(fits[1].terms_images != fits[2].terms_images) > 0
 
 
-def test_the_pixel_fit_is_the_same_on_one_and_two_blas_threads(two_threads, star_field):
+def test_the_pin_holds_in_a_worker_thread(two_threads, star_field):
+    """A fit inside single_blas_thread gives the one-thread bits in the main thread; in a
+    worker thread (the dashboard's deferred computations, a test's expected values) it should too."""
     image, x, y = star_field
-    fits = {}
-    for threads in (2, 1):
-        with threadpool_limits(threads, user_api="blas"):
-            fits[threads] = PixelPSFField.fit(image, x, y, size=20, variance=9.0)
-            assert blas_threads() == threads  # the process's setting is back after the call
-    assert np.array_equal(fits[1].terms_images.view(np.int64), fits[2].terms_images.view(np.int64))
-    assert_same_bits(fits[2].stars, fits[1].stars)
+    fit = PixelPSFField.fit
+    with threadpool_limits(1, user_api="blas"):
+        one = fit(image, x, y, size=20, variance=9.0).terms_images
+    out = {}
+
+    def pinned():
+        with single_blas_thread():
+            out["terms"] = fit(image, x, y, size=20, variance=9.0).terms_images
+    with threadpool_limits(2, user_api="blas"):
+        pinned()
+        assert np.array_equal(out["terms"], one)  # in the main thread the pin holds
+        worker = threading.Thread(target=pinned)
+        worker.start()
+        worker.join()
+    if not np.array_equal(out["terms"], one):
+        pytest.xfail("known defect: single_blas_thread does not pin a worker thread's BLAS (threadpoolctl's limit "
+                     "set from a threading.Thread); it gave the two-thread bits")
+    pytest.fail("the pin holds in a worker thread now: the defect is fixed; pin the pixel fit (ksbcore.epsf)")
 
 
 @pytest.mark.xfail(strict=True, reason="known defect: the pixel fit's Gauss-Newton step is solved in unscaled "
                    "unknowns (ksbcore.epsf.PixelPSFField._joint_step)")
-def test_the_pixel_fit_does_not_amplify_the_last_bits(two_threads, tiny_dataset, monkeypatch):
+def test_the_pixel_fit_does_not_amplify_the_last_bits(two_threads, tiny_dataset):
     """Unpinned, the pixel model of the tiny data set's chip 4 (the exact method's, through the
     pipeline) should move with the last bits of its products at the level of the rounding.  It
     moves by 4.4e-6 of its peak (the PSF QA's pixel-model rho by 1.3e-4 relative): the cutoff of
     the step's pseudo-inverse falls among the badly scaled flux modes.  Solved in unknowns scaled
     to a unit diagonal it moved by 2.8e-11, but the fit then converged worse in its 6 steps
     (test_epsf's noisy builds: 10% of the peak from the truth against 1.2-1.6%)."""
-    monkeypatch.setattr(PixelPSFField, "fit", classmethod(PixelPSFField.__dict__["fit"].__func__.__wrapped__))
     pipe = Pipeline(tiny_dataset)
     params = Params(method="exact", distortion="none", chips=(4,))
     terms = {}
