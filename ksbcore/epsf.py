@@ -418,6 +418,10 @@ class PixelPSFField:
         gauge[:, 0, 0] = flux[:, None] * L
         gauge[:, 1, 1] = L
         gauge[:, 2, 2] = L
+        # Known defect (tests/test_exact_blas_threads.py): fluxes (counts) and positions (px) differ in
+        # scale by ~flux^2 here, dozens of flux modes sit at 1e-10 .. 1e-6 of the largest singular value,
+        # about the cutoff, and the step moves by up to 1e-3 with the last bit of a product.  Solved in
+        # scaled unknowns it does not, but the fit then converges worse in its n_iter steps.
         Q, _ = np.linalg.qr(gauge.reshape(3 * K, 3 * T))
         project = np.eye(3 * K) - Q @ Q.T
         full = project @ full.reshape(3 * K, 3 * K) @ project
