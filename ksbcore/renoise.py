@@ -82,6 +82,23 @@ Where a copy is flagged
     (second order) to -0.11% +- 0.28%, the slope of ``<e>`` from +2.0% and
     -0.8% to +0.3% and -0.1% (+- 0.2%, 0.6%).
 
+On the benchmark grid
+    ``python validation/grid_summary.py --runs rn`` (``shear_recovery.py
+    --psfs P --methods built --noise 20 --pairs 16 --noise-bias --renoise
+    --common-noise --out-suffix rnP``, ``results/shear_recovery_rn.ecsv``;
+    PSFs A, B; the mean over PSFs, profiles and components, its error the
+    pairs' scatter), ``m(S/N 20) - m(noiseless)``:
+
+    * small galaxies (d' 1.17-1.27): -3.04% (none), -2.22% (second order),
+      -1.67% (renoise), +- 0.2%; per PSF, profile and component -1.03% to -2.62%
+      (+- 0.4% to 0.8%): the goal of 1% is not met (above);
+    * large galaxies: -1.27%, -0.00%, +0.09% (+- 0.05%), every one within
+      0.19% +- 0.15%: met.
+
+    The error cost: the pairs' scatter of ``m`` with renoise is that of the
+    uncorrected estimator for the small galaxies and 1.2 times it for the
+    large ones (1.2 and 1.3 times that with the second-order series).
+
 What it does not include, and what limits the small galaxies
     The flags of the noisy data themselves (a selection of galaxies by
     their noisy values: not measured, they cannot be re-noised), the noise
