@@ -91,7 +91,7 @@ On the benchmark grid
 
     * small galaxies (d' 1.17-1.27): -3.04% (none), -2.22% (second order),
       -1.67% (renoise), +- 0.2%; per PSF, profile and component -1.03% to -2.62%
-      (+- 0.4% to 0.8%): the goal of 1% is not met (above);
+      (+- 0.4% to 0.8%): the goal of 1% is not met (below: why);
     * large galaxies: -1.27%, -0.00%, +0.09% (+- 0.05%), every one within
       0.19% +- 0.15%: met.
 
