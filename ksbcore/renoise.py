@@ -86,18 +86,20 @@ On the benchmark grid
     ``python validation/grid_summary.py --runs rn`` (``shear_recovery.py
     --psfs P --methods built --noise 20 --pairs 16 --noise-bias --renoise
     --common-noise --out-suffix rnP``, ``results/shear_recovery_rn.ecsv``;
-    PSFs A, B; the mean over PSFs, profiles and components, its error the
-    pairs' scatter), ``m(S/N 20) - m(noiseless)``:
+    PSFs A-E; the mean over PSFs, profiles and components, its error from
+    the pairs' scatter), ``m(S/N 20) - m(noiseless)``:
 
-    * small galaxies (d' 1.17-1.27): -3.04% (none), -2.22% (second order),
-      -1.67% (renoise), +- 0.2%; per PSF, profile and component -1.03% to -2.62%
-      (+- 0.4% to 0.8%): the goal of 1% is not met (below: why);
-    * large galaxies: -1.27%, -0.00%, +0.09% (+- 0.05%), every one within
-      0.19% +- 0.15%: met.
+    * small galaxies (d' 1.17-1.27): -2.81% (none), -1.91% (second order),
+      -1.42% (renoise), +- 0.12%; per PSF, profile and component the
+      renoise values run from -0.29% to -2.70% (+- 0.3% to 0.9%): the goal
+      of 1% is not met (below: why);
+    * large galaxies: -1.31%, -0.01%, +0.06% (+- 0.03%), each within
+      -0.14% .. +0.19% (+- 0.07% to 0.23%): met.
 
-    The error cost: the pairs' scatter of ``m`` with renoise is that of the
-    uncorrected estimator for the small galaxies and 1.2 times it for the
-    large ones (1.2 and 1.3 times that with the second-order series).
+    The error cost: the pairs' rms scatter of ``m`` with renoise is 0.55%
+    (small) and 0.12% (large), against 0.57% and 0.09% uncorrected and
+    0.48% and 0.09% with the second-order series: 1.15 and 1.3 times the
+    latter's.
 
 What it does not include, and what limits the small galaxies
     The flags of the noisy data themselves (a selection of galaxies by
