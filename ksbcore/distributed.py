@@ -42,6 +42,34 @@ worker's 161-163 -> 135-151 ms (the serial run's 125-139 ms).  A worker
 started by hand keeps dask's defaults unless told (below): slower, never
 different.
 
+One worker against the serial run (``benchmarks/scale.py``'s interleaved
+comparison: blocks of pointings done in turn serially and on the worker, so
+that the other sessions' load weighs on both alike; 200 survey pointings at
+load 9-22, two runs): the 1-worker wall is +4.4 % and +3.8 % of the serial
+run's (goal: within 20 %; the same runs' one-after-the-other figures were
++206 % and +37 %: the load moved in between), and the pointing itself costs
+the worker's thread the CPU it costs the serial process (-1.3 %, +1.2 %), so
+nothing inside the worker slows it. Tested one by one: (a) BLAS threads: the
+serial process runs every product that could thread on one BLAS thread
+already (:func:`ksbcore.moment_kernels.single_blas_thread`), its CPU is its
+main thread's, and with the default threads it is no faster; the fair
+comparison for one worker, one core, is the serial run on one thread, the
+one shown first (the default threads: +4 %, +1 % CPU, +12 %, +5 % wall); (b)
+the worker's task runs in a thread beside the event loop's: the same work in
+a non-main thread of the serial process costs no more (5-12 % less, fewer
+page faults: glibc gives it an arena of its own), the switch interval is 5
+ms on both sides; (c) memory: the worker's thread takes 3,200 minor page
+faults a pointing, the serial main thread 3,600 (at about 1 us each, 1-3 %
+of a 130-ms pointing either way); (d) both sides may run on both cores, at
+nice 0, in one session (autogroup). What the one-worker run adds is dask's
+own CPU per task, outside the task: 10-13 % of the CPU (15-25 ms a pointing
+at load 9-22: the scheduler and the client, which gathers each result, and
+the worker's event loop), on another core when one is free; on a busy
+machine with autogroup it comes out of the same session's share as the
+worker's, so the wall grows with it. A result of one structured array, not
+50 column arrays, saves 2-3 ms of that a pointing (dask sends each array as
+a frame).
+
 A worker that dies mid-task (killed, out of memory) is dropped by the
 scheduler and its tasks are run again on the others (up to Dask's
 ``distributed.scheduler.allowed-failures`` times); the run still completes
@@ -78,7 +106,7 @@ from astropy.table import Table
 
 from .errors import DataError
 from . import instrument as instruments
-from .pipeline import process_pointing
+from .pipeline import measure_pointing, process_pointing
 from .wfpc2 import WFPC2
 
 try:  # optional dependency: the serial run never needs it
@@ -87,8 +115,8 @@ try:  # optional dependency: the serial run never needs it
 except ImportError:  # pragma: no cover - exercised only without the extra
     dask = Client = LocalCluster = as_completed = None
 
-__all__ = ["pointing_task", "pointing_columns", "PointingMapper", "connect", "local_cluster", "ProgressBar",
-           "stack_pointings", "worker_environment", "WORKER_CONFIG"]
+__all__ = ["pointing_task", "pointing_columns", "moment_columns", "moment_mapper", "PointingMapper", "connect",
+           "local_cluster", "ProgressBar", "stack_pointings", "worker_environment", "WORKER_CONFIG"]
 
 #: dask settings of the workers :func:`connect` starts (see the module's notes).
 WORKER_CONFIG = {
@@ -159,30 +187,62 @@ def pointing_task(spec, psf_model, params, instrument=WFPC2):
 
 
 def pointing_columns(spec, psf_model, params, instrument=WFPC2):
-    """:func:`pointing_task` as plain arrays, what a worker sends back.
+    """:func:`pointing_task` as one plain array, what a worker sends back.
 
     Returns
     -------
     dict
-        ``columns``: column name -> numpy array, in the table's order;
-        ``units``: column name -> unit string, for the columns that have one.
+        ``rows``: a structured array, one field per column in the table's
+        order (one buffer: dask sends each array of a result as a frame of
+        its own, and 50 column arrays cost the client and the worker 2-3 ms
+        more CPU per pointing than one, measured);
+        ``units``: column name -> unit string, for the columns that have one;
+        ``meta``: the table's meta.
     """
     return _as_columns(pointing_task(spec, psf_model, params, instrument))
 
 
+def moment_columns(spec, psf_model, params, instrument=WFPC2):
+    """One pointing's measured galaxy moments
+    (:func:`ksbcore.pipeline.measure_pointing`, with ``pointing`` and
+    ``field`` last, as :meth:`ksbcore.pipeline.Pipeline.galaxy_moments`
+    makes them), as :func:`pointing_columns` returns its table.
+
+    ``psf_model`` is None unless the method measures through the PSF model;
+    ``instrument`` is not used (the signature of :func:`pointing_columns`).
+    """
+    table = measure_pointing(spec.read_images(), spec.read_catalogue(), params, psf_model)
+    table["pointing"] = np.full(len(table), str(spec.meta.get("pointing", spec.name)))
+    table["field"] = np.full(len(table), spec.name)
+    return _as_columns(table)
+
+
+def moment_mapper(client, *, progress=False):
+    """A :class:`PointingMapper` of :func:`moment_columns`: the pipeline's
+    ``moment_map`` (:class:`ksbcore.pipeline.Pipeline`), which measures every
+    pointing's galaxies on the cluster and corrects them in the calling
+    process (what a dashboard wants: a new PSF re-corrects the moments it
+    holds, in a fraction of a second)."""
+    return PointingMapper(client, progress=progress, task=moment_columns)
+
+
 def _as_columns(table):
-    return {"columns": {name: np.asarray(table[name]) for name in table.colnames},
+    rows = np.empty(len(table), dtype=[(name, np.asarray(table[name]).dtype, np.shape(table[name])[1:])
+                                       for name in table.colnames])
+    for name in table.colnames:
+        rows[name] = np.asarray(table[name])
+    return {"rows": rows, "meta": dict(table.meta),
             "units": {name: table[name].unit.to_string() for name in table.colnames if table[name].unit is not None}}
 
 
 def stack_pointings(pieces):
-    """One table of the pointings' column arrays (:func:`pointing_columns`
-    outputs), in order (what
-    ``astropy.table.vstack`` of their tables gives, without its per-column
-    metadata merging: 0.9 s for 200 pointings)."""
+    """One table of the pointings' rows (:func:`pointing_columns` outputs),
+    in order, each column contiguous, with the first one's meta (what ``astropy.table.vstack`` of their
+    tables gives, without its per-column metadata merging: 0.9 s for 200
+    pointings)."""
     first = pieces[0]
-    table = Table({name: np.concatenate([p["columns"][name] for p in pieces]) for name in first["columns"]},
-                  copy=False)
+    table = Table({name: np.concatenate([p["rows"][name] for p in pieces]) for name in first["rows"].dtype.names},
+                  meta=first.get("meta"), copy=False)
     for name, unit in first["units"].items():
         table[name].unit = unit
     return table
@@ -244,8 +304,11 @@ class PointingMapper:
         if Client is None:
             raise DataError(_NEEDS_DASK)
         self.client, self.progress, self.task, self.in_flight = client, progress, task, in_flight
+        #: how many times the pointings were mapped (tests, profiling)
+        self.calls = 0
 
     def __call__(self, dataset, psf_model, params):
+        self.calls += 1
         specs = dataset.of_kind("galaxies")
         if not specs:
             raise DataError(f"{dataset.path}: no galaxy fields in the data set")
