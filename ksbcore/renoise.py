@@ -86,19 +86,19 @@ On the benchmark grid
     ``python validation/grid_summary.py --runs rn`` (``shear_recovery.py
     --psfs P --methods built --noise 20 --pairs 16 --noise-bias --renoise
     --common-noise --out-suffix rnP``, ``results/shear_recovery_rn.ecsv``;
-    PSFs A-E; the mean over PSFs, profiles and components, its error from
+    PSFs A-F; the mean over PSFs, profiles and components, its error from
     the pairs' scatter), ``m(S/N 20) - m(noiseless)``:
 
-    * small galaxies (d' 1.17-1.27): -2.81% (none), -1.91% (second order),
-      -1.42% (renoise), +- 0.12%; per PSF, profile and component the
-      renoise values run from -0.29% to -2.70% (+- 0.3% to 0.9%): the goal
+    * small galaxies (d' 1.17-1.27): -2.89% (none), -2.09% (second order),
+      -1.56% (renoise), +- 0.12%; per PSF, profile and component the
+      renoise values run from -0.29% to -2.92% (+- 0.3% to 0.9%): the goal
       of 1% is not met (below: why);
-    * large galaxies: -1.31%, -0.01%, +0.06% (+- 0.03%), each within
-      -0.14% .. +0.19% (+- 0.07% to 0.23%): met.
+    * large galaxies: -1.29%, -0.01%, +0.08% (+- 0.03%), each within
+      -0.14% .. +0.40% (+- 0.06% to 0.23%): met.
 
-    The error cost: the pairs' rms scatter of ``m`` with renoise is 0.55%
-    (small) and 0.12% (large), against 0.57% and 0.09% uncorrected and
-    0.48% and 0.09% with the second-order series: 1.15 and 1.3 times the
+    The error cost: the pairs' rms scatter of ``m`` with renoise is 0.58%
+    (small) and 0.13% (large), against 0.58% and 0.10% uncorrected and
+    0.50% and 0.09% with the second-order series: 1.15 and 1.4 times the
     latter's.
 
 What it does not include, and what limits the small galaxies
