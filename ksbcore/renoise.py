@@ -82,6 +82,25 @@ Where a copy is flagged
     (second order) to -0.11% +- 0.28%, the slope of ``<e>`` from +2.0% and
     -0.8% to +0.3% and -0.1% (+- 0.2%, 0.6%).
 
+On the benchmark grid
+    ``python validation/grid_summary.py --runs rn`` (``shear_recovery.py
+    --psfs P --methods built --noise 20 --pairs 16 --noise-bias --renoise
+    --common-noise --out-suffix rnP``, ``results/shear_recovery_rn.ecsv``;
+    PSFs A-F; the mean over PSFs, profiles and components, its error from
+    the pairs' scatter), ``m(S/N 20) - m(noiseless)``:
+
+    * small galaxies (d' 1.17-1.27): -2.89% (none), -2.09% (second order),
+      -1.56% (renoise), +- 0.12%; per PSF, profile and component the
+      renoise values run from -0.29% to -2.92% (+- 0.3% to 0.9%): the goal
+      of 1% is not met (below: why);
+    * large galaxies: -1.29%, -0.01%, +0.08% (+- 0.03%), each within
+      -0.14% .. +0.40% (+- 0.06% to 0.23%): met.
+
+    The error cost: the pairs' rms scatter of ``m`` with renoise is 0.58%
+    (small) and 0.13% (large), against 0.58% and 0.10% uncorrected and
+    0.50% and 0.09% with the second-order series: 1.15 and 1.4 times the
+    latter's.
+
 What it does not include, and what limits the small galaxies
     The flags of the noisy data themselves (a selection of galaxies by
     their noisy values: not measured, they cannot be re-noised), the noise
