@@ -155,21 +155,27 @@ def test_correction_removes_the_noise_bias_of_gaussians():
 from test_exact_method import exact_dataset  # noqa: E402, F401  (a module fixture, shared)
 
 
-def test_pipeline_option_is_measured_subtracted_and_recorded(exact_dataset, tmp_path):
+def run_exact(dataset, out, noise_bias):
+    """``ksbcore run --method exact --noise-bias NOISE_BIAS`` on a closed-form data set (one star
+    field, no distortion) into ``out``: its shear.ecsv and stats.ecsv tables."""
     from astropy.table import Table
 
-    from ksbcore import pipeline as pl
     from ksbcore.cli import main
+
+    status = main(["run", "--data", str(dataset), "--out", str(out), "--quiet", "--method", "exact",
+                   "--distortion", "none", "--star-fields", "M4", "--noise-bias", noise_bias])
+    assert status == 0
+    return Table.read(out / "shear.ecsv"), Table.read(out / "stats.ecsv")
+
+
+def test_pipeline_option_is_measured_subtracted_and_recorded(exact_dataset, tmp_path):
+    from ksbcore import pipeline as pl
     from ksbcore.params import Params
     from ksbcore.shear import shear_table
 
-    out = tmp_path / "out"
-    status = main(["run", "--data", str(exact_dataset), "--out", str(out), "--quiet", "--method", "exact",
-                   "--distortion", "none", "--star-fields", "M4", "--noise-bias", "second_order"])
-    assert status == 0
-    written = Table.read(out / "shear.ecsv")
+    written, stats = run_exact(exact_dataset, tmp_path / "out", "second_order")
     assert "second_order" in written.meta["noise_bias"]
-    assert Table.read(out / "stats.ecsv").meta["params"]["noise_bias"] == "second_order"
+    assert stats.meta["params"]["noise_bias"] == "second_order"
     params = Params(method="exact", distortion="none", star_fields=("M4",), noise_bias="second_order")
     pipe = pl.Pipeline(exact_dataset)
     result = pipe.run(params)

@@ -122,22 +122,19 @@ def test_renoise_removes_the_noise_bias_of_small_gaussians():
 
 # ``ksbcore run --method exact --noise-bias renoise`` on the closed-form data set of test_exact_method
 from test_exact_method import exact_dataset  # noqa: E402, F401  (a module fixture, shared)
+from test_noise_bias import run_exact  # noqa: E402
 
 
 def test_pipeline_renoise_is_measured_seeded_and_recorded(exact_dataset, tmp_path):
     from astropy.table import Table
 
-    from ksbcore.cli import main
     from ksbcore.renoise import RENOISE_SEED
 
     out = tmp_path / "out"
-    status = main(["run", "--data", str(exact_dataset), "--out", str(out), "--quiet", "--method", "exact",
-                   "--distortion", "none", "--star-fields", "M4", "--noise-bias", "renoise"])
-    assert status == 0
-    written = Table.read(out / "shear.ecsv")
+    written, stats = run_exact(exact_dataset, out, "renoise")
     assert written.meta["noise_bias"].startswith("renoise") and f"RENOISE_SEED={RENOISE_SEED}" in \
         written.meta["noise_bias"]
-    assert Table.read(out / "stats.ecsv").meta["params"]["noise_bias"] == "renoise"
+    assert stats.meta["params"]["noise_bias"] == "renoise"
     galaxies = Table.read(out / "galaxies.fits")
     good = np.asarray(galaxies["flags"]) == 0
     bias = np.stack([np.asarray(galaxies[c], float)[good] for c in NOISE_BIAS_COLUMNS])
