@@ -43,31 +43,6 @@ from .text import literal
 log = logging.getLogger(__name__)
 
 
-@contextlib.contextmanager
-def batched_model_walks(doc):
-    """Every plot's update inside, with Bokeh's walk of the document's model graph (which
-    finds the models a change added or removed) run once at the end, and only if an update
-    asked for it.
-
-    A HoloViews update can replace models and ask for the walk several times; a plain Bokeh
-    figure's update replaces data only and asks for none.  Bokeh's own ``doc.models.freeze()``
-    also runs it once, but always: on a cheap control change (new profile data, nothing
-    else) that walk was 38 % of the server's time (py-spy of 20 changes of e < cut).
-    """
-    models = None if doc is None else doc.models
-    if models is None or "invalidate" in vars(models):  # no document, or inside a batch already
-        yield
-        return
-    asked = []
-    models.invalidate = lambda: asked.append(True)
-    try:
-        yield
-    finally:
-        del models.invalidate
-        if asked:
-            models.invalidate()  # the class's: the walk now, or when an enclosing freeze ends
-
-
 class Dashboard(pn.viewable.Viewer):
     """Every figure and the table of RRG (2000), live, on one data set.
 
@@ -163,7 +138,13 @@ class Dashboard(pn.viewable.Viewer):
                   **{n: getattr(self.state, n) for n in self.state.param if n != "name"}}
         changed = {k: v for k, v in values.items() if not _same(getattr(feed, k), v)}
         if changed:
-            with batched_model_walks(pn.state.curdoc):
+            # One freeze around every plot's update: Bokeh re-walks the whole document's
+            # model graph when the outermost freeze ends, once instead of once per plot.
+            # (That walk runs even when only data changed; deferring it to when an update asks
+            # for it, by replacing the manager's invalidate, left the page with "reference ...
+            # isn't known" errors in 2 of 8 runs of test_dashboard_layout under load.)
+            doc = pn.state.curdoc
+            with doc.models.freeze() if doc is not None else contextlib.nullcontext():
                 feed.param.update(**changed)
 
     def _on_display_change(self, *events):
