@@ -17,6 +17,8 @@ import panel as pn
 
 from ksbcore.params import DISTORTION_NONE
 
+from .bound import follow
+
 #: css class of a message shown in a plot's place (tests find it by this).
 CSS_CLASS = "empty-state"
 _STYLE = {"border": "1px dashed #999999", "border-radius": "4px", "padding": "0 12px", "color": "#444444",
@@ -96,6 +98,5 @@ def instead(plot, message, *, width=None, **refs):
         text = message(**values)
         note.object = text
         note.visible, pane.visible = bool(text), not text
-    update(**{k: getattr(ref.owner, ref.name) for k, ref in refs.items()})
-    pn.bind(update, watch=True, **refs)
+    follow(update, **refs)
     return pn.Column(note, pane, margin=0)

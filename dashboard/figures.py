@@ -112,7 +112,6 @@ class WhiskerFigure:
         self.points.selected.on_change("indices", selected)
 
 
-
 class StampStrip:
     """The selected stars' stamps side by side (:func:`dashboard.plots.stamp_image`), each
     divided by its peak, in one Bokeh image whose data are replaced in place.

@@ -15,6 +15,7 @@ import panel as pn
 from ksbcore.selection import used_for_psf
 
 from .. import empty, plots, profiles, views
+from ..bound import follow
 from ..figures import StampStrip, WhiskerFigure
 
 #: |e| of the scale key: PSF whiskers and their residuals (star - model: same scale, so
@@ -72,11 +73,6 @@ def refs(feed, *names):
     return {n: feed.param[n] for n in names}
 
 
-def _values(references):
-    """The current values of bound parameters, by keyword."""
-    return {k: getattr(ref.owner, ref.name) for k, ref in references.items()}
-
-
 def whisker_plot(context, name, draw, references, *, key_e, color, tooltips=plots.WHISKER_TOOLTIPS, e1="e1",
                  e2="e2", limits=None, points=None, point_references=None, on_select=None):
     """A whisker figure (:class:`dashboard.figures.WhiskerFigure`) redrawn in place when
@@ -113,15 +109,11 @@ def whisker_plot(context, name, draw, references, *, key_e, color, tooltips=plot
     def redraw(whisker_scale, chips, **values):
         table, title = draw(**values)
         fig.update(table, scale=whisker_scale / key_e, chips=chips, title=title)
-    bound = {"whisker_scale": f.param.whisker_scale, "chips": f.param.chips, **references}
-    redraw(**_values(bound))
-    pn.bind(redraw, watch=True, **bound)
+    follow(redraw, whisker_scale=f.param.whisker_scale, chips=f.param.chips, **references)
     if points is not None:
         def place(chips, **values):
             fig.show_points(points(**values), chips=chips)
-        bound = {"chips": f.param.chips, **(point_references or {})}
-        place(**_values(bound))
-        pn.bind(place, watch=True, **bound)
+        follow(place, chips=f.param.chips, **(point_references or {}))
         fig.on_select(on_select)
     return pn.pane.Bokeh(fig.figure)
 
@@ -161,8 +153,7 @@ def profile_pair(context, curves_of, title, name, **references):
         heading = title(**values) if callable(title) else title
         for fig in figures:
             fig.update(curves, f"{heading}: <{fig.component}>")
-    draw(**_values(references))
-    pn.bind(draw, watch=True, **references)
+    follow(draw, **references)
     return [pn.pane.Bokeh(fig.figure, sizing_mode="stretch_width", min_width=plots.PROFILE_MIN_WIDTH,
                           styles=plots.FLEX_ITEM) for fig in figures]
 
@@ -211,8 +202,7 @@ def stamp_strip(context):
         strip.update(views.stamps(field_images(context, field), context.result.stars[field],
                                   rows[:plots.STRIP_STAMPS]),
                      f"{field}: {len(rows)} star(s) selected (first {plots.STRIP_STAMPS} shown)")
-    draw(context.feed.inspect)
-    pn.bind(draw, watch=True, inspect=context.feed.param.inspect)
+    follow(draw, inspect=context.feed.param.inspect)
     return pn.pane.Bokeh(strip.figure)
 
 

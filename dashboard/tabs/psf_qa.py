@@ -13,6 +13,7 @@ from astropy.table import vstack
 from ksbcore import psfqa
 
 from .. import deferred, empty, plots, qa_plots, views
+from ..bound import follow
 from ..deferred import Deferred
 from ..figures import RhoFigure
 from ..text import literal
@@ -190,9 +191,8 @@ def qa_views(context):
 
     def rho(n):
         figure = RhoFigure(n, name=f"rho{n}")
-        bound = {"moment": qa["moment"].param.value, "pixel": qa["pixel"].param.value}
-        pn.bind(lambda moment, pixel: figure.update(_rho_of(moment, pixel)), watch=True, **bound)
-        figure.update(_rho_of(qa["moment"].value, qa["pixel"].value))
+        follow(lambda moment, pixel: figure.update(_rho_of(moment, pixel)), moment=qa["moment"].param.value,
+               pixel=qa["pixel"].param.value)
         return pn.pane.Bokeh(figure.figure)
 
     button = pn.widgets.Button(label="Fit the pixel model and compare", color="primary",
