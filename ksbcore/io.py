@@ -65,7 +65,8 @@ COMPRESSION_QUANTIZE_LEVEL = 64
 
 @dataclasses.dataclass(frozen=True)
 class ChipImage:
-    """One chip's pixels: ``data[y, x]`` (float64), its header and origin.
+    """One chip's pixels: ``data[y, x]`` (float64, or the file's float32 when
+    read with ``dtype=None``), its header and origin.
 
     ``data`` is read, never written, by ksbcore; ``derived`` keeps what is
     computed from it once per image (the sky and noise of
@@ -111,9 +112,12 @@ def _chip_number(header, path, where):
     return None
 
 
-def _image_data(pixels, path, where):
+def _image_data(pixels, path, where, dtype):
     try:
-        data = np.asarray(pixels, dtype=float)
+        if dtype is None:  # the file's float type in native byte order; anything else as float64
+            stored = np.dtype(getattr(pixels, "dtype", float))
+            dtype = stored.newbyteorder("=") if stored.kind == "f" else np.float64
+        data = np.asarray(pixels, dtype=dtype)
     except (OSError, ValueError, TypeError) as exc:
         raise DataError(f"{path}: {where} cannot be read ({_first_line(exc)})") from None
     if data.ndim != 2:
@@ -137,7 +141,7 @@ def _pixels(hdu, path):
                         f"({_first_line(exc)})") from None
 
 
-def read_chip_images(path, chip=None):
+def read_chip_images(path, chip=None, *, dtype=np.float64):
     """Read the chip images of one exposure.
 
     Parameters
@@ -147,12 +151,17 @@ def read_chip_images(path, chip=None):
         extensions when present) or a single image.
     chip : int, optional
         Chip number of a single-image file whose header does not say.
+    dtype : numpy dtype or None
+        The pixels' type (default float64).  None keeps a float file's own
+        precision (float32 for WFPC2 data and ksbcore's simulations: half the
+        memory of a cached image, and converting it to float64 later is exact);
+        other files are read as float64.
 
     Returns
     -------
     dict of int -> ChipImage
         Keyed by chip number (1-4 for WFPC2), in file order.  Pixel values are
-        float64, ``data[y, x]``.
+        ``data[y, x]``, of type ``dtype``.
 
     Raises
     ------
@@ -166,10 +175,10 @@ def read_chip_images(path, chip=None):
         # be read becomes one DataError below, what can is read as it is
         warnings.simplefilter("ignore", AstropyUserWarning)
         warnings.simplefilter("ignore", fits.verify.VerifyWarning)
-        return _read_chip_images(path, chip)
+        return _read_chip_images(path, chip, dtype)
 
 
-def _read_chip_images(path, chip):
+def _read_chip_images(path, chip, dtype):
     with _open_fits(path) as hdul:
         pixels = {id(h): p for h in hdul if h.is_image and (p := _pixels(h, path)) is not None}
         hdus = [h for h in hdul if id(h) in pixels]
@@ -189,7 +198,7 @@ def _read_chip_images(path, chip):
                 raise DataError(f"{path}: {where} has no {'/'.join(CHIP_KEYWORDS)} keyword to say which chip it is")
             if number in images:
                 raise DataError(f"{path}: chip {number} appears twice")
-            images[number] = ChipImage(number, _image_data(pixels[id(hdu)], path, where), hdu.header.copy(), path)
+            images[number] = ChipImage(number, _image_data(pixels[id(hdu)], path, where, dtype), hdu.header.copy(), path)
     return images
 
 
@@ -360,9 +369,10 @@ class FieldSpec:
     catalogue: Path
     meta: dict
 
-    def read_images(self):
-        """The field's chip images (dict chip -> ChipImage)."""
-        return read_chip_images(self.image)
+    def read_images(self, dtype=np.float64):
+        """The field's chip images (dict chip -> ChipImage; ``dtype`` as
+        :func:`read_chip_images`)."""
+        return read_chip_images(self.image, dtype=dtype)
 
     def read_catalogue(self):
         """The field's validated catalogue, checked against its images' chips."""

@@ -135,14 +135,17 @@ class Pipeline:
         return self._cached(("derived", kind), key, make)
 
     def field_images(self, name):
-        """The images of a field (chip -> ChipImage), read once and cached (read-only)."""
+        """The images of a field (chip -> ChipImage), read once and cached (read-only).
+        Their pixels keep the file's float type (float32 for WFPC2 files): every
+        measurement converts them to float64 (exactly) as it reads them."""
         return self._field_inputs(name)[0]
 
     def _field_inputs(self, name):
         def read():
             spec = self.dataset.field(name)
-            # positions off the chip are flagged OFF_IMAGE per object, not an error
-            return spec.read_images(), spec.read_catalogue()
+            # positions off the chip are flagged OFF_IMAGE per object, not an error;
+            # float32 stays float32: a long-lived server holds every field's images
+            return spec.read_images(dtype=None), spec.read_catalogue()
         return self._cached("inputs", name, read)
 
     # -- stars

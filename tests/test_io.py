@@ -46,6 +46,20 @@ def test_chip_images_round_trip(tmp_path, compress, rng):
         assert np.max(np.abs(back[chip].data - data[chip])) < tol
 
 
+@pytest.mark.parametrize("compress", [False, True])
+def test_dtype_none_keeps_the_files_float32(tmp_path, compress, rng):
+    """``dtype=None`` keeps float32 pixels (what a long-lived server caches), in native byte
+    order and exactly the float64 read's values; other pixel types still come as float64."""
+    path = tmp_path / "img.fits"
+    io.write_chip_images(path, {2: rng.normal(100, 5, (30, 40))}, compress=compress)
+    wide, kept = io.read_chip_images(path)[2].data, io.read_chip_images(path, dtype=None)[2].data
+    assert wide.dtype == np.float64 and kept.dtype == np.float32 and kept.dtype.isnative
+    np.testing.assert_array_equal(kept.astype(np.float64), wide)
+    ints = tmp_path / "int.fits"
+    fits.PrimaryHDU(np.arange(12, dtype=np.int16).reshape(3, 4)).writeto(ints)
+    assert io.read_chip_images(ints, chip=3, dtype=None)[3].data.dtype == np.float64
+
+
 def test_single_chip_file_takes_chip_from_argument(tmp_path):
     path = tmp_path / "one.fits"
     fits.PrimaryHDU(np.zeros((5, 5))).writeto(path)

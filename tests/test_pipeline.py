@@ -206,6 +206,10 @@ def test_process_pointing_is_pure_and_matches_the_pipeline(pipe, result):
     model = pipe.fitted_psf(PARAMS)
     a = pl.process_pointing(images, catalogue, model, PARAMS)
     b = pl.process_pointing(images, catalogue, model, PARAMS)
+    # the pipeline keeps the files' float32 pixels (half the memory); read as float64 here,
+    # they must measure bit for bit the same
+    assert {im.data.dtype for im in images.values()} == {np.dtype(np.float64)}
+    assert {im.data.dtype for im in pipe.field_images("p01").values()} == {np.dtype(np.float32)}
     for col in ("e1_dai", "e2_dai", "x", "y"):
         assert np.array_equal(np.asarray(a[col]), np.asarray(b[col]), equal_nan=True)
         assert np.array_equal(np.asarray(a[col]), np.asarray(result.galaxies[col]), equal_nan=True)
