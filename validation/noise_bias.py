@@ -59,7 +59,8 @@ import argparse
 import time
 
 import numpy as np
-from shear_recovery import N_ORIENT, PSFS, SHEARS, SIZES, Setup, run_setup
+from recovery_setup import N_ORIENT, PSFS, SHEARS, SIZES, Setup
+from shear_recovery import run_setup
 from study_results import write
 
 #: the hlr whose rings fall in each size bin (the grid's log: 1 < d' < 1.5 small, d' > 1.5 large)
