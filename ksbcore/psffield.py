@@ -34,6 +34,7 @@ from astropy.table import Table
 
 from . import flags as fl
 from .errors import DataError, FitError
+from .moment_kernels import single_blas_thread
 from .psf import PSF_COLUMNS, psf_size_ellipticity
 from .psfmodel import PASS_THROUGH, PSFField, register
 from .wfpc2 import CHIP_SIZE
@@ -261,27 +262,31 @@ class PolynomialPSFField(PSFField):
         usable = (in_flags == 0) & on_chip & finite
         used = np.zeros(len(table), dtype=bool)
 
-        for c in (np.unique(chip) if chips is None else chips):
-            sel = np.flatnonzero((chip == c) & usable)
-            if sel.size < len(terms):
-                msg = (f"chip {c}: {sel.size} usable PSF stars (flags == 0, finite, on chip) "
-                       f"for a polynomial of order {order} with {len(terms)} terms; "
-                       "lower the order or add stars")
-                raise FitError(msg)
-            u, v = model._scaled(x[sel], y[sel])
-            A = _design(u, v, order)
-            keep = np.ones(sel.size, dtype=bool)
-            coef = _lstsq(A[keep], values[sel][keep], c, order)
-            for _ in range(max_iter if clip_sigma is not None else 0):
-                new_keep = ~_clip(A, values[sel][:, clip_index], keep, coef[:, clip_index], clip_sigma,
-                              None if snr is None else snr[sel], clip_window)
-                if np.array_equal(new_keep, keep) or new_keep.sum() < len(terms):
-                    break
-                keep = new_keep
+        # One BLAS thread: these QR and least-squares problems are small (stars x terms), and a
+        # threaded OpenBLAS makes them 30-300x slower on a busy machine (order 7, 36 terms: a
+        # 1000 x 36 QR 1.3 ms on one thread, 430 ms on two at load 3); the bits are the same.
+        with single_blas_thread():
+            for c in (np.unique(chip) if chips is None else chips):
+                sel = np.flatnonzero((chip == c) & usable)
+                if sel.size < len(terms):
+                    msg = (f"chip {c}: {sel.size} usable PSF stars (flags == 0, finite, on chip) "
+                           f"for a polynomial of order {order} with {len(terms)} terms; "
+                           "lower the order or add stars")
+                    raise FitError(msg)
+                u, v = model._scaled(x[sel], y[sel])
+                A = _design(u, v, order)
+                keep = np.ones(sel.size, dtype=bool)
                 coef = _lstsq(A[keep], values[sel][keep], c, order)
-            flags[sel[~keep]] |= fl.STAR_REJECTED
-            used[sel[keep]] = True
-            model.coefficients[int(c)] = coef
+                for _ in range(max_iter if clip_sigma is not None else 0):
+                    new_keep = ~_clip(A, values[sel][:, clip_index], keep, coef[:, clip_index], clip_sigma,
+                                  None if snr is None else snr[sel], clip_window)
+                    if np.array_equal(new_keep, keep) or new_keep.sum() < len(terms):
+                        break
+                    keep = new_keep
+                    coef = _lstsq(A[keep], values[sel][keep], c, order)
+                flags[sel[~keep]] |= fl.STAR_REJECTED
+                used[sel[keep]] = True
+                model.coefficients[int(c)] = coef
 
         stars = Table({name: table[name] for name in PASS_THROUGH
                        if name in table.colnames and name not in (x_col, y_col, chip_col)})
