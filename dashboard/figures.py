@@ -1,6 +1,7 @@
 """Plain Bokeh figures updated in place: whisker plots of an ellipticity field on
 the WF chevron (fig:wf_shear, fig:m4ellipt, fig:m4sm, fig:tt style), the
-selected stars' stamps and the rho statistics of the PSF-field models.
+selected stars' stamps, the rho statistics of the PSF-field models and the
+teaching tab's what-if galaxy (its image and its ellipticity per stage).
 
 A HoloViews overlay of the same whiskers costs ~0.15 s of server CPU to build
 into a session's page (its plot objects, options and hooks), a plain Bokeh
@@ -14,19 +15,22 @@ columns the HoloViews version draws, so the ECSV download is unchanged); the
 stars that can be selected from :func:`dashboard.plots.star_point_frame`; the
 stamps from :func:`dashboard.plots.stamp_image`; the rho points from
 :func:`dashboard.qa_plots.rho_points` (five rho figures cost the PSF QA tab's
-second view ~1.5 s of server CPU as HoloViews overlays).
+second view ~1.5 s of server CPU as HoloViews overlays); the what-if galaxy's
+from :func:`ksbcore.whatif.what_if` (its pixels and its stages table).
 """
 
 import numpy as np
-from bokeh.models import ColumnDataSource, HoverTool, LinearColorMapper, Range1d, Span
+from astropy.table import Table
+from bokeh.models import (ColorBar, ColumnDataSource, FactorRange, HoverTool, Legend, LegendItem, LinearColorMapper,
+                          Range1d, Span)
 from bokeh.plotting import figure
 
 from ksbcore.psfqa import MODELS
 from ksbcore.rho import RHO_NAMES
 
-from . import plots, presentation, qa_plots
+from . import export, plots, presentation, qa_plots
 
-__all__ = ["WhiskerFigure", "StampStrip", "RhoFigure"]
+__all__ = ["WhiskerFigure", "StampStrip", "RhoFigure", "WhatIfImage", "WhatIfStages"]
 
 #: Selectable star markers: grey, the selection in the palette's vermilion (as before).
 _POINTS = {"size": 5, "alpha": 0.25, "color": "#444444", "selection_alpha": 1.0, "selection_color": "#D55E00",
@@ -187,3 +191,92 @@ class RhoFigure:
             self.lines[which].data = {"r": points["r"], "xip": points["xip"]}
             self.bars[which].data = {"r": points["r"], "low": points["xip"] - points["err"],
                                      "high": points["xip"] + points["err"]}
+
+
+class WhatIfImage:
+    """The what-if galaxy as rendered (``data[y, x]``, pixels), divided by its peak, in one
+    Bokeh image whose data and ranges are replaced in place (the stamp's size follows the
+    galaxy's).  Its download is the pixels: ``x_px, y_px`` and ``f`` (flux / peak).
+
+    Parameters
+    ----------
+    name : str
+        Bokeh figure name.
+    """
+
+    def __init__(self, *, name):
+        self.figure = _new_figure(name=name, frame_width=260, frame_height=260, x_range=Range1d(-0.5, 0.5),
+                                  y_range=Range1d(-0.5, 0.5), tools="pan,wheel_zoom,box_zoom,reset,save",
+                                  x_axis_label="x (px)", y_axis_label="y (px)")
+        self.source = ColumnDataSource({"image": [np.zeros((1, 1))], "dw": [1.0], "dh": [1.0]})
+        mapper = LinearColorMapper(palette="Magma256", low=0.0, high=1.0)
+        image = self.figure.image("image", x=-0.5, y=-0.5, dw="dw", dh="dh", source=self.source,
+                                  color_mapper=mapper)
+        self.figure.add_layout(ColorBar(color_mapper=mapper, title="flux / peak"), "right")
+        self.figure.add_tools(HoverTool(renderers=[image], tooltips=[
+            ("x", "$x{0.0} px"), ("y", "$y{0.0} px"), ("flux / peak", "@image{0.000}")]))
+        export.provide(self.figure, self.table, what=lambda: f"{self.figure.title.text}: pixels, flux / peak")
+
+    def update(self, image, title):
+        """Show ``image`` (2-D, ``data[y, x]``) under ``title``."""
+        image = np.asarray(image, float)
+        peak = np.nanmax(image) if image.size else 1.0
+        ny, nx = image.shape
+        self.source.data = {"image": [image / (peak or 1.0)], "dw": [float(nx)], "dh": [float(ny)]}
+        self.figure.x_range.update(start=-0.5, end=nx - 0.5)
+        self.figure.y_range.update(start=-0.5, end=ny - 0.5)
+        presentation.set_title(self.figure, title)
+
+    def table(self):
+        """The pixels shown: one row per pixel, ``x_px, y_px`` (pixel centres) and ``f``."""
+        image = np.asarray(self.source.data["image"][0], float)
+        y, x = np.indices(image.shape)
+        return Table({"x_px": x.ravel(), "y_px": y.ravel(), "f": image.ravel()})
+
+
+#: The what-if stage plot's layers: the stages table's column suffix, its legend label and
+#: how it is drawn (measured: e1 circles, e2 squares).
+_STAGE_LAYERS = (("", "measured", {"size": 11}),
+                 ("_ideal", "exact (weighted Gaussian)", {"size": 22, "marker": "dash", "line_width": 3}),
+                 ("_comb", "eq:comb (unweighted, first order)", {"size": 12, "marker": "x", "line_width": 2}))
+
+
+class WhatIfStages:
+    """The what-if galaxy's measured ellipticity at each correction stage against the
+    predictions: measured values as markers, the exact weighted Gaussian as dashes, the
+    paper's eq:comb as crosses, per component, on a categorical stage axis; the data are
+    replaced in place.  Its download is the stages table itself.
+
+    Parameters
+    ----------
+    name : str
+        Bokeh figure name.
+    """
+
+    def __init__(self, *, name):
+        self.figure = _new_figure(name=name, width=560, height=440, x_range=FactorRange(),
+                                  tools="pan,wheel_zoom,box_zoom,reset,save", x_axis_label="correction stage",
+                                  y_axis_label="ellipticity component")
+        self.figure.xgrid.visible = self.figure.ygrid.visible = True
+        self.sources, items = {}, []
+        for index, comp in enumerate(("e1", "e2")):
+            for suffix, label, style in _STAGE_LAYERS:
+                style = {"marker": "circle" if index == 0 else "square", **style}
+                source = self.sources[comp + suffix] = ColumnDataSource({"stage": [], "value": []})
+                drawn = self.figure.scatter("stage", "value", source=source, color=plots.PALETTE[index], **style)
+                self.figure.add_tools(HoverTool(renderers=[drawn], tooltips=[
+                    ("stage", "@stage"), (f"{comp} {label}", "@value{+0.0000}")]))
+                items.append(LegendItem(label=f"{comp} {label}", renderers=[drawn]))
+        self.figure.add_layout(Legend(items=items, ncols=2, location="center"), "below")
+        self.stages = Table()
+        export.provide(self.figure, lambda: self.stages.copy(), what=lambda: self.figure.title.text)
+
+    def update(self, stages, title):
+        """Draw ``stages`` (:func:`ksbcore.whatif.what_if`'s: ``stage`` and ``e1, e2`` with their
+        ``_ideal`` and ``_comb`` predictions) under ``title``."""
+        self.stages = Table(stages)
+        names = [str(s) for s in stages["stage"]]
+        self.figure.x_range.factors = names
+        for column, source in self.sources.items():
+            source.data = {"stage": names, "value": np.asarray(stages[column], float)}
+        presentation.set_title(self.figure, title)

@@ -496,55 +496,6 @@ def e_rotate_pattern(e1r, e2r, *, title, rotate, chip_shape, name="e_rotate"):
     return fig
 
 
-def whatif_image(image, *, title, name):
-    """The rendered what-if galaxy (``data[y, x]``), normalised to its peak."""
-    image = np.asarray(image, float)
-    peak = np.nanmax(image) if image.size else 1.0
-    ny, nx = image.shape
-    bounds = (-0.5, -0.5, nx - 0.5, ny - 0.5)
-    return hv.Image(image[::-1] / (peak or 1.0), bounds=bounds, kdims=["x_px", "y_px"],
-                    vdims=hv.Dimension("f", label="flux / peak")).opts(
-        cmap="magma", frame_width=260, frame_height=260, title=title, hooks=[named(name)], clim=(0, 1),
-        colorbar=True, framewise=True, xlabel="x (px)", ylabel="y (px)", tools=["hover"],
-        hover_tooltips=[("x", "$x{0.0} px"), ("y", "$y{0.0} px"), ("flux / peak", "@image{0.000}")])
-
-
-def whatif_stages(table, *, title, name):
-    """Measured ellipticity at each correction stage against the predictions.
-
-    Parameters
-    ----------
-    table : Table or DataFrame
-        :func:`ksbcore.whatif.what_if` stages: ``stage`` ("raw", "d", "d,a",
-        "d,a,i"), measured ``e1, e2``, the exact weighted Gaussian
-        ``e1_ideal, e2_ideal`` and the paper's eq:comb ``e1_comb, e2_comb``.
-
-    Returns
-    -------
-    hv.Overlay
-        Measured values as markers, the exact values as dashes, eq:comb as
-        crosses, per component.
-    """
-    sdim = hv.Dimension("stage", label="correction stage")
-    edim = hv.Dimension("value", label="ellipticity component")
-    stages = [str(s) for s in table["stage"]]
-    layers = []
-    for index, comp in enumerate(("e1", "e2")):
-        color = PALETTE[index]
-        for suffix, label, style in (("", "measured", dict(size=11, marker="circle" if index == 0 else "square")),
-                                     ("_ideal", "exact (weighted Gaussian)", dict(size=22, marker="dash",
-                                                                                  line_width=3)),
-                                     ("_comb", "eq:comb (unweighted, first order)", dict(size=12, marker="x",
-                                                                                         line_width=2))):
-            frame = pd.DataFrame({"stage": stages, "value": np.asarray(table[comp + suffix], float)})
-            layers.append(hv.Scatter(frame, sdim, edim, label=f"{comp} {label}").opts(
-                color=color, tools=["hover"], hover_tooltips=[("stage", "@stage"), (f"{comp} {label}",
-                                                                                     "@value{+0.0000}")], **style))
-    return hv.Overlay(layers).opts(hv.opts.Overlay(
-        title=title, width=560, height=440, legend_position="bottom", legend_cols=2, hooks=[named(name)],
-        show_grid=True))
-
-
 def validity_constant(table, *, title, name):
     """fig:errors (a): the constant term Delta e_i(0) against galaxy size d.
 

@@ -24,7 +24,6 @@ changes update the page in ~0.25 s without either.  Problems (a fit that cannot 
 a bad setting) are shown in the page as an alert; the previous plots stay.
 """
 
-import contextlib
 import logging
 import time
 import weakref
@@ -138,14 +137,12 @@ class Dashboard(pn.viewable.Viewer):
                   **{n: getattr(self.state, n) for n in self.state.param if n != "name"}}
         changed = {k: v for k, v in values.items() if not _same(getattr(feed, k), v)}
         if changed:
-            # One freeze around every plot's update: Bokeh re-walks the whole document's
-            # model graph when the outermost freeze ends, once instead of once per plot.
-            # (That walk runs even when only data changed; deferring it to when an update asks
-            # for it, by replacing the manager's invalidate, left the page with "reference ...
-            # isn't known" errors in 2 of 8 runs of test_dashboard_layout under load.)
-            doc = pn.state.curdoc
-            with doc.models.freeze() if doc is not None else contextlib.nullcontext():
-                feed.param.update(**changed)
+            # No doc.models.freeze() here: inside a freeze a model taken out of the page by one
+            # update is still the document's, so a later update's change to it is sent, by
+            # reference, to a browser that has dropped it ("reference ... isn't known" in the
+            # console, 1 in 2 runs of the browser suite under load).  Unfrozen, Bokeh walks the
+            # model graph only when an update changes it; the figures update their data in place.
+            feed.param.update(**changed)
 
     def _on_display_change(self, *events):
         self._sync_feed()

@@ -11,9 +11,12 @@ import panel as pn
 import pytest
 from astropy.table import Table
 from bokeh.document import Document
-from bokeh.models import ColumnDataSource, Plot, SaveTool
+from bokeh.models import Column as BokehColumn
+from bokeh.models import ColumnDataSource, Div, Plot, SaveTool
+from bokeh.plotting import figure as bokeh_figure
 from numpy.testing import assert_allclose
 from panel.io.location import Location
+from panel.io.state import set_curdoc
 
 from dashboard import controls, data, plots, profiles, urlstate, views
 from dashboard.app import build_page
@@ -280,6 +283,35 @@ def test_hidden_tabs_do_not_follow(dash):
     dash.state.view = "profiles"
     assert dash.feeds["profiles"].radial_bins == 6, "it catches up when shown"
     dash.state.radial_bins = 8
+
+
+def test_a_control_change_reaches_the_tabs_unfrozen(dash):
+    """Inside ``doc.models.freeze()`` a model taken out of the page is still the document's, so a
+    later change to it is sent, by reference, to a browser that has dropped it: "reference ...
+    isn't known" in the console (1 in 2 runs of the browser suite under load).  Unfrozen,
+    Bokeh sends nothing for it.  So a control change reaches the tabs unfrozen."""
+    doc, plot = Document(), bokeh_figure()
+    column = BokehColumn(children=[plot])
+    doc.add_root(column)
+    sent = []
+    doc.on_change(lambda event: sent.append(event.attr))
+    with doc.models.freeze():
+        column.children = [Div()]
+        plot.title.text = "changed after it left the page"
+    assert sent == ["children", "text"]  # Bokeh's hazard: the dropped title's change goes out
+    sent.clear()
+    column.children = [plot]
+    column.children = [Div()]
+    plot.title.text = "changed again"
+    assert sent == ["children", "children"]
+
+    page, doc = Dashboard(dash.pipeline, location=Location(search="?distortion=none&view=profiles")), Document()
+    with set_curdoc(doc):
+        doc.add_root(page.__panel__().get_root(doc))
+        frozen = []
+        page.feeds["profiles"].param.watch(lambda event: frozen.append(doc.models._freeze_count), "radial_bins")
+        page.state.radial_bins = 6
+    assert frozen == [0]
 
 
 def test_stages_and_e_cut(dash):

@@ -10,8 +10,10 @@ from ksbcore.vocabulary import moment_chain
 from ksbcore.whatif import what_if as what_if_galaxy
 
 from .. import plots
+from ..bound import follow
+from ..figures import WhatIfImage, WhatIfStages
 from .base import Tab
-from .helpers import dmap, markdown, table
+from .helpers import markdown, table
 
 #: The what-if controls (state parameters), in the order shown.
 WHAT_IF = ("wi_d", "wi_e1", "wi_e2", "wi_g", "wi_pe1", "wi_pe2", "wi_gamma1", "wi_gamma2", "wi_camera")
@@ -89,14 +91,13 @@ def build(context):
                         widgets={n: pn.widgets.FloatSlider for n in WHAT_IF if n != "wi_camera"})
     bound = {arg: f.param[name] for arg, name in ARGUMENTS.items()}
 
-    def image(**values):
-        out = what_if(context, **values)
-        return plots.whatif_image(out["image"], name="whatif_image",
-                                  title=f"Rendered galaxy: d' = {out['dprime']:.2f} px, ω = {out['omega']:.2f} px")
+    image, stages = WhatIfImage(name="whatif_image"), WhatIfStages(name="whatif_stages")
 
-    def stages(**values):
-        return plots.whatif_stages(what_if(context, **values)["stages"], name="whatif_stages",
-                                   title="e per stage: measured, exact, eq:comb")
+    def draw(**values):
+        out = what_if(context, **values)
+        image.update(out["image"], f"Rendered galaxy: d' = {out['dprime']:.2f} px, ω = {out['omega']:.2f} px")
+        stages.update(out["stages"], "e per stage: measured, exact, eq:comb")
+    follow(draw, **bound)
     summary = pn.Column(pn.bind(lambda **v: breakdown_alert(what_if(context, **v)), **bound),
                         pn.bind(lambda **v: markdown(shear_summary(what_if(context, **v)),
                                                      css_classes=["whatif-shear"]), **bound),
@@ -111,7 +112,8 @@ def build(context):
                  "*eq:comb*: the paper's simplified unweighted model. The stages are the moment chain's "
                  "(with the exact method, the improved chain's)."),
         # wraps on a narrow window: the controls above the plots rather than the plots cut off
-        pn.FlexBox(controls, dmap(image, **bound), dmap(stages, **bound), sizing_mode="stretch_width"), summary,
+        pn.FlexBox(controls, pn.pane.Bokeh(image.figure), pn.pane.Bokeh(stages.figure), sizing_mode="stretch_width"),
+        summary,
         numbers)
 
 
