@@ -216,9 +216,11 @@ def wait_for_idle(page, timeout=120000):
     page.wait_for_function(IDLE_JS, timeout=timeout)
 
 
-def wait_for_url(page, text, timeout=60000):
+def wait_for_url(page, text, timeout=120000):
     """Wait until the page's query string holds ``text`` (the server syncs the
-    URL in its own message, which may come after the plots' data)."""
+    URL in its own message, which may come after the plots' data, and so after
+    an expensive recompute: the exact method's first run on the tiny data set is
+    11 s of CPU, over 60 s on two cores kept busy by other work)."""
     page.wait_for_function("(text) => window.location.search.includes(text)", arg=text, timeout=timeout)
 
 
