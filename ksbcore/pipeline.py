@@ -141,12 +141,21 @@ class Pipeline:
         return self._field_inputs(name)[0]
 
     def _field_inputs(self, name):
-        def read():
-            spec = self.dataset.field(name)
-            # positions off the chip are flagged OFF_IMAGE per object, not an error;
-            # float32 stays float32: a long-lived server holds every field's images
-            return spec.read_images(dtype=None), spec.read_catalogue()
-        return self._cached("inputs", name, read)
+        return self._cached("inputs", name, lambda: self._read_inputs(name))
+
+    def _read_inputs(self, name):
+        spec = self.dataset.field(name)
+        # positions off the chip are flagged OFF_IMAGE per object, not an error;
+        # float32 stays float32: a long-lived server holds every field's images
+        return spec.read_images(dtype=None), spec.read_catalogue()
+
+    def _keeps_every_field(self):
+        """Can the inputs cache hold the images of every field at once?  A data set of more
+        (a survey of 200 pointings) has its pointings read afresh for each measurement: they
+        are measured in order, so each would be dropped before it is asked for again, and on
+        its way the star fields' images would go too (117 MB of 16 pointings' images kept
+        for nothing on the 200-pointing survey)."""
+        return len(self.dataset.fields) <= CACHE_PER_KIND
 
     # -- stars
     def star_fields(self, params=Params()):
@@ -267,7 +276,9 @@ class Pipeline:
             if self.moment_map is not None:  # the same table, pointing by pointing on a cluster
                 return self.moment_map(self.dataset, psf_model, params)
             for spec in self.dataset.of_kind("galaxies"):
-                images, catalogue = self._field_inputs(spec.name)  # read once, kept for re-measuring
+                # read once and kept for re-measuring, where every field's images fit the cache
+                read = self._field_inputs if self._keeps_every_field() else self._read_inputs
+                images, catalogue = read(spec.name)
                 self.calls["measure_galaxies"] += 1
                 table = measure_pointing(images, catalogue, params, psf_model)
                 table["pointing"] = np.full(len(table), str(spec.meta.get("pointing", spec.name)))

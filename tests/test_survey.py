@@ -6,7 +6,7 @@ import pytest
 from ksbcore.cli import main
 from ksbcore.errors import DataError
 from ksbcore.io import load_dataset
-from ksbcore.pipeline import Params, Pipeline
+from ksbcore.pipeline import CACHE_PER_KIND, Params, Pipeline
 from ksbcore.simulate.survey import make_survey
 
 
@@ -40,6 +40,28 @@ def test_survey_runs_like_its_base(tiny_dataset, tmp_path):
     for label in ("001", "002"):
         rows = survey[np.asarray(survey["pointing"]) == label]
         assert np.array_equal(np.asarray(rows["e1_dai"]), np.asarray(base["e1_dai"]), equal_nan=True)
+
+
+def test_a_survey_of_more_fields_than_the_cache_keeps_no_pointing_images(tiny_dataset, tmp_path):
+    """Pointings measured in order, more fields than the inputs cache holds: each pointing's
+    images would be dropped before it is asked for again (and would push the star fields'
+    out), so they are read afresh for each measurement and none is kept; the star fields'
+    images stay.  A data set whose fields all fit keeps its pointings' images, as before."""
+    params = Params(distortion="none")
+    small = Pipeline(make_survey(tmp_path / "small", 2, base=tiny_dataset))
+    small.galaxies(params)
+    assert {"s001", "s002", "M4", "NGC6572"} <= set(small._caches["inputs"]._values)
+    n_other = len([f for f in load_dataset(tiny_dataset).fields if f.kind != "galaxies"])
+    large = Pipeline(make_survey(tmp_path / "large", CACHE_PER_KIND - n_other + 1, base=tiny_dataset))
+    assert len(large.dataset.fields) == CACHE_PER_KIND + 1
+    galaxies = large.galaxies(params)
+    kept = set(large._caches["inputs"]._values)
+    assert not kept & {f.name for f in large.dataset.of_kind("galaxies")}
+    assert {"M4", "NGC6572"} <= kept
+    assert large.calls["measure_galaxies"] == CACHE_PER_KIND - n_other + 1
+    first = galaxies[np.asarray(galaxies["pointing"]) == "001"]
+    assert np.array_equal(np.asarray(first["e1_dai"]), np.asarray(small.galaxies(params)["e1_dai"])[:len(first)],
+                          equal_nan=True)
 
 
 def test_survey_arguments(tiny_dataset, tmp_path, capsys):
