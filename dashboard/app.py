@@ -34,6 +34,7 @@ if sys.path[:1] != [_ROOT]:
     sys.path.insert(0, _ROOT)
 
 from dashboard import data, serverlog, urlstate  # noqa: E402
+from dashboard.bound import in_order  # noqa: E402
 from dashboard.state import DashboardState  # noqa: E402
 from dashboard.text import literal  # noqa: E402
 from dashboard.viewer import Dashboard  # noqa: E402
@@ -203,7 +204,8 @@ class DatasetPage:
 
         def finish():
             try:
-                self._show(key, carry=True)
+                with in_order():
+                    self._show(key, carry=True)
             finally:
                 self.main.loading = False
         pn.state.execute(finish, schedule=True)

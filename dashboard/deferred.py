@@ -33,6 +33,8 @@ from panel.io.state import set_curdoc
 
 from ksbcore.errors import KsbcoreError
 
+from .bound import in_order
+
 log = logging.getLogger(__name__)
 
 #: Finished jobs kept (their values), across sessions.
@@ -157,7 +159,8 @@ class Deferred(param.Parameterized):
 
         def apply(value, message):
             if generation == self._generation:  # else: the settings changed meanwhile
-                self._set(value, message, "done")
+                with in_order():
+                    self._set(value, message, "done")
         doc = pn.state.curdoc
         if future.done() or doc is None or doc.session_context is None:  # no server: wait here
             apply(*future.result())

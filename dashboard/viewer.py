@@ -34,6 +34,7 @@ import param
 from ksbcore.errors import KsbcoreError
 
 from . import controls, data, export, presentation, tabs, views, warmup
+from .bound import in_order
 from .feed import Feed, same as _same
 from .state import EXPENSIVE, PIPELINE_PARAMETERS, VIEWS, DashboardState
 from .tabs.helpers import WRAP_TAB_BAR
@@ -142,7 +143,8 @@ class Dashboard(pn.viewable.Viewer):
             # reference, to a browser that has dropped it ("reference ... isn't known" in the
             # console, 1 in 2 runs of the browser suite under load).  Unfrozen, Bokeh walks the
             # model graph only when an update changes it; the figures update their data in place.
-            feed.param.update(**changed)
+            with in_order():
+                feed.param.update(**changed)
 
     def _on_display_change(self, *events):
         self._sync_feed()
@@ -193,7 +195,8 @@ class Dashboard(pn.viewable.Viewer):
 
         def finish():
             try:
-                self._recompute(names)
+                with in_order():
+                    self._recompute(names)
             finally:
                 self.busy = False
                 self._layout.loading = False
@@ -239,11 +242,12 @@ class Dashboard(pn.viewable.Viewer):
         large = self.state.presentation
         doc = pn.state.curdoc
         presentation.set_document(doc, large)
-        self._layout.css_classes = [presentation.CSS_CLASS] if large else []
-        for view in views or VIEWS:
-            holder = self._holders.get(view)
-            if holder is not None and holder.objects:
-                presentation.style_models([model for model, _ in list(holder._models.values())], large)
+        with in_order():
+            self._layout.css_classes = [presentation.CSS_CLASS] if large else []
+            for view in views or VIEWS:
+                holder = self._holders.get(view)
+                if holder is not None and holder.objects:
+                    presentation.style_models([model for model, _ in list(holder._models.values())], large)
 
     def _ensure_built(self, view, defer=True):
         """Build a tab's content the first time it is shown (a session pays only
@@ -257,11 +261,12 @@ class Dashboard(pn.viewable.Viewer):
             try:
                 context = self.context(view)
                 content = self.exported(view, tabs.get(view).build(context))
-                holder.objects = [content]
-                if self.state.presentation:
-                    self._show_presentation([view])
-                # once drawn, the figures' names are known: now in a page already shown, else when it loads
-                self._refresh_exports(view)
+                with in_order():
+                    holder.objects = [content]
+                    if self.state.presentation:
+                        self._show_presentation([view])
+                    # once drawn, the figures' names are known: now in a page already shown, else when it loads
+                    self._refresh_exports(view)
                 if doc is not None and doc.session_context is not None and not self._layout.objects:
                     pn.state.onload(lambda: self._refresh_exports(view))
             finally:
@@ -287,15 +292,18 @@ class Dashboard(pn.viewable.Viewer):
         if holder in self._filled:
             return
         self._filled.add(holder)
-        holder.objects = [self.exported(view, pn.Column(make(), margin=0))]
-        self._refresh_exports(view)  # its figures exist now if the column is on show
+        content = self.exported(view, pn.Column(make(), margin=0))
+        with in_order():
+            holder.objects = [content]
+            self._refresh_exports(view)  # its figures exist now if the column is on show
 
     def _refresh_exports(self, view=None):
         """Bring the export file names up to date with the result (of one tab, or all)."""
-        for name, bars in self.export_bars.items():
-            if view is None or name == view:
-                for bar in bars:
-                    bar.refresh()
+        with in_order():
+            for name, bars in self.export_bars.items():
+                if view is None or name == view:
+                    for bar in bars:
+                        bar.refresh()
 
     def _build(self):
         self._holders = {v: pn.Column(sizing_mode="stretch_width", min_height=400, name=f"tab_{v}") for v in VIEWS}
