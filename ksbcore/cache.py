@@ -12,6 +12,7 @@ about 40 MB a table, where the sample data's take 1.
 """
 
 import collections
+import dataclasses
 import threading
 
 import numpy as np
@@ -99,10 +100,12 @@ class LRUCache:
 
 def nbytes(value):
     """Bytes of array data in ``value``: a numpy array's, an astropy Table's
-    columns', or those of a dict's, list's or tuple's items; 0 for anything
-    else."""
+    columns', those of a dict's, list's or tuple's items, or of a dataclass's
+    fields (e.g. a :class:`ksbcore.io.ChipImage`'s pixels); 0 for anything else."""
     if isinstance(value, np.ndarray):
         return value.nbytes
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        return sum(nbytes(getattr(value, f.name)) for f in dataclasses.fields(value))
     columns = getattr(value, "columns", None)
     if columns is not None and hasattr(columns, "values"):  # an astropy Table
         return sum(np.asarray(c).nbytes for c in columns.values())

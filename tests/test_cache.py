@@ -5,9 +5,11 @@ import threading
 
 import numpy as np
 import pytest
+from astropy.io import fits
 from astropy.table import Table
 
 from ksbcore.cache import LRUCache, nbytes
+from ksbcore.io import ChipImage
 
 
 def test_least_recently_used_goes_first():
@@ -96,3 +98,11 @@ def test_nbytes_counts_arrays_tables_and_containers():
     assert nbytes(table) == 80 + 40
     assert nbytes({"t": table, "x": [np.zeros(2), (np.zeros(3),)]}) == 120 + 16 + 24
     assert nbytes("text") == nbytes(None) == 0
+
+
+def test_nbytes_counts_a_chip_images_pixels():
+    """The inputs cache holds (images, catalogue) pairs: a ChipImage's pixels count (they were
+    0 bytes, so the byte budget never saw the images)."""
+    image = ChipImage(3, np.zeros((20, 30), np.float32), fits.Header(), "x.fits")
+    assert nbytes(image) == 20 * 30 * 4
+    assert nbytes(({3: image}, Table({"x": np.zeros(5)}))) == 2400 + 40
