@@ -137,6 +137,78 @@ What it does not include, and what limits the small galaxies
     quadrupole not positive definite) is kept in the realisations where the
     noise moved it away from it: the mean of its kept ``e`` is not the
     unconditional mean that either correction estimates.
+
+A selection-aware version at the sample level (measured; not used)
+    The copies' own flags make the selection re-noisable too.  With ``K_i``
+    a galaxy's kept indicator (1 if unflagged, else 0), the sample's sums
+    ``sum_i K_i``, ``sum_i K_i e_i``, ``sum_i K_i G_i`` are linear in the
+    per-galaxy terms ``K F``, and ``E[K F (d_k)] = E[K F](1 + k)`` exactly,
+    flags and all: so the per-galaxy extrapolation of ``K``, ``K e`` and
+    ``K G_i`` (the copies' terms zero where a copy is flagged, a galaxy
+    flagged in the data entering through its copies) gives the sums at zero
+    noise, selection included, and ``gamma = sum (K e)^ / sum (K G)^``
+    (eq:gamma_epsilon, the common ``N`` cancelled).  Where no copy of any
+    galaxy is flagged it is the per-galaxy ``renoise`` exactly (PSF A's large
+    exp galaxies, 8 pairs: +0.14%, +0.05% +- 0.24% both); where only copies
+    are flagged (PSF A's large deV galaxies) it is +22%, -4% +- 13%, 5%
+    against renoise's +0.6%, +0.6% +- 0.4%.  Measured with
+    ``python validation/noise_bias.py --psf A --bin small --pairs 32
+    --noise-bias --renoise --population --common-noise``
+    (``results/noise_bias_A_small_corrected_renoise_population.ecsv``; the
+    same realisations and copies as ``renoise``; ``m(S/N 20) -
+    m(noiseless)``, m1, m2):
+
+    ===============================  ======================  =======================
+    variant (steps ``k``)            exp (d' 1.27)           deV (d' 1.17)
+    ===============================  ======================  =======================
+    none                             -3.1, -2.8 +- 0.4       -3.4, -3.1 +- 0.5
+    renoise (per galaxy)             -1.8, -1.6 +- 0.4       -1.7, -1.2 +- 0.5
+    renoise, never flagged galaxies  -0.3, +0.1 +- 0.2       -0.1, -1.0 +- 1.4, 0.8
+    population, 0.25, 0.5            -12, -19 +- 11, 8       -33, -1 +- 17, 19
+    population, linear 0.25          -0.8, -0.6 +- 2.5, 1.8  +0.9, +5.2 +- 3.2, 3.7
+    population, 0.125, 0.25          -29, -42 +- 28, 25      +136, +130 +- 177, 98
+    population, 0.25, 0.5, 0.75      +39, -179 +- 85, 113    +311, -163 +- 279, 437
+    population, 0.5, 1               -2.5, +5.6 +- 4.2, 3.5  +7.3, -0.3 +- 7.3, 7.5
+    population, linear 0.5           +0.7, +2.6 +- 1.5, 1.0  +6.3, +6.0 +- 2.0, 2.2
+    population, 1, 2                 +2.2, +1.4 +- 2.5, 1.6  +5.5, +11.6 +- 3.0, 3.5
+    population, linear 1             +1.8, +1.7 +- 1.1, 0.8  +5.6, +7.9 +- 1.3, 1.3
+    ===============================  ======================  =======================
+
+    (in %; the other steps with ``--steps``, 32 pairs, results
+    ``..._population_steps*.ecsv``).  Unbiased in expectation, it costs 24
+    to 38 times the per-galaxy renoise's error on the same realisations
+    with the default steps, and no choice of steps reaches both: small
+    steps amplify the noise (the weights grow as ``1/k^2``), large ones
+    leave the small galaxies' curve ``mu(s)``, not a polynomial out to
+    ``s = 3``, over-corrected by 2-8%.  Why: over 32 pairs 149 of the 384
+    small exp galaxies (195 of 256 deV) are flagged in some realisation or
+    copy, 0.4%-0.6% of the data's galaxies and 2.2%-3.4% of the kept ones'
+    copies in each realisation: such a galaxy enters or leaves the
+    selection between the data and its copies, and the extrapolation
+    multiplies that jump by the weights (15 for the data, -12 and 5 for
+    each copy): it counts ``K^ ~ +-8 .. 13`` times its ``e`` (intrinsic
+    ``|e| ~ 0.3``) instead of 0 or 1, so the shape noise no longer cancels.
+    In real data (no rings) it is the same inflation of the shape noise's
+    variance, by ``1 + f <(K^ - 1)^2>`` ~ 3-7 (``f`` the fraction of galaxies
+    touched).  Half or more of it is the data's own entry or exit (weight
+    15): four independent
+    draws of the copies' noise per realisation (``--copy-draws 4``, 8 pairs)
+    shrink the error only 1.3-2 times, so more copies (or cheaper ones, in
+    the moments' space) do not rescue it.  A smooth weight in ``|e|``
+    instead of the flags (1 below 0.6, 0 above 0.95: ``W F`` continuous
+    across the flag, which is reached only through ``|e| = 1``) changes by
+    ``O(1)`` between copies at S/N 20 and is amplified alike (+6%, +23%
+    +- 5%, 8%), and weighted so, the uncorrected estimator is worse (-5.5%
+    exp, -7% to -8% deV).  Rebuilding the per-galaxy renoise with the
+    highest order the kept copies allow (instead of the second-order series
+    where a copy is flagged) leaves -2.0%, -1.8% and -2.1%, -1.9%: the
+    fallback is not what limits it.  So the selection of the marginal
+    galaxies, a discontinuous function of the pixels, cannot be
+    extrapolated from ``s >= 1`` to ``s = 0`` at a useful noise; what could
+    treat it is a response measured at fixed noise (the selection's response
+    to an applied shear, as in metacalibration: the exact method's kernels
+    can be built for a sheared weight, so each galaxy can be measured as if
+    sheared by ``+-Delta gamma`` on the same pixels), not built here.
 """
 
 import numpy as np

@@ -1,7 +1,8 @@
 """Where the noise bias of the exact method at S/N 20 comes from (issue 11 section 5).
 
     python validation/noise_bias.py [--psf A] [--bin small|large] [--pairs 8] [--snr 20] [--noise-bias]
-                                    [--renoise] [--common-noise]
+                                    [--renoise] [--common-noise] [--population [--steps 0.25,0.5]
+                                    [--copy-draws 1]]
 
 The grid (``grid_summary.py``) measures ``m(S/N 20) - m(noiseless)``; this
 splits it for the galaxies of one size bin and one PSF orientation,
@@ -41,6 +42,33 @@ rings, shears and noise pairs (``+n, -n``) as ``shear_recovery.py --noise``:
     ``Params.noise_bias = "renoise"``) instead of the second-order series,
     on the same realisations (its copies' noise seeded ``(noise seed,
     pair)``, common to the four shears with ``--common-noise``).
+``population``, ``population: e``, ``population: G`` (with ``--population``)
+    the sample-level re-noising: copies ``d +- sqrt(k) n'`` of every
+    realisation (``k`` from ``--steps``, default the renoise steps 0.25, 0.5;
+    ``n'`` the renoise copies' draw, plus ``--copy-draws - 1`` independent
+    ones) measured and flagged as the data; per galaxy the kept indicator
+    ``K`` and ``K e``, ``K G_i`` are extrapolated to ``s = 0``
+    (:func:`sample_contributions`, the weights of
+    ``ksbcore.renoise.extrapolation_weights``, the copies averaged at each
+    level) and ``gamma = sum (K e)^ / sum (K G)^`` (:func:`sample_estimate`).
+    The expectation of every copy's term is the sample's at noise ``s``,
+    flags and all, so the selection's noise dependence is extrapolated with
+    the estimator's; ``: e`` and ``: G`` are its two halves (as for
+    ``renoise``).  ``population: linear``: the first step alone (the line
+    through ``s = 1`` and ``1 + k``); ``population: gamma(s)``: each level's
+    whole-sample ``gamma(s)`` extrapolated instead of the sums.
+``smooth lo-hi``, ``smooth lo-hi: none`` (with ``--population``)
+    ``population`` with a smooth weight in ``|e|`` instead of the flags (1
+    below ``lo``, 0 above ``hi``, a quintic between; the flag
+    NOT_POSITIVE_DEFINITE is ``|e| >= 1`` or ``T <= 0``, reached only through
+    ``|e| = 1``, where the weight is 0 already): ``W F`` is a smooth function
+    of the pixels across the flag.  ``: none``: the weighted estimator
+    uncorrected.
+``renoise: degrade``, ``renoise: uncorrected`` and their ``, common`` (with ``--population``)
+    the per-galaxy renoise rebuilt from the copies, where a copy is flagged
+    with the highest order its kept copies allow (a level whose antithetic
+    pair is kept: the line through ``s = 1`` and ``1 + k``), else the
+    second-order series (needs ``--noise-bias``) or no correction.
 ``G: lambda`` and ``G: e, mu``
     ``<e_noiseless> / G`` with only ``lambda`` (the isotropic fourth-order
     term), or only ``e`` and ``mu``, of G taken from the noisy galaxies: which
@@ -52,7 +80,8 @@ are the scatter over the noise pairs divided by sqrt(pairs) (for ``moments``
 and ``predicted``, built from every realisation's mean, that scatter is not
 their noise: take the ``numerator``'s error for them).  The "G:" variants
 keep the noiseless ``e``, so their errors are small: only G is noisy there.
-Results: ``results/noise_bias_<PSF>_<bin>[_corrected][_renoise].ecsv``.
+Results: ``results/noise_bias_<PSF>_<bin>[_corrected][_renoise][_population][_steps..][_draws..].ecsv``.
+What the population variants measure, and why none is used: :mod:`ksbcore.renoise`'s docstring.
 """
 
 import argparse
@@ -62,6 +91,8 @@ import numpy as np
 from recovery_setup import N_ORIENT, PSFS, SHEARS, SIZES, Setup
 from shear_recovery import run_setup
 from study_results import write
+
+from ksbcore.renoise import RENOISE_STEPS, extrapolation_weights
 
 #: the hlr whose rings fall in each size bin (the grid's log: 1 < d' < 1.5 small, d' > 1.5 large)
 BINS = {"small": {"exp": (1.0, 1.4, 2.0), "deV": (0.9, 1.4)}, "large": {"exp": (3.0,), "deV": (2.0, 3.0, 4.5)}}
@@ -81,9 +112,75 @@ def _columns(table):
     return {c: np.asarray(table[c], float) for c in ("e1", "e2", "lam", "mu1", "mu2", "j11", "j22", "j12")}
 
 
-def decompose(clean, noisy, shear_index, n_real, renoised=None):
+def sample_contributions(terms, keep, copy_terms, copy_keep, steps=RENOISE_STEPS):
+    """Each galaxy's part of the sample-level ("population") extrapolation (module docstring).
+
+    Parameters
+    ----------
+    terms : (G, 3) array
+        ``F(d)``: ``e1, e2, G_i`` of the data (``ksbcore.renoise.estimator_terms``; any value where not kept).
+    keep : (G,) array of bool or float
+        The data's selection (unflagged, in the sample), or a weight in [0, 1] (the "smooth" variants).
+    copy_terms : (L, 2 D, G, 3) array
+        The same terms of the copies ``d +- sqrt(k_l) n'`` (``L = len(steps)``, ``D`` draws of ``n'``).
+    copy_keep : (L, 2 D, G) array of bool or float
+        Each copy's own selection (or weight), made as the data's.
+    steps : sequence of float
+        The copies' added variances ``k_l`` (units of ``sigma^2``).
+
+    Returns
+    -------
+    (G, 4) array
+        ``(K^, (K e1)^, (K e2)^, (K G)^)``: the extrapolations to zero noise (weights
+        ``ksbcore.renoise.extrapolation_weights`` at ``s = 1, 1 + k_l``) of the kept indicator ``K`` and
+        of ``K F``, the copies averaged at each level.  Their sums over a sample are the sample's
+        ``N, N <e>, N G`` at zero noise, selection included.
+    """
+    keep = np.asarray(keep, float)
+    copy_keep = np.asarray(copy_keep, float)
+    weights = extrapolation_weights([1.0, *(1.0 + np.asarray(steps, float))])
+
+    def kept(k, f):  # (..., 4): K and K F, zero where not kept (a flagged copy's values unused)
+        return np.concatenate([k[..., None], np.where(k[..., None] > 0, k[..., None] * f, 0.0)], -1)
+
+    out = weights[0] * kept(keep, np.asarray(terms, float))
+    copies = kept(copy_keep, np.asarray(copy_terms, float)).mean(1)  # (L, G, 4): +- averaged
+    return out + np.tensordot(weights[1:], copies, axes=(0, 0))
+
+
+def sample_estimate(contributions):
+    """``gamma, <e>, G`` of a sample from :func:`sample_contributions` (rows: galaxies):
+    ``gamma_k = sum (K e_k)^ / sum (K G)^`` (eq:gamma_epsilon, the means' common ``sum K^``
+    cancelled), ``<e_k> = sum (K e_k)^ / sum K^``, ``G = sum (K G)^ / sum K^`` (eq:epsilon_gamma)."""
+    K, Ke1, Ke2, KG = np.asarray(contributions, float).sum(0)
+    return np.array([Ke1, Ke2]) / KG, np.array([Ke1, Ke2]) / K, KG / K
+
+
+#: (|e| where the smooth weight starts to fall, |e| where it is 0) of the "smooth" variants
+SMOOTH = ((0.6, 0.95), (0.5, 0.8))
+
+
+def smooth_weight(e, lo, hi):
+    """1 below ``lo``, 0 above ``hi``, a quintic smoothstep between (continuous to the 2nd derivative)."""
+    u = np.clip((np.asarray(e, float) - lo) / (hi - lo), 0.0, 1.0)
+    with np.errstate(invalid="ignore"):
+        return np.where(np.isfinite(u), 1.0 - u**3 * (10 - 15 * u + 6 * u**2), 0.0)
+
+
+def _copy_arrays(copies, n_real, n, ok_clean, n_steps):
+    """Terms ``e1, e2, G_i`` (n_real, L, 2 D, n, 3) and selection (n_real, L, 2 D, n) of the copies
+    (``L = n_steps`` levels, ``D`` draws of the copies' noise, each antithetic)."""
+    shape = (n_real, n_steps, len(copies) // (n_real * n * n_steps), n)
+    c = {k: v.reshape(shape) for k, v in _columns(copies).items()}
+    keep = ((np.asarray(copies["flags"]).reshape(shape) == 0) & np.isfinite(c["e1"]) & np.isfinite(c["e2"])
+            & ok_clean)
+    return np.stack([c["e1"], c["e2"], _susceptibility(c)], -1), keep
+
+
+def decompose(clean, noisy, shear_index, n_real, renoised=None, copies=None, steps=RENOISE_STEPS):
     """m of every variant (module docstring) per noise pair: dict name -> (pairs, 2); ``renoised``
-    (the same realisations measured with ``noise_bias="renoise"``) adds the "renoise" variants."""
+    (the same realisations measured with ``noise_bias="renoise"``) adds the "renoise" variants,
+    ``copies`` (their copies with added variances ``steps``, ``built+copies``) the "population" ones."""
     n = len(shear_index)
     c = _columns(clean)
     z = {k: v.reshape(n_real, n) for k, v in _columns(noisy).items()}
@@ -121,6 +218,51 @@ def decompose(clean, noisy, shear_index, n_real, renoised=None):
         rbias = {k: np.asarray(renoised[f"{k}_noise_bias"], float).reshape(n_real, n) for k in ("e1", "e2", "G")}
         ok &= np.isfinite(rbias["e1"]) & np.isfinite(rbias["e2"]) & np.isfinite(rbias["G"])
         names += ["renoise", "renoise: e", "renoise: G", "renoise: common"]
+    if copies is not None:
+        ok_data = ((np.asarray(noisy["flags"]).reshape(n_real, n) == 0) & np.isfinite(z["e1"]) & np.isfinite(z["e2"])
+                   & ok_clean[None])
+        data_terms = np.stack([z["e1"], z["e2"], g_noisy], -1)
+        copy_terms, copy_keep = _copy_arrays(copies, n_real, n, ok_clean, len(steps))
+        # per realisation (n_real, n, 4): the extrapolated K, K e1, K e2, K G; with the first step alone (linear)
+        contrib = np.stack([sample_contributions(data_terms[r], ok_data[r], copy_terms[r], copy_keep[r], steps)
+                            for r in range(n_real)])
+        contrib_lin = np.stack([sample_contributions(data_terms[r], ok_data[r], copy_terms[r, :1], copy_keep[r, :1],
+                                                     steps[:1]) for r in range(n_real)])
+        level_w = extrapolation_weights([1.0, *(1.0 + np.asarray(steps, float))])
+        names += ["population", "population: e", "population: G", "population: linear", "population: gamma(s)"]
+        # a smooth weight in |e| that reaches 0 before the quadrupole stops being positive definite (|e| = 1):
+        # W F is then a smooth function of the pixels across the flag, and its per-galaxy extrapolation has
+        # no discrete entries or exits
+        smooth = {}
+        for lo, hi in SMOOTH:
+            w_data = np.where(ok_data, smooth_weight(np.hypot(z["e1"], z["e2"]), lo, hi), 0.0)
+            w_copy = np.where(copy_keep, smooth_weight(np.hypot(copy_terms[..., 0], copy_terms[..., 1]), lo, hi), 0.0)
+            smooth[f"smooth {lo:g}-{hi:g}"] = np.stack([sample_contributions(data_terms[r], w_data[r], copy_terms[r],
+                                                                             w_copy[r], steps) for r in range(n_real)])
+            smooth[f"smooth {lo:g}-{hi:g}: none"] = np.stack([sample_contributions(data_terms[r], w_data[r],
+                                                                                   copy_terms[r, :0], w_copy[r, :0], ())
+                                                              for r in range(n_real)])
+        names += list(smooth)
+        # per galaxy, the highest order its kept copies allow (all: 15, -24, 10; one level's antithetic pair:
+        # the line through s = 1 and 1 + k), else the second-order series ("degrade") or nothing ("uncorrected")
+        pair_kept = copy_keep.all(2)  # (n_real, L, n)
+        level_mean = np.where(copy_keep[..., None], copy_terms, 0.0).mean(2)  # (n_real, L, n, 3)
+        extrapolated = np.where(pair_kept.all(1)[..., None], level_w[0] * data_terms
+                                + np.tensordot(level_w[1:], level_mean, axes=(0, 1)), np.nan)
+        for l, k in enumerate(steps):
+            line = np.isnan(extrapolated[..., 0]) & pair_kept[:, l]
+            extrapolated[line] = ((1 + 1 / k) * data_terms - level_mean[:, l] / k)[line]
+        fallback = {"renoise: degrade": np.stack([bias[k] for k in ("e1", "e2", "G")], -1) if corrected
+                    else np.full(data_terms.shape, np.nan), "renoise: uncorrected": np.zeros(data_terms.shape)}
+        degraded = {name: np.where(np.isnan(extrapolated), b, data_terms - extrapolated)
+                    for name, b in fallback.items()}
+        names += [*degraded, *(f"{name}, common" for name in degraded)]
+        # the galaxies kept in every realisation and every copy: where the selection plays no part
+        never = ok.all(0) & copy_keep.all(axis=(0, 1, 2))
+        print(f"  kept in every realisation and copy: {int(never.sum())} of {n} galaxies; kept in the data, flagged "
+              f"in a copy: {(ok & ~copy_keep.all(axis=(1, 2))).mean():.2%}, flagged in the data: {(~ok).mean():.2%} "
+              "of the realisations' galaxies")
+        names += ["none: never flagged"] + (["renoise: never flagged"] if renoised is not None else [])
     out = {k: [] for k in names}
     for p in range(pairs):
         rows = [2 * p, 2 * p + 1]
@@ -151,6 +293,28 @@ def decompose(clean, noisy, shear_index, n_real, renoised=None):
                 gam["renoise: e"][s] = (e_n - r_e)[own].mean(0) / np.stack([g_c] * 2)[own].mean() - ref_common
                 gam["renoise: G"][s] = np.stack([e_c] * 2)[own].mean(0) / (g_n - r_g)[own].mean() - ref_common
                 gam["renoise: common"][s] = (e_n - r_e)[own].mean(0) / (g_n - r_g)[own].mean() - ref_common
+            if copies is not None:
+                e_ref, g_ref = e_c[own_clean].mean(0), g_c[own_clean].mean()
+                for name, part in (("population", contrib), ("population: linear", contrib_lin), *smooth.items()):
+                    gam[name][s] = sample_estimate(part[rows][:, on].reshape(-1, 4))[0] - ref
+                for name, b in degraded.items():
+                    b_e, b_g = b[rows][:, on][..., :2], b[rows][:, on][..., 2]
+                    gam[name][s] = (e_n - b_e)[own].mean(0) / (g_n - b_g)[own].mean() - ref
+                    gam[f"{name}, common"][s] = (e_n - b_e)[own].mean(0) / (g_n - b_g)[own].mean() - ref_common
+                sub = np.stack([never[on]] * 2)
+                ref_never = e_c[never[on]].mean(0) / g_c[never[on]].mean()
+                gam["none: never flagged"][s] = e_n[sub].mean(0) / g_n[sub].mean() - ref_never
+                if renoised is not None:
+                    gam["renoise: never flagged"][s] = (e_n - r_e)[sub].mean(0) / (g_n - r_g)[sub].mean() - ref_never
+                _, e_pop, g_pop = sample_estimate(contrib[rows][:, on].reshape(-1, 4))
+                gam["population: e"][s] = e_pop / g_ref - ref
+                gam["population: G"][s] = e_ref / g_pop - ref
+                # gamma(s) of each level's whole sample (the +- copies' sums pooled), extrapolated
+                levels = [(data_terms[rows][:, on], ok_data[rows][:, on])] + [
+                    (copy_terms[rows][:, l][:, :, on], copy_keep[rows][:, l][:, :, on]) for l in range(len(steps))]
+                g_s = [np.array([np.where(k, t[..., i], 0).sum() for i in range(2)])
+                       / np.where(k, t[..., 2], 0).sum() for t, k in levels]
+                gam["population: gamma(s)"][s] = np.tensordot(level_w, np.array(g_s), axes=(0, 0)) - ref
             gam["common"][s] = e_n[own].mean(0) / g_n[own].mean() - ref_common
             gam["numerator"][s] = e_n[own].mean(0) / np.stack([g_c] * 2)[own].mean() - ref_common
             gam["moments"][s] = np.stack([e_mom[on]] * 2)[own].mean(0) / np.stack([g_c] * 2)[own].mean() - ref_common
@@ -174,10 +338,18 @@ def main():
     ap.add_argument("--noise-bias", action="store_true", help="also the second-order correction ('corrected')")
     ap.add_argument("--renoise", action="store_true",
                     help="also the re-noising extrapolation (ksbcore.renoise): the 'renoise' variants")
+    ap.add_argument("--population", action="store_true",
+                    help="also the sample-level extrapolation (ksbcore.renoise.sample_contributions): the "
+                         "'population' variants, from copies of the realisations with the renoise copies' noise")
+    ap.add_argument("--steps", default=",".join(f"{k:g}" for k in RENOISE_STEPS),
+                    help="with --population: the copies' added variances (default the renoise steps)")
+    ap.add_argument("--copy-draws", type=int, default=1,
+                    help="with --population: independent draws of the copies' noise per realisation (default 1)")
     ap.add_argument("--common-noise", action="store_true",
                     help="one noise stamp per galaxy for the four shears (shear_recovery.py --common-noise)")
     args = ap.parse_args()
     t0 = time.time()
+    steps = tuple(float(k) for k in args.steps.split(","))
     rng = np.random.default_rng(args.seed)
     # the grid's ring offsets (same seed, same draw order as shear_recovery.py over all SIZES)
     offsets = {(kind, hlr, k): rng.uniform(-0.25, 0.25, 2)
@@ -191,10 +363,12 @@ def main():
     for kind, hlrs in BINS[args.bin].items():
         data = run_setup(setup, {kind: hlrs}, offsets, ["built"], noise=(args.snr, args.pairs, args.seed + 3),
                          noise_options={"noise_bias": args.noise_bias, "common_noise": args.common_noise,
-                                        "renoise": args.renoise})
+                                        "renoise": args.renoise, "copies": steps if args.population else None,
+                                        "copy_draws": args.copy_draws})
         noisy = data["noisy"]["built"]
         n_real = len(noisy) // len(data["shear"])
-        parts = decompose(data["built"], noisy, data["shear"], n_real, data["noisy"].get("built+rn"))
+        parts = decompose(data["built"], noisy, data["shear"], n_real, data["noisy"].get("built+rn"),
+                          data["noisy"].get("built+copies"), steps)
         dprime = float(np.mean(data["dprime"]))
         for name, per_pair in parts.items():
             mean, err = per_pair.mean(0), per_pair.std(0, ddof=1) / np.sqrt(len(per_pair))
@@ -208,8 +382,11 @@ def main():
         rows[-1]["n_flagged"] = n_flag
     print(f"total time {time.time() - t0:.0f} s")
     write(f"noise_bias_{args.psf}_{args.bin}" + ("_corrected" if args.noise_bias else "")
-          + ("_renoise" if args.renoise else ""), rows, description="noise bias of built at S/N 20, small galaxies, split "
-          "into flags, susceptibility, moments (centroid) and the ratio's second-order bias")
+          + ("_renoise" if args.renoise else "") + ("_population" if args.population else "")
+          + ("" if steps == tuple(RENOISE_STEPS) else "_steps" + "_".join(f"{k:g}" for k in steps))
+          + (f"_draws{args.copy_draws}" if args.copy_draws > 1 else ""), rows,
+          description="noise bias of built at S/N 20, split into flags, susceptibility, moments (centroid) and the "
+          "ratio's second-order bias; corrections per galaxy and (population) at the sample level")
 
 
 if __name__ == "__main__":

@@ -164,7 +164,7 @@ def run_setup(setup, sizes, rng_offsets, methods, noise=None, noise_options=None
 
 
 def _noise_runs(setup, image, raw, omegas, phi, clean, methods, snr, pairs, seed, noise_bias=False,
-                common_noise=False, renoise=False):
+                common_noise=False, renoise=False, copies=None, copy_draws=1):
     """The galaxies with pixel noise at weighted S/N ``snr`` (``flux / flux_err`` of measure_moments
     at their omega), ``pairs`` times ``+n`` and ``-n`` (a pair's mean cancels the terms linear in
     the noise, keeps the noise bias): per method the corrected tables of every realisation
@@ -176,7 +176,13 @@ def _noise_runs(setup, image, raw, omegas, phi, clean, methods, snr, pairs, seed
     ``renoise``: ``built`` also with the re-noising extrapolation (``noise_bias="renoise"``,
     :mod:`ksbcore.renoise`) on the same realisations, as method ``built+rn``; its copies' noise
     is drawn from ``(seed, pair)`` (common to the four shears with ``common_noise``, and to
-    ``+n`` and ``-n``)."""
+    ``+n`` and ``-n``).
+    ``copies``: the added variances ``k`` (units of the pixel variance) of copies of ``built``'s
+    realisations, ``d +- sqrt(k) n'`` with the ``renoise`` copies' ``n'`` (the same draw), each
+    measured and flagged as the data (stage d): method ``built+copies``, realisation-major, then
+    copy (``k`` in order, then ``copy_draws`` independent draws of ``n'``, the first the renoise
+    copies', others from ``(seed, pair, draw)``, ``+`` before ``-``; a ``copy`` column), for the
+    sample-level extrapolation of ``noise_bias.py --population``."""
     from astropy.table import vstack
     from ksbcore import measure_deconvolved
     from ksbcore.correct import correct
@@ -198,6 +204,8 @@ def _noise_runs(setup, image, raw, omegas, phi, clean, methods, snr, pairs, seed
     tables = {m: [] for m in methods}
     if renoise and "built" in methods:
         tables["built+rn"] = []
+    if copies and "built" in methods:
+        tables["built+copies"] = []
     pulls = []
     psf_star = {m: stack_tables([setup.psf_at(OMEGA_STAR, m)] * n) for m in methods if m in ("paper", "improved")}
     def draw(generator):
@@ -212,7 +220,9 @@ def _noise_runs(setup, image, raw, omegas, phi, clean, methods, snr, pairs, seed
     for pair in range(pairs):
         noise = draw(rng) * smap
         # the copies' own noise: a separate stream, so the data's realisations are those without --renoise
-        unit_copy = draw(np.random.default_rng((seed, pair))) if "built+rn" in tables else None
+        unit_copy = draw(np.random.default_rng((seed, pair))) if {"built+rn", "built+copies"} & set(tables) \
+            else None
+        more_draws = [draw(np.random.default_rng((seed, pair, d))) for d in range(1, copy_draws if copies else 1)]
         for sign in (1.0, -1.0):
             noisy = image + sign * noise
             meas = measure_moments(noisy, x_in, y_in, omegas, variance=variance)
@@ -226,7 +236,14 @@ def _noise_runs(setup, image, raw, omegas, phi, clean, methods, snr, pairs, seed
                     table = correct(deconv, stages="d", phi=phi)
                     for c in NOISE_BIAS_COLUMNS if noise_bias else ():
                         table[c] = deconv[c]
-                    if unit_copy is not None:
+                    for c, (k, u, pm) in enumerate((k, u, pm) for k in copies or () for u in [unit_copy, *more_draws]
+                                                   for pm in (1.0, -1.0)):
+                        copy = measure_deconvolved(noisy + pm * np.sqrt(k) * u * smap, meas["x"], meas["y"],
+                                                   omegas, setup.built_psf())
+                        copy = correct(copy, stages="d", phi=phi)
+                        copy["pair"], copy["copy"] = np.full(n, pair), np.full(n, c)
+                        tables["built+copies"].append(copy)
+                    if "built+rn" in tables:
                         renoised = measure_deconvolved(noisy, meas["x"], meas["y"], omegas, setup.built_psf(),
                                                        variance=variance, noise_bias="renoise", unit_noise=unit_copy)
                         extra = correct(renoised, stages="d", phi=phi)
