@@ -204,11 +204,50 @@ A selection-aware version at the sample level (measured; not used)
     where a copy is flagged) leaves -2.0%, -1.8% and -2.1%, -1.9%: the
     fallback is not what limits it.  So the selection of the marginal
     galaxies, a discontinuous function of the pixels, cannot be
-    extrapolated from ``s >= 1`` to ``s = 0`` at a useful noise; what could
-    treat it is a response measured at fixed noise (the selection's response
-    to an applied shear, as in metacalibration: the exact method's kernels
-    can be built for a sheared weight, so each galaxy can be measured as if
-    sheared by ``+-Delta gamma`` on the same pixels), not built here.
+    extrapolated from ``s >= 1`` to ``s = 0`` at a useful noise.
+
+The selection's response to shear (measured in validation; not in ksbcore yet)
+    What does treat it is a response taken at the data's own noise, as
+    metacalibration's ``R_S``: under a shear the mean of the selected
+    galaxies' ``e`` changes through their ``e`` (``G``, noise-corrected by
+    ``renoise``) and through which galaxies are selected, ``R_S = (<e>_S+ -
+    <e>_S-) / 2 d``, the mean of the unsheared ``e`` over the galaxies that
+    would be kept were each sheared by ``+-d``: kept when ``|e + A d| < 1``
+    (positive definite; no other flag, ``T > 0``), ``A`` the shear columns
+    of the matrix ``A_ij`` of the paper's section "Measurement of the Shear"
+    (``de_i = A_ij gamma_j``, with ``nu``) at each galaxy's noisy moments;
+    then ``gamma = <e - b> / (<G_i - b_G> + R_S)``.  No copy, no simulation,
+    no fitted factor; zero without noise (no galaxy near ``|e| = 1``).
+    ``python validation/noise_bias.py --psf P --bin small --pairs 32
+    --noise-bias --renoise --common-noise --out-suffix rs`` for P = A-F,
+    then ``python validation/grid_summary.py --runs rs`` (``results/
+    noise_bias_rs.ecsv``; the same realisations as ``renoise``), the mean
+    over PSFs, profiles and components of ``m(S/N 20) - m(noiseless)`` of
+    the small galaxies (24 values), its error, their range and rms error:
+
+    ==========================  ===============  ===============  =====
+    PSFs A-F, small galaxies    mean             range            rms
+    ==========================  ===============  ===============  =====
+    none                        -2.93% +- 0.10%  -3.45 .. -1.86   0.47%
+    renoise                     -1.58% +- 0.09%  -2.40 .. -0.26   0.45%
+    renoise + R_S, d = 0.03     -0.29% +- 0.10%  -1.08 .. +1.01   0.50%
+    renoise + R_S, d = 0.01     +0.09% +- 0.17%  -1.42 .. +1.84   0.83%
+    ==========================  ===============  ===============  =====
+
+    The goal of 1% is met by the mean, and by every value within its error
+    (the worst -1.08% +- 0.47% and +1.01% +- 0.62%; the exp galaxies keep
+    -0.55% +- 0.12% on average, the deV -0.03% +- 0.16%); the error grows 1.1 times for ``d = 0.03``
+    (1.8 times for ``d = 0.01``, which counts fewer galaxies crossing; at
+    ``d = 0.003`` too few cross and one crossing weighs ``1 / 2 d``:
+    +-43%).  The large galaxies (PSFs A, E, 8 pairs: +0.34% +- 0.10%) have
+    no galaxy near ``|e| = 1``: ``R_S = 0``, their figures those of
+    ``renoise``.  With each galaxy's response ``G_i d`` along the component
+    alone instead of ``A`` it is -0.54% +- 0.10% (``d = 0.03``): near
+    ``|e| = 1`` the response is the tensor's (``2 - 2 e_i^2``, zero there
+    for unweighted moments).  What is left to do: the pipeline's own
+    selection (``shear_table``: ``|e| < e_max``, the flags, the size
+    sample) sheared the same way, ``R_S`` added to ``G`` per component
+    in :func:`ksbcore.shear.shear`, a closed-form test.
 """
 
 import numpy as np

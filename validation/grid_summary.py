@@ -33,6 +33,14 @@ rms of ``e1_err, e2_err``, against the goals.
 ``results/shear_recovery_rn.ecsv``, and prints per size bin the mean noise
 bias over the PSFs, profiles and components of each variant with its error.
 
+``--runs rs`` stacks ``noise_bias.py``'s runs with the selection's response
+(``noise_bias.py --psf P --bin small --pairs 32 --noise-bias --renoise
+--common-noise --out-suffix rs``, ``results/noise_bias_<P>_<bin>_corrected_renoise_rs.ecsv``)
+into ``results/noise_bias_rs.ecsv`` and prints per size bin and variant the
+mean over the PSFs, profiles and components of ``m(S/N 20) - m(noiseless)``,
+its error, the range and the rms of the errors (``ksbcore.renoise``'s
+docstring: "The selection's response to shear").
+
 Where the noise bias comes from: ``noise_bias.py`` (the same rings split
 into flags, the susceptibility's terms, the moments' bias and the ratio's
 second-order bias).
@@ -50,8 +58,11 @@ GOALS = {"large": 0.005, "small": 0.015}  # |m|; large also |c| <= 5e-4, |alpha|
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--runs", default="grid", choices=("grid", "nb", "rn"), help="which runs to stack (default grid)")
+    ap.add_argument("--runs", default="grid", choices=("grid", "nb", "rn", "rs"),
+                    help="which runs to stack (default grid)")
     runs = ap.parse_args().runs
+    if runs == "rs":
+        return selection_response_summary()
     files = sorted(Path(RESULTS).glob(f"shear_recovery_snr20_{runs}*.ecsv"))
     if not files:
         raise SystemExit(f"no results/shear_recovery_snr20_{runs}*.ecsv yet: run them (see the docstring)")
@@ -91,6 +102,27 @@ def main():
           "per PSF, stacked (grid_summary.py --runs nb)" if runs == "nb" else "the S/N 20 noise bias of built "
           "without correction, with the second-order one and with the re-noising extrapolation, per PSF, stacked "
           "(grid_summary.py --runs rn)")
+
+
+def selection_response_summary():
+    """``--runs rs`` (module docstring)."""
+    files = sorted(Path(RESULTS).glob("noise_bias_?_*_corrected_renoise_rs.ecsv"))
+    if not files:
+        raise SystemExit("no results/noise_bias_<P>_<bin>_corrected_renoise_rs.ecsv yet: run them (see the docstring)")
+    table = vstack([Table.read(f) for f in files], metadata_conflicts="silent")
+    for size in sorted(set(table["size_bin"])):
+        t = table[table["size_bin"] == size]
+        print(f"{size} galaxies, PSFs {', '.join(sorted(set(t['psf'])))}: m(S/N 20) - m(noiseless), %")
+        for variant in ("total", "corrected", "renoise", "renoise: common", *sorted(
+                {str(v) for v in t["variant"] if str(v).startswith("renoise + R_S")})):
+            v = t[t["variant"] == variant]
+            bias = np.concatenate([v["dm1"], v["dm2"]])
+            err = np.concatenate([v["dm1_err"], v["dm2_err"]])
+            print(f"  {variant:<24} mean {100 * bias.mean():+.2f} +- {100 * np.sqrt(np.sum(err**2)) / err.size:.2f}  "
+                  f"range {100 * bias.min():+.2f} .. {100 * bias.max():+.2f}  "
+                  f"rms error {100 * np.sqrt(np.mean(err**2)):.2f} over {err.size}")
+    write("noise_bias_rs", table, description="noise_bias.py's variants with the selection's response to shear "
+          "(renoise + R_S), per PSF and size bin, stacked (grid_summary.py --runs rs)")
 
 
 if __name__ == "__main__":

@@ -69,6 +69,18 @@ rings, shears and noise pairs (``+n, -n``) as ``shear_recovery.py --noise``:
     with the highest order its kept copies allow (a level whose antithetic
     pair is kept: the line through ``s = 1`` and ``1 + k``), else the
     second-order series (needs ``--noise-bias``) or no correction.
+``renoise + R_S d`` and ``renoise + R_S d, A`` (with ``--renoise``)
+    ``renoise`` with the selection's response to shear added to the
+    susceptibility, as metacalibration's ``R_S``: the mean of the noisy
+    ``e`` over the galaxies that would be kept were each sheared by ``+d``
+    and by ``-d`` along the component (``|e + de| < 1``, i.e. positive
+    definite, no other flag, ``T > 0``), ``R_S = (<e>_S+ - <e>_S-) / 2 d``,
+    and ``gamma = <e - b> / (<G_i - b_G> + R_S)``.  ``de`` is each galaxy's
+    own response to the shear: ``G_i d`` along the component, or (``, A``)
+    both components moved by the shear columns of the matrix ``A_ij`` of
+    the paper's section "Measurement of the Shear" (``2 - 2 e_1^2 - e_1
+    mu_1 - lambda/2 - nu_1/2`` ... with ``nu``), at the noisy moments.  No
+    copy and no simulation: the data's own selection, sheared.
 ``G: lambda`` and ``G: e, mu``
     ``<e_noiseless> / G`` with only ``lambda`` (the isotropic fourth-order
     term), or only ``e`` and ``mu``, of G taken from the noisy galaxies: which
@@ -92,6 +104,7 @@ from recovery_setup import N_ORIENT, PSFS, SHEARS, SIZES, Setup
 from shear_recovery import run_setup
 from study_results import write
 
+from ksbcore.flags import NOT_POSITIVE_DEFINITE
 from ksbcore.renoise import RENOISE_STEPS, extrapolation_weights
 
 #: the hlr whose rings fall in each size bin (the grid's log: 1 < d' < 1.5 small, d' > 1.5 large)
@@ -109,7 +122,8 @@ def _susceptibility(t):
 
 
 def _columns(table):
-    return {c: np.asarray(table[c], float) for c in ("e1", "e2", "lam", "mu1", "mu2", "j11", "j22", "j12")}
+    names = ("e1", "e2", "lam", "mu1", "mu2", "nu1", "nu2", "j11", "j22", "j12")
+    return {c: np.asarray(table[c], float) for c in names}
 
 
 def sample_contributions(terms, keep, copy_terms, copy_keep, steps=RENOISE_STEPS):
@@ -156,6 +170,8 @@ def sample_estimate(contributions):
     return np.array([Ke1, Ke2]) / KG, np.array([Ke1, Ke2]) / K, KG / K
 
 
+#: applied shears of the "renoise + R_S" variants' selection response
+SELECTION_SHEARS = (0.003, 0.01, 0.03)
 #: (|e| where the smooth weight starts to fall, |e| where it is 0) of the "smooth" variants
 SMOOTH = ((0.6, 0.95), (0.5, 0.8))
 
@@ -218,6 +234,21 @@ def decompose(clean, noisy, shear_index, n_real, renoised=None, copies=None, ste
         rbias = {k: np.asarray(renoised[f"{k}_noise_bias"], float).reshape(n_real, n) for k in ("e1", "e2", "G")}
         ok &= np.isfinite(rbias["e1"]) & np.isfinite(rbias["e2"]) & np.isfinite(rbias["G"])
         names += ["renoise", "renoise: e", "renoise: G", "renoise: common"]
+        # the selection's response to an applied shear (as metacalibration's R_S), from the analytic response
+        # de = G_i dgamma of each galaxy (eq:epsilon_gamma): kept when |e + G_i dgamma| < 1 (positive definite)
+        flags_n = np.asarray(noisy["flags"]).reshape(n_real, n)
+        other = ((flags_n & ~NOT_POSITIVE_DEFINITE) != 0) | ~np.isfinite(z["e1"]) | ~ok_clean[None]
+        trace_ok = (z["j11"] + z["j22"]) > 0
+        g_corr = g_noisy - rbias["G"]
+        # the shear columns of the matrix A_ij (section "Measurement of the Shear"): de_i = A_ij gamma_j
+        e1n, e2n = z["e1"], z["e2"]
+        response_matrix = np.stack([
+            np.stack([2 - 2 * e1n**2 - e1n * z["mu1"] - 0.5 * z["lam"] - 0.5 * z["nu1"],
+                      -2 * e1n * e2n - e1n * z["mu2"] - 0.5 * z["nu2"]], -1),
+            np.stack([-2 * e1n * e2n - e2n * z["mu1"] - 0.5 * z["nu2"],
+                      2 - 2 * e2n**2 - e2n * z["mu2"] - 0.5 * z["lam"] + 0.5 * z["nu1"]], -1)], -2)  # [.., i, j]
+        names += [f"renoise + R_S {d:g}" for d in SELECTION_SHEARS]
+        names += [f"renoise + R_S {d:g}, A" for d in SELECTION_SHEARS]
     if copies is not None:
         ok_data = ((np.asarray(noisy["flags"]).reshape(n_real, n) == 0) & np.isfinite(z["e1"]) & np.isfinite(z["e2"])
                    & ok_clean[None])
@@ -293,6 +324,25 @@ def decompose(clean, noisy, shear_index, n_real, renoised=None, copies=None, ste
                 gam["renoise: e"][s] = (e_n - r_e)[own].mean(0) / np.stack([g_c] * 2)[own].mean() - ref_common
                 gam["renoise: G"][s] = np.stack([e_c] * 2)[own].mean(0) / (g_n - r_g)[own].mean() - ref_common
                 gam["renoise: common"][s] = (e_n - r_e)[own].mean(0) / (g_n - r_g)[own].mean() - ref_common
+                for d, tensor in ((d, t) for t in (False, True) for d in SELECTION_SHEARS):
+                    gk = g_corr[rows][:, on]
+                    A = response_matrix[rows][:, on]
+                    base = ~other[rows][:, on] & trace_ok[rows][:, on]
+                    response = np.zeros(2)
+                    for comp in range(2):
+                        kept = []
+                        for sign in (1.0, -1.0):
+                            e_sh = e_n.copy()
+                            if tensor:  # the applied shear along component comp moves both components
+                                e_sh = e_sh + sign * d * A[..., :, comp]
+                            else:
+                                e_sh[..., comp] = e_sh[..., comp] + sign * d * gk
+                            kept.append(base & (np.hypot(e_sh[..., 0], e_sh[..., 1]) < 1))
+                        # <e> over the galaxies selected on the sheared shapes, per unit of applied shear
+                        response[comp] = (np.where(kept[0], e_n[..., comp], 0).sum() / kept[0].sum()
+                                       - np.where(kept[1], e_n[..., comp], 0).sum() / kept[1].sum()) / (2 * d)
+                    gam[f"renoise + R_S {d:g}" + (", A" if tensor else "")][s] = \
+                        (e_n - r_e)[own].mean(0) / ((g_n - r_g)[own].mean() + response) - ref
             if copies is not None:
                 e_ref, g_ref = e_c[own_clean].mean(0), g_c[own_clean].mean()
                 for name, part in (("population", contrib), ("population: linear", contrib_lin), *smooth.items()):
@@ -343,6 +393,7 @@ def main():
                          "'population' variants, from copies of the realisations with the renoise copies' noise")
     ap.add_argument("--steps", default=",".join(f"{k:g}" for k in RENOISE_STEPS),
                     help="with --population: the copies' added variances (default the renoise steps)")
+    ap.add_argument("--out-suffix", default="", help="appended to the results file's name")
     ap.add_argument("--copy-draws", type=int, default=1,
                     help="with --population: independent draws of the copies' noise per realisation (default 1)")
     ap.add_argument("--common-noise", action="store_true",
@@ -384,7 +435,8 @@ def main():
     write(f"noise_bias_{args.psf}_{args.bin}" + ("_corrected" if args.noise_bias else "")
           + ("_renoise" if args.renoise else "") + ("_population" if args.population else "")
           + ("" if steps == tuple(RENOISE_STEPS) else "_steps" + "_".join(f"{k:g}" for k in steps))
-          + (f"_draws{args.copy_draws}" if args.copy_draws > 1 else ""), rows,
+          + (f"_draws{args.copy_draws}" if args.copy_draws > 1 else "")
+          + (f"_{args.out_suffix}" if args.out_suffix else ""), rows,
           description="noise bias of built at S/N 20, split into flags, susceptibility, moments (centroid) and the "
           "ratio's second-order bias; corrections per galaxy and (population) at the sample level")
 
