@@ -33,7 +33,7 @@ import param
 
 from ksbcore.errors import KsbcoreError
 
-from . import controls, data, export, presentation, tabs, views, warmup
+from . import controls, data, export, memory, presentation, tabs, views, warmup
 from .bound import in_order
 from .feed import Feed, same as _same
 from .state import EXPENSIVE, PIPELINE_PARAMETERS, VIEWS, DashboardState
@@ -181,6 +181,7 @@ class Dashboard(pn.viewable.Viewer):
             self.result = result
         self._sync_feed()
         self.timings.append((tuple(names), time.perf_counter() - start))
+        memory.request_trim()  # the replaced result's arrays: back to the system
 
     def _on_pipeline_change(self, *events):
         names = tuple(e.name for e in events)

@@ -20,7 +20,7 @@ import weakref
 
 from ksbcore.errors import KsbcoreError
 
-from . import tabs, views
+from . import memory, tabs, views
 from .tabs.base import PIECES
 
 log = logging.getLogger(__name__)
@@ -59,6 +59,7 @@ def start(pipeline, state):
 
     def run():
         seconds = warm(pipeline, state)
+        memory.request_trim()
         log.info("warm-up of %s done in %.1f s (%s)", pipeline.dataset.name, sum(seconds.values()),
                  ", ".join(f"{name} {s:.1f} s" for name, s in seconds.items()))
     thread = threading.Thread(target=run, name=f"ksbcore-warm-up-{pipeline.dataset.name}", daemon=True)
