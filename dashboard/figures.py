@@ -29,6 +29,7 @@ from ksbcore.psfqa import MODELS
 from ksbcore.rho import RHO_NAMES
 
 from . import export, plots, presentation, qa_plots
+from .bound import inline_columns
 
 __all__ = ["WhiskerFigure", "StampStrip", "RhoFigure", "WhatIfImage", "WhatIfStages"]
 
@@ -98,14 +99,14 @@ class WhiskerFigure:
         unit ``|e|`` under ``title``."""
         segments, labels = plots.whisker_frame(table, scale=scale, key_e=self.key_e, instrument=self.instrument,
                                                chips=chips, e1=self.e1, e2=self.e2, color=self.color)
-        self.segments.data, self.labels.data = segments, labels
+        self.segments.data, self.labels.data = inline_columns(segments), inline_columns(labels)
         presentation.set_title(self.figure, title)
 
     def show_points(self, table, *, chips):
         """Put the selectable markers at the stars of ``table`` on ``chips`` (its ``row``
         column: each marker's row of ``table``); the selection is cleared."""
         self.points.selected.indices = []
-        self.points.data = plots.star_point_frame(table, instrument=self.instrument, chips=chips)
+        self.points.data = inline_columns(plots.star_point_frame(table, instrument=self.instrument, chips=chips))
 
     def on_select(self, callback):
         """``callback(rows)`` when the selection changes: the selected markers' rows of the
@@ -187,10 +188,10 @@ class RhoFigure:
         """Draw the rows of ``table`` (:func:`ksbcore.psfqa.model_rho`, or None: nothing)."""
         for which in MODELS:
             points = qa_plots.rho_points(table, self.rho, which)
-            self.points[which].data = points
-            self.lines[which].data = {"r": points["r"], "xip": points["xip"]}
-            self.bars[which].data = {"r": points["r"], "low": points["xip"] - points["err"],
-                                     "high": points["xip"] + points["err"]}
+            self.points[which].data = inline_columns(points)
+            self.lines[which].data = inline_columns({"r": points["r"], "xip": points["xip"]})
+            self.bars[which].data = inline_columns({"r": points["r"], "low": points["xip"] - points["err"],
+                                                    "high": points["xip"] + points["err"]})
 
 
 class WhatIfImage:
@@ -278,5 +279,5 @@ class WhatIfStages:
         names = [str(s) for s in stages["stage"]]
         self.figure.x_range.factors = names
         for column, source in self.sources.items():
-            source.data = {"stage": names, "value": np.asarray(stages[column], float)}
+            source.data = inline_columns({"stage": names, "value": np.asarray(stages[column], float)})
         presentation.set_title(self.figure, title)

@@ -9,6 +9,7 @@ from astropy.table import Table
 from bokeh.plotting import figure
 
 from . import export
+from .bound import inline_columns
 from .plots import PALETTE, PROFILE_FIGURE_HEIGHT, PROFILE_MIN_WIDTH, _column
 
 _PROFILE_LABELS = {"e1r": "<e1r> (radial +, tangential -)", "e2r": "<e2r> (anti-clockwise swirl +)"}
@@ -143,8 +144,9 @@ class ProfileFigure:
         """Draw ``curves`` (see :func:`profile_data`) under ``title``."""
         solid, dashed, points, keys = profile_data(curves, self.component, self.rmax)
         nowhere = np.full(len(keys["sample"]), np.nan)
-        self.solid.data, self.dashed.data, self.points.data = solid, dashed, points
-        self.keys.data = {**keys, "r": nowhere, "v": nowhere}
+        self.solid.data, self.dashed.data = inline_columns(solid), inline_columns(dashed)
+        self.points.data = inline_columns(points)
+        self.keys.data = inline_columns({**keys, "r": nowhere, "v": nowhere})
         self.figure.title.text = title
 
     def table(self):

@@ -10,6 +10,7 @@ import numpy as np
 import panel as pn
 import pytest
 from astropy.table import Table
+from bokeh.core.serialization import Serializer
 from bokeh.document import Document
 from bokeh.models import Column as BokehColumn
 from bokeh.models import ColumnDataSource, Div, Plot, SaveTool
@@ -18,7 +19,7 @@ from numpy.testing import assert_allclose
 from panel.io.location import Location
 from panel.io.state import set_curdoc
 
-from dashboard import controls, data, plots, profiles, urlstate, views
+from dashboard import bound, controls, data, plots, profiles, urlstate, views
 from dashboard.app import build_page
 from dashboard.state import DashboardState
 from dashboard.tabs import helpers, teaching, validity
@@ -77,6 +78,27 @@ def test_profile_figure_draws_its_curves_and_redraws_in_place():
     assert len(fig.points.data["r"]) == 0 and len(fig.solid.data["r"]) == 1 and len(fig.dashed.data["r"]) == 0
     assert fig.figure.renderers == renderers
 
+
+
+def test_short_columns_reach_the_page_inside_the_message():
+    """A profile update's columns go as JSON lists, not as one binary buffer (websocket frame)
+    each; a column longer than INLINE_MAX stays a buffer; the values, NaN included, are kept."""
+    table = Table({"r": [50.0, 150.0, 250.0], "e1r": [0.01, 0.02, np.nan], "e2r": [0.0, 0.0, 0.0],
+                   "e1r_err": [0.001] * 3, "e2r_err": [0.001] * 3, "n": [3, 3, 0]})
+    fig = profiles.ProfileFigure("e1r", "p")
+    fig.update([{"label": "a", "table": table}], "t")
+    for source in (fig.solid, fig.dashed, fig.points, fig.keys):
+        serializer = Serializer(deferred=True)
+        serializer.encode(source.data)
+        assert serializer.buffers == [], f"{len(serializer.buffers)} buffers for {sorted(source.data)}"
+    assert np.isnan(fig.keys.data["r"]).all() and len(fig.keys.data["r"]) == 1
+    short, long = np.array([0.5, np.nan, np.inf]), np.arange(bound.INLINE_MAX + 1.0)
+    sent = bound.inline_columns({"short": short, "long": long, "names": ["a"], "image": [np.ones((2, 2))]})
+    assert isinstance(sent["short"], list) and np.array_equal(sent["short"], short, equal_nan=True)
+    assert sent["long"] is long and sent["names"] == ["a"] and isinstance(sent["image"][0], np.ndarray)
+    serializer = Serializer(deferred=True)
+    serializer.encode(sent)
+    assert len(serializer.buffers) == 2  # the long column and the image
 
 # --- state, URL, arguments -------------------------------------------------------------
 
