@@ -293,6 +293,14 @@ def _round(v):
     return np.floor(v + 0.5).astype(np.intp)
 
 
+def _distinct(values):
+    """The distinct values of an array of small non-negative integers (stamp half-widths,
+    batch numbers), ascending: ``np.unique``'s answer, from a count.  (numpy 2's hashed
+    ``np.unique`` took 0.1-0.4 ms on a chunk's 1,300 half-widths, 5-10% of the chunk's
+    measurement; the count takes microseconds.)"""
+    return np.flatnonzero(np.bincount(values))
+
+
 def measure_all(image, mask, variance, x, y, omega, h, *, margin, max_iter, tol, recenter, chunk_pixels):
     """Centroids and sums of objects whose input positions are on the image.
 
@@ -334,7 +342,7 @@ def _measure_all(image, mask, variance, x, y, omega, h, *, margin, max_iter, tol
     cuts = np.flatnonzero(np.diff((pixels - 1) // chunk_pixels)) + 1
     cutters = {}
     for idx in np.split(order, cuts):
-        for hb in np.unique(h[idx]):
+        for hb in _distinct(h[idx]):
             if hb not in cutters:
                 cutters[hb] = _Stamps(image, mask, variance, int(hb) + margin)
         out = _measure_chunk(cutters, variance, x[idx], y[idx], omega[idx], h[idx],
@@ -366,7 +374,9 @@ def _measure_chunk(cutters, variance, x, y, omega, h, max_iter, tol, recenter, m
     M = np.full((n, ORDER + 1, ORDER + 1), np.nan)
     flags = np.zeros(n, dtype=np.int64)
     n_iter = np.zeros(n, dtype=np.int64)
-    sizes, batch_of = np.unique(h, return_inverse=True)
+    present = np.bincount(h) > 0
+    sizes = np.flatnonzero(present)
+    batch_of = (np.cumsum(present) - 1)[h]  # the batch of each object: its size's rank
     pos = np.empty(n, dtype=np.intp)  # row of each object in its batch
     batches = []
     for b, hb in enumerate(sizes):
@@ -379,7 +389,7 @@ def _measure_chunk(cutters, variance, x, y, omega, h, max_iter, tol, recenter, m
     def evaluate(idx, order):
         """Sums up to ``order`` about the current centres of objects ``idx``."""
         members = batch_of[idx]
-        for b in np.unique(members):
+        for b in _distinct(members):
             batch = batches[b]
             sel = idx[members == b]
             p = pos[sel]
@@ -437,7 +447,7 @@ def _measure_chunk(cutters, variance, x, y, omega, h, max_iter, tol, recenter, m
         if recut.size:
             cx[recut], cy[recut] = _round(x0[recut]), _round(y0[recut])
             members = batch_of[recut]
-            for b in np.unique(members):
+            for b in _distinct(members):
                 r = recut[members == b]
                 batch = batches[b]
                 batch.stamps[pos[r]], fl = batch.cutter.cut(cx[r], cy[r])
