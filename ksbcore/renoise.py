@@ -236,7 +236,13 @@ The selection's response to shear (measured in validation; not in ksbcore yet)
 
     The goal of 1% is met by the mean, and by every value within its error
     (the worst -1.08% +- 0.47% and +1.01% +- 0.62%; the exp galaxies keep
-    -0.55% +- 0.12% on average, the deV -0.03% +- 0.16%); the error grows 1.1 times for ``d = 0.03``
+    -0.55% +- 0.12% on average, the deV -0.03% +- 0.16%).  On an
+    independent scene and noise (``--seed 3000 --out-suffix rs_seed3000``,
+    ``grid_summary.py --runs rs --suffix rs_seed3000``) renoise leaves
+    -1.27% +- 0.19% and ``R_S`` (``d = 0.03``) -0.10% +- 0.20%, each value
+    within its error of 1% (range -1.74% +- 1.14% .. +2.92% +- 3.60%, PSF
+    B's exp m1, one heavy-tailed pair in renoise's too: +1.95% +- 3.60%).
+    The error grows 1.1 times for ``d = 0.03``
     (1.8 times for ``d = 0.01``, which counts fewer galaxies crossing; at
     ``d = 0.003`` too few cross and one crossing weighs ``1 / 2 d``:
     +-43%).  The large galaxies (PSFs A, E, 8 pairs: +0.34% +- 0.10%) have

@@ -39,7 +39,8 @@ bias over the PSFs, profiles and components of each variant with its error.
 into ``results/noise_bias_rs.ecsv`` and prints per size bin and variant the
 mean over the PSFs, profiles and components of ``m(S/N 20) - m(noiseless)``,
 its error, the range and the rms of the errors (``ksbcore.renoise``'s
-docstring: "The selection's response to shear").
+docstring: "The selection's response to shear"); ``--suffix S`` takes the
+runs made with ``--out-suffix S`` instead (e.g. another ``--seed``).
 
 Where the noise bias comes from: ``noise_bias.py`` (the same rings split
 into flags, the susceptibility's terms, the moments' bias and the ratio's
@@ -60,9 +61,11 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--runs", default="grid", choices=("grid", "nb", "rn", "rs"),
                     help="which runs to stack (default grid)")
-    runs = ap.parse_args().runs
+    ap.add_argument("--suffix", default="rs", help="with --runs rs: noise_bias.py's --out-suffix (default rs)")
+    args = ap.parse_args()
+    runs = args.runs
     if runs == "rs":
-        return selection_response_summary()
+        return selection_response_summary(args.suffix)
     files = sorted(Path(RESULTS).glob(f"shear_recovery_snr20_{runs}*.ecsv"))
     if not files:
         raise SystemExit(f"no results/shear_recovery_snr20_{runs}*.ecsv yet: run them (see the docstring)")
@@ -104,11 +107,12 @@ def main():
           "(grid_summary.py --runs rn)")
 
 
-def selection_response_summary():
-    """``--runs rs`` (module docstring)."""
-    files = sorted(Path(RESULTS).glob("noise_bias_?_*_corrected_renoise_rs.ecsv"))
+def selection_response_summary(suffix="rs"):
+    """``--runs rs`` (module docstring), of the runs with ``--out-suffix suffix``."""
+    files = sorted(Path(RESULTS).glob(f"noise_bias_?_*_corrected_renoise_{suffix}.ecsv"))
     if not files:
-        raise SystemExit("no results/noise_bias_<P>_<bin>_corrected_renoise_rs.ecsv yet: run them (see the docstring)")
+        raise SystemExit(f"no results/noise_bias_<P>_<bin>_corrected_renoise_{suffix}.ecsv yet: run them (see the "
+                         "docstring)")
     table = vstack([Table.read(f) for f in files], metadata_conflicts="silent")
     for size in sorted(set(table["size_bin"])):
         t = table[table["size_bin"] == size]
@@ -121,7 +125,7 @@ def selection_response_summary():
             print(f"  {variant:<24} mean {100 * bias.mean():+.2f} +- {100 * np.sqrt(np.sum(err**2)) / err.size:.2f}  "
                   f"range {100 * bias.min():+.2f} .. {100 * bias.max():+.2f}  "
                   f"rms error {100 * np.sqrt(np.mean(err**2)):.2f} over {err.size}")
-    write("noise_bias_rs", table, description="noise_bias.py's variants with the selection's response to shear "
+    write(f"noise_bias_{suffix}", table, description="noise_bias.py's variants with the selection's response to shear "
           "(renoise + R_S), per PSF and size bin, stacked (grid_summary.py --runs rs)")
 
 
