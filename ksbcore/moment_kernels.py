@@ -374,9 +374,8 @@ def _measure_chunk(cutters, variance, x, y, omega, h, max_iter, tol, recenter, m
     M = np.full((n, ORDER + 1, ORDER + 1), np.nan)
     flags = np.zeros(n, dtype=np.int64)
     n_iter = np.zeros(n, dtype=np.int64)
-    present = np.bincount(h) > 0
-    sizes = np.flatnonzero(present)
-    batch_of = (np.cumsum(present) - 1)[h]  # the batch of each object: its size's rank
+    sizes = _distinct(h)
+    batch_of = np.searchsorted(sizes, h)  # the batch of each object: its size's rank
     pos = np.empty(n, dtype=np.intp)  # row of each object in its batch
     batches = []
     for b, hb in enumerate(sizes):

@@ -3,9 +3,9 @@
 import numpy as np
 import pytest
 from bokeh.document import Document
+from panel.io.location import Location
 
 from dashboard import memory
-from panel.io.location import Location
 from dashboard.viewer import Dashboard
 from ksbcore.pipeline import Pipeline
 
