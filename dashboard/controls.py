@@ -14,6 +14,7 @@ import panel as pn
 from ksbcore import params as kp
 
 from . import tabs
+from .session import until_closed
 from .state import EXPENSIVE, MIRRORED
 from .text import literal
 
@@ -53,7 +54,7 @@ def busy_link(widget, name, spinner):
     showing and clearing the spinner would add ~90 ms of browser work to
     that."""
     if name in SPINNER_CONTROLS:
-        widget.jslink(spinner, code={"value": _SHOW_LOADING_JS})
+        until_closed(widget.jslink(spinner, code={"value": _SHOW_LOADING_JS}))
     return widget
 
 

@@ -21,6 +21,7 @@ the data set's name: no path, no markup, no control character reaches the
 browser's save dialog.
 """
 
+import functools
 import io
 import re
 import unicodedata
@@ -34,6 +35,8 @@ from astropy.table import Table, vstack
 from bokeh.models import Plot, SaveTool
 
 from ksbcore.outputs import table_meta
+
+from .session import until_closed, when_closed
 
 __all__ = ["safe_name", "file_name", "table_of", "ecsv_bytes", "provide", "ExportBar", "attach", "KEY_PARAMETERS"]
 
@@ -207,6 +210,7 @@ def provide(obj, source, what=None):
         ``what() -> str`` (e.g. from the figure's current title).
     """
     _PROVIDED[obj] = (source, what)
+    when_closed(functools.partial(_PROVIDED.pop, obj, None))  # the value holds obj: it would never go
 
 
 def _provided(*objects):
@@ -307,8 +311,8 @@ class ExportBar(pn.viewable.Viewer):
                 button = pn.widgets.Button(label=kind.upper(), color="light", width=60, height=30,
                                            margin=(0, 4), css_classes=[f"export-{kind}"],
                                            description=f"Save this figure as {kind.upper()}.")
-                button.js_on_click(args={"fig": target, "download": self.download, "kind": kind},
-                                   code=_EXPORT_JS)
+                until_closed(button.js_on_click(args={"fig": target, "download": self.download, "kind": kind},
+                                                code=_EXPORT_JS))
                 buttons.append(button)
         self._row = pn.Row(*buttons, self.download, margin=(0, 0, 8, 0), css_classes=["export-bar"])
         if hasattr(target, "visible"):  # hidden with its figure (an empty state in its place)
