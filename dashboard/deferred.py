@@ -26,6 +26,7 @@ import concurrent.futures
 import functools
 import logging
 import threading
+import weakref
 
 import panel as pn
 import param
@@ -156,25 +157,31 @@ class Deferred(param.Parameterized):
     def _follow(self, future):
         self._generation += 1
         generation = self._generation
-
-        def apply(value, message):
-            if generation == self._generation:  # else: the settings changed meanwhile
-                with in_order():
-                    self._set(value, message, "done")
         doc = pn.state.curdoc
         if future.done() or doc is None or doc.session_context is None:  # no server: wait here
-            apply(*future.result())
+            self._apply(generation, *future.result())
             return
         self._set(None, "", "computing")
+        # The job's future is shared by every session and kept (MAX_JOBS) with the callbacks it
+        # has run: one holding this session strongly would keep it alive after it is closed.
+        deferred, page = weakref.ref(self), weakref.ref(doc)
 
         def deliver(finished):  # on the worker thread
+            this, doc = deferred(), page()
+            if this is None or doc is None:  # the session is gone: nobody to show it to
+                return
             value, message = finished.result()
 
             def on_tick():
                 with set_curdoc(doc):
-                    pn.state.onload(lambda: apply(value, message))
+                    pn.state.onload(lambda: this._apply(generation, value, message))
             try:
                 doc.add_next_tick_callback(on_tick)
             except Exception:  # the session closed meanwhile: nobody to show it to
                 log.debug("deferred view: session gone", exc_info=True)
         future.add_done_callback(deliver)
+
+    def _apply(self, generation, value, message):
+        if generation == self._generation:  # else: the settings changed meanwhile
+            with in_order():
+                self._set(value, message, "done")

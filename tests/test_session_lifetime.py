@@ -26,7 +26,9 @@ import panel as pn
 import pytest
 from panel.io.server import get_server
 
+from dashboard import deferred
 from dashboard.app import build_page
+from dashboard.tabs.psf_qa import qa_key
 from dashboard.testing import free_port, open_page
 
 pytestmark = pytest.mark.browser
@@ -101,15 +103,23 @@ def _discard_closed_sessions(server):
     _wait(lambda: not _on_server(server, server.get_sessions), 60, "Bokeh to destroy the closed sessions")
 
 
-def test_closed_sessions_leave_no_dashboard_alive(browser, tiny_dataset):
-    built = []
-
+def _page_maker(tiny_dataset, built):
+    """The app's page on the tiny data set; a weak reference to each Dashboard built goes to ``built``."""
     def make_page():
         template = build_page(["app.py", "--data", str(tiny_dataset)], location=pn.state.location)
         built.append(weakref.ref(template.dashboard))
         return template
+    return make_page
 
-    with served_here(make_page) as (url, server):
+
+def _alive(built):
+    gc.collect()
+    return sum(ref() is not None for ref in built)
+
+
+def test_closed_sessions_leave_no_dashboard_alive(browser, tiny_dataset):
+    built = []
+    with served_here(_page_maker(tiny_dataset, built)) as (url, server):
         for _ in range(SESSIONS):
             page = browser.new_page()
             try:
@@ -121,7 +131,33 @@ def test_closed_sessions_leave_no_dashboard_alive(browser, tiny_dataset):
             finally:
                 page.close()
         _discard_closed_sessions(server)
-        gc.collect()
-        alive = sum(ref() is not None for ref in built)
         assert len(built) >= SESSIONS
-        assert alive == 0, f"{alive} of the {len(built)} Dashboards of closed sessions are still alive"
+        assert _alive(built) == 0, f"{_alive(built)} of the {len(built)} Dashboards of closed sessions are alive"
+
+
+def test_a_session_closed_while_its_deferred_view_computes_is_not_kept_by_the_job(browser, tiny_dataset):
+    """A deferred job's future is shared by every session and kept (dashboard.deferred.MAX_JOBS)
+    with the callbacks it has run: the one a waiting session adds must not hold that session."""
+    built = []
+    with served_here(_page_maker(tiny_dataset, built)) as (url, server):
+        deferred.clear()  # the PSF QA's job for these settings is not known: the session starts it
+        blocker = threading.Event()
+        deferred.submit(("test_session_lifetime", "blocker"), blocker.wait)  # the one worker busy: jobs wait
+        try:
+            page = browser.new_page()
+            try:
+                page.goto(url + "?subsample=large&view=psf_qa&fit_order=2", timeout=120000)
+                _wait(lambda: built and built[0]() is not None, 120, "the session's Dashboard")
+                dashboard = built[0]()
+                key = qa_key(dashboard.pipeline, dashboard.result.params, "moment")
+                del dashboard
+                _wait(lambda: deferred.job(key) is not None, 120, "the session to ask for the PSF model's QA")
+                job = deferred.job(key)
+                assert not job.done()  # computing: the session waits for it
+            finally:
+                page.close()
+            _discard_closed_sessions(server)
+        finally:
+            blocker.set()
+        job.result(timeout=300)
+        assert _alive(built) == 0, f"{_alive(built)} of the {len(built)} Dashboards of closed sessions are alive"
