@@ -87,7 +87,7 @@ from .exact_kernels import (FFT_DTYPE, ORDER, coarse_spectra, cut_stamps, deconv
 from .moment_kernels import measure_all, single_blas_thread
 from .moments import (CHUNK_PIXELS, DEFAULT_CENTROID_TOL, DEFAULT_MAX_ITER, STAMP_MARGIN, TRUNCATION_K, _as_image,
                       _as_mask, _as_omega, _as_positions, _as_variance, _table)
-from .noise_bias import NOISE_BIAS_COLUMNS, correction_name, deconvolved_bias
+from .noise_bias import NOISE_BIAS_COLUMNS, correction_name, deconvolved_bias, per_galaxy
 from .renoise import RENOISE_SEED, estimator_terms, renoise_bias
 
 __all__ = ["measure_deconvolved", "psf_radius2", "MIN_STAMP_OMEGA", "AUTO_STAMP_OMEGA", "OUT_OF_BAND_TOLERANCE"]
@@ -278,7 +278,7 @@ def measure_deconvolved(image, x, y, omega, psf_image, *, oversampling=4, varian
         The intrinsic weight width itself, pixels (overrides ``omega``).
     stamp_size : int, optional
         Stamp side, pixels, for every object (default: from ``omega_t``).
-    noise_bias : bool or {"none", "second_order", "renoise"}
+    noise_bias : bool or {"none", "second_order", "renoise", "renoise_selection"}
         With ``variance``: add each galaxy's noise bias of ``e1, e2`` and of
         its term ``G_i`` of the shear susceptibility, the centroid's noise
         included, as columns ``e1_noise_bias, e2_noise_bias, G_noise_bias``
@@ -286,7 +286,9 @@ def measure_deconvolved(image, x, y, omega, psf_image, *, oversampling=4, varian
         series (:mod:`ksbcore.noise_bias`), ``"renoise"`` the extrapolation
         to zero noise of copies of the pixels with more noise
         (:mod:`ksbcore.renoise`: four more measurements of each galaxy; the
-        second-order series for a galaxy with a flagged copy).
+        second-order series for a galaxy with a flagged copy);
+        ``"renoise_selection"`` measures as ``"renoise"`` (its selection
+        response is the sample's: :mod:`ksbcore.selection_response`).
     seed : int or sequence of int
         Of the ``"renoise"`` copies' noise (``numpy.random.default_rng``).
     unit_noise : (ny, nx) array, optional
@@ -335,7 +337,7 @@ def measure_deconvolved(image, x, y, omega, psf_image, *, oversampling=4, varian
         if S_all[0] < transfer.side or S_all[0] % 2:
             raise DataError(f"stamp_size: must be even and at least the PSF's side ({transfer.side} px), "
                             f"got {stamp_size}")
-    correction = correction_name(noise_bias)
+    correction = per_galaxy(correction_name(noise_bias))
     if correction != "none" and variance is None:
         raise DataError("noise_bias: needs the pixel noise variance (variance=...)")
     with single_blas_thread():  # the same bits whatever the process's BLAS threads (large bands thread)

@@ -15,7 +15,10 @@ pixel PSF model and the deconvolution of every galaxy), and so does the table.
 Each method's shear takes the noise-bias correction its own run takes
 (:func:`ksbcore.noise_bias.in_effect`: ``params.noise_bias`` for the exact
 method, ``"none"`` for the others, which measure no such bias), as
-``shear.ecsv`` does; the table's ``noise_bias`` column says which.
+``shear.ecsv`` does; the table's ``noise_bias`` column says which.  With
+``"renoise_selection"`` the method's selection response is computed on the
+common selection together with the galaxies that only this method flags
+``NOT_POSITIVE_DEFINITE`` (a shear could bring them in).
 """
 
 import dataclasses
@@ -92,15 +95,22 @@ def method_bias(pipeline, params, methods=METHODS, *, reference=Method.IMPROVED.
             if len(table) != len(ref) or not (np.array_equal(np.asarray(table["pointing"]), np.asarray(ref["pointing"]))
                                               and np.array_equal(np.asarray(table["chip"]), np.asarray(ref["chip"]))):
                 raise DataError(f"method {m!r}: its galaxies do not line up with those of {reference!r}")
-        keep = np.ones(len(ref), bool)
-        for m, table in galaxies.items():
-            keep &= _usable(table, runs[m])
+        usable = {m: _usable(table, runs[m]) for m, table in galaxies.items()}
+        in_sample = np.ones(len(ref), bool)
         if params.shear_sample != "all":
-            keep &= np.asarray(ref[params.shear_sample], bool)
+            in_sample = np.asarray(ref[params.shear_sample], bool)
+        keep = np.logical_and.reduce(list(usable.values())) & in_sample
         rows = []
         for m in methods:
             correction = in_effect(runs[m])
-            shear = shear_table(galaxies[m][keep], chips=runs[m].chips, e_max=runs[m].e_max, sample="all",
+            given = keep
+            if correction == "renoise_selection":
+                # its selection response also needs the galaxies a shear could bring in: those that this method
+                # alone flags for a quadrupole that is not positive definite (shear_table keeps them out of <e>)
+                others = np.logical_and.reduce([usable[o] for o in usable if o != m] + [in_sample])
+                only_npd = (np.asarray(galaxies[m]["flags"]) & F.BAD_MOMENTS) == F.NOT_POSITIVE_DEFINITE
+                given = keep | (others & only_npd & np.isin(galaxies[m]["chip"], runs[m].chips))
+            shear = shear_table(galaxies[m][given], chips=runs[m].chips, e_max=runs[m].e_max, sample="all",
                                 truth=pipeline.dataset.read_truth(), noise_bias=correction)
             fit = shear.meta.get("truth_fit")
             if fit is None:

@@ -111,8 +111,9 @@ import numpy as np
 from .errors import DataError
 from .exact_kernels import axis_profiles
 from .renoise import RENOISE_SEED, RENOISE_STEPS
+from .selection_response import SELECTION_STEP
 
-__all__ = ["NOISE_BIAS_COLUMNS", "CORRECTIONS", "in_effect", "bias_columns", "BIAS_NAMES", "MONOMIALS", "TERMS", "index", "axis_transforms",
+__all__ = ["NOISE_BIAS_COLUMNS", "CORRECTIONS", "per_galaxy", "in_effect", "bias_columns", "BIAS_NAMES", "MONOMIALS", "TERMS", "index", "axis_transforms",
            "fourier_sums", "fourier_noise_covariance", "second_order_bias", "deconvolved_bias", "correction_name",
            "describe"]
 
@@ -131,8 +132,18 @@ BIAS_NAMES = ("e1", "e2", "G")
 #: Their columns in a measured table (:func:`ksbcore.measure_deconvolved` with ``noise_bias=True``).
 NOISE_BIAS_COLUMNS = tuple(f"{name}_noise_bias" for name in BIAS_NAMES)
 #: Values of ``Params.noise_bias`` and of :func:`ksbcore.shear.shear`'s ``noise_bias``: ``"renoise"``
-#: measures the same columns by re-noising the pixels (:mod:`ksbcore.renoise`).
-CORRECTIONS = ("none", "second_order", "renoise")
+#: measures the same columns by re-noising the pixels (:mod:`ksbcore.renoise`); ``"renoise_selection"``
+#: subtracts those and adds the selection's response to shear to ``G`` (:mod:`ksbcore.selection_response`).
+CORRECTIONS = ("none", "second_order", "renoise", "renoise_selection")
+#: The per-galaxy columns each correction subtracts are measured as (:func:`per_galaxy`).
+_PER_GALAXY = {"renoise_selection": "renoise"}
+
+
+def per_galaxy(correction):
+    """How the per-galaxy columns of ``correction`` (one of :data:`CORRECTIONS`) are measured:
+    ``"renoise"`` for ``"renoise_selection"``, whose selection response is a property of the
+    sample, not of a galaxy; the correction itself otherwise."""
+    return _PER_GALAXY.get(correction, correction)
 
 
 def correction_name(noise_bias):
@@ -147,6 +158,9 @@ def correction_name(noise_bias):
 
 def describe(correction, seed=None):
     """One line for a product's metadata: what ``correction`` subtracted (and the seed of ``"renoise"``)."""
+    if correction == "renoise_selection":
+        return (describe("renoise", seed) + f"; and the selection's response to shear R_S (step d = "
+                f"{SELECTION_STEP:g}, ksbcore.selection_response) added to G")
     if correction == "renoise":
         where = f"seed {seed}" if seed is not None else f"seed (RENOISE_SEED={RENOISE_SEED}, chip)"
         return (f"renoise: each galaxy's pixel-noise bias of e and G_i, extrapolated to zero noise from copies "

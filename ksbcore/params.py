@@ -202,8 +202,9 @@ class Params:
              "the shear susceptibility G, the centroid's noise included (ksbcore.noise_bias), from the "
              "shear; method 'exact' only (the other methods measure no such bias). 'renoise': the same "
              "biases measured on the pixels themselves, extrapolating copies with more noise to zero noise "
-             "(ksbcore.renoise; five measurements of each galaxy, seeded per chip). 'none': the plain "
-             "<e>/G.")
+             "(ksbcore.renoise; five measurements of each galaxy, seeded per chip). 'renoise_selection': "
+             "renoise, and the response of the galaxy selection to shear added to G (ksbcore.selection_response; "
+             "what renoise leaves on small galaxies at low S/N). 'none': the plain <e>/G.")
     # --- instrument -------------------------------------------------------------------
     # defaults are WFPC2's (the paper's camera); for another instrument the pipeline
     # uses its science chips and default solution instead (Pipeline.resolve)

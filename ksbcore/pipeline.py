@@ -376,7 +376,8 @@ class Pipeline:
         ``noise_bias`` where it applies: method ``exact``)."""
         params = self.resolve(params)
         return shear_table(galaxies, chips=params.chips, e_max=params.e_max, sample=params.shear_sample,
-                           truth=self.dataset.read_truth(), noise_bias=in_effect(params))
+                           truth=self.dataset.read_truth(), noise_bias=in_effect(params),
+                           size_cuts=(params.small_range, params.large_min))
 
     def run(self, params=Params()):
         """The whole chain for ``params``: a :class:`Result` (cached on the

@@ -21,6 +21,7 @@ from . import flags as F
 from . import strategies
 from .noise_bias import NOISE_BIAS_COLUMNS, in_effect
 from .params import DISTORTION_NONE
+from .selection_response import RAW_SPINORS
 from .vocabulary import Stage
 from .wfpc2 import WFPC2
 
@@ -130,8 +131,9 @@ def correct_pointing(moments, psf_model, params, stages="dai", instrument=WFPC2)
         One row per object, in order: ``chip, x, y, omega, flux, d2, dprime``
         (and ``omega_t``, the intrinsic weight width, for ``method="exact"``),
         raw ``e1, e2`` (and, measured with ``noise_bias``, ``e1_noise_bias,
-        e2_noise_bias, G_noise_bias``: :mod:`ksbcore.noise_bias`); per stage ``e1_d, e2_d``, ``e1_da, e2_da``,
-        ``e1_dai, e2_dai``, each with ``e1r*, e2r*``; ``omega_g`` and the
+        e2_noise_bias, G_noise_bias``: :mod:`ksbcore.noise_bias`; with
+        ``"renoise_selection"`` the raw spinors ``lam, mu1, mu2, nu1, nu2``);
+        per stage ``e1_d, e2_d``, ``e1_da, e2_da``, ``e1_dai, e2_dai``, each with ``e1r*, e2r*``; ``omega_g`` and the
         final stage's ``d2_final, lam_final, mu1_final, mu2_final, nu1_final,
         nu2_final`` (for the shear susceptibility, eq:epsilon_gamma); the PSF
         model at the object ``psf_g, psf_e1, psf_e2`` (unweighted,
@@ -147,8 +149,11 @@ def correct_pointing(moments, psf_model, params, stages="dai", instrument=WFPC2)
     if phi is None:
         phi = np.zeros((len(x), 2, 2))
     out = Table()
+    # the selection response needs the raw spinors of the galaxies the corrections skip (ksbcore.shear)
+    raw_spinors = RAW_SPINORS if in_effect(params) == "renoise_selection" else ()
     for col in ("id", "chip", "x", "y", "x_input", "y_input", "omega", "flux", "flux_err", "mag", "area",
-                "d2", "dprime", "sky", "noise", "e1", "e2", "e1_err", "e2_err", "omega_t", *NOISE_BIAS_COLUMNS):
+                "d2", "dprime", "sky", "noise", "e1", "e2", "e1_err", "e2_err", "omega_t", *NOISE_BIAS_COLUMNS,
+                *raw_spinors):
         if col in moments.colnames:
             out[col] = moments[col]
     if "dprime" not in out.colnames:

@@ -22,7 +22,11 @@ in the pixels, so pixel noise biases ``<e>`` and ``G`` at second order
 noise covariance (:mod:`ksbcore.noise_bias`), is subtracted from ``e`` and
 ``G_i`` before they are averaged; ``noise_bias="renoise"`` measures the same
 columns by extrapolating copies of the pixels with more noise to zero noise
-(:mod:`ksbcore.renoise`).  Conventions: :mod:`ksbcore.conventions`.
+(:mod:`ksbcore.renoise`); ``noise_bias="renoise_selection"`` subtracts
+those and adds the selection's response to shear ``R_S`` to ``G``, which
+:func:`shear_table` computes from the galaxies the selection keeps and
+those it might (:mod:`ksbcore.selection_response`).  Conventions:
+:mod:`ksbcore.conventions`.
 """
 
 import numpy as np
@@ -33,12 +37,13 @@ from . import flags as F
 from ._callable import make_callable
 from .errors import DataError
 from .noise_bias import CORRECTIONS, NOISE_BIAS_COLUMNS, bias_columns, describe
+from .selection_response import SELECTION_STEP, selectable_shapes, selection_response
 
 __all__ = ["shear", "shear_table", "compare_to_truth", "SHEAR_KEYS", "SHEAR_TABLE_COLUMNS"]
 
 #: Keys of the dict :func:`shear` returns.
 SHEAR_KEYS = ("n", "n_rejected", "G", "G_err", "G2", "G2_err", "gamma1", "gamma2", "gamma1_err", "gamma2_err",
-              "gamma1_err_full", "gamma2_err_full", "e1_mean", "e2_mean", "e1_err", "e2_err", "sigma_e")
+              "gamma1_err_full", "gamma2_err_full", "e1_mean", "e2_mean", "e1_err", "e2_err", "sigma_e", "R_S1", "R_S2")
 _NEEDED = ("e1", "e2", "lam", "mu1", "mu2", "flags")
 #: Columns of :func:`shear_table` (``shear.ecsv``), before the truth's.
 SHEAR_TABLE_COLUMNS = ("pointing", "chip", "n", "G", "gamma1", "gamma2", "gamma1_err", "gamma2_err")
@@ -54,7 +59,7 @@ def _mean_and_error(x, w):
     return m, np.sqrt(n / (n - 1) * (w**2 * (x - m) ** 2).sum()) / sw
 
 
-def shear(corrected, *, weights=None, noise_bias="none"):
+def shear(corrected, *, weights=None, noise_bias="none", selection_response=None):
     """Shear susceptibility and shear of an ensemble (eq:epsilon_gamma, eq:gamma_epsilon).
 
     Parameters
@@ -65,13 +70,20 @@ def shear(corrected, *, weights=None, noise_bias="none"):
     weights : array_like, optional
         Per-galaxy weights (default equal).  Rows with non-finite or negative
         weights are rejected.
-    noise_bias : {"none", "second_order", "renoise"}
+    noise_bias : {"none", "second_order", "renoise", "renoise_selection"}
         Otherwise than ``"none"``: subtract each galaxy's noise bias of
         ``e1, e2`` and ``G_i`` (columns ``e1_noise_bias, e2_noise_bias,
         G_noise_bias`` of :func:`ksbcore.measure_deconvolved` measured with
         that ``noise_bias``: the second-order series or the re-noising
         extrapolation, :mod:`ksbcore.renoise`; a row where one is not finite
-        is rejected).
+        is rejected).  ``"renoise_selection"`` also needs
+        ``selection_response``.
+    selection_response : array_like of 2 floats, optional
+        ``R_S1, R_S2``, the selection's response to shear
+        (:func:`ksbcore.selection_response.selection_response`, of the sample
+        these galaxies were selected from), added to ``G`` per component:
+        ``gamma_i = <e_i> / (G + R_S,i)``.  Needed by ``"renoise_selection"``,
+        refused by the others; a NaN component gives a NaN shear.
 
     Returns
     -------
@@ -89,7 +101,9 @@ def shear(corrected, *, weights=None, noise_bias="none"):
         ratio ``<e>/<G_i>``, which does include ``G``'s scatter and its
         correlation with ``e``;
         ``e1_mean, e2_mean, e1_err, e2_err``: the mean ellipticity and its
-        standard error; ``sigma_e``: ``sqrt(<e1^2 + e2^2>/2)`` about zero.
+        standard error; ``sigma_e``: ``sqrt(<e1^2 + e2^2>/2)`` about zero;
+        ``R_S1, R_S2``: the selection response used (NaN without one; its
+        own noise is not in the errors).
         Values are NaN when ``n`` is 0 (errors when ``n`` < 2).
 
     Examples
@@ -107,6 +121,7 @@ def shear(corrected, *, weights=None, noise_bias="none"):
     names = corrected.colnames if hasattr(corrected, "colnames") else list(corrected)
     if noise_bias not in CORRECTIONS:
         raise DataError(f"noise_bias: expected one of {', '.join(CORRECTIONS)}, got {noise_bias!r}")
+    response = _response(noise_bias, selection_response)
     needed = _NEEDED + (NOISE_BIAS_COLUMNS if noise_bias != "none" else ())
     missing = [c for c in needed if c not in names]
     if missing:
@@ -145,17 +160,38 @@ def shear(corrected, *, weights=None, noise_bias="none"):
     G2, G2_err = _mean_and_error(G2_i, w)
     out.update(G=G, G_err=G_err, G2=G2, G2_err=G2_err)
     sw = w.sum()
-    for k, e in (("1", e1), ("2", e2)):
+    for k, e, r in (("1", e1, response[0]), ("2", e2, response[1])):
         m, err = _mean_and_error(e, w)
-        gamma = m / G
+        # the selection's response is a constant of the sample: it shifts the denominator alone
+        denominator = G + r
+        gamma = m / denominator
         out[f"e{k}_mean"], out[f"e{k}_err"] = m, err
-        out[f"gamma{k}"], out[f"gamma{k}_err"] = gamma, err / abs(G)
+        out[f"gamma{k}"], out[f"gamma{k}_err"] = gamma, err / abs(denominator)
         if n > 1:
-            # Linearised ratio of means: d(gamma) = (de - gamma dG) / G.
+            # Linearised ratio of means: d(gamma) = (de - gamma dG) / (G + R_S).
             resid = (e - m) - gamma * (G_i - G)
-            out[f"gamma{k}_err_full"] = np.sqrt(n / (n - 1) * (w**2 * resid**2).sum()) / sw / abs(G)
+            out[f"gamma{k}_err_full"] = np.sqrt(n / (n - 1) * (w**2 * resid**2).sum()) / sw / abs(denominator)
+    if selection_response is not None:
+        out["R_S1"], out["R_S2"] = response
     out["sigma_e"] = float(np.sqrt((w * (e1**2 + e2**2)).sum() / sw / 2))
     return {k: (float(v) if k not in ("n", "n_rejected") else v) for k, v in out.items()}
+
+
+def _response(noise_bias, selection_response):
+    """``R_S`` as two floats (zero where none applies), with a one-line error where it and
+    ``noise_bias`` disagree."""
+    if selection_response is None:
+        if noise_bias == "renoise_selection":
+            raise DataError("noise_bias='renoise_selection': needs selection_response (R_S1, R_S2; "
+                            "shear_table computes it from the galaxies the selection might keep)")
+        return np.zeros(2)
+    if noise_bias != "renoise_selection":
+        raise DataError(f"selection_response: only with noise_bias='renoise_selection', got {noise_bias!r}")
+    response = np.asarray(selection_response, float)
+    # NaN (a sheared selection kept no galaxy) is allowed: that component's shear is then NaN, not a guess
+    if response.shape != (2,) or np.isinf(response).any():
+        raise DataError(f"selection_response: expected 2 numbers (R_S1, R_S2), got {selection_response!r}")
+    return response
 
 
 def compare_to_truth(table):
@@ -214,7 +250,7 @@ def compare_to_truth(table):
     return out
 
 
-def shear_table(galaxies, *, chips, e_max, sample="large", truth=None, noise_bias="none"):
+def shear_table(galaxies, *, chips, e_max, sample="large", truth=None, noise_bias="none", size_cuts=None):
     """``shear.ecsv``: the shear of each pointing and chip (eq:gamma_epsilon, :func:`shear`).
 
     Parameters
@@ -235,9 +271,22 @@ def shear_table(galaxies, *, chips, e_max, sample="large", truth=None, noise_bia
         shear): adds those columns and, in ``meta``, the fit of
         :func:`compare_to_truth` as ``truth_fit`` (or why there is none as
         ``truth_fit_error``).
-    noise_bias : {"none", "second_order", "renoise"}
+    noise_bias : {"none", "second_order", "renoise", "renoise_selection"}
         As :func:`shear` (``galaxies`` then needs the noise-bias columns);
         recorded in ``meta["noise_bias"]`` when not ``"none"``.
+        ``"renoise_selection"`` also computes the selection response ``R_S``
+        (:mod:`ksbcore.selection_response`) of the sample on all ``chips`` and
+        pointings at once, from the galaxies that the selection keeps or that
+        a shear could move into it (flagged only ``NOT_POSITIVE_DEFINITE``),
+        and uses it on every chip; ``meta["selection_response"]`` holds
+        ``R_S1, R_S2``, their errors, the step and the number of candidates.
+        ``galaxies`` then needs the raw spinors ``lam, mu1, mu2, nu1, nu2``,
+        ``d2`` and ``dprime``.
+    size_cuts : (small_range, large_min), optional
+        The size subsamples' bounds (pixels, as :class:`ksbcore.params.Params`),
+        needed by ``"renoise_selection"`` unless ``sample="all"``: a galaxy
+        whose quadrupole is not positive definite is in neither subsample
+        column, but a shear may bring it into the one its ``d'`` is in.
 
     Returns
     -------
@@ -259,13 +308,21 @@ def shear_table(galaxies, *, chips, e_max, sample="large", truth=None, noise_bia
                    "flags": np.zeros(len(sub), np.int64)})
     for name, column in bias_columns(sub, noise_bias).items():
         final[name] = column
+    options = {}
+    if noise_bias == "renoise_selection":
+        # one response for the whole sample: the selection is the population's, and a chip's few galaxies near
+        # its boundary would give a response noisier than the shear it corrects (one crossing ~ 1 / (2 d n))
+        shape, A, selectable = selectable_shapes(galaxies, chips, sample, size_cuts)
+        # the selection keeps |e| < e_max, and nothing whose quadrupole is not positive definite (|e| >= 1)
+        response, response_err = selection_response(shape, A, selectable, min(e_max, 1.0))
+        options["selection_response"] = response
     rows = []
     pointing = np.asarray(sub["pointing"]).astype(str)
     chip = np.asarray(sub["chip"], int)
     for p in sorted(set(np.asarray(galaxies["pointing"]).astype(str))):
         for c in chips:
             sel = (pointing == p) & (chip == c)
-            s = shear(final[sel], noise_bias=noise_bias) if sel.any() else {"n": 0}
+            s = shear(final[sel], noise_bias=noise_bias, **options) if sel.any() else {"n": 0}
             rows.append((p, c, int(s["n"]), *(float(s.get(k, np.nan)) for k in
                          ("G", "gamma1", "gamma2", "gamma1_err", "gamma2_err"))))
     table = Table(rows=rows or None, names=SHEAR_TABLE_COLUMNS,
@@ -283,7 +340,12 @@ def shear_table(galaxies, *, chips, e_max, sample="large", truth=None, noise_bia
     table.meta["sample"] = f"{sample} galaxies, stage d,a,i, |e| < {e_max}"
     if noise_bias != "none":
         table.meta["noise_bias"] = describe(noise_bias)
+    if options:
+        table.meta["selection_response"] = {"R_S1": float(response[0]), "R_S2": float(response[1]),
+                                            "R_S1_err": float(response_err[0]), "R_S2_err": float(response_err[1]),
+                                            "step": SELECTION_STEP, "candidates": int(selectable.sum())}
     return table
+
 
 
 # ksbcore.shear is this module, and calling it calls shear() (ksbcore._callable)

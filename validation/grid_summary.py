@@ -118,7 +118,7 @@ def selection_response_summary(suffix="rs"):
         t = table[table["size_bin"] == size]
         print(f"{size} galaxies, PSFs {', '.join(sorted(set(t['psf'])))}: m(S/N 20) - m(noiseless), %")
         for variant in ("total", "corrected", "renoise", "renoise: common", *sorted(
-                {str(v) for v in t["variant"] if str(v).startswith("renoise + R_S")})):
+                {str(v) for v in t["variant"] if str(v).startswith(("renoise + R_S", "renoise_selection"))})):
             v = t[t["variant"] == variant]
             bias = np.concatenate([v["dm1"], v["dm2"]])
             err = np.concatenate([v["dm1_err"], v["dm2_err"]])

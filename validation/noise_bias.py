@@ -106,6 +106,8 @@ from study_results import write
 
 from ksbcore.flags import NOT_POSITIVE_DEFINITE
 from ksbcore.renoise import RENOISE_STEPS, extrapolation_weights
+from ksbcore.selection_response import RAW_SPINORS, selection_response
+from ksbcore.selection_response import response_matrix as ksbcore_response_matrix
 
 #: the hlr whose rings fall in each size bin (the grid's log: 1 < d' < 1.5 small, d' > 1.5 large)
 BINS = {"small": {"exp": (1.0, 1.4, 2.0), "deV": (0.9, 1.4)}, "large": {"exp": (3.0,), "deV": (2.0, 3.0, 4.5)}}
@@ -248,7 +250,7 @@ def decompose(clean, noisy, shear_index, n_real, renoised=None, copies=None, ste
             np.stack([-2 * e1n * e2n - e2n * z["mu1"] - 0.5 * z["nu2"],
                       2 - 2 * e2n**2 - e2n * z["mu2"] - 0.5 * z["lam"] + 0.5 * z["nu1"]], -1)], -2)  # [.., i, j]
         names += [f"renoise + R_S {d:g}" for d in SELECTION_SHEARS]
-        names += [f"renoise + R_S {d:g}, A" for d in SELECTION_SHEARS]
+        names += [f"renoise + R_S {d:g}, A" for d in SELECTION_SHEARS] + ["renoise_selection (ksbcore)"]
     if copies is not None:
         ok_data = ((np.asarray(noisy["flags"]).reshape(n_real, n) == 0) & np.isfinite(z["e1"]) & np.isfinite(z["e2"])
                    & ok_clean[None])
@@ -343,6 +345,13 @@ def decompose(clean, noisy, shear_index, n_real, renoised=None, copies=None, ste
                                        - np.where(kept[1], e_n[..., comp], 0).sum() / kept[1].sum()) / (2 * d)
                     gam[f"renoise + R_S {d:g}" + (", A" if tensor else "")][s] = \
                         (e_n - r_e)[own].mean(0) / ((g_n - r_g)[own].mean() + response) - ref
+                # the same through ksbcore's own response (noise_bias="renoise_selection"), from its A_ij: it must
+                # reproduce "renoise + R_S 0.03, A" above, an independent implementation
+                A = ksbcore_response_matrix(*(z[k][rows][:, on] for k in ("e1", "e2", *RAW_SPINORS)))
+                base = ~other[rows][:, on] & trace_ok[rows][:, on]
+                response, _ = selection_response(e_n.reshape(-1, 2), A.reshape(-1, 2, 2), base.reshape(-1), 1.0)
+                gam["renoise_selection (ksbcore)"][s] = (e_n - r_e)[own].mean(0) / ((g_n - r_g)[own].mean()
+                                                                                   + response) - ref
             if copies is not None:
                 e_ref, g_ref = e_c[own_clean].mean(0), g_c[own_clean].mean()
                 for name, part in (("population", contrib), ("population: linear", contrib_lin), *smooth.items()):

@@ -43,6 +43,7 @@ from astropy.table import Table
 from .. import flags as F
 from .. import wfpc2
 from ..noise_bias import bias_columns, in_effect
+from ..selection_response import selectable_shapes, selection_response
 from ..shear import shear
 from .headers import chip_wcs
 
@@ -158,13 +159,16 @@ def shear_catalogue(galaxies, dataset, small_range=(1.0, 1.5), large_min=1.5, e_
         For the images' headers (WCS).
     e_max, distortion
         As the run's parameters.
-    noise_bias : {"none", "second_order", "renoise"}
+    noise_bias : {"none", "second_order", "renoise", "renoise_selection"}
         ``"second_order"``: each galaxy's second-order noise bias of ``e1, e2``
         and of its term of G (columns ``e1_noise_bias, e2_noise_bias,
         G_noise_bias``, :mod:`ksbcore.noise_bias`) is subtracted, as
         :func:`ksbcore.shear.shear` does for the run's ``shear.ecsv``: the
         catalogue's ``e1, e2`` are then the corrected estimates and ``G`` the
-        corrected mean.
+        corrected mean; ``"renoise"`` likewise with the re-noising's columns;
+        ``"renoise_selection"`` also adds the subsample's selection response
+        to ``G`` (the mean of ``R_S1, R_S2``, which are in the metadata;
+        :mod:`ksbcore.selection_response`).
 
     Returns
     -------
@@ -194,12 +198,15 @@ def shear_catalogue(galaxies, dataset, small_range=(1.0, 1.5), large_min=1.5, e_
         s = shear(Table({"e1": e1[rows], "e2": e2[rows], "lam": galaxies["lam_final"][rows],
                          "mu1": galaxies["mu1_final"][rows], "mu2": galaxies["mu2_final"][rows],
                          "flags": np.zeros(rows.sum(), np.int64), **{c: b[rows] for c, b in bias.items()}}),
-                  noise_bias=noise_bias)
+                  noise_bias=noise_bias, **_response(galaxies, noise_bias, name, small_range, large_min, e_max))
         raw = np.hypot(np.asarray(galaxies["e1"], float)[rows], np.asarray(galaxies["e2"], float)[rows])
         amplification = np.sqrt(np.mean(e1[rows] ** 2 + e2[rows] ** 2) / max(np.mean(raw ** 2), 1e-12))
         meas2[rows] = raw_err2[rows] * amplification ** 2
-        G[rows] = s["G"]
-        meta[f"G_{name}"] = float(s["G"])
+        # one G per galaxy: the selection's response (per component, equal for an isotropic selection) averaged
+        G[rows] = s["G"] + (np.nanmean([s["R_S1"], s["R_S2"]]) if noise_bias == "renoise_selection" else 0.0)
+        if noise_bias == "renoise_selection":
+            meta[f"R_S1_{name}"], meta[f"R_S2_{name}"] = float(s["R_S1"]), float(s["R_S2"])
+        meta[f"G_{name}"] = float(G[rows][0])
         meta[f"n_{name}"] = int(rows.sum())
     if bias:  # each galaxy's e with its noise bias taken off, as shear() takes it off the means
         e1, e2 = e1 - bias["e1_noise_bias"], e2 - bias["e2_noise_bias"]
@@ -245,6 +252,16 @@ def shear_catalogue(galaxies, dataset, small_range=(1.0, 1.5), large_min=1.5, e_
                              "TreeCorr: ra_col=ra dec_col=dec ra_units=deg dec_units=deg g1_col=gamma1 "
                              "g2_col=gamma2 w_col=weight"]
     return table
+
+
+def _response(galaxies, noise_bias, sample, small_range, large_min, e_max):
+    """:func:`ksbcore.shear.shear`'s ``selection_response`` of one subsample over the whole
+    catalogue, for ``"renoise_selection"`` (:mod:`ksbcore.selection_response`); else nothing."""
+    if noise_bias != "renoise_selection":
+        return {}
+    shape, A, selectable = selectable_shapes(galaxies, np.unique(np.asarray(galaxies["chip"], int)), sample,
+                                             (small_range, large_min))
+    return {"selection_response": selection_response(shape, A, selectable, min(e_max, 1.0))[0]}
 
 
 def write_shear_catalogue(result_set, result, dataset, params):
