@@ -249,3 +249,34 @@ def test_the_response_removes_the_selection_bias_renoise_leaves_on_small_noisy_g
         print(f"{c}: noise bias of m {found[c][0]:+.3%} +- {found[c][1]:.3%}")
     assert found["none"][0] < -0.02 and found["renoise"][0] < -0.015
     assert abs(found["renoise_selection"][0]) < 0.01 and found["renoise_selection"][1] < 0.004
+
+
+# ``ksbcore run --method exact --noise-bias renoise_selection`` on the closed-form data set of test_exact_method
+from test_exact_method import exact_dataset  # noqa: E402, F401  (a module fixture, shared)
+from test_noise_bias import run_exact  # noqa: E402
+
+
+def test_pipeline_keeps_the_raw_spinors_and_records_the_response(exact_dataset, tmp_path):
+    """The run measures as renoise (the same per-galaxy columns, bit for bit), keeps the raw
+    spinors in galaxies.fits, and shear.ecsv records R_S (the response computed again from
+    galaxies.fits) and the step.  (A nonzero R_S through shear_table: the tests above.)"""
+    written, stats = run_exact(exact_dataset, tmp_path / "rs", "renoise_selection")
+    plain, _ = run_exact(exact_dataset, tmp_path / "rn", "renoise")
+    assert stats.meta["params"]["noise_bias"] == "renoise_selection"
+    assert written.meta["noise_bias"] == describe("renoise_selection")
+    response = written.meta["selection_response"]
+    assert response["step"] == SELECTION_STEP and response["candidates"] > 0
+    galaxies = Table.read(tmp_path / "rs" / "galaxies.fits")
+    renoised = Table.read(tmp_path / "rn" / "galaxies.fits")
+    assert all(k in galaxies.colnames for k in RAW_SPINORS) and not any(k in renoised.colnames for k in RAW_SPINORS)
+    for c in ("e1_noise_bias", "e2_noise_bias", "G_noise_bias", "e1_dai", "flags"):
+        assert np.array_equal(np.asarray(galaxies[c]), np.asarray(renoised[c]), equal_nan=True)
+    params = stats.meta["params"]
+    shape, A, selectable = selectable_shapes(galaxies, params["chips"], params["shear_sample"],
+                                             (params["small_range"], params["large_min"]))
+    again, _ = selection_response(shape, A, selectable, min(params["e_max"], 1.0))
+    assert [response["R_S1"], response["R_S2"]] == again.tolist()
+    # the data set's galaxies are large and noiseless: none near the boundary, so R_S is 0 and the shear is renoise's
+    assert again.tolist() == [0.0, 0.0]
+    for c in ("n", "G", "gamma1", "gamma2", "gamma1_err"):
+        assert np.array_equal(written[c], plain[c], equal_nan=True)
