@@ -34,6 +34,8 @@ WIDGETS = {"star_field": pn.widgets.Select, "omega_star": _SLIDER, "fit_order": 
            "large_min": _SLIDER, "large_min_figures": _SLIDER, "e_max": _SLIDER,
            "stages": pn.widgets.CheckButtonGroup, "chips": pn.widgets.CheckButtonGroup,
            "radial_bins": pn.widgets.IntSlider, "whisker_scale": _SLIDER}
+#: Button groups whose choices are too long to sit side by side in the sidebar: one per line.
+STACKED = frozenset({"noise_bias"})
 #: The sidebar's cards: (title, control names).
 GROUPS = (("PSF from stars", ("star_field", "omega_star", "fit_order", "method", "noise_bias", "distortion")),
           ("Galaxies", ("weight_rule", "omega_min", "omega_fixed", "small_range", "large_min",
@@ -73,6 +75,7 @@ def control(state, name, kind, spinner):
     if "description" in kind.param:  # a tooltip where the widget has one (sliders do not)
         kwargs["description"] = p.doc
     if kind in (pn.widgets.RadioButtonGroup, pn.widgets.CheckButtonGroup):
+        kwargs["orientation"] = "vertical" if name in STACKED else "horizontal"
         widget = busy_link(kind.from_param(p, button_type="primary", button_style="outline", **kwargs), name, spinner)
         label = pn.Row(pn.pane.HTML(f"<span style='font-size: 0.9em'>{p.label}</span>", margin=(5, 0, -8, 10)),
                        pn.widgets.TooltipIcon(value=p.doc, margin=(5, 0, -8, 4)))
