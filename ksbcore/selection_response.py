@@ -46,10 +46,24 @@ The step
     bias of m -1.58% +- 0.09% with renoise, -0.29% +- 0.10% with renoise
     and R_S (-0.10% +- 0.20% on an independent scene, ``--seed 3000``).
 
-What it leaves out
-    The size subsample's own response (``d'`` changes with shear at second
-    order in the shape), and the noise of ``R_S`` in the quoted error of the
-    shear (it adds ~10% to the scatter over realisations in the validation).
+What it leaves out, and where it is not enough
+    ``A`` is evaluated at the *measured* shape and spinors, so the applied
+    shear moves the noise with the galaxy (as metacalibration does when it
+    shears a noisy image), whereas the sky's shear moves only the galaxy: an
+    approximation that the validation grid measures, not a derivation.  Where
+    many galaxies sit at the boundary it over-corrects: on the closed-form
+    Gaussians of tests/test_selection_response.py, sigma 1.0 px through a
+    1 px PSF at S/N 15 (4.7% of them flagged in some realisation), the noise
+    bias of m goes from -9.2% (renoise) to +2.4% +- 0.9%; at 0.55% flagged
+    (sigma 1.2 px, S/N 20) from -2.1% to +0.3% +- 0.2%.  The size
+    subsample's own response (``d'`` changes with shear at second order in
+    the shape) is not included, nor the noise of ``R_S`` in the quoted error
+    of the shear (it adds ~10% to the scatter over realisations in the
+    validation; :func:`selection_response` returns its own error).  The
+    sample data's small galaxies (``ksbcore run --method exact --noise-bias
+    renoise_selection --shear-sample small``) have ``R_S`` = -0.13 +- 0.06,
+    -0.20 +- 0.07 against ``G`` = 1.09: their S/N is lower than the
+    validation's, and more of them sit at the boundary.
 """
 
 import numpy as np
