@@ -44,7 +44,7 @@ from .archival.lensing import write_shear_catalogue
 from .errors import DataError
 from .io import Dataset, load_dataset, sample_data_path
 from .measure import measure_field, sky_and_noise
-from .noise_bias import in_effect
+from .noise_bias import in_effect, per_galaxy
 from .outputs import RUN_KIND, ResultSet, write_run_products
 from .params import DISTORTION_NONE, Params
 from .pointing import camera_phi, correct_pointing, galaxy_omega, measure_pointing, positions, process_pointing
@@ -287,7 +287,9 @@ class Pipeline:
             if not pieces:
                 raise DataError(f"{self.dataset.path}: no galaxy fields in the data set")
             return stack(pieces)
-        key = params.key("corrected") if through_psf else params.key("galaxy_moments")
+        # renoise_selection measures as renoise (its response is the sample's): one measurement for both
+        measured_as = {"noise_bias": per_galaxy(params.noise_bias)}
+        key = params.key("corrected", **measured_as) if through_psf else params.key("galaxy_moments", **measured_as)
         return self._cached("galaxy_moments", key, make)
 
     def _corrected(self, params):

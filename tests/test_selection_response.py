@@ -280,3 +280,22 @@ def test_pipeline_keeps_the_raw_spinors_and_records_the_response(exact_dataset, 
     assert again.tolist() == [0.0, 0.0]
     for c in ("n", "G", "gamma1", "gamma2", "gamma1_err"):
         assert np.array_equal(written[c], plain[c], equal_nan=True)
+
+
+def test_switching_from_renoise_measures_nothing_again(exact_dataset):
+    """renoise_selection's galaxies are measured as renoise's: the pipeline reuses the measurement
+    (the costly part, five per galaxy) and only corrects again, keeping the raw spinors."""
+    from ksbcore.params import Params
+    from ksbcore.pipeline import Pipeline
+
+    pipe = Pipeline(exact_dataset)
+    common = dict(method="exact", distortion="none", star_fields=("M4",))
+    renoised = pipe.galaxies(Params(**common, noise_bias="renoise"))
+    measured = pipe.calls["measure_galaxies"]
+    selected = pipe.galaxies(Params(**common, noise_bias="renoise_selection"))
+    assert pipe.calls["measure_galaxies"] == measured > 0
+    assert all(k in selected.colnames for k in RAW_SPINORS) and not any(k in renoised.colnames for k in RAW_SPINORS)
+    for c in ("e1_noise_bias", "G_noise_bias", "e1_dai"):
+        assert np.array_equal(np.asarray(selected[c]), np.asarray(renoised[c]), equal_nan=True)
+    pipe.galaxies(Params(**common, noise_bias="second_order"))
+    assert pipe.calls["measure_galaxies"] > measured
