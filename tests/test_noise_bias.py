@@ -35,6 +35,12 @@ def _scene(e=0.3, angle_deg=22.5, sigma=1.5, psf_cov=((1.1, 0.05), (0.05, 0.9)),
     t = np.radians(angle_deg)
     R = np.array([[np.cos(t), -np.sin(t)], [np.sin(t), np.cos(t)]])
     cov = R @ np.diag([sigma**2 * (1 + e), sigma**2 * (1 - e)]) @ R.T + psf_cov
+    return (*gaussian_grid(cov, flux), _gaussian_psf(psf_cov))
+
+
+def gaussian_grid(cov, flux=1000.0):
+    """An image of GRID^2 identical Gaussians of covariance ``cov`` (galaxy and PSF) and their
+    centres ``x, y``."""
     k = np.arange(GRID * GRID)
     x = SIDE * (k % GRID) + SIDE / 2 + 0.23
     y = SIDE * (k // GRID) + SIDE / 2 - 0.11
@@ -45,7 +51,7 @@ def _scene(e=0.3, angle_deg=22.5, sigma=1.5, psf_cov=((1.1, 0.05), (0.05, 0.9)),
         dx, dy = xx - x0, yy - y0
         image += flux * np.exp(-0.5 * (ci[0, 0] * dx * dx + 2 * ci[0, 1] * dx * dy + ci[1, 1] * dy * dy)) \
             / (2 * np.pi * np.sqrt(np.linalg.det(cov)))
-    return image, x, y, _gaussian_psf(psf_cov)
+    return image, x, y
 
 
 def _susceptibility(t):

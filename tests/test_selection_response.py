@@ -9,7 +9,7 @@ tests/test_noise_bias.py), where renoise leaves a selection bias beyond 1% and R
 import numpy as np
 import pytest
 from astropy.table import Table, vstack
-from test_noise_bias import GRID, SIDE, _gaussian_psf
+from test_noise_bias import _gaussian_psf, gaussian_grid
 
 from ksbcore import flags as F
 from ksbcore import measure_deconvolved
@@ -180,22 +180,6 @@ def test_shear_table_takes_the_galaxies_the_corrections_skipped_into_the_respons
         shear_table(base, chips=(2,), e_max=1.0, sample="large", noise_bias="renoise_selection")
 
 
-def _scene(cov, psf_cov, flux=1000.0):
-    """GRID^2 identical Gaussian galaxies of covariance ``cov`` convolved with a Gaussian PSF."""
-    k = np.arange(GRID * GRID)
-    x = SIDE * (k % GRID) + SIDE / 2 + 0.23
-    y = SIDE * (k // GRID) + SIDE / 2 - 0.11
-    yy, xx = np.indices((GRID * SIDE, GRID * SIDE))
-    total = np.asarray(cov) + psf_cov
-    ci = np.linalg.inv(total)
-    image = np.zeros(xx.shape)
-    for x0, y0 in zip(x, y):
-        dx, dy = xx - x0, yy - y0
-        image += flux * np.exp(-0.5 * (ci[0, 0] * dx * dx + 2 * ci[0, 1] * dx * dy + ci[1, 1] * dy * dy)) \
-            / (2 * np.pi * np.sqrt(np.linalg.det(total)))
-    return image, x, y
-
-
 def _gamma(table, correction):
     if correction != "renoise_selection":
         return shear(table, noise_bias=correction)["gamma1"]
@@ -223,7 +207,8 @@ def test_the_response_removes_the_selection_bias_renoise_leaves_on_small_noisy_g
     for s in (1, -1):
         for k, t in enumerate(angles):
             R = np.array([[np.cos(t), -np.sin(t)], [np.sin(t), np.cos(t)]])
-            images[s, k], x, y = _scene(_sheared(R @ np.diag([1.44 * 1.5, 1.44 * 0.5]) @ R.T, s * g, 0.0), psf_cov)
+            galaxy = _sheared(R @ np.diag([1.44 * 1.5, 1.44 * 0.5]) @ R.T, s * g, 0.0)
+            images[s, k], x, y = gaussian_grid(galaxy + psf_cov)
 
     def measure(s, noise, sigma, seed):
         return vstack([measure_deconvolved(images[s, k] + noise[k], x, y, omega, psf, variance=sigma**2,
