@@ -24,9 +24,10 @@ import weakref
 
 import panel as pn
 import pytest
+from bokeh.io.doc import _PATCHED_CURDOCS
 from panel.io.server import get_server
 
-from dashboard import deferred
+from dashboard import deferred, serverlog
 from dashboard.app import build_page
 from dashboard.tabs.psf_qa import qa_key
 from dashboard.testing import free_port, open_page
@@ -57,7 +58,9 @@ def served_here(make_page, attempts=3):
         port, ready, box = free_port(), threading.Event(), {}
 
         def run(port=port, ready=ready, box=box):
-            asyncio.set_event_loop(asyncio.new_event_loop())
+            loop = asyncio.new_event_loop()
+            asyncio.set_event_loop(loop)
+            serverlog.install(loop)  # as dashboard/app.py does under panel serve
             try:
                 box["server"] = get_server({"app": make_page}, port=port, address="127.0.0.1",
                                            websocket_origin=[f"127.0.0.1:{port}"],
@@ -84,6 +87,10 @@ def served_here(make_page, attempts=3):
         server.io_loop.add_callback(server.stop)
         server.io_loop.add_callback(server.io_loop.stop)
         thread.join(30)
+        # Bokeh's curdoc() overrides are one list for the whole process; a session's callback cut
+        # short leaves its (destroyed) document there, which a later test's curdoc() would find.
+        # Panel's own server tests clear it after each test too.
+        _PATCHED_CURDOCS.clear()
 
 
 def _on_server(server, function):
