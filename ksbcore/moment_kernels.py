@@ -49,9 +49,7 @@ ORDER = 4  # moments up to 4th order: p, q = 0..4
 # One BLAS thread
 # --------------------------------------------------------------------------
 
-_blas_lock = threading.Lock()
-_blas_users = 0
-_blas_limiter = None
+_blas_pins = threading.local()  # the calling thread's open blocks and its limiter
 
 
 @functools.cache
@@ -64,23 +62,28 @@ def _blas_controller():
 def single_blas_thread():
     """BLAS on one thread inside the block (and the process's setting back after).
 
-    The BLAS thread count is a process-wide setting, so concurrent blocks
-    (threads of one process) share one limit: the first in sets it, the last
-    out restores it.
+    The BLAS thread count is a process-wide setting, and only the main
+    thread's setting takes effect here (OpenBLAS through threadpoolctl: a
+    limit set from a ``threading.Thread`` changes no thread's bits, one set
+    from the main thread changes every thread's; tests/test_exact_blas_threads.py).
+    So each thread's outermost block sets and restores its own limit, and the
+    main thread's is in force exactly while its block is open.  (A count shared
+    between threads kept the main thread's limit on after its block had closed,
+    for as long as another thread was inside one: the pixel PSF fit that
+    followed on the main thread, whose last bits the thread count changes, then
+    gave other bits, 2.7e-6 relative in the exact method's shear.)
     """
-    global _blas_users, _blas_limiter
-    with _blas_lock:
-        if _blas_users == 0:
-            _blas_limiter = _blas_controller().limit(limits=1, user_api="blas")
-        _blas_users += 1
+    depth = getattr(_blas_pins, "depth", 0)
+    if depth == 0:
+        _blas_pins.limiter = _blas_controller().limit(limits=1, user_api="blas")
+    _blas_pins.depth = depth + 1
     try:
         yield
     finally:
-        with _blas_lock:
-            _blas_users -= 1
-            if _blas_users == 0:
-                _blas_limiter.restore_original_limits()
-                _blas_limiter = None
+        _blas_pins.depth -= 1
+        if _blas_pins.depth == 0:
+            _blas_pins.limiter.restore_original_limits()
+            _blas_pins.limiter = None
 
 
 # --------------------------------------------------------------------------

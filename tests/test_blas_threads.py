@@ -10,6 +10,8 @@ the threaded path (the bare products differ between one and two threads),
 so that the second cannot pass for want of exercising it.
 """
 
+import threading
+
 import numpy as np
 import pytest
 from threadpoolctl import threadpool_info, threadpool_limits
@@ -86,4 +88,32 @@ def test_nested_and_concurrent_pins_restore_the_setting(two_threads):
             with mk.single_blas_thread():
                 assert blas_threads() == 1
             assert blas_threads() == 1  # the outer block still holds it
+        assert blas_threads() == 2
+
+
+def test_the_main_threads_pin_ends_with_its_block_whatever_other_threads_do(two_threads):
+    """A worker thread inside its own block when the main thread's closes: the main thread's
+    BLAS is back on its threads at once (with one count for all threads it stayed on one until
+    the worker's block closed, and the exact method's pixel PSF fit that followed on the main
+    thread gave other bits: 2.7e-6 relative in its shear, a browser test's flake under load)."""
+    with threadpool_limits(2, user_api="blas"):
+        inside, release = threading.Event(), threading.Event()
+
+        def worker():
+            with mk.single_blas_thread():
+                inside.set()
+                release.wait()
+        thread = threading.Thread(target=worker, daemon=True)
+        with mk.single_blas_thread():
+            assert blas_threads() == 1
+            thread.start()
+            inside.wait()
+        try:
+            assert blas_threads() == 2
+        finally:
+            release.set()
+            thread.join()
+        assert blas_threads() == 2
+        with mk.single_blas_thread(), mk.single_blas_thread():  # nested: the outer block restores
+            assert blas_threads() == 1
         assert blas_threads() == 2
