@@ -17,8 +17,8 @@ Each method's shear takes the noise-bias correction its own run takes
 method, ``"none"`` for the others, which measure no such bias), as
 ``shear.ecsv`` does; the table's ``noise_bias`` column says which.  With
 ``"renoise_selection"`` the method's selection response is computed on the
-common selection together with the galaxies that only this method flags
-``NOT_POSITIVE_DEFINITE`` (a shear could bring them in).
+common selection together with the galaxies that only this method's own cuts
+leave out (a shear could bring them in).
 """
 
 import dataclasses
@@ -105,11 +105,10 @@ def method_bias(pipeline, params, methods=METHODS, *, reference=Method.IMPROVED.
             correction = in_effect(runs[m])
             given = keep
             if correction == "renoise_selection":
-                # its selection response also needs the galaxies a shear could bring in: those that this method
-                # alone flags for a quadrupole that is not positive definite (shear_table keeps them out of <e>)
-                others = np.logical_and.reduce([usable[o] for o in usable if o != m] + [in_sample])
-                only_npd = (np.asarray(galaxies[m]["flags"]) & F.BAD_MOMENTS) == F.NOT_POSITIVE_DEFINITE
-                given = keep | (others & only_npd & np.isin(galaxies[m]["chip"], runs[m].chips))
+                # its selection response also needs the galaxies a shear could bring in: every galaxy the common
+                # selection would take if this method's own cuts let it (shear_table keeps the rest out of <e>,
+                # and its selection_response picks the candidates among them)
+                given = np.logical_and.reduce([usable[o] for o in usable if o != m] + [in_sample])
             shear = shear_table(galaxies[m][given], chips=runs[m].chips, e_max=runs[m].e_max, sample="all",
                                 truth=pipeline.dataset.read_truth(), noise_bias=correction)
             fit = shear.meta.get("truth_fit")

@@ -73,7 +73,7 @@ from . import flags as F
 from .errors import DataError
 
 __all__ = ["SELECTION_STEP", "RAW_SPINORS", "SELECTION_COLUMNS", "response_matrix", "selection_response",
-           "selectable_shapes"]
+           "selectable_shapes", "sample_response"]
 
 #: Applied shear ``d`` of the finite difference (module docstring).
 SELECTION_STEP = 0.03
@@ -186,3 +186,21 @@ def selectable_shapes(galaxies, chips, sample, size_cuts):
         small_range, large_min = size_cuts
         selectable &= dg.subsample_masks(galaxies["dprime"], None, small_range, large_min)[sample]
     return shape, A, selectable
+
+
+def sample_response(galaxies, chips, sample, size_cuts, e_max, step=SELECTION_STEP):
+    """``R_S`` of a corrected catalogue's shear sample: :func:`selectable_shapes`, then
+    :func:`selection_response` with the shear sample's cut on the final ``|e|``.
+
+    Returns
+    -------
+    dict
+        ``R_S1, R_S2`` and their errors ``R_S1_err, R_S2_err``, the ``step`` and the number of
+        ``candidates`` (galaxies a shear could bring into the selection): what
+        :func:`ksbcore.shear.shear_table` records in ``meta["selection_response"]``.
+    """
+    shape, A, selectable = selectable_shapes(galaxies, chips, sample, size_cuts)
+    # the selection keeps |e| < e_max, and nothing whose quadrupole is not positive definite (|e| >= 1)
+    response, error = selection_response(shape, A, selectable, min(e_max, 1.0), step)
+    return {"R_S1": float(response[0]), "R_S2": float(response[1]), "R_S1_err": float(error[0]),
+            "R_S2_err": float(error[1]), "step": step, "candidates": int(selectable.sum())}

@@ -37,7 +37,7 @@ from . import flags as F
 from ._callable import make_callable
 from .errors import DataError
 from .noise_bias import CORRECTIONS, NOISE_BIAS_COLUMNS, bias_columns, describe
-from .selection_response import SELECTION_STEP, selectable_shapes, selection_response
+from .selection_response import sample_response
 
 __all__ = ["shear", "shear_table", "compare_to_truth", "SHEAR_KEYS", "SHEAR_TABLE_COLUMNS"]
 
@@ -308,14 +308,12 @@ def shear_table(galaxies, *, chips, e_max, sample="large", truth=None, noise_bia
                    "flags": np.zeros(len(sub), np.int64)})
     for name, column in bias_columns(sub, noise_bias).items():
         final[name] = column
-    options = {}
+    options, response = {}, None
     if noise_bias == "renoise_selection":
         # one response for the whole sample: the selection is the population's, and a chip's few galaxies near
         # its boundary would give a response noisier than the shear it corrects (one crossing ~ 1 / (2 d n))
-        shape, A, selectable = selectable_shapes(galaxies, chips, sample, size_cuts)
-        # the selection keeps |e| < e_max, and nothing whose quadrupole is not positive definite (|e| >= 1)
-        response, response_err = selection_response(shape, A, selectable, min(e_max, 1.0))
-        options["selection_response"] = response
+        response = sample_response(galaxies, chips, sample, size_cuts, e_max)
+        options["selection_response"] = [response["R_S1"], response["R_S2"]]
     rows = []
     pointing = np.asarray(sub["pointing"]).astype(str)
     chip = np.asarray(sub["chip"], int)
@@ -340,12 +338,9 @@ def shear_table(galaxies, *, chips, e_max, sample="large", truth=None, noise_bia
     table.meta["sample"] = f"{sample} galaxies, stage d,a,i, |e| < {e_max}"
     if noise_bias != "none":
         table.meta["noise_bias"] = describe(noise_bias)
-    if options:
-        table.meta["selection_response"] = {"R_S1": float(response[0]), "R_S2": float(response[1]),
-                                            "R_S1_err": float(response_err[0]), "R_S2_err": float(response_err[1]),
-                                            "step": SELECTION_STEP, "candidates": int(selectable.sum())}
+    if response is not None:
+        table.meta["selection_response"] = response
     return table
-
 
 
 # ksbcore.shear is this module, and calling it calls shear() (ksbcore._callable)

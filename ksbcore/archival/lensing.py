@@ -43,7 +43,7 @@ from astropy.table import Table
 from .. import flags as F
 from .. import wfpc2
 from ..noise_bias import bias_columns, in_effect
-from ..selection_response import selectable_shapes, selection_response
+from ..selection_response import sample_response
 from ..shear import shear
 from .headers import chip_wcs
 
@@ -202,10 +202,11 @@ def shear_catalogue(galaxies, dataset, small_range=(1.0, 1.5), large_min=1.5, e_
         raw = np.hypot(np.asarray(galaxies["e1"], float)[rows], np.asarray(galaxies["e2"], float)[rows])
         amplification = np.sqrt(np.mean(e1[rows] ** 2 + e2[rows] ** 2) / max(np.mean(raw ** 2), 1e-12))
         meas2[rows] = raw_err2[rows] * amplification ** 2
-        # one G per galaxy: the selection's response (per component, equal for an isotropic selection) averaged
-        G[rows] = s["G"] + (np.nanmean([s["R_S1"], s["R_S2"]]) if noise_bias == "renoise_selection" else 0.0)
+        G[rows] = s["G"]
         if noise_bias == "renoise_selection":
-            meta[f"R_S1_{name}"], meta[f"R_S2_{name}"] = float(s["R_S1"]), float(s["R_S2"])
+            # one G per galaxy: the selection's response (per component, equal for an isotropic selection) averaged
+            G[rows] += np.nanmean([s["R_S1"], s["R_S2"]])
+            meta[f"R_S1_{name}"], meta[f"R_S2_{name}"] = s["R_S1"], s["R_S2"]
         meta[f"G_{name}"] = float(G[rows][0])
         meta[f"n_{name}"] = int(rows.sum())
     if bias:  # each galaxy's e with its noise bias taken off, as shear() takes it off the means
@@ -259,9 +260,9 @@ def _response(galaxies, noise_bias, sample, small_range, large_min, e_max):
     catalogue, for ``"renoise_selection"`` (:mod:`ksbcore.selection_response`); else nothing."""
     if noise_bias != "renoise_selection":
         return {}
-    shape, A, selectable = selectable_shapes(galaxies, np.unique(np.asarray(galaxies["chip"], int)), sample,
-                                             (small_range, large_min))
-    return {"selection_response": selection_response(shape, A, selectable, min(e_max, 1.0))[0]}
+    response = sample_response(galaxies, np.unique(np.asarray(galaxies["chip"], int)), sample,
+                               (small_range, large_min), e_max)
+    return {"selection_response": [response["R_S1"], response["R_S2"]]}
 
 
 def write_shear_catalogue(result_set, result, dataset, params):
