@@ -37,7 +37,7 @@ from . import controls, data, export, memory, presentation, tabs, views, warmup
 from .bound import in_order
 from .feed import Feed, same as _same
 from .state import EXPENSIVE, PIPELINE_PARAMETERS, VIEWS, DashboardState
-from .tabs.helpers import WRAP_TAB_BAR
+from .tabs.helpers import HIDDEN_TAB_BAR, WRAP_TAB_BAR
 from .text import literal
 
 log = logging.getLogger(__name__)
@@ -309,14 +309,22 @@ class Dashboard(pn.viewable.Viewer):
     def _build(self):
         self._holders = {v: pn.Column(sizing_mode="stretch_width", min_height=400, name=f"tab_{v}") for v in VIEWS}
         self._ensure_built(self.state.view, defer=False)
-        bar = pn.Tabs(*[(tabs.get(v).title, self._holders[v]) for v in VIEWS], dynamic=True,
-                      sizing_mode="stretch_width", name="views", active=VIEWS.index(self.state.view),
-                      stylesheets=[WRAP_TAB_BAR])
+        active = VIEWS.index(self.state.view)
+        # The tab bar and the tab on show are two models.  A dynamic Tabs sends its `tabs` anew at
+        # every switch (the shown content in, the hidden one out), and BokehJS then rebuilds the
+        # header elements: a click pressed on the old element and released on the new one was lost
+        # (tests/test_dashboard_layout.py).  So the bar's own tabs are empty and never change, and
+        # the content is a dynamic Tabs of its own with its header hidden.
+        bar = pn.Tabs(*[(tabs.get(v).title, pn.Spacer(height=0, margin=0)) for v in VIEWS],
+                      sizing_mode="stretch_width", name="views", active=active, stylesheets=[WRAP_TAB_BAR])
+        shown = pn.Tabs(*[("", self._holders[v]) for v in VIEWS], dynamic=True, sizing_mode="stretch_width",
+                        name="view_content", active=active, margin=0, stylesheets=[HIDDEN_TAB_BAR])
         bar.param.watch(lambda event: setattr(self.state, "view", VIEWS[event.new]), "active")
         self.state.param.watch(lambda event: self._ensure_built(event.new), "view")
         self.state.param.watch(lambda event: setattr(bar, "active", VIEWS.index(event.new)), "view")
+        self.state.param.watch(lambda event: setattr(shown, "active", VIEWS.index(event.new)), "view")
         self.tabs = bar
-        return [self._spinner, *self._header(), bar]
+        return [self._spinner, *self._header(), bar, shown]
 
     def __panel__(self):
         if not self._layout.objects:

@@ -8,7 +8,7 @@ BokehJS's idle state), never on a fixed delay."""
 import pytest
 
 from dashboard import tabs
-from dashboard.testing import console_errors, wait_for_data, wait_for_idle
+from dashboard.testing import console_errors, wait_for_data, wait_for_idle, wait_for_url
 
 from test_dashboard_browser import TAB_FIGURES, TITLES_CLIPPED_JS
 
@@ -100,3 +100,26 @@ def test_the_profiles_grow_with_the_window(browser, app_url):
     small, large = widths[SIZES[0]], widths[SIZES[-1]]
     # the frames were 260 px at every size; at 1920 px two profiles share a row of ~1450 px
     assert small >= 260 and large > 1.25 * small and large > 400, widths
+
+
+def test_a_click_pressed_before_the_last_switch_is_answered_still_switches(browser, app_url):
+    """A click on a tab whose button is pressed while the server's answer to the switch before
+    is on its way, and released after it, still switches.  When the tab bar was a dynamic Tabs,
+    that answer rebuilt the bar's header elements, so the press and the release fell on two
+    different elements and the browser sent no click: the tab stayed as it was (1 run in 5-8 of
+    this file with both cores busy).  Pressed and released by hand, so the answer falls between
+    them whatever the load."""
+    page, errors = open_at(browser, app_url, SIZES[1])
+    try:
+        page.locator(".bk-tab", has_text="Corrections").first.click()
+        box = page.locator(".bk-tab", has_text="Validity").first.bounding_box()
+        page.mouse.move(box["x"] + box["width"] / 2, box["y"] + box["height"] / 2)
+        page.mouse.down()
+        wait_for_url(page, "view=corrections")  # the server's answer to the first switch is in
+        page.mouse.up()
+        wait_for_url(page, "view=validity")
+        page.wait_for_function(f"() => ({ACTIVE_TAB_JS})().includes('Validity (fig:errors)')")
+        wait_for_idle(page)
+        assert errors == [], errors
+    finally:
+        page.close()

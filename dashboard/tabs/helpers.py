@@ -31,6 +31,11 @@ WRAP_TAB_BAR = """
 :host .bk-header, :host .bk-headers-wrapper, :host .bk-headers { flex-wrap: wrap; overflow: visible; }
 """
 
+#: Tabs style: no header (the tabs of a Tabs used only to show one of its children at a time).
+HIDDEN_TAB_BAR = """
+:host .bk-header { display: none; }
+"""
+
 
 #: Tabulator styles: a cell's text wraps and the columns share the width, so that no column is
 #: cut off at the right of a narrow window (a QA laptop, a projector at 1024 x 768).
