@@ -57,6 +57,12 @@ def test_page_loads_without_console_errors_and_says_simulated(page, app_url):
     assert "whisker" in whiskers["kind"] and "key" in whiskers["kind"]
 
 
+def wait_for_stats_table(page):
+    """Wait until the tab:stats table shows its first row (a table cell: the words "camera
+    distortion" are also in the title of the first tab, which a text search finds at once)."""
+    page.locator(".tabulator-cell", has_text="camera distortion").first.wait_for()
+
+
 def test_every_tab_renders_its_plots(page, app_url):
     errors = open_app(page, app_url)
     for tab, names in TAB_FIGURES.items():
@@ -67,7 +73,7 @@ def test_every_tab_renders_its_plots(page, app_url):
             assert data is not None, f"{tab}: no figure {name}"
             assert any(len(next(iter(d.values()), [])) for d in data), f"{tab}: {name} has no data"
     page.locator(".bk-tab", has_text="Table (tab:stats)").first.click()
-    page.get_by_text("camera distortion").first.wait_for()
+    wait_for_stats_table(page)
     assert errors == [], errors
 
 
@@ -241,7 +247,7 @@ def test_markup_in_the_data_is_shown_as_text_and_never_runs(page, markup_dataset
             wait_for_data(page, names)
         page.get_by_text(POINTING).first.wait_for()  # the pointing label in the shear table, as text
         page.locator(".bk-tab", has_text="Table (tab:stats)").first.click()
-        page.get_by_text("camera distortion").first.wait_for()
+        wait_for_stats_table(page)
         wait_for_idle(page)
         assert page.evaluate(INJECTED_JS) == NOTHING_INJECTED
         assert errors == [], errors

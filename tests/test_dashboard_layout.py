@@ -10,7 +10,7 @@ import pytest
 from dashboard import tabs
 from dashboard.testing import console_errors, wait_for_data, wait_for_idle, wait_for_url
 
-from test_dashboard_browser import TAB_FIGURES, TITLES_CLIPPED_JS
+from test_dashboard_browser import TAB_FIGURES, TITLES_CLIPPED_JS, wait_for_stats_table
 
 pytestmark = pytest.mark.browser
 
@@ -71,7 +71,7 @@ def test_every_tab_is_one_click_away_and_nothing_is_cut_off(browser, app_url, si
             page.wait_for_function(f"() => ({ACTIVE_TAB_JS})().includes({tab.title!r})")
             wait_for_data(page, TAB_FIGURES.get(tab.title, []))
             if tab.name == "table":
-                page.get_by_text("camera distortion").first.wait_for()
+                wait_for_stats_table(page)
             wait_for_idle(page)
             assert page.evaluate(TITLES_CLIPPED_JS) == [], f"{tab.title}: clipped titles"
             for selector in ("canvas", ".tabulator-tableholder", ".bk-header"):
