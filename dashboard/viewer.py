@@ -321,8 +321,10 @@ class Dashboard(pn.viewable.Viewer):
                         name="view_content", active=active, margin=0, stylesheets=[HIDDEN_TAB_BAR])
         bar.param.watch(lambda event: setattr(self.state, "view", VIEWS[event.new]), "active")
         self.state.param.watch(lambda event: self._ensure_built(event.new), "view")
-        self.state.param.watch(lambda event: setattr(bar, "active", VIEWS.index(event.new)), "view")
-        self.state.param.watch(lambda event: setattr(shown, "active", VIEWS.index(event.new)), "view")
+
+        def show(event):
+            bar.active = shown.active = VIEWS.index(event.new)
+        self.state.param.watch(show, "view")
         self.tabs = bar
         return [self._spinner, *self._header(), bar, shown]
 
